@@ -1,1 +1,26 @@
-//! shared
+//! Pepper's shared library: everything two processes must agree on, and the science.
+//!
+//! # Layout
+//! - [`config`]: the experiment configuration (TOML, serde, `--set` overlays, validation).
+//! - [`rng`]: deterministic random streams derived from (run seed, agent, episode, purpose).
+//! - [`env`]: FrozenLake and TileWorld environments and their renderers.
+//! - [`model`]: the RSSM world model in burn, its losses and snapshot bytes.
+//! - [`infer`]: fast batched inference over a snapshot's weights for the planner.
+//! - [`efe`]: expected-free-energy terms and the random-shooting planner.
+//! - [`prefs`]: Dirichlet preference maths (updates, Thompson samples, entropies, marginal likelihood).
+//! - [`metrics`]: Hausdorff distance, preference entropy, colour shares, PCA and k-means.
+//! - [`protocol`]: message types and service names shared by all processes.
+//! - [`wire`]: the one module that encodes and decodes messages (bincode 2).
+//! - [`transport`]: message transport over iceoryx2 or in-process crossbeam channels.
+
+pub mod config;
+pub mod efe;
+pub mod env;
+pub mod infer;
+pub mod metrics;
+pub mod model;
+pub mod prefs;
+pub mod protocol;
+pub mod rng;
+pub mod transport;
+pub mod wire;
