@@ -1,9 +1,27 @@
 //! The experiment configuration: TOML files in `configs/`, `--set key=value` overlays, validation.
 //!
-//! Every section rejects unknown fields. Validation reports the field's full dotted path, the
-//! value found and what is allowed, as one [`ConfigError`].
+//! A config file is one [`ExperimentConfig`]. Every section rejects unknown fields; a type error or
+//! an unknown field is reported with its dotted path (`env.frozen_lake.size`). After parsing,
+//! [`ExperimentConfig::validate`] checks ranges and reports the field, the value found and what is
+//! allowed as one [`ConfigError`].
+//!
+//! Overlays (`--set env.volatility_every=10`) are applied to the TOML tree before it is
+//! deserialised, so they obey exactly the same rules as the file. A value is read as a TOML literal
+//! (`10`, `true`, `[0, 1]`, `"text"`); anything that is not a literal is taken as a string.
+//!
+//! A sweep grid ([`SweepConfig`]) expands into one [`AgentSpec`] per cell: objectives x volatility
+//! levels x any extra config key x seeds, each with its own fully resolved config.
 
+use std::collections::BTreeMap;
 use std::fmt;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::efe::{Objective, PlannerConfig};
+use crate::env::EnvConfig;
+use crate::model::{ModelConfig, TrainConfig};
+use crate::prefs::PrefConfig;
 
 /// A configuration error: which field, what value, what is allowed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -18,13 +36,614 @@ pub struct ConfigError {
 
 impl ConfigError {
     /// A new error for `field` with `value` and the `allowed` description.
-    pub fn new(field: impl Into<String>, value: impl fmt::Display, allowed: impl Into<String>) -> Self {
-        Self { field: field.into(), value: value.to_string(), allowed: allowed.into() }
+    pub fn new(
+        field: impl Into<String>,
+        value: impl fmt::Display,
+        allowed: impl Into<String>,
+    ) -> Self {
+        Self {
+            field: field.into(),
+            value: value.to_string(),
+            allowed: allowed.into(),
+        }
     }
 }
 
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "bad config field `{}`: got {}, allowed: {}", self.field, self.value, self.allowed)
+        write!(
+            f,
+            "bad config field `{}`: got {}, allowed: {}",
+            self.field, self.value, self.allowed
+        )
+    }
+}
+
+/// Anything that can go wrong while loading a configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    /// The file could not be read.
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The text is not valid TOML.
+    #[error("config {origin} is not valid TOML: {message}")]
+    Syntax {
+        /// Where the text came from.
+        origin: String,
+        /// The parser's message.
+        message: String,
+    },
+    /// A `--set` overlay is malformed.
+    #[error("bad --set `{overlay}`: {reason}")]
+    Overlay {
+        /// The overlay as given.
+        overlay: String,
+        /// Why it was refused.
+        reason: String,
+    },
+    /// A field has the wrong type or is unknown.
+    #[error("bad config field `{field}`: {message}")]
+    Field {
+        /// Dotted path of the field.
+        field: String,
+        /// What serde said.
+        message: String,
+    },
+    /// A field is out of range.
+    #[error(transparent)]
+    Invalid(#[from] ConfigError),
+}
+
+/// One experiment: environment, world model, training, agent, planner, sweep grid and runtime.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// Short name, used in run ids and file names (letters, digits, `-`, `_`).
+    pub name: String,
+    /// Run seed: every random stream derives from it.
+    #[serde(default)]
+    pub seed: u64,
+    /// The environment.
+    #[serde(default)]
+    pub env: EnvConfig,
+    /// The world model's sizes.
+    #[serde(default)]
+    pub model: ModelConfig,
+    /// World-model training.
+    #[serde(default)]
+    pub train: TrainConfig,
+    /// The preference-learning agent.
+    #[serde(default)]
+    pub agent: AgentConfig,
+    /// The random-shooting planner.
+    #[serde(default)]
+    pub planner: PlannerConfig,
+    /// The grid of conditions and seeds.
+    #[serde(default)]
+    pub sweep: SweepConfig,
+    /// Processes, directories and backend.
+    #[serde(default)]
+    pub runtime: RuntimeConfig,
+}
+
+/// The agent: objective, episode counts and preference learning.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AgentConfig {
+    /// The objective used when the sweep does not list objectives.
+    pub objective: Objective,
+    /// Episodes per agent.
+    pub episodes: u32,
+    /// Steps per episode.
+    pub steps: u32,
+    /// Dirichlet preference learning.
+    pub prefs: PrefConfig,
+}
+
+impl Default for AgentConfig {
+    fn default() -> Self {
+        Self {
+            objective: Objective::State,
+            episodes: 50,
+            steps: 50,
+            prefs: PrefConfig::default(),
+        }
+    }
+}
+
+/// The sweep grid: objectives x volatility levels x extra keys x seeds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SweepConfig {
+    /// Objectives to compare; empty means `[agent.objective]`.
+    pub objectives: Vec<Objective>,
+    /// Volatility levels (`env.volatility_every`, 0 = static); empty means `[env.volatility_every]`.
+    pub volatility: Vec<u32>,
+    /// Seeds per condition.
+    pub seeds: u32,
+    /// Any other config key and the values to sweep it over, e.g. `"agent.prefs.alpha" = [0.5, 1.0]`.
+    pub grid: BTreeMap<String, Vec<toml::Value>>,
+}
+
+impl Default for SweepConfig {
+    fn default() -> Self {
+        Self {
+            objectives: Vec::new(),
+            volatility: Vec::new(),
+            seeds: 1,
+            grid: BTreeMap::new(),
+        }
+    }
+}
+
+/// Compute backend for burn (training and reference inference).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    /// burn's Flex CPU backend (default, fastest here).
+    #[default]
+    Flex,
+    /// burn's NdArray CPU backend (needs the `ndarray` cargo feature).
+    Ndarray,
+}
+
+/// Processes, directories and backend.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Actor processes; `None` means one per core.
+    pub actors: Option<u32>,
+    /// Where run directories are created.
+    pub runs_dir: PathBuf,
+    /// Heartbeat period of every process, milliseconds.
+    pub heartbeat_ms: u64,
+    /// A process silent for this long is considered dead, milliseconds.
+    pub deadline_ms: u64,
+    /// burn backend.
+    pub backend: Backend,
+    /// Use this world-model snapshot instead of the one `pepper train` made for this config.
+    pub snapshot: Option<PathBuf>,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self {
+            actors: None,
+            runs_dir: PathBuf::from("runs"),
+            heartbeat_ms: 500,
+            deadline_ms: 10_000,
+            backend: Backend::Flex,
+            snapshot: None,
+        }
+    }
+}
+
+/// One cell of a sweep: a (condition, seed) pair with its own resolved config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentSpec {
+    /// Agent id, dense from 0 in grid order.
+    pub id: u32,
+    /// Condition label, e.g. `state/K=20` (objective, volatility, extra keys).
+    pub condition: String,
+    /// Seed index within the condition (0-based). Environments are keyed by it, so every
+    /// condition with the same seed index sees the same base map and starts.
+    pub seed_index: u32,
+    /// The objective of this agent.
+    pub objective: Objective,
+    /// Map change period of this agent (0 = static).
+    pub volatility_every: u32,
+    /// The extra grid keys and values of this cell.
+    pub extra: BTreeMap<String, toml::Value>,
+}
+
+impl ExperimentConfig {
+    /// Reads `path`, applies `overlays` (`key=value`) and validates.
+    pub fn load(path: &Path, overlays: &[String]) -> Result<Self, LoadError> {
+        let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string(), overlays)
+    }
+
+    /// Parses `text` (from `origin`, for messages), applies `overlays` and validates.
+    pub fn from_toml_str(text: &str, origin: &str, overlays: &[String]) -> Result<Self, LoadError> {
+        let mut tree: toml::Value = toml::from_str(text).map_err(|e| LoadError::Syntax {
+            origin: origin.to_string(),
+            message: e.message().to_string(),
+        })?;
+        for overlay in overlays {
+            apply_overlay(&mut tree, overlay)?;
+        }
+        let cfg = Self::from_tree(tree)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    fn from_tree(tree: toml::Value) -> Result<Self, LoadError> {
+        serde_path_to_error::deserialize::<_, Self>(tree).map_err(|e| {
+            let field = e.path().to_string();
+            LoadError::Field {
+                field: if field == "." {
+                    "(top level)".into()
+                } else {
+                    field
+                },
+                message: e.into_inner().to_string(),
+            }
+        })
+    }
+
+    /// The config as TOML text (what is written into each run directory).
+    pub fn to_toml_string(&self) -> String {
+        // Serialising plain data structs to TOML cannot fail except for non-table roots.
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# unserialisable config: {e}\n"))
+    }
+
+    /// Checks every range; the first problem found is returned with its field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.name.is_empty()
+            || !self
+                .name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(ConfigError::new(
+                "name",
+                format!("{:?}", self.name),
+                "a non-empty name of letters, digits, `-` and `_`",
+            ));
+        }
+        self.env.validate()?;
+        self.model.validate()?;
+        self.train.validate()?;
+        self.planner.validate()?;
+        self.agent.prefs.validate()?;
+        if !(1..=100_000).contains(&self.agent.episodes) {
+            return Err(ConfigError::new(
+                "agent.episodes",
+                self.agent.episodes,
+                "1 to 100000",
+            ));
+        }
+        if !(1..=1_000_000).contains(&self.agent.steps) {
+            return Err(ConfigError::new(
+                "agent.steps",
+                self.agent.steps,
+                "1 to 1000000",
+            ));
+        }
+        if !(1..=10_000).contains(&self.sweep.seeds) {
+            return Err(ConfigError::new(
+                "sweep.seeds",
+                self.sweep.seeds,
+                "1 to 10000",
+            ));
+        }
+        for (key, values) in &self.sweep.grid {
+            if values.is_empty() {
+                return Err(ConfigError::new(
+                    format!("sweep.grid.\"{key}\""),
+                    "[]",
+                    "a non-empty list of values",
+                ));
+            }
+        }
+        if let Some(actors) = self.runtime.actors
+            && !(1..=64).contains(&actors)
+        {
+            return Err(ConfigError::new("runtime.actors", actors, "1 to 64"));
+        }
+        if self.runtime.heartbeat_ms == 0 || self.runtime.deadline_ms <= self.runtime.heartbeat_ms {
+            return Err(ConfigError::new(
+                "runtime.deadline_ms",
+                self.runtime.deadline_ms,
+                format!(
+                    "more than runtime.heartbeat_ms ({}), which must be > 0",
+                    self.runtime.heartbeat_ms
+                ),
+            ));
+        }
+        // Every grid cell must itself be a valid config.
+        for spec in self.agents_unchecked() {
+            self.for_agent_inner(&spec)
+                .map_err(|e| match e {
+                    LoadError::Invalid(c) => c,
+                    other => ConfigError::new(
+                        "sweep.grid",
+                        format!("cell {}", spec.condition),
+                        other.to_string(),
+                    ),
+                })?;
+        }
+        Ok(())
+    }
+
+    /// The objectives the sweep compares.
+    pub fn objectives(&self) -> Vec<Objective> {
+        if self.sweep.objectives.is_empty() {
+            vec![self.agent.objective]
+        } else {
+            self.sweep.objectives.clone()
+        }
+    }
+
+    /// The volatility levels the sweep compares.
+    pub fn volatility_levels(&self) -> Vec<u32> {
+        if self.sweep.volatility.is_empty() {
+            vec![self.env.volatility_every]
+        } else {
+            self.sweep.volatility.clone()
+        }
+    }
+
+    fn agents_unchecked(&self) -> Vec<AgentSpec> {
+        // Cartesian product of the extra grid keys, in key order.
+        let mut cells: Vec<BTreeMap<String, toml::Value>> = vec![BTreeMap::new()];
+        for (key, values) in &self.sweep.grid {
+            let mut next = Vec::with_capacity(cells.len() * values.len());
+            for cell in &cells {
+                for v in values {
+                    let mut c = cell.clone();
+                    c.insert(key.clone(), v.clone());
+                    next.push(c);
+                }
+            }
+            cells = next;
+        }
+        let mut out = Vec::new();
+        for objective in self.objectives() {
+            for &k in &self.volatility_levels() {
+                for extra in &cells {
+                    let mut condition = format!("{}/K={k}", objective.name());
+                    for (key, v) in extra {
+                        condition.push_str(&format!("/{key}={v}"));
+                    }
+                    for seed_index in 0..self.sweep.seeds {
+                        out.push(AgentSpec {
+                            id: out.len() as u32,
+                            condition: condition.clone(),
+                            seed_index,
+                            objective,
+                            volatility_every: k,
+                            extra: extra.clone(),
+                        });
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Every agent (cell x seed) of the sweep, ids dense from 0.
+    pub fn agents(&self) -> Vec<AgentSpec> {
+        self.agents_unchecked()
+    }
+
+    /// The config one agent runs with: objective, volatility and extra grid keys applied.
+    pub fn for_agent(&self, spec: &AgentSpec) -> Result<ExperimentConfig, LoadError> {
+        let cfg = self.for_agent_inner(spec)?;
+        Ok(cfg)
+    }
+
+    fn for_agent_inner(&self, spec: &AgentSpec) -> Result<ExperimentConfig, LoadError> {
+        let mut cfg = self.clone();
+        cfg.agent.objective = spec.objective;
+        cfg.env.volatility_every = spec.volatility_every;
+        if !spec.extra.is_empty() {
+            let mut tree = toml::Value::try_from(&cfg).map_err(|e| LoadError::Overlay {
+                overlay: spec.condition.clone(),
+                reason: e.to_string(),
+            })?;
+            for (key, value) in &spec.extra {
+                set_path(&mut tree, key, value.clone()).map_err(|reason| LoadError::Overlay {
+                    overlay: format!("sweep.grid.\"{key}\""),
+                    reason,
+                })?;
+            }
+            cfg = Self::from_tree(tree)?;
+        }
+        // Validate the cell without recursing into the grid again.
+        cfg.sweep = SweepConfig::default();
+        cfg.env.validate()?;
+        cfg.model.validate()?;
+        cfg.train.validate()?;
+        cfg.planner.validate()?;
+        cfg.agent.prefs.validate()?;
+        cfg.sweep = self.sweep.clone();
+        Ok(cfg)
+    }
+
+    /// A short stable hash of the whole config (hex), for run ids and cache keys.
+    pub fn hash8(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let digest = Sha256::digest(self.to_toml_string().as_bytes());
+        digest.iter().take(4).map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// Applies one `key.path=value` overlay to a TOML tree.
+pub fn apply_overlay(tree: &mut toml::Value, overlay: &str) -> Result<(), LoadError> {
+    let Some((key, raw)) = overlay.split_once('=') else {
+        return Err(LoadError::Overlay {
+            overlay: overlay.to_string(),
+            reason: "expected key=value, e.g. env.volatility_every=10".into(),
+        });
+    };
+    let key = key.trim();
+    let value = parse_literal(raw.trim());
+    set_path(tree, key, value).map_err(|reason| LoadError::Overlay {
+        overlay: overlay.to_string(),
+        reason,
+    })
+}
+
+/// Reads `raw` as a TOML literal; falls back to a plain string.
+fn parse_literal(raw: &str) -> toml::Value {
+    #[derive(Deserialize)]
+    struct Wrap {
+        v: toml::Value,
+    }
+    match toml::from_str::<Wrap>(&format!("v = {raw}")) {
+        Ok(w) => w.v,
+        Err(_) => toml::Value::String(raw.to_string()),
+    }
+}
+
+/// Sets `key` (dotted; `"quoted.segments"` kept whole) in `tree`, creating tables on the way.
+fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(), String> {
+    let parts = split_key(key)?;
+    let mut node = tree;
+    for (i, part) in parts.iter().enumerate() {
+        let toml::Value::Table(table) = node else {
+            return Err(format!(
+                "`{}` is not a table",
+                parts[..i].join(".")
+            ));
+        };
+        if i + 1 == parts.len() {
+            table.insert(part.clone(), value);
+            return Ok(());
+        }
+        node = table
+            .entry(part.clone())
+            .or_insert_with(|| toml::Value::Table(toml::map::Map::new()));
+    }
+    Err("empty key".into())
+}
+
+fn split_key(key: &str) -> Result<Vec<String>, String> {
+    let mut parts = Vec::new();
+    let mut current = String::new();
+    let mut quoted = false;
+    for c in key.chars() {
+        match c {
+            '"' => quoted = !quoted,
+            '.' if !quoted => parts.push(std::mem::take(&mut current)),
+            c => current.push(c),
+        }
+    }
+    parts.push(current);
+    if quoted || parts.iter().any(|p| p.is_empty()) {
+        return Err(format!("malformed key `{key}`"));
+    }
+    Ok(parts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = "name = \"t\"\n";
+
+    fn load(text: &str, overlays: &[&str]) -> Result<ExperimentConfig, LoadError> {
+        let overlays: Vec<String> = overlays.iter().map(|s| s.to_string()).collect();
+        ExperimentConfig::from_toml_str(text, "test", &overlays)
+    }
+
+    #[test]
+    fn minimal_config_gets_defaults_and_round_trips() {
+        let cfg = load(MINIMAL, &[]).expect("minimal config");
+        assert_eq!(cfg.agent.episodes, 50);
+        let again = load(&cfg.to_toml_string(), &[]).expect("round trip");
+        assert_eq!(cfg, again);
+    }
+
+    #[test]
+    fn overlay_sets_nested_field() {
+        let cfg = load(MINIMAL, &["env.volatility_every=10", "agent.steps=7"]).unwrap();
+        assert_eq!(cfg.env.volatility_every, 10);
+        assert_eq!(cfg.agent.steps, 7);
+    }
+
+    #[test]
+    fn unknown_field_is_reported_with_its_path() {
+        let err = load("name = \"t\"\n[agent]\nepisodez = 3\n", &[]).unwrap_err();
+        match err {
+            LoadError::Field { field, message } => {
+                assert_eq!(field, "agent");
+                assert!(message.contains("episodez"), "{message}");
+            }
+            other => panic!("unexpected {other}"),
+        }
+    }
+
+    #[test]
+    fn wrong_type_is_reported_with_its_path() {
+        let err = load(MINIMAL, &["agent.episodes=\"many\""]).unwrap_err();
+        match err {
+            LoadError::Field { field, .. } => assert_eq!(field, "agent.episodes"),
+            other => panic!("unexpected {other}"),
+        }
+    }
+
+    #[test]
+    fn out_of_range_value_names_field_value_and_allowed() {
+        let err = load(MINIMAL, &["agent.episodes=0"]).unwrap_err();
+        let LoadError::Invalid(e) = err else {
+            panic!("expected a range error")
+        };
+        assert_eq!(e.field, "agent.episodes");
+        assert_eq!(e.value, "0");
+        assert!(e.to_string().contains("allowed"));
+    }
+
+    #[test]
+    fn bad_name_and_bad_overlay_are_refused() {
+        assert!(matches!(
+            load("name = \"a b\"\n", &[]),
+            Err(LoadError::Invalid(ConfigError { field, .. })) if field == "name"
+        ));
+        assert!(matches!(
+            load(MINIMAL, &["no_equals_sign"]),
+            Err(LoadError::Overlay { .. })
+        ));
+        assert!(matches!(
+            load("name = ", &[]),
+            Err(LoadError::Syntax { .. })
+        ));
+    }
+
+    #[test]
+    fn sweep_expands_objectives_volatility_grid_and_seeds() {
+        let text = r#"
+name = "s"
+[sweep]
+objectives = ["efe", "state"]
+volatility = [0, 20]
+seeds = 3
+[sweep.grid]
+"agent.prefs.alpha" = [0.5, 2.0]
+"#;
+        let cfg = load(text, &[]).unwrap();
+        let agents = cfg.agents();
+        assert_eq!(agents.len(), 2 * 2 * 2 * 3);
+        assert!(agents.iter().enumerate().all(|(i, a)| a.id as usize == i));
+        let last = agents.last().unwrap();
+        let resolved = cfg.for_agent(last).unwrap();
+        assert_eq!(resolved.env.volatility_every, 20);
+        assert_eq!(resolved.agent.objective, Objective::State);
+        assert!((resolved.agent.prefs.alpha - 2.0).abs() < 1e-12);
+        assert_eq!(last.seed_index, 2);
+    }
+
+    #[test]
+    fn invalid_grid_value_is_refused() {
+        let text = "name = \"s\"\n[sweep.grid]\n\"agent.prefs.alpha\" = [-1.0]\n";
+        let err = load(text, &[]).unwrap_err();
+        assert!(matches!(err, LoadError::Invalid(ref e) if e.field.contains("alpha")), "{err}");
+    }
+
+    #[test]
+    fn hash_changes_with_content() {
+        let a = load(MINIMAL, &[]).unwrap();
+        let b = load(MINIMAL, &["seed=3"]).unwrap();
+        assert_ne!(a.hash8(), b.hash8());
+        assert_eq!(a.hash8(), a.clone().hash8());
     }
 }

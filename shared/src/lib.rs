@@ -3,6 +3,7 @@
 //! # Layout
 //! - [`config`]: the experiment configuration (TOML, serde, `--set` overlays, validation).
 //! - [`rng`]: deterministic random streams derived from (run seed, agent, episode, purpose).
+//! - [`telemetry`]: tracing setup (JSON-lines trace file per process).
 //! - [`env`]: FrozenLake and TileWorld environments and their renderers.
 //! - [`model`]: the RSSM world model in burn, its losses and snapshot bytes.
 //! - [`infer`]: fast batched inference over a snapshot's weights for the planner.
@@ -22,5 +23,6 @@ pub mod model;
 pub mod prefs;
 pub mod protocol;
 pub mod rng;
+pub mod telemetry;
 pub mod transport;
 pub mod wire;

@@ -1,0 +1,555 @@
+//! The preference store: every agent's Dirichlet preferences, applied exactly once per episode.
+//!
+//! The learner owns one [`Dirichlet`] per agent. An [`EpisodeHistory`] for `(agent, e)` is applied
+//! only when `e` is the agent's next episode; a duplicate (`e` already applied) or a history from
+//! the future is refused and changes nothing. Applying an episode:
+//!
+//! 1. builds the episode's counts (reward categories, or the prior samples of the latent state),
+//! 2. scores them: log marginal likelihood under the preferences the agent acted with,
+//! 3. updates `c <- c + alpha * counts` (with the short-term rule, if any),
+//! 4. appends the episode record to `agents/<id>.jsonl` and writes the agent's checkpoint
+//!    atomically (temp file + rename), in that order,
+//! 5. returns the preferences of version `e + 1` to broadcast.
+//!
+//! A restart restores every agent from its checkpoint and drops record lines of episodes the
+//! checkpoint does not contain, so a crash between steps 4a and 4b costs nothing and duplicates
+//! nothing.
+
+use std::collections::BTreeMap;
+use std::fs::{self, File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use pepper_shared::config::{AgentSpec, ExperimentConfig};
+use pepper_shared::efe::Objective;
+use pepper_shared::metrics;
+use pepper_shared::prefs::{self, Dirichlet, PrefKind, StateCounts};
+use pepper_shared::protocol::{EpisodeHistory, PREF_KIND_REWARD, PREF_KIND_STATE, Preferences};
+use serde::{Deserialize, Serialize};
+
+/// Why a history was not applied, or the store could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The agent id is not part of this run.
+    #[error("unknown agent {0}")]
+    UnknownAgent(u32),
+    /// The episode was already applied (a resend); nothing changes.
+    #[error("duplicate history for agent {agent} episode {episode} (next is {next})")]
+    Duplicate {
+        /// Agent id.
+        agent: u32,
+        /// Episode of the history.
+        episode: u32,
+        /// The episode the store waits for.
+        next: u32,
+    },
+    /// The episode is ahead of the one the store waits for.
+    #[error("out-of-order history for agent {agent} episode {episode} (next is {next})")]
+    Future {
+        /// Agent id.
+        agent: u32,
+        /// Episode of the history.
+        episode: u32,
+        /// The episode the store waits for.
+        next: u32,
+    },
+    /// The agent has run all its episodes.
+    #[error("agent {agent} has finished its {episodes} episodes")]
+    Finished {
+        /// Agent id.
+        agent: u32,
+        /// Episodes per agent.
+        episodes: u32,
+    },
+    /// The history's contents do not fit the agent (shape, category range).
+    #[error("history for agent {agent} episode {episode} does not fit: {reason}")]
+    Malformed {
+        /// Agent id.
+        agent: u32,
+        /// Episode of the history.
+        episode: u32,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Preference maths refused the counts.
+    #[error(transparent)]
+    Prefs(#[from] prefs::PrefsError),
+    /// Reading or writing the run directory failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// A checkpoint or record could not be decoded.
+    #[error("{path}: {message}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+/// One agent's persistent learner state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentCheckpoint {
+    /// The agent.
+    pub spec: AgentSpec,
+    /// Its preferences after the last applied episode.
+    pub prefs: Dirichlet,
+    /// The trajectory of the last applied episode (for the Hausdorff distance to the next).
+    pub last_trajectory: Vec<[f32; 2]>,
+}
+
+/// What the learner writes for every applied episode (one JSON line in `agents/<id>.jsonl`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Agent id.
+    pub agent: u32,
+    /// Condition label (objective, volatility, extra keys).
+    pub condition: String,
+    /// Objective name.
+    pub objective: String,
+    /// Map change period (0 = static).
+    pub volatility_every: u32,
+    /// Seed index within the condition.
+    pub seed_index: u32,
+    /// Episode index.
+    pub episode: u32,
+    /// Actor that ran it.
+    pub actor: u32,
+    /// Agent positions at each decision.
+    pub trajectory: Vec<[f32; 2]>,
+    /// Observed tile category at each decision.
+    pub categories: Vec<u8>,
+    /// Actions taken.
+    pub actions: Vec<u8>,
+    /// Steps at which the map changed.
+    pub map_changes: Vec<u32>,
+    /// Which preferences were learnt (`reward` or `state`).
+    pub pref_kind: PrefKind,
+    /// Concentration rows x cols.
+    pub pref_shape: [u32; 2],
+    /// Concentrations after this episode's update, `[rows * cols]`.
+    pub concentrations: Vec<f32>,
+    /// Mean over rows of the entropy of the expected categorical after the update (nats).
+    pub entropy: f64,
+    /// Dirichlet-multinomial log marginal likelihood of the episode's counts under the
+    /// preferences the agent acted with.
+    pub log_marginal_likelihood: f64,
+    /// `log_marginal_likelihood / steps`.
+    pub lml_per_step: f64,
+    /// Symmetric Hausdorff distance to the previous episode's trajectory (none for episode 0).
+    pub hausdorff_prev: Option<f32>,
+    /// Sum of the environment's task reward (metrics only).
+    pub task_reward: f32,
+    /// Mean TileWorld colour shares (red, green, grey wall), if the environment has them.
+    pub colour_shares: Option<[f32; 3]>,
+    /// Mean over steps of the chosen plans' EFE terms.
+    pub efe_terms: [f32; 4],
+    /// Planner wall time over the episode, milliseconds.
+    pub planning_ms: f64,
+}
+
+/// Which preferences an objective learns. The EFE baseline does not use preferences; it keeps
+/// passive state preferences so its latent-state statistics are logged like the others'.
+pub fn pref_kind_for(objective: Objective) -> PrefKind {
+    match objective {
+        Objective::Reward => PrefKind::Reward,
+        Objective::State | Objective::Efe => PrefKind::State,
+    }
+}
+
+/// Every agent's preferences, with persistence in the run directory.
+#[derive(Debug)]
+pub struct PreferenceStore {
+    agents: BTreeMap<u32, AgentCheckpoint>,
+    cfg: ExperimentConfig,
+    dims: PrefDims,
+    dir: Option<PathBuf>,
+}
+
+/// Sizes the preferences need: reward categories, latent variables and classes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PrefDims {
+    /// Reward categories `C`.
+    pub reward_cats: usize,
+    /// Latent variables `V`.
+    pub latent_vars: usize,
+    /// Classes per latent variable `K`.
+    pub latent_classes: usize,
+}
+
+impl PreferenceStore {
+    /// A store for `cfg`'s agents. With `dir`, state is persisted under it and restored from it if
+    /// checkpoints exist (a restarted learner continues where it stopped).
+    pub fn open(
+        cfg: &ExperimentConfig,
+        dims: PrefDims,
+        dir: Option<&Path>,
+    ) -> Result<Self, StoreError> {
+        let mut agents = BTreeMap::new();
+        for spec in cfg.agents() {
+            let restored = match dir {
+                Some(d) => Self::restore(d, &spec)?,
+                None => None,
+            };
+            let ck = match restored {
+                Some(ck) => ck,
+                None => AgentCheckpoint {
+                    prefs: fresh_prefs(cfg, &spec, dims)?,
+                    spec: spec.clone(),
+                    last_trajectory: Vec::new(),
+                },
+            };
+            agents.insert(spec.id, ck);
+        }
+        if let Some(d) = dir {
+            for sub in ["agents", "checkpoints"] {
+                let p = d.join(sub);
+                fs::create_dir_all(&p).map_err(|source| StoreError::Io { path: p, source })?;
+            }
+        }
+        Ok(Self {
+            agents,
+            cfg: cfg.clone(),
+            dims,
+            dir: dir.map(Path::to_path_buf),
+        })
+    }
+
+    fn checkpoint_path(dir: &Path, agent: u32) -> PathBuf {
+        dir.join("checkpoints").join(format!("agent-{agent:05}.json"))
+    }
+
+    /// The records file of one agent.
+    pub fn records_path(dir: &Path, agent: u32) -> PathBuf {
+        dir.join("agents").join(format!("agent-{agent:05}.jsonl"))
+    }
+
+    fn restore(dir: &Path, spec: &AgentSpec) -> Result<Option<AgentCheckpoint>, StoreError> {
+        let path = Self::checkpoint_path(dir, spec.id);
+        let text = match fs::read_to_string(&path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(source) => return Err(StoreError::Io { path, source }),
+        };
+        let ck: AgentCheckpoint =
+            serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+        if ck.spec != *spec {
+            return Err(StoreError::Corrupt {
+                path,
+                message: format!(
+                    "checkpoint is for agent {:?}, this run has {:?}",
+                    ck.spec.condition, spec.condition
+                ),
+            });
+        }
+        // Drop record lines the checkpoint does not contain (crash between append and checkpoint).
+        let applied = ck.prefs.episode();
+        let rec_path = Self::records_path(dir, spec.id);
+        if let Ok(file) = File::open(&rec_path) {
+            let mut keep = Vec::new();
+            let mut dropped = false;
+            for line in BufReader::new(file).lines() {
+                let line = line.map_err(|source| StoreError::Io {
+                    path: rec_path.clone(),
+                    source,
+                })?;
+                let episode = serde_json::from_str::<EpisodeHeader>(&line)
+                    .map(|h| u64::from(h.episode))
+                    .unwrap_or(u64::MAX);
+                if episode < applied {
+                    keep.push(line);
+                } else {
+                    dropped = true;
+                }
+            }
+            if dropped {
+                let mut text = keep.join("\n");
+                if !text.is_empty() {
+                    text.push('\n');
+                }
+                write_atomic(&rec_path, text.as_bytes())?;
+            }
+        }
+        Ok(Some(ck))
+    }
+
+    /// The sizes this store was opened with.
+    pub fn dims(&self) -> PrefDims {
+        self.dims
+    }
+
+    /// The agent ids of this run.
+    pub fn agent_ids(&self) -> impl Iterator<Item = u32> + '_ {
+        self.agents.keys().copied()
+    }
+
+    /// The next episode agent `agent` runs (also the current preferences' version).
+    pub fn next_episode(&self, agent: u32) -> Result<u32, StoreError> {
+        self.agents
+            .get(&agent)
+            .map(|a| a.prefs.episode() as u32)
+            .ok_or(StoreError::UnknownAgent(agent))
+    }
+
+    /// Whether every agent has run all its episodes.
+    pub fn all_done(&self) -> bool {
+        self.agents
+            .values()
+            .all(|a| a.prefs.episode() >= u64::from(self.cfg.agent.episodes))
+    }
+
+    /// Episodes applied over all agents.
+    pub fn episodes_applied(&self) -> u64 {
+        self.agents.values().map(|a| a.prefs.episode()).sum()
+    }
+
+    /// The current preferences of `agent`, versioned by the next episode.
+    pub fn current(&self, agent: u32) -> Result<Preferences, StoreError> {
+        let a = self
+            .agents
+            .get(&agent)
+            .ok_or(StoreError::UnknownAgent(agent))?;
+        Ok(preferences_message(agent, &a.prefs))
+    }
+
+    /// Applies one history exactly once and returns the next preferences and the record written.
+    pub fn apply(
+        &mut self,
+        h: &EpisodeHistory,
+    ) -> Result<(Preferences, EpisodeRecord), StoreError> {
+        let episodes = self.cfg.agent.episodes;
+        let state_counts = self.cfg.agent.prefs.state_counts;
+        let dims = self.dims;
+        let a = self
+            .agents
+            .get_mut(&h.agent)
+            .ok_or(StoreError::UnknownAgent(h.agent))?;
+        let next = a.prefs.episode() as u32;
+        if h.episode < next {
+            return Err(StoreError::Duplicate {
+                agent: h.agent,
+                episode: h.episode,
+                next,
+            });
+        }
+        if next >= episodes {
+            return Err(StoreError::Finished {
+                agent: h.agent,
+                episodes,
+            });
+        }
+        if h.episode > next {
+            return Err(StoreError::Future {
+                agent: h.agent,
+                episode: h.episode,
+                next,
+            });
+        }
+        let malformed = |reason: String| StoreError::Malformed {
+            agent: h.agent,
+            episode: h.episode,
+            reason,
+        };
+        if h.steps.is_empty() {
+            return Err(malformed("no steps".into()));
+        }
+        let counts = match a.prefs.kind() {
+            PrefKind::Reward => {
+                let cats: Vec<usize> = h.steps.iter().map(|s| usize::from(s.category)).collect();
+                if let Some(&bad) = cats.iter().find(|&&c| c >= dims.reward_cats) {
+                    return Err(malformed(format!(
+                        "category {bad} out of range 0..{}",
+                        dims.reward_cats
+                    )));
+                }
+                prefs::reward_counts(&cats, dims.reward_cats)?
+            }
+            PrefKind::State => match state_counts {
+                StateCounts::OneHot => {
+                    let mut samples = Vec::with_capacity(h.steps.len() * dims.latent_vars);
+                    for (t, s) in h.steps.iter().enumerate() {
+                        if s.prior_sample.len() != dims.latent_vars {
+                            return Err(malformed(format!(
+                                "step {t}: {} latent variables, expected {}",
+                                s.prior_sample.len(),
+                                dims.latent_vars
+                            )));
+                        }
+                        samples.extend_from_slice(&s.prior_sample);
+                    }
+                    prefs::state_counts_one_hot(&samples, dims.latent_vars, dims.latent_classes)?
+                }
+                StateCounts::Probs => {
+                    let len = dims.latent_vars * dims.latent_classes;
+                    let mut probs = Vec::with_capacity(h.steps.len() * len);
+                    for (t, s) in h.steps.iter().enumerate() {
+                        match &s.prior_probs {
+                            Some(p) if p.len() == len => probs.extend_from_slice(p),
+                            _ => {
+                                return Err(malformed(format!(
+                                    "step {t}: prior_probs missing or not of length {len}"
+                                )));
+                            }
+                        }
+                    }
+                    prefs::state_counts_probs(&probs, dims.latent_vars, dims.latent_classes)?
+                }
+            },
+        };
+        // Work on a copy: the stored state changes only once everything has succeeded.
+        let mut updated = a.prefs.clone();
+        let stats = updated.learn_episode(&counts)?;
+        let trajectory: Vec<[f32; 2]> = h.steps.iter().map(|s| s.position).collect();
+        let hausdorff_prev = if a.last_trajectory.is_empty() {
+            None
+        } else {
+            metrics::hausdorff(&a.last_trajectory, &trajectory).ok()
+        };
+        let n = h.steps.len() as f32;
+        let mut efe_terms = [0f32; 4];
+        for s in &h.steps {
+            for (acc, v) in efe_terms.iter_mut().zip(s.efe) {
+                *acc += v / n;
+            }
+        }
+        let colour_shares = if h.steps.iter().all(|s| s.colour_shares.is_some()) {
+            let mut acc = [0f32; 3];
+            for s in &h.steps {
+                if let Some(c) = s.colour_shares {
+                    for (a, v) in acc.iter_mut().zip(c) {
+                        *a += v / n;
+                    }
+                }
+            }
+            Some(acc)
+        } else {
+            None
+        };
+        let record = EpisodeRecord {
+            agent: h.agent,
+            condition: a.spec.condition.clone(),
+            objective: a.spec.objective.name().to_string(),
+            volatility_every: a.spec.volatility_every,
+            seed_index: a.spec.seed_index,
+            episode: h.episode,
+            actor: h.actor,
+            trajectory: trajectory.clone(),
+            categories: h.steps.iter().map(|s| s.category).collect(),
+            actions: h.steps.iter().map(|s| s.action).collect(),
+            map_changes: h
+                .steps
+                .iter()
+                .enumerate()
+                .filter(|(_, s)| s.map_changed)
+                .map(|(t, _)| t as u32)
+                .collect(),
+            pref_kind: updated.kind(),
+            pref_shape: [updated.rows() as u32, updated.cols() as u32],
+            concentrations: updated.concentrations().to_vec(),
+            entropy: stats.entropy_of_mean,
+            log_marginal_likelihood: stats.log_marginal_likelihood,
+            lml_per_step: stats.log_marginal_likelihood / f64::from(n),
+            hausdorff_prev,
+            task_reward: h.summary.task_reward,
+            colour_shares,
+            efe_terms,
+            planning_ms: h.summary.planning_ms,
+        };
+        let ck = AgentCheckpoint {
+            spec: a.spec.clone(),
+            prefs: updated,
+            last_trajectory: trajectory,
+        };
+        if let Some(dir) = &self.dir {
+            append_line(&Self::records_path(dir, h.agent), &record)?;
+            let text = serde_json::to_vec(&ck).map_err(|e| StoreError::Corrupt {
+                path: Self::checkpoint_path(dir, h.agent),
+                message: e.to_string(),
+            })?;
+            write_atomic(&Self::checkpoint_path(dir, h.agent), &text)?;
+        }
+        let prefs_msg = preferences_message(h.agent, &ck.prefs);
+        *a = ck;
+        Ok((prefs_msg, record))
+    }
+}
+
+/// Only the episode field of a record, for restoring.
+#[derive(Deserialize)]
+struct EpisodeHeader {
+    episode: u32,
+}
+
+fn fresh_prefs(
+    cfg: &ExperimentConfig,
+    spec: &AgentSpec,
+    dims: PrefDims,
+) -> Result<Dirichlet, StoreError> {
+    let agent_cfg = cfg.for_agent(spec).map_err(|e| StoreError::Malformed {
+        agent: spec.id,
+        episode: 0,
+        reason: e.to_string(),
+    })?;
+    let p = &agent_cfg.agent.prefs;
+    Ok(match pref_kind_for(spec.objective) {
+        PrefKind::Reward => Dirichlet::reward(dims.reward_cats, p)?,
+        PrefKind::State => Dirichlet::state(dims.latent_vars, dims.latent_classes, p)?,
+    })
+}
+
+/// The broadcast message for an agent's preferences.
+pub fn preferences_message(agent: u32, d: &Dirichlet) -> Preferences {
+    Preferences {
+        agent,
+        version: d.episode() as u32,
+        kind: match d.kind() {
+            PrefKind::Reward => PREF_KIND_REWARD,
+            PrefKind::State => PREF_KIND_STATE,
+        },
+        rows: d.rows() as u32,
+        cols: d.cols() as u32,
+        concentrations: d.concentrations().to_vec(),
+    }
+}
+
+fn append_line<T: Serialize>(path: &Path, value: &T) -> Result<(), StoreError> {
+    let mut line = serde_json::to_vec(value).map_err(|e| StoreError::Corrupt {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    line.push(b'\n');
+    let io = |source| StoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut f = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(io)?;
+    f.write_all(&line).map_err(io)?;
+    f.flush().map_err(io)
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename, so readers never see half.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
+    let tmp = path.with_extension("tmp");
+    let io = |source| StoreError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    {
+        let mut f = File::create(&tmp).map_err(io)?;
+        f.write_all(bytes).map_err(io)?;
+        f.sync_data().map_err(io)?;
+    }
+    fs::rename(&tmp, path).map_err(io)
+}
