@@ -128,6 +128,8 @@ pub struct EpisodeRecord {
     pub actions: Vec<u8>,
     /// Steps at which the map changed.
     pub map_changes: Vec<u32>,
+    /// Posterior latent sample at each decision, `[T][V]` class indices (for the latent PCA).
+    pub post_samples: Vec<Vec<u16>>,
     /// Which preferences were learnt (`reward` or `state`).
     pub pref_kind: PrefKind,
     /// Concentration rows x cols.
@@ -451,6 +453,7 @@ impl PreferenceStore {
                 .filter(|(_, s)| s.map_changed)
                 .map(|(t, _)| t as u32)
                 .collect(),
+            post_samples: h.steps.iter().map(|s| s.post_sample.clone()).collect(),
             pref_kind: updated.kind(),
             pref_shape: [updated.rows() as u32, updated.cols() as u32],
             concentrations: updated.concentrations().to_vec(),
