@@ -1,1 +1,3 @@
 //! coordinator
+
+pub mod env_cmd;
