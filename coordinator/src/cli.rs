@@ -22,6 +22,8 @@ pub struct Cli {
 /// The subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Render environment states to PNG or replay action sequences.
+    Env(crate::env_cmd::EnvArgs),
     /// Print the resolved config (after `--set` overlays and validation).
     Config(ConfigArgs),
 }
@@ -69,6 +71,7 @@ pub fn main() -> ExitCode {
 /// Runs one parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Env(args) => crate::env_cmd::run(&args),
         Command::Config(args) => {
             let cfg = args.source.load()?;
             print!("{}", cfg.to_toml_string());

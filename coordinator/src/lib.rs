@@ -2,6 +2,7 @@
 //!
 //! # Layout
 //! - [`cli`]: the clap command tree and dispatch (`pepper <command>`).
-//! - `env_cmd`: `pepper env` (render and replay environments).
+//! - [`env_cmd`]: `pepper env` (render and replay environments).
 
 pub mod cli;
+pub mod env_cmd;
