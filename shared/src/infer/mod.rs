@@ -1,1 +1,253 @@
-//! Placeholder; filled in by its own change.
+//! The planning interface: batched imagination behind one trait.
+//!
+//! The planner ([`crate::efe::Planner`]) talks to a world model only through [`Imagination`]:
+//! filter a real observation into a [`Belief`] ([`Imagination::observe`]), copy the belief into `N`
+//! rollouts ([`Imagination::begin`]) and advance all rollouts by one action each, as one batch
+//! ([`Imagination::step`]). Three implementations exist:
+//!
+//! - [`fast::FastModel`]: the frozen weights of a snapshot as plain `f32` matrices, with matrix
+//!   products through `gemm` and one-hot latent inputs as row gathers (the planner's hot path);
+//! - [`burn_ref::BurnModel`]: the RSSM's own burn forward over batch tensors (the reference the fast
+//!   path is tested and benchmarked against);
+//! - [`tabular::TabularModel`]: a small hand-built grid world for behaviour tests of the planner.
+//!
+//! Dimension names: `N` rollouts, `V` latent variables, `K` classes per variable, `S = V*K`,
+//! `Hd` deterministic (GRU) size, `O` observation length, `A` actions, `C` reward categories,
+//! `M` ensemble members, `E` embedding size. The flattened latent index is `v*K + k`. All batched
+//! buffers are row-major with the rollout index outermost (ensemble: member outermost).
+
+pub mod burn_ref;
+pub mod fast;
+pub mod kernels;
+pub mod tabular;
+
+use rand_chacha::ChaCha8Rng;
+
+/// Sizes of a world model as seen by the planner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct Dims {
+    /// `V`: number of categorical latent variables.
+    pub latent_vars: usize,
+    /// `K`: classes per latent variable.
+    pub latent_classes: usize,
+    /// `Hd`: size of the deterministic (GRU) state.
+    pub deter: usize,
+    /// `O`: length of a flattened observation (`C*H*W`).
+    pub obs_len: usize,
+    /// `A`: number of discrete actions.
+    pub num_actions: usize,
+    /// `C`: number of reward categories.
+    pub reward_cats: usize,
+    /// `M`: number of ensemble members.
+    pub ensemble: usize,
+    /// `E`: size of the observation embedding the ensemble predicts.
+    pub embed: usize,
+}
+
+impl Dims {
+    /// `S = V*K`, the length of a flattened one-hot latent state.
+    pub fn stoch(&self) -> usize {
+        self.latent_vars * self.latent_classes
+    }
+}
+
+/// The agent's belief about the current latent state: `h` (deterministic) and one class per
+/// latent variable (the posterior sample).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Belief {
+    /// `[Hd]` deterministic state.
+    pub h: Vec<f32>,
+    /// `[V]` class index per latent variable.
+    pub s: Vec<u16>,
+}
+
+impl Belief {
+    /// The belief before the first observation of an episode: `h = 0`, `s = 0` (class 0 in every
+    /// variable). The first [`Imagination::observe`] of an episode passes `prev_action = None`,
+    /// which replaces `s` and the action by zero vectors (see [`Imagination::observe`]).
+    pub fn initial(dims: &Dims) -> Self {
+        Self {
+            h: vec![0.0; dims.deter],
+            s: vec![0; dims.latent_vars],
+        }
+    }
+}
+
+/// What filtering one real observation produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observed {
+    /// `[V*K]` prior `p(s_t | h_t)`.
+    pub prior_probs: Vec<f32>,
+    /// `[V*K]` posterior `q(s_t | h_t, enc(o_t))`.
+    pub post_probs: Vec<f32>,
+    /// `[V]` a sample of the prior (used for state-preference learning).
+    pub prior_sample: Vec<u16>,
+    /// `[V]` a sample of the posterior (the new belief's `s`).
+    pub post_sample: Vec<u16>,
+}
+
+/// `N` imagined rollouts: their deterministic states and latent samples, plus the scratch memory
+/// an implementation needs to step them without allocating.
+#[derive(Debug, Clone, Default)]
+pub struct Rollouts {
+    /// `N`: number of rollouts.
+    pub n: usize,
+    /// `[N*Hd]` deterministic states.
+    pub h: Vec<f32>,
+    /// `[N*V]` class index per rollout and latent variable.
+    pub s: Vec<u16>,
+    /// Working memory owned by the implementation that created these rollouts (sized on first
+    /// use, then reused by every step). Opaque to callers; cloning clones the buffers.
+    pub scratch: Scratch,
+}
+
+impl Rollouts {
+    /// `N` copies of `belief` with empty scratch.
+    pub fn copies(belief: &Belief, n: usize) -> Self {
+        let mut h = Vec::with_capacity(n * belief.h.len());
+        let mut s = Vec::with_capacity(n * belief.s.len());
+        for _ in 0..n {
+            h.extend_from_slice(&belief.h);
+            s.extend_from_slice(&belief.s);
+        }
+        Self {
+            n,
+            h,
+            s,
+            scratch: Scratch::default(),
+        }
+    }
+}
+
+/// Opaque working memory carried by [`Rollouts`]; each implementation keeps its buffers here.
+#[derive(Debug, Clone, Default)]
+pub struct Scratch {
+    pub(crate) fast: Option<Box<fast::FastScratch>>,
+}
+
+/// Outputs of one imagined step for `N` rollouts.
+///
+/// Create once with [`ImaginedStep::new`] and pass to every [`Imagination::step`]; an
+/// implementation resizes the buffers if needed, so a reused value never allocates.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ImaginedStep {
+    /// `[N*V*K]` prior `p(s' | h')`.
+    pub prior_probs: Vec<f32>,
+    /// `[N*V]` `s' ~ p(s' | h')`, the new rollout state.
+    pub sample: Vec<u16>,
+    /// `[N*V*K]` posterior `q(s' | h', enc(o_hat))` with `o_hat` the decoder's Bernoulli means.
+    pub post_probs: Vec<f32>,
+    /// `[N*O]` Bernoulli means of `p(o' | h', s')`.
+    pub obs_probs: Vec<f32>,
+    /// `[N*C]` reward-category probabilities `q(r' | h', s')`.
+    pub reward_probs: Vec<f32>,
+    /// `[M*N*E]` each member's prediction of `enc(o')` from `(h, s, a)` (member outermost).
+    pub ensemble_pred: Vec<f32>,
+}
+
+impl ImaginedStep {
+    /// Buffers sized for `n` rollouts of a model with `dims`.
+    pub fn new(dims: &Dims, n: usize) -> Self {
+        let mut out = Self::default();
+        out.resize(dims, n);
+        out
+    }
+
+    /// Resizes every buffer for `n` rollouts (a no-op when the sizes already match).
+    pub fn resize(&mut self, dims: &Dims, n: usize) {
+        let s = dims.stoch();
+        self.prior_probs.resize(n * s, 0.0);
+        self.sample.resize(n * dims.latent_vars, 0);
+        self.post_probs.resize(n * s, 0.0);
+        self.obs_probs.resize(n * dims.obs_len, 0.0);
+        self.reward_probs.resize(n * dims.reward_cats, 0.0);
+        self.ensemble_pred
+            .resize(dims.ensemble * n * dims.embed, 0.0);
+    }
+}
+
+/// Batched imagination over a frozen world model.
+///
+/// Shapes use the names of the module documentation. Implementations are deterministic: the
+/// outputs depend only on the inputs and on the draws taken from `rng`, in a documented order
+/// (one uniform per latent variable, rollouts outer, variables inner, via
+/// [`kernels::sample_categorical`]).
+pub trait Imagination: Send + Sync {
+    /// The model's sizes.
+    fn dims(&self) -> Dims;
+
+    /// Filter a real observation: advance `belief` with the previous action, return prior and
+    /// posterior.
+    ///
+    /// `h_t = gru(img_in(s_{t-1}, a_{t-1}), h_{t-1})`, prior `p(s_t | h_t)`, posterior
+    /// `q(s_t | h_t, enc(o_t))`; the prior is sampled first, then the posterior (one uniform per
+    /// variable each). `belief` becomes `(h_t, post_sample)`. `prev_action = None` marks the first
+    /// step of an episode: `s_{t-1}` and `a_{t-1}` are zero vectors and `h_{t-1} = belief.h`
+    /// (zero for [`Belief::initial`]). `obs`: `[O]`.
+    fn observe(
+        &self,
+        belief: &mut Belief,
+        prev_action: Option<usize>,
+        obs: &[f32],
+        rng: &mut ChaCha8Rng,
+    ) -> Observed;
+
+    /// `n` copies of the belief.
+    fn begin(&self, belief: &Belief, n: usize) -> Rollouts;
+
+    /// Advance every rollout `i` by `actions[i]` (`actions`: `[N]`); fills `out`, updates `r` to
+    /// `(h', s')`.
+    fn step(
+        &self,
+        r: &mut Rollouts,
+        actions: &[usize],
+        rng: &mut ChaCha8Rng,
+        out: &mut ImaginedStep,
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dims() -> Dims {
+        Dims {
+            latent_vars: 3,
+            latent_classes: 4,
+            deter: 5,
+            obs_len: 6,
+            num_actions: 2,
+            reward_cats: 3,
+            ensemble: 2,
+            embed: 7,
+        }
+    }
+
+    #[test]
+    fn imagined_step_sizes_follow_dims() {
+        let d = dims();
+        let out = ImaginedStep::new(&d, 10);
+        assert_eq!(out.prior_probs.len(), 10 * 12);
+        assert_eq!(out.post_probs.len(), 10 * 12);
+        assert_eq!(out.sample.len(), 10 * 3);
+        assert_eq!(out.obs_probs.len(), 60);
+        assert_eq!(out.reward_probs.len(), 30);
+        assert_eq!(out.ensemble_pred.len(), 2 * 10 * 7);
+    }
+
+    #[test]
+    fn copies_repeat_the_belief() {
+        let d = dims();
+        let mut b = Belief::initial(&d);
+        b.h[2] = 1.5;
+        b.s[1] = 3;
+        let r = Rollouts::copies(&b, 4);
+        assert_eq!(r.n, 4);
+        assert_eq!(r.h.len(), 20);
+        assert_eq!(r.s.len(), 12);
+        for i in 0..4 {
+            assert_eq!(&r.h[i * 5..(i + 1) * 5], &b.h[..]);
+            assert_eq!(&r.s[i * 3..(i + 1) * 3], &b.s[..]);
+        }
+    }
+}

@@ -1,0 +1,642 @@
+//! Random-shooting model-predictive control (paper Algorithm 2).
+//!
+//! Per decision: `N` uniformly random action sequences of length `H`; all `N` are imagined as one
+//! batch per step through [`Imagination::step`]; each candidate's score is
+//! `score_i = -sum_tau G(pi_i, tau)` ([`super::free_energy`]); the first action of the best
+//! candidate is executed, and the agent replans at the next step.
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+use super::{
+    Objective, PrefSample, TermWeights, Terms, ambiguity, free_energy, parameter_info_gain,
+    reward_utility, state_info_gain, state_risk,
+};
+use crate::config::ConfigError;
+use crate::infer::{Belief, Imagination, ImaginedStep};
+
+/// Largest accepted `planner.candidates`.
+pub const MAX_CANDIDATES: usize = 1 << 16;
+/// Largest accepted `planner.horizon`.
+pub const MAX_HORIZON: usize = 1000;
+
+/// Planner settings (TOML `[planner]`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerConfig {
+    /// `N`: random action sequences evaluated per decision (default 256).
+    pub candidates: usize,
+    /// `H`: imagined steps per sequence (default 15).
+    pub horizon: usize,
+    /// Weight of each EFE term (default 1 each).
+    pub weights: TermWeights,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            candidates: 256,
+            horizon: 15,
+            weights: TermWeights::default(),
+        }
+    }
+}
+
+impl PlannerConfig {
+    /// Checks every field, naming it as `planner.*`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if !(1..=MAX_CANDIDATES).contains(&self.candidates) {
+            return Err(ConfigError::new(
+                "planner.candidates",
+                self.candidates,
+                format!("an integer in 1..={MAX_CANDIDATES}"),
+            ));
+        }
+        if !(1..=MAX_HORIZON).contains(&self.horizon) {
+            return Err(ConfigError::new(
+                "planner.horizon",
+                self.horizon,
+                format!("an integer in 1..={MAX_HORIZON}"),
+            ));
+        }
+        self.weights.validate("planner.weights")
+    }
+}
+
+/// Errors of one planning call; nothing is planned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    /// The objective needs a preference sample of another kind.
+    #[error("objective {objective:?} needs {needed} preferences")]
+    MissingPrefs {
+        /// The planner's objective.
+        objective: Objective,
+        /// `"reward"` or `"state"`.
+        needed: &'static str,
+    },
+    /// The preference sample has the wrong length.
+    #[error("preference sample has {got} values, the model needs {expected}")]
+    PrefShape {
+        /// `C` or `V*K`.
+        expected: usize,
+        /// Length found.
+        got: usize,
+    },
+    /// The preference sample holds NaN or infinite values.
+    #[error("preference sample holds non-finite values")]
+    NonFinitePrefs,
+    /// The belief does not match the model's sizes.
+    #[error("belief has h of {h} and s of {s} values, the model needs {deter} and {vars}")]
+    BeliefShape {
+        /// `h.len()`.
+        h: usize,
+        /// `s.len()`.
+        s: usize,
+        /// `Hd`.
+        deter: usize,
+        /// `V`.
+        vars: usize,
+    },
+    /// The model has no actions.
+    #[error("the model has no actions")]
+    NoActions,
+}
+
+/// Mean, spread and range of the candidates' scores.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct ScoreSummary {
+    /// Mean score.
+    pub mean: f32,
+    /// Population standard deviation of the scores.
+    pub std: f32,
+    /// Lowest score.
+    pub min: f32,
+    /// Highest score (the best candidate's).
+    pub max: f32,
+}
+
+/// Each raw term averaged over candidates and imagined steps; `None` for terms the objective
+/// does not use (not computed).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct TermMeans {
+    /// Mean state information gain.
+    pub state_info_gain: Option<f32>,
+    /// Mean parameter information gain.
+    pub parameter_info_gain: Option<f32>,
+    /// Mean `E[ln C~]`.
+    pub reward_utility: Option<f32>,
+    /// Mean ambiguity.
+    pub ambiguity: Option<f32>,
+    /// Mean state risk.
+    pub risk: Option<f32>,
+}
+
+/// The outcome of one planning call.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Decision {
+    /// The first action of the best candidate: the action to execute.
+    pub action: usize,
+    /// The best candidate's score `-sum_tau G`.
+    pub best_score: f32,
+    /// Index of the best candidate (the first of equal scores).
+    pub best_candidate: usize,
+    /// The best candidate's whole action sequence `[H]`.
+    pub best_plan: Vec<usize>,
+    /// Summary of all candidates' scores.
+    pub scores: ScoreSummary,
+    /// Raw terms averaged over candidates and steps.
+    pub term_means: TermMeans,
+    /// The best candidate's raw terms summed over the horizon.
+    pub best_terms: Terms,
+}
+
+/// The random-shooting planner of one agent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Planner {
+    /// `N`: candidates per decision.
+    pub candidates: usize,
+    /// `H`: horizon.
+    pub horizon: usize,
+    /// The expected free energy minimised.
+    pub objective: Objective,
+    /// Term weights.
+    pub weights: TermWeights,
+}
+
+impl Planner {
+    /// A planner from a validated config.
+    pub fn new(cfg: &PlannerConfig, objective: Objective) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        Ok(Self {
+            candidates: cfg.candidates,
+            horizon: cfg.horizon,
+            objective,
+            weights: cfg.weights,
+        })
+    }
+
+    /// Plans one action from `belief`.
+    ///
+    /// Random draws, all from `rng` (the agent's planner stream) and in this order: the `N*H`
+    /// actions, candidate-major (`a[i][tau]` for `i` in `0..N`, `tau` in `0..H`, each uniform in
+    /// `0..A`), then the imagination's latent samples step by step. `prefs` must match the
+    /// objective: [`PrefSample::Reward`] (`[C]`) for [`Objective::Reward`],
+    /// [`PrefSample::State`] (`[V*K]`) for [`Objective::State`]; it is ignored for
+    /// [`Objective::Efe`].
+    pub fn plan(
+        &self,
+        model: &dyn Imagination,
+        belief: &Belief,
+        prefs: &PrefSample,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Decision, PlanError> {
+        let dims = model.dims();
+        let (n, horizon) = (self.candidates.max(1), self.horizon.max(1));
+        if dims.num_actions == 0 {
+            return Err(PlanError::NoActions);
+        }
+        if belief.h.len() != dims.deter || belief.s.len() != dims.latent_vars {
+            return Err(PlanError::BeliefShape {
+                h: belief.h.len(),
+                s: belief.s.len(),
+                deter: dims.deter,
+                vars: dims.latent_vars,
+            });
+        }
+        let empty: &[f32] = &[];
+        let (ln_c, ln_d) = match (self.objective, prefs) {
+            (Objective::Efe, _) => (empty, empty),
+            (Objective::Reward, PrefSample::Reward(l)) => (checked(l, dims.reward_cats)?, empty),
+            (Objective::State, PrefSample::State(l)) => (empty, checked(l, dims.stoch())?),
+            (Objective::Reward, _) => {
+                return Err(PlanError::MissingPrefs {
+                    objective: self.objective,
+                    needed: "reward",
+                });
+            }
+            (Objective::State, _) => {
+                return Err(PlanError::MissingPrefs {
+                    objective: self.objective,
+                    needed: "state",
+                });
+            }
+        };
+
+        // Candidate-major draws, stored step-major for the batched steps: actions[tau*N + i].
+        let mut actions = vec![0usize; horizon * n];
+        for i in 0..n {
+            for tau in 0..horizon {
+                actions[tau * n + i] = rng.random_range(0..dims.num_actions);
+            }
+        }
+
+        let w = &self.weights;
+        let uses = self.objective.uses();
+        let want_sig = uses.state_ig && w.state_info_gain != 0.0;
+        let want_pig = uses.param_ig && w.parameter_info_gain != 0.0;
+        let want_rew = uses.reward && w.reward != 0.0;
+        let want_amb = uses.ambiguity && w.ambiguity != 0.0;
+        let want_risk = uses.risk && w.risk != 0.0;
+
+        let (s_len, v, o, c) = (
+            dims.stoch(),
+            dims.latent_vars,
+            dims.obs_len,
+            dims.reward_cats,
+        );
+        let mut rollouts = model.begin(belief, n);
+        let mut out = ImaginedStep::new(&dims, n);
+        let mut g_sum = vec![0.0f32; n];
+        let mut term_sum = vec![Terms::default(); n];
+        for tau in 0..horizon {
+            model.step(
+                &mut rollouts,
+                &actions[tau * n..(tau + 1) * n],
+                rng,
+                &mut out,
+            );
+            for i in 0..n {
+                let mut t = Terms::default();
+                if want_sig {
+                    let sl = i * s_len..(i + 1) * s_len;
+                    t.state_info_gain =
+                        state_info_gain(&out.post_probs[sl.clone()], &out.prior_probs[sl]);
+                }
+                if want_pig {
+                    t.parameter_info_gain =
+                        parameter_info_gain(&out.ensemble_pred, dims.ensemble, n, i);
+                }
+                if want_rew {
+                    t.reward_utility = reward_utility(&out.reward_probs[i * c..(i + 1) * c], ln_c);
+                }
+                if want_amb {
+                    t.ambiguity = ambiguity(&out.obs_probs[i * o..(i + 1) * o]);
+                }
+                if want_risk {
+                    t.risk = state_risk(
+                        &out.prior_probs[i * s_len..(i + 1) * s_len],
+                        &out.sample[i * v..(i + 1) * v],
+                        ln_d,
+                    );
+                }
+                g_sum[i] += free_energy(self.objective, w, &t);
+                let acc = &mut term_sum[i];
+                acc.state_info_gain += t.state_info_gain;
+                acc.parameter_info_gain += t.parameter_info_gain;
+                acc.reward_utility += t.reward_utility;
+                acc.ambiguity += t.ambiguity;
+                acc.risk += t.risk;
+            }
+        }
+
+        // score = -sum_tau G; NaN scores never win; ties go to the lowest index.
+        let scores: Vec<f32> = g_sum
+            .iter()
+            .map(|g| if g.is_nan() { f32::NEG_INFINITY } else { -g })
+            .collect();
+        let mut best = 0;
+        for (i, &s) in scores.iter().enumerate() {
+            if s > scores[best] {
+                best = i;
+            }
+        }
+        let finite: Vec<f32> = scores.iter().copied().filter(|s| s.is_finite()).collect();
+        let nf = finite.len().max(1) as f32;
+        let mean = finite.iter().sum::<f32>() / nf;
+        let var = finite.iter().map(|s| (s - mean) * (s - mean)).sum::<f32>() / nf;
+        let summary = ScoreSummary {
+            mean,
+            std: var.sqrt(),
+            min: finite.iter().copied().fold(f32::INFINITY, f32::min),
+            max: scores[best],
+        };
+        let denom = (n * horizon) as f32;
+        let mean_of = |on: bool, f: fn(&Terms) -> f32| {
+            on.then(|| term_sum.iter().map(f).sum::<f32>() / denom)
+        };
+        let term_means = TermMeans {
+            state_info_gain: mean_of(want_sig, |t| t.state_info_gain),
+            parameter_info_gain: mean_of(want_pig, |t| t.parameter_info_gain),
+            reward_utility: mean_of(want_rew, |t| t.reward_utility),
+            ambiguity: mean_of(want_amb, |t| t.ambiguity),
+            risk: mean_of(want_risk, |t| t.risk),
+        };
+        Ok(Decision {
+            action: actions[best],
+            best_score: scores[best],
+            best_candidate: best,
+            best_plan: (0..horizon).map(|tau| actions[tau * n + best]).collect(),
+            scores: summary,
+            term_means,
+            best_terms: term_sum[best],
+        })
+    }
+}
+
+/// `l` if it has `expected` finite values.
+fn checked(l: &[f32], expected: usize) -> Result<&[f32], PlanError> {
+    if l.len() != expected {
+        return Err(PlanError::PrefShape {
+            expected,
+            got: l.len(),
+        });
+    }
+    if l.iter().any(|x| !x.is_finite()) {
+        return Err(PlanError::NonFinitePrefs);
+    }
+    Ok(l)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::infer::tabular::TabularModel;
+    use crate::rng::{Purpose, stream};
+
+    fn planner(objective: Objective, candidates: usize) -> Planner {
+        let cfg = PlannerConfig {
+            candidates,
+            ..PlannerConfig::default()
+        };
+        Planner::new(&cfg, objective).unwrap()
+    }
+
+    /// Runs the agent closed-loop in the tabular world for `steps` steps; returns the cells
+    /// visited after each step.
+    fn run(
+        model: &TabularModel,
+        p: &Planner,
+        prefs: &PrefSample,
+        steps: usize,
+        seed: u64,
+    ) -> Vec<usize> {
+        let mut latent = stream(seed, 0, 0, Purpose::Latent);
+        let mut plan_rng = stream(seed, 0, 0, Purpose::Planner);
+        let mut belief = Belief::initial(&model.dims());
+        let mut cell = model.start();
+        model.observe(&mut belief, None, &model.observation(cell), &mut latent);
+        let mut visited = Vec::new();
+        for _ in 0..steps {
+            let d = p.plan(model, &belief, prefs, &mut plan_rng).unwrap();
+            cell = model.next_cell(cell, d.action);
+            model.observe(
+                &mut belief,
+                Some(d.action),
+                &model.observation(cell),
+                &mut latent,
+            );
+            visited.push(cell);
+        }
+        visited
+    }
+
+    /// 9 x 9, start (1, 4), sub-goals at (1, 6) (2 steps away) and (7, 1) (9 steps away).
+    const MAP: [&str; 9] = [
+        "FFFFFFFFF", //
+        "FFFFFFFUF", //
+        "FFFFFFFFF", //
+        "FFFFFFFFF", //
+        "FSFFFFFFF", //
+        "FFFFFFFFF", //
+        "FUFFFFFFF", //
+        "FFFFFFFFF", //
+        "FFFFFFFFF", //
+    ];
+
+    #[test]
+    fn precise_reward_preferences_walk_to_the_nearest_sub_goal() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let near = 6 * 9 + 1;
+        let far = 9 + 7;
+        let prefs = PrefSample::reward_from_probs(&[0.01, 0.01, 0.97, 0.01]);
+        for seed in 0..5 {
+            let visited = run(&model, &planner(Objective::Reward, 256), &prefs, 12, seed);
+            let first = visited
+                .iter()
+                .position(|&c| model.category(c) == 2)
+                .unwrap();
+            assert_eq!(visited[first], near, "seed {seed}: {visited:?}");
+            assert!(
+                first <= 8,
+                "seed {seed}: reached the sub-goal only at step {first}: {visited:?}"
+            );
+            assert!(!visited.contains(&far), "seed {seed}");
+            // It stays: every later position is within two steps of the sub-goal, and it comes
+            // back to it.
+            let after = &visited[first..];
+            let on = after.iter().filter(|&&c| c == near).count();
+            assert!(on >= 2, "seed {seed}: {visited:?}");
+            for &c in after {
+                let (x, y) = model.position(c);
+                assert!(
+                    x.abs_diff(1) + y.abs_diff(6) <= 2,
+                    "seed {seed}: wandered to {c}: {visited:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn efe_agent_with_flat_preferences_heads_for_ensemble_disagreement() {
+        let map = ["SFFFF", "FFFFF", "FFFFF", "FFFFF", "FFFFF"];
+        let base = TabularModel::from_map(&map).unwrap();
+        let corner = |c: usize| {
+            let (x, y) = base.position(c);
+            x >= 3 && y >= 3
+        };
+        let dis = (0..base.cells())
+            .map(|c| if corner(c) { 1.0 } else { 0.0 })
+            .collect();
+        let model = base.clone().with_disagreement(dis).unwrap();
+        for seed in 0..3 {
+            let visited = run(
+                &model,
+                &planner(Objective::Efe, 256),
+                &PrefSample::None,
+                20,
+                seed,
+            );
+            let last = &visited[visited.len() - 5..];
+            assert!(last.iter().all(|&c| corner(c)), "seed {seed}: {visited:?}");
+        }
+        // Without disagreement every candidate scores 0, so the agent just takes the first
+        // candidate's action and does not head anywhere in particular.
+        let visited = run(
+            &base,
+            &planner(Objective::Efe, 256),
+            &PrefSample::None,
+            20,
+            0,
+        );
+        assert!(visited.iter().filter(|&&c| corner(c)).count() < 10);
+    }
+
+    #[test]
+    fn precise_state_preferences_reach_the_preferred_cell() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let target = 2 * 9 + 4;
+        let mut d = vec![0.2 / 80.0; model.cells()];
+        d[target] = 0.8;
+        let prefs = PrefSample::state_from_probs(&d);
+        let visited = run(&model, &planner(Objective::State, 256), &prefs, 14, 4);
+        assert!(visited.contains(&target), "{visited:?}");
+    }
+
+    #[test]
+    fn same_seed_same_decisions() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let prefs = PrefSample::reward_from_probs(&[0.25, 0.25, 0.4, 0.1]);
+        let p = planner(Objective::Reward, 64);
+        let a = run(&model, &p, &prefs, 10, 9);
+        let b = run(&model, &p, &prefs, 10, 9);
+        assert_eq!(a, b);
+        let belief = Belief {
+            h: vec![],
+            s: vec![24],
+        };
+        let d1 = p
+            .plan(
+                &model,
+                &belief,
+                &prefs,
+                &mut stream(1, 2, 3, Purpose::Planner),
+            )
+            .unwrap();
+        let d2 = p
+            .plan(
+                &model,
+                &belief,
+                &prefs,
+                &mut stream(1, 2, 3, Purpose::Planner),
+            )
+            .unwrap();
+        assert_eq!(d1, d2);
+        let d3 = p
+            .plan(
+                &model,
+                &belief,
+                &prefs,
+                &mut stream(1, 2, 4, Purpose::Planner),
+            )
+            .unwrap();
+        assert_ne!(d1.best_plan, d3.best_plan);
+    }
+
+    #[test]
+    fn decision_reports_scores_and_terms() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let prefs = PrefSample::reward_from_probs(&[0.1, 0.1, 0.7, 0.1]);
+        let p = planner(Objective::Reward, 32);
+        let belief = Belief {
+            h: vec![],
+            s: vec![model.start() as u16],
+        };
+        let d = p
+            .plan(
+                &model,
+                &belief,
+                &prefs,
+                &mut stream(0, 0, 0, Purpose::Planner),
+            )
+            .unwrap();
+        assert_eq!(d.best_plan.len(), 15);
+        assert_eq!(d.action, d.best_plan[0]);
+        assert_eq!(d.scores.max, d.best_score);
+        assert!(d.scores.min <= d.scores.mean && d.scores.mean <= d.scores.max);
+        assert!(
+            (d.best_score - d.best_terms.reward_utility).abs() < 1e-4,
+            "score = sum of E[ln C~]"
+        );
+        assert!(d.term_means.reward_utility.is_some() && d.term_means.ambiguity.is_none());
+        assert_eq!(d.term_means.state_info_gain, Some(0.0));
+    }
+
+    #[test]
+    fn bad_preferences_are_refused() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let belief = Belief {
+            h: vec![],
+            s: vec![0],
+        };
+        let mut rng = stream(0, 0, 0, Purpose::Planner);
+        let p = planner(Objective::Reward, 8);
+        assert_eq!(
+            p.plan(&model, &belief, &PrefSample::None, &mut rng)
+                .unwrap_err(),
+            PlanError::MissingPrefs {
+                objective: Objective::Reward,
+                needed: "reward"
+            }
+        );
+        assert_eq!(
+            p.plan(&model, &belief, &PrefSample::Reward(vec![0.0; 3]), &mut rng)
+                .unwrap_err(),
+            PlanError::PrefShape {
+                expected: 4,
+                got: 3
+            }
+        );
+        assert_eq!(
+            p.plan(
+                &model,
+                &belief,
+                &PrefSample::Reward(vec![f32::NAN; 4]),
+                &mut rng
+            )
+            .unwrap_err(),
+            PlanError::NonFinitePrefs
+        );
+        let bad_belief = Belief {
+            h: vec![0.0],
+            s: vec![0],
+        };
+        assert!(matches!(
+            p.plan(
+                &model,
+                &bad_belief,
+                &PrefSample::Reward(vec![0.0; 4]),
+                &mut rng
+            ),
+            Err(PlanError::BeliefShape { .. })
+        ));
+        let s = planner(Objective::State, 8);
+        assert!(matches!(
+            s.plan(&model, &belief, &PrefSample::State(vec![0.0; 3]), &mut rng),
+            Err(PlanError::PrefShape {
+                expected: 81,
+                got: 3
+            })
+        ));
+    }
+
+    #[test]
+    fn config_defaults_and_validation() {
+        let c = PlannerConfig::default();
+        assert_eq!((c.candidates, c.horizon), (256, 15));
+        assert!(c.validate().is_ok());
+        let e = PlannerConfig {
+            candidates: 0,
+            ..c.clone()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "planner.candidates");
+        let e = PlannerConfig {
+            horizon: 0,
+            ..c.clone()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "planner.horizon");
+        let parsed: PlannerConfig =
+            toml::from_str("candidates = 64\n[weights]\nrisk = 0.5\n").unwrap();
+        assert_eq!(parsed.candidates, 64);
+        assert_eq!(parsed.horizon, 15);
+        assert_eq!(parsed.weights.risk, 0.5);
+        assert_eq!(parsed.weights.ambiguity, 1.0);
+        assert!(
+            toml::from_str::<PlannerConfig>("candidate = 3").is_err(),
+            "unknown fields refused"
+        );
+    }
+}

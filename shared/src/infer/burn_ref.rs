@@ -1,0 +1,1 @@
+//! Reference imagination through the RSSM's own burn forward (filled in with the model modules).
