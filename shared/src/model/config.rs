@@ -1,0 +1,296 @@
+//! Configuration of the world model (`[model]`) and of its training (`[train]`).
+//!
+//! Both sections reject unknown fields and fill missing ones with the FrozenLake paper-scale
+//! defaults. [`ModelConfig::validate`] and [`TrainConfig::validate`] name fields by their dotted
+//! path (`model.latent_vars`, `train.eval.open_loop`, ...).
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::ConfigError;
+
+/// Architecture sizes of the RSSM (TOML section `[model]`).
+///
+/// The encoder kind and the input sizes follow the environment (see
+/// [`InputDims`](super::InputDims)); only the learnt sizes live here.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// V: number of categorical latent variables.
+    pub latent_vars: usize,
+    /// K: classes per latent variable.
+    pub latent_classes: usize,
+    /// Hd: size of the deterministic (GRU) state.
+    pub deter: usize,
+    /// Hh: hidden width of the MLPs.
+    pub hidden: usize,
+    /// E: observation embedding size.
+    pub embed: usize,
+    /// M: members of the one-step embedding-prediction ensemble.
+    pub ensemble: usize,
+    /// He: hidden width of each ensemble member.
+    pub ensemble_hidden: usize,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self {
+            latent_vars: 50,
+            latent_classes: 64,
+            deter: 200,
+            hidden: 200,
+            embed: 200,
+            ensemble: 5,
+            ensemble_hidden: 200,
+        }
+    }
+}
+
+/// Checks `1 <= value <= max` for the field `field`.
+fn in_range(field: &str, value: usize, min: usize, max: usize) -> Result<(), ConfigError> {
+    if value < min || value > max {
+        return Err(ConfigError::new(
+            field,
+            value,
+            format!("an integer in {min}..={max}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks that a float is finite and within `[min, max]`.
+fn float_in(field: &str, value: f64, min: f64, max: f64) -> Result<(), ConfigError> {
+    if !value.is_finite() || value < min || value > max {
+        return Err(ConfigError::new(
+            field,
+            value,
+            format!("a finite number in [{min}, {max}]"),
+        ));
+    }
+    Ok(())
+}
+
+impl ModelConfig {
+    /// Checks every field; errors name the field as `model.<name>`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        in_range("model.latent_vars", self.latent_vars, 1, 4096)?;
+        // Latent samples travel as u16 class indices.
+        in_range(
+            "model.latent_classes",
+            self.latent_classes,
+            2,
+            u16::MAX as usize,
+        )?;
+        in_range("model.deter", self.deter, 1, 65536)?;
+        in_range("model.hidden", self.hidden, 1, 65536)?;
+        in_range("model.embed", self.embed, 1, 65536)?;
+        // The parameter information gain is a variance over members: it needs two.
+        in_range("model.ensemble", self.ensemble, 2, 64)?;
+        in_range("model.ensemble_hidden", self.ensemble_hidden, 1, 65536)?;
+        Ok(())
+    }
+
+    /// S = V * K, the length of a flattened one-hot latent sample.
+    pub fn stoch(&self) -> usize {
+        self.latent_vars * self.latent_classes
+    }
+}
+
+/// Settings of the quality report on held-out episodes (TOML section `[train.eval]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Held-out episodes evaluated per setting (static map and volatile map).
+    pub episodes: usize,
+    /// Length of the long open-loop prediction (imagined steps from a filtered state).
+    pub open_loop: usize,
+    /// Steps filtered on real observations before open-loop prediction starts.
+    pub context: usize,
+    /// Write the reconstruction and roll-out figures (PNG) next to the report.
+    pub figures: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 20,
+            open_loop: 15,
+            context: 5,
+            figures: true,
+        }
+    }
+}
+
+impl EvalConfig {
+    /// Checks every field; errors name the field as `train.eval.<name>`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        in_range("train.eval.episodes", self.episodes, 1, 100_000)?;
+        in_range("train.eval.open_loop", self.open_loop, 1, 10_000)?;
+        in_range("train.eval.context", self.context, 1, 10_000)?;
+        Ok(())
+    }
+}
+
+/// World-model training settings (TOML section `[train]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// B: sequences per minibatch.
+    pub batch: usize,
+    /// T: steps per sequence.
+    pub seq_len: usize,
+    /// Number of gradient updates.
+    pub steps: u64,
+    /// Adam learning rate of the world model (everything but the ensemble).
+    pub lr: f64,
+    /// Adam learning rate of the ensemble.
+    pub ensemble_lr: f64,
+    /// Adam epsilon.
+    pub adam_eps: f64,
+    /// Global gradient-norm clip (applied to the model and to the ensemble separately).
+    pub grad_clip: f64,
+    /// KL balancing weight of the prior term: `a*KL(sg(q)||p) + (1-a)*KL(q||sg(p))`.
+    pub kl_balance: f64,
+    /// Scale of the KL term in the ELBO loss.
+    pub kl_scale: f64,
+    /// Free nats: each balanced KL term is `max(mean KL, free_nats)`.
+    pub free_nats: f64,
+    /// Random-policy episodes collected for training.
+    pub collect_episodes: usize,
+    /// Steps per collected episode.
+    pub episode_len: usize,
+    /// Map-change period of the training environment (0 = static).
+    pub volatility_every: u32,
+    /// Held-out episodes collected (never trained on) for the loss curve on unseen data.
+    pub heldout_episodes: usize,
+    /// Directory of snapshots and quality reports.
+    pub out_dir: String,
+    /// Log a tracing event (and a held-out loss) every this many updates.
+    pub log_every: u64,
+    /// Quality report settings.
+    pub eval: EvalConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch: 16,
+            seq_len: 50,
+            steps: 6000,
+            lr: 6e-4,
+            ensemble_lr: 6e-4,
+            adam_eps: 1e-5,
+            grad_clip: 100.0,
+            kl_balance: 0.8,
+            kl_scale: 1.0,
+            free_nats: 1.0,
+            collect_episodes: 1000,
+            episode_len: 100,
+            volatility_every: 5,
+            heldout_episodes: 50,
+            out_dir: "models".to_string(),
+            log_every: 100,
+            eval: EvalConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks every field; errors name the field as `train.<name>`.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        in_range("train.batch", self.batch, 1, 4096)?;
+        in_range("train.seq_len", self.seq_len, 2, 10_000)?;
+        if self.steps > 100_000_000 {
+            return Err(ConfigError::new(
+                "train.steps",
+                self.steps,
+                "at most 100000000",
+            ));
+        }
+        float_in("train.lr", self.lr, 1e-9, 1.0)?;
+        float_in("train.ensemble_lr", self.ensemble_lr, 1e-9, 1.0)?;
+        float_in("train.adam_eps", self.adam_eps, 1e-12, 1.0)?;
+        float_in("train.grad_clip", self.grad_clip, 1e-6, 1e9)?;
+        float_in("train.kl_balance", self.kl_balance, 0.0, 1.0)?;
+        float_in("train.kl_scale", self.kl_scale, 0.0, 1e6)?;
+        float_in("train.free_nats", self.free_nats, 0.0, 1e6)?;
+        in_range(
+            "train.collect_episodes",
+            self.collect_episodes,
+            1,
+            10_000_000,
+        )?;
+        in_range("train.episode_len", self.episode_len, 1, 10_000_000)?;
+        if self.episode_len < self.seq_len {
+            return Err(ConfigError::new(
+                "train.episode_len",
+                self.episode_len,
+                format!("at least train.seq_len ({})", self.seq_len),
+            ));
+        }
+        in_range(
+            "train.heldout_episodes",
+            self.heldout_episodes,
+            1,
+            10_000_000,
+        )?;
+        if self.out_dir.trim().is_empty() {
+            return Err(ConfigError::new(
+                "train.out_dir",
+                "\"\"",
+                "a non-empty directory path",
+            ));
+        }
+        if self.log_every == 0 {
+            return Err(ConfigError::new("train.log_every", 0, "at least 1"));
+        }
+        self.eval.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_paper_scale() {
+        let m = ModelConfig::default();
+        m.validate().unwrap();
+        assert_eq!((m.latent_vars, m.latent_classes, m.stoch()), (50, 64, 3200));
+        let t = TrainConfig::default();
+        t.validate().unwrap();
+        assert_eq!((t.batch, t.seq_len, t.volatility_every), (16, 50, 5));
+    }
+
+    #[test]
+    fn toml_rejects_unknown_fields_and_fills_defaults() {
+        let m: ModelConfig = toml::from_str("latent_vars = 8\n").unwrap();
+        assert_eq!(m.latent_vars, 8);
+        assert_eq!(m.deter, 200);
+        assert!(toml::from_str::<ModelConfig>("latent_var = 8\n").is_err());
+        let t: TrainConfig = toml::from_str("steps = 3\n[eval]\nepisodes = 2\n").unwrap();
+        assert_eq!((t.steps, t.eval.episodes), (3, 2));
+        assert!(toml::from_str::<TrainConfig>("[eval]\nepisode = 2\n").is_err());
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let m = ModelConfig {
+            latent_classes: 1,
+            ..ModelConfig::default()
+        };
+        assert_eq!(m.validate().unwrap_err().field, "model.latent_classes");
+        let t = TrainConfig {
+            episode_len: 10,
+            ..TrainConfig::default()
+        };
+        assert_eq!(t.validate().unwrap_err().field, "train.episode_len");
+        let t = TrainConfig {
+            lr: f64::NAN,
+            ..TrainConfig::default()
+        };
+        assert_eq!(t.validate().unwrap_err().field, "train.lr");
+        let mut t = TrainConfig::default();
+        t.eval.open_loop = 0;
+        assert_eq!(t.validate().unwrap_err().field, "train.eval.open_loop");
+    }
+}

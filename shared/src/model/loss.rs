@@ -1,0 +1,254 @@
+//! ELBO pieces (DreamerV2): categorical KL with balancing and free nats, straight-through
+//! categorical samples, Bernoulli and categorical log-likelihoods.
+//!
+//! Random draws never use burn's global RNG: Gumbel noise comes from a caller-supplied ChaCha
+//! stream, so a training run is reproducible from its seed.
+
+use burn::tensor::activation::{log_softmax, softmax, softplus};
+use burn::tensor::{Tensor, TensorData};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// `KL(p || q)` of independent categoricals given by logits, summed over variables and classes.
+///
+/// `KL = sum_v sum_k p_vk (ln p_vk - ln q_vk)`, with `ln p = log_softmax(p_logits)`.
+///
+/// p_logits, q_logits: [N, V, K] -> [N].
+pub fn kl_categorical(p_logits: Tensor<3>, q_logits: Tensor<3>) -> Tensor<1> {
+    let lp = log_softmax(p_logits, 2);
+    let lq = log_softmax(q_logits, 2);
+    let p = lp.clone().exp();
+    let [n, v, k] = p.dims();
+    (p * (lp - lq)).reshape([n, v * k]).sum_dim(1).reshape([n])
+}
+
+/// The balanced KL loss of DreamerV2 with free nats applied to the batch mean:
+///
+/// ```text
+/// lhs  = max(mean KL(sg(post) || prior), free)     trains the prior towards the posterior
+/// rhs  = max(mean KL(post || sg(prior)), free)     regularises the posterior
+/// loss = balance * lhs + (1 - balance) * rhs
+/// ```
+///
+/// post, prior: [N, V, K] logits. Returns `(loss [1], mean KL(post || prior) [1])`, the second
+/// without gradient, for logging.
+pub fn balanced_kl(
+    post: Tensor<3>,
+    prior: Tensor<3>,
+    balance: f64,
+    free_nats: f64,
+) -> (Tensor<1>, Tensor<1>) {
+    let lhs = kl_categorical(post.clone().detach(), prior.clone()).mean();
+    let rhs = kl_categorical(post, prior.detach()).mean();
+    let value = lhs.clone().detach();
+    let loss = lhs.clamp_min(free_nats) * balance + rhs.clamp_min(free_nats) * (1.0 - balance);
+    (loss, value)
+}
+
+/// Gumbel(0, 1) noise, `g = -ln(-ln u)`, `u ~ U(0, 1)` (open interval), `n` values.
+pub fn gumbel_noise(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n)
+        .map(|_| {
+            // u in (0, 1): 24 random mantissa bits, offset by half a step.
+            let u = ((rng.random::<u32>() >> 8) as f32 + 0.5) / 16_777_216.0;
+            -(-u.ln()).ln()
+        })
+        .collect()
+}
+
+/// Draws one class per variable from categoricals given by logits, by Gumbel-max:
+/// `k* = argmax_k (logit_k + g_k)`.
+///
+/// logits: [N, V, K] (read as values, no gradient) -> indices, row-major `[N*V]`.
+pub fn sample_indices(logits: &Tensor<3>, rng: &mut ChaCha8Rng) -> Vec<u16> {
+    let [n, v, k] = logits.dims();
+    let values = tensor_values(logits.clone());
+    let noise = gumbel_noise(rng, n * v * k);
+    values
+        .chunks_exact(k)
+        .zip(noise.chunks_exact(k))
+        .map(|(l, g)| {
+            let mut best = 0usize;
+            let mut best_val = f32::NEG_INFINITY;
+            for (i, (li, gi)) in l.iter().zip(g).enumerate() {
+                let val = li + gi;
+                if val > best_val {
+                    best_val = val;
+                    best = i;
+                }
+            }
+            best as u16
+        })
+        .collect()
+}
+
+/// One-hot rows of `indices` (each `< k`): `[N*V]` -> [N, V, K] on `device`.
+pub fn one_hot(
+    indices: &[u16],
+    n: usize,
+    v: usize,
+    k: usize,
+    device: &burn::tensor::Device,
+) -> Tensor<3> {
+    let mut data = vec![0f32; n * v * k];
+    for (row, &c) in indices.iter().enumerate() {
+        data[row * k + c as usize] = 1.0;
+    }
+    Tensor::from_data(TensorData::new(data, [n, v, k]), device)
+}
+
+/// A straight-through categorical sample:
+/// `sample = onehot + probs - sg(probs)`, `probs = softmax(logits)`; its value is the one-hot
+/// draw and its gradient is that of the probabilities.
+///
+/// logits: [N, V, K] -> ([N, V, K] sample, indices `[N*V]`).
+pub fn straight_through(logits: Tensor<3>, rng: &mut ChaCha8Rng) -> (Tensor<3>, Vec<u16>) {
+    let [n, v, k] = logits.dims();
+    let idx = sample_indices(&logits, rng);
+    let hot = one_hot(&idx, n, v, k, &logits.device());
+    let probs = softmax(logits, 2);
+    (hot + probs.clone() - probs.detach(), idx)
+}
+
+/// Bernoulli log-likelihood of binary (or [0, 1]) targets, summed over the last axis:
+/// `ln p(x | l) = sum_i x_i l_i - softplus(l_i)`.
+///
+/// logits, targets: [N, O] -> [N].
+pub fn bernoulli_log_lik(logits: Tensor<2>, targets: Tensor<2>) -> Tensor<1> {
+    let [n, _] = logits.dims();
+    (targets * logits.clone() - softplus(logits, 1.0))
+        .sum_dim(1)
+        .reshape([n])
+}
+
+/// Categorical log-likelihood of one-hot targets: `ln p(c | l) = sum_c t_c log_softmax(l)_c`.
+///
+/// logits, onehot targets: [N, C] -> [N].
+pub fn categorical_log_lik(logits: Tensor<2>, targets: Tensor<2>) -> Tensor<1> {
+    let [n, _] = logits.dims();
+    (targets * log_softmax(logits, 1)).sum_dim(1).reshape([n])
+}
+
+/// The values of a float tensor, row-major.
+pub fn tensor_values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    // A float tensor always converts to f32 values; an empty vector stands in should a backend
+    // ever store another dtype.
+    t.into_data().try_into_vec_as::<f32>().unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Device;
+    use rand::SeedableRng;
+
+    fn logits(dev: &Device, v: Vec<f32>, shape: [usize; 3]) -> Tensor<3> {
+        Tensor::from_data(TensorData::new(v, shape), dev)
+    }
+
+    #[test]
+    fn kl_of_a_distribution_with_itself_is_zero_and_positive_otherwise() {
+        let dev = Device::flex();
+        let p = logits(
+            &dev,
+            vec![0.3, -1.0, 2.0, 0.0, 0.5, 0.5, 1.5, -2.0],
+            [2, 1, 4],
+        );
+        let q = logits(
+            &dev,
+            vec![1.0, 1.0, -1.0, 0.2, 0.0, 3.0, 0.0, -1.0],
+            [2, 1, 4],
+        );
+        let same = tensor_values(kl_categorical(p.clone(), p.clone()));
+        assert!(same.iter().all(|x| x.abs() < 1e-6), "{same:?}");
+        let diff = tensor_values(kl_categorical(p.clone(), q));
+        assert!(diff.iter().all(|x| *x > 1e-3), "{diff:?}");
+        // By hand for the first row.
+        let pv = [0.3f64, -1.0, 2.0, 0.0];
+        let qv = [1.0f64, 1.0, -1.0, 0.2];
+        let lse = |v: &[f64]| v.iter().map(|x| x.exp()).sum::<f64>().ln();
+        let (zp, zq) = (lse(&pv), lse(&qv));
+        let want: f64 = pv
+            .iter()
+            .zip(&qv)
+            .map(|(a, b)| (a - zp).exp() * ((a - zp) - (b - zq)))
+            .sum();
+        assert!((diff[0] as f64 - want).abs() < 1e-5);
+        // Shifting logits does not change the distribution.
+        let shifted = p.clone() + 5.0;
+        assert!(
+            tensor_values(kl_categorical(p, shifted))
+                .iter()
+                .all(|x| x.abs() < 1e-5)
+        );
+    }
+
+    #[test]
+    fn free_nats_floor_the_balanced_kl() {
+        let dev = Device::flex();
+        let p = logits(&dev, vec![0.0, 0.0, 0.0, 0.1], [1, 1, 4]);
+        let (loss, value) = balanced_kl(p.clone(), p.clone() * 1.01, 0.8, 1.0);
+        assert!((tensor_values(loss)[0] - 1.0).abs() < 1e-6);
+        assert!(tensor_values(value)[0] < 1e-3);
+    }
+
+    #[test]
+    fn straight_through_samples_are_one_hot_and_pass_gradients() {
+        let dev = Device::flex().autodiff();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let raw: Vec<f32> = (0..2 * 3 * 5)
+            .map(|i| ((i * 7) % 11) as f32 * 0.3 - 1.0)
+            .collect();
+        let l = logits(&dev, raw, [2, 3, 5]).require_grad();
+        let (s, idx) = straight_through(l.clone(), &mut rng);
+        let vals = tensor_values(s.clone());
+        for (row, chunk) in vals.chunks(5).enumerate() {
+            assert!(
+                chunk
+                    .iter()
+                    .all(|x| x.abs() < 1e-6 || (x - 1.0).abs() < 1e-6),
+                "{chunk:?}"
+            );
+            assert!((chunk.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+            assert!((chunk[idx[row] as usize] - 1.0).abs() < 1e-6);
+        }
+        // A loss on the sample reaches the logits through the probabilities.
+        let w = Tensor::<3>::from_data(
+            TensorData::new((0..30).map(|i| i as f32).collect(), [2, 3, 5]),
+            &dev,
+        );
+        let grads = (s * w).sum().backward();
+        let g = tensor_values(l.grad(&grads).unwrap());
+        assert!(g.iter().any(|x| x.abs() > 1e-4), "{g:?}");
+    }
+
+    #[test]
+    fn gumbel_max_follows_the_categorical() {
+        let dev = Device::flex();
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let p = [0.1f32, 0.2, 0.7];
+        let l = logits(&dev, p.iter().map(|x| x.ln()).collect(), [1, 1, 3]);
+        let mut counts = [0usize; 3];
+        for _ in 0..20_000 {
+            counts[sample_indices(&l, &mut rng)[0] as usize] += 1;
+        }
+        for (c, want) in counts.iter().zip(p) {
+            assert!((*c as f32 / 20_000.0 - want).abs() < 0.015, "{counts:?}");
+        }
+    }
+
+    #[test]
+    fn log_likelihoods_match_closed_forms() {
+        let dev = Device::flex();
+        let l = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 2.0, -1.0], [1, 3]), &dev);
+        let x = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 0.0, 1.0], [1, 3]), &dev);
+        let got = tensor_values(bernoulli_log_lik(l.clone(), x.clone()))[0];
+        let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
+        let want = sig(0.0).ln() + (1.0 - sig(2.0)).ln() + sig(-1.0).ln();
+        assert!((got - want).abs() < 1e-5);
+        let t = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.0], [1, 3]), &dev);
+        let got = tensor_values(categorical_log_lik(l, t))[0];
+        let z = (0f32.exp() + 2f32.exp() + (-1f32).exp()).ln();
+        assert!((got - (2.0 - z)).abs() < 1e-5);
+    }
+}

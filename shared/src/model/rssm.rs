@@ -1,0 +1,740 @@
+//! The RSSM world model (DreamerV2 with discrete latents) as burn modules.
+//!
+//! Dims: B batch, V latent variables, K classes, S = V*K, Hd deterministic (GRU) size, Hh hidden,
+//! E embedding, A actions, C reward categories, O = observation length (C*H*W, CHW layout),
+//! M ensemble members, He ensemble hidden. ELU activations (alpha 1) everywhere unless stated.
+//! The flattened latent index is `v*K + k`. A burn [`Linear`] weight is `[d_in, d_out]`
+//! (`y = x W + b`).
+//!
+//! One real step, with `h_0 = 0`, `s_{-1} = 0`, `a_{-1} = 0` (zero vector):
+//! ```text
+//! h_t   = gru(img_in(cat(s_{t-1}, onehot(a_{t-1}))), h_{t-1})
+//! prior = softmax(prior2(elu(prior1(h_t))))              p(s_t | h_t)
+//! post  = softmax(post2(elu(post1(cat(h_t, enc(o_t))))))  q(s_t | h_t, o_t)
+//! feat  = cat(h_t, s_t)                                   decoder, reward head
+//! ens_m = member_m(cat(h_t, s_t, onehot(a_t)))            predicts enc(o_{t+1})
+//! ```
+//! Every forward method takes observations flattened to `[B, O]`, whatever the encoder kind.
+
+use burn::module::{Module, ModuleMapper, Param, ParamId};
+use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::tensor::activation::{elu, sigmoid, tanh};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::ModelError;
+use super::config::ModelConfig;
+
+/// Epsilon of the GRU cell's layer norm (DreamerV2 / Keras default).
+pub const GRU_NORM_EPS: f64 = 1e-3;
+
+/// Channels of the three convolution stages of the image encoder (the decoder mirrors them).
+pub const CONV_CHANNELS: [usize; 3] = [16, 32, 64];
+
+/// Which observation encoder and decoder the model uses; it follows the environment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderKind {
+    /// MLP over the flattened binary planes (FrozenLake).
+    Mlp,
+    /// Three stride-2 convolutions over a square RGB image (TileWorld).
+    Conv,
+}
+
+/// Sizes the environment dictates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub struct InputDims {
+    /// Observation shape `[C, H, W]`.
+    pub obs_shape: [usize; 3],
+    /// A: number of discrete actions.
+    pub num_actions: usize,
+    /// C: number of reward categories.
+    pub reward_cats: usize,
+    /// Encoder/decoder kind.
+    pub encoder: EncoderKind,
+}
+
+impl InputDims {
+    /// O = C*H*W, the flattened observation length.
+    pub fn obs_len(&self) -> usize {
+        self.obs_shape.iter().product()
+    }
+
+    /// Checks that the sizes can be modelled (conv: square image with side divisible by 8).
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let [c, h, w] = self.obs_shape;
+        if c == 0 || h == 0 || w == 0 || self.num_actions == 0 || self.reward_cats == 0 {
+            return Err(ModelError::Dims(format!(
+                "every size must be positive: {self:?}"
+            )));
+        }
+        if self.encoder == EncoderKind::Conv && (h != w || h % 8 != 0) {
+            return Err(ModelError::Dims(format!(
+                "the conv encoder needs a square image with side divisible by 8, got {h}x{w}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Every size of a built model, in one copyable value.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct RssmShape {
+    /// V.
+    pub latent_vars: usize,
+    /// K.
+    pub latent_classes: usize,
+    /// Hd.
+    pub deter: usize,
+    /// Hh.
+    pub hidden: usize,
+    /// E.
+    pub embed: usize,
+    /// M.
+    pub ensemble: usize,
+    /// He.
+    pub ensemble_hidden: usize,
+    /// The environment's sizes.
+    pub input: InputDims,
+}
+
+impl RssmShape {
+    /// The shape of a model built from `cfg` for `input`.
+    pub fn new(cfg: &ModelConfig, input: InputDims) -> Self {
+        Self {
+            latent_vars: cfg.latent_vars,
+            latent_classes: cfg.latent_classes,
+            deter: cfg.deter,
+            hidden: cfg.hidden,
+            embed: cfg.embed,
+            ensemble: cfg.ensemble,
+            ensemble_hidden: cfg.ensemble_hidden,
+            input,
+        }
+    }
+
+    /// S = V*K.
+    pub fn stoch(&self) -> usize {
+        self.latent_vars * self.latent_classes
+    }
+
+    /// Hd + S, the feature size of the decoder and reward head.
+    pub fn feat(&self) -> usize {
+        self.deter + self.stoch()
+    }
+
+    /// O.
+    pub fn obs_len(&self) -> usize {
+        self.input.obs_len()
+    }
+
+    /// A.
+    pub fn num_actions(&self) -> usize {
+        self.input.num_actions
+    }
+
+    /// C.
+    pub fn reward_cats(&self) -> usize {
+        self.input.reward_cats
+    }
+}
+
+/// MLP observation encoder: `elu(l2(elu(l1(x))))`, `[B, O] -> [B, E]`.
+#[derive(Module, Debug)]
+pub struct MlpEncoder {
+    /// Linear(O, Hh).
+    pub l1: Linear,
+    /// Linear(Hh, E).
+    pub l2: Linear,
+}
+
+impl MlpEncoder {
+    /// x: [B, O] -> [B, E].
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        elu(self.l2.forward(elu(self.l1.forward(x), 1.0)), 1.0)
+    }
+}
+
+/// Convolutional image encoder for `[B, 3, R, R]` images.
+///
+/// c1 Conv2d(3->16, k4, s2, p1) ELU, c2 (16->32) ELU, c3 (32->64) ELU, flatten (CHW order)
+/// `[B, 64*(R/8)^2]`, out Linear(64*(R/8)^2, E) ELU.
+#[derive(Module, Debug)]
+pub struct ConvEncoder {
+    /// Conv2d(3 -> 16, k4, s2, p1).
+    pub c1: Conv2d,
+    /// Conv2d(16 -> 32, k4, s2, p1).
+    pub c2: Conv2d,
+    /// Conv2d(32 -> 64, k4, s2, p1).
+    pub c3: Conv2d,
+    /// Linear(64*(R/8)^2, E).
+    pub out: Linear,
+}
+
+impl ConvEncoder {
+    /// x: [B, C, R, R] -> [B, E].
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let x = elu(self.c1.forward(x), 1.0);
+        let x = elu(self.c2.forward(x), 1.0);
+        let x = elu(self.c3.forward(x), 1.0);
+        let [b, c, h, w] = x.dims();
+        elu(self.out.forward(x.reshape([b, c * h * w])), 1.0)
+    }
+}
+
+/// MLP observation decoder giving Bernoulli logits: `out(elu(l2(elu(l1(feat)))))`.
+#[derive(Module, Debug)]
+pub struct MlpDecoder {
+    /// Linear(Hd + S, Hh).
+    pub l1: Linear,
+    /// Linear(Hh, Hh).
+    pub l2: Linear,
+    /// Linear(Hh, O), no activation (logits).
+    pub out: Linear,
+}
+
+impl MlpDecoder {
+    /// feat: [B, Hd+S] -> logits [B, O].
+    pub fn forward(&self, feat: Tensor<2>) -> Tensor<2> {
+        let x = elu(self.l1.forward(feat), 1.0);
+        let x = elu(self.l2.forward(x), 1.0);
+        self.out.forward(x)
+    }
+}
+
+/// Transposed-convolution image decoder giving Bernoulli logits.
+///
+/// lin Linear(Hd+S, 64*(R/8)^2) (no activation) -> reshape [B, 64, R/8, R/8] ->
+/// d1 ConvTranspose2d(64->32, k4, s2, p1) ELU -> d2 (32->16) ELU -> d3 (16->3) -> [B, 3, R, R].
+#[derive(Module, Debug)]
+pub struct ConvDecoder {
+    /// Linear(Hd + S, 64*(R/8)^2).
+    pub lin: Linear,
+    /// ConvTranspose2d(64 -> 32, k4, s2, p1).
+    pub d1: ConvTranspose2d,
+    /// ConvTranspose2d(32 -> 16, k4, s2, p1).
+    pub d2: ConvTranspose2d,
+    /// ConvTranspose2d(16 -> 3, k4, s2, p1), no activation (logits).
+    pub d3: ConvTranspose2d,
+}
+
+impl ConvDecoder {
+    /// feat: [B, Hd+S] -> logits [B, 3, R, R] (`side8` = R/8).
+    pub fn forward(&self, feat: Tensor<2>, side8: usize) -> Tensor<4> {
+        let x = self.lin.forward(feat);
+        let [b, _] = x.dims();
+        let x = x.reshape([b, CONV_CHANNELS[2], side8, side8]);
+        let x = elu(self.d1.forward(x), 1.0);
+        let x = elu(self.d2.forward(x), 1.0);
+        self.d3.forward(x)
+    }
+}
+
+/// DreamerV2 GRU cell with layer norm.
+///
+/// ```text
+/// parts = norm(lin(cat(x, h)))          [B, 3*Hd], split in this order:
+/// reset  = sigmoid(parts[0:Hd])
+/// cand   = tanh(reset * parts[Hd:2Hd])
+/// update = sigmoid(parts[2Hd:3Hd] - 1)
+/// h'     = update * cand + (1 - update) * h
+/// ```
+#[derive(Module, Debug)]
+pub struct GruCell {
+    /// Linear(Hh + Hd, 3*Hd), no bias, over `cat(x, h)`.
+    pub lin: Linear,
+    /// LayerNorm(3*Hd), epsilon [`GRU_NORM_EPS`].
+    pub norm: LayerNorm,
+}
+
+impl GruCell {
+    /// x: [B, Hh], h: [B, Hd] -> h': [B, Hd].
+    pub fn forward(&self, x: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
+        let parts = self
+            .norm
+            .forward(self.lin.forward(Tensor::cat(vec![x, h.clone()], 1)));
+        let mut it = parts.chunk(3, 1).into_iter();
+        let (Some(reset), Some(cand), Some(update)) = (it.next(), it.next(), it.next()) else {
+            unreachable!("chunk(3) of a [B, 3*Hd] tensor gives three parts")
+        };
+        let reset = sigmoid(reset);
+        let cand = tanh(reset * cand);
+        let update = sigmoid(update - 1.0);
+        update.clone() * cand + (update.neg() + 1.0) * h
+    }
+}
+
+/// One ensemble member: `out(elu(l2(elu(l1(cat(h, s, onehot(a)))))))`, predicting enc(o_{t+1}).
+#[derive(Module, Debug)]
+pub struct EnsembleMember {
+    /// Linear(Hd + S + A, He).
+    pub l1: Linear,
+    /// Linear(He, He).
+    pub l2: Linear,
+    /// Linear(He, E), no activation.
+    pub out: Linear,
+}
+
+impl EnsembleMember {
+    /// x = cat(h, s_flat, onehot(a)): [B, Hd+S+A] -> [B, E].
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let x = elu(self.l1.forward(x), 1.0);
+        let x = elu(self.l2.forward(x), 1.0);
+        self.out.forward(x)
+    }
+}
+
+/// The world model. Field names, layer shapes and concatenation orders are part of the shared
+/// interface: the planner's fast inference reads these weights directly.
+#[derive(Module, Debug)]
+pub struct Rssm {
+    /// FrozenLake: l1 Linear(O, Hh) ELU, l2 Linear(Hh, E) ELU.
+    pub enc_mlp: Option<MlpEncoder>,
+    /// TileWorld: c1, c2, c3 Conv2d(k4, s2, p1) ELU, flatten, out Linear(1024, E) ELU.
+    pub enc_conv: Option<ConvEncoder>,
+    /// Linear(S + A, Hh) ELU over cat(s_flat, onehot(a)).
+    pub img_in: Linear,
+    /// GRU cell over (img_in output, h).
+    pub gru: GruCell,
+    /// Linear(Hd, Hh) ELU.
+    pub prior1: Linear,
+    /// Linear(Hh, S): prior logits, reshaped to [B, V, K].
+    pub prior2: Linear,
+    /// Linear(Hd + E, Hh) ELU over cat(h, embed).
+    pub post1: Linear,
+    /// Linear(Hh, S): posterior logits, reshaped to [B, V, K].
+    pub post2: Linear,
+    /// MLP decoder (FrozenLake): Bernoulli logits of every plane cell.
+    pub dec_mlp: Option<MlpDecoder>,
+    /// Conv decoder (TileWorld): Bernoulli logits of every pixel channel.
+    pub dec_conv: Option<ConvDecoder>,
+    /// Linear(Hd + S, Hh) ELU.
+    pub reward1: Linear,
+    /// Linear(Hh, C): reward-category logits.
+    pub reward2: Linear,
+    /// M one-step predictors of the next embedding.
+    pub ensemble: Vec<EnsembleMember>,
+    /// Sizes of this model.
+    #[module(skip)]
+    pub shape: RssmShape,
+}
+
+/// Builds a Linear layer (parameters are replaced by [`DeterministicInit`] afterwards).
+fn linear(d_in: usize, d_out: usize, dev: &Device) -> Linear {
+    LinearConfig::new(d_in, d_out).init(dev)
+}
+
+/// Conv2d(c_in -> c_out, k4, s2, p1).
+fn conv(c_in: usize, c_out: usize, dev: &Device) -> Conv2d {
+    Conv2dConfig::new([c_in, c_out], [4, 4])
+        .with_stride([2, 2])
+        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+        .init(dev)
+}
+
+/// ConvTranspose2d(c_in -> c_out, k4, s2, p1): doubles the side.
+fn deconv(c_in: usize, c_out: usize, dev: &Device) -> ConvTranspose2d {
+    ConvTranspose2dConfig::new([c_in, c_out], [4, 4])
+        .with_stride([2, 2])
+        .with_padding([1, 1])
+        .init(dev)
+}
+
+impl Rssm {
+    /// Builds a model with the deterministic initialisation of seed 0.
+    pub fn new(cfg: &ModelConfig, input: InputDims, dev: &Device) -> Result<Self, ModelError> {
+        Self::with_seed(cfg, input, dev, 0)
+    }
+
+    /// Builds a model whose initial weights are a pure function of `seed`.
+    ///
+    /// Weights: Glorot uniform, `U(-l, l)`, `l = sqrt(6 / (fan_in + fan_out))` (DreamerV2's Keras
+    /// default); biases 0; layer-norm gains 1. Drawn from a ChaCha8 stream in module order, and
+    /// parameter ids numbered in the same order, so equal seeds give bit-identical models and
+    /// snapshot bytes. burn's global RNG is not used.
+    pub fn with_seed(
+        cfg: &ModelConfig,
+        input: InputDims,
+        dev: &Device,
+        seed: u64,
+    ) -> Result<Self, ModelError> {
+        cfg.validate().map_err(ModelError::Config)?;
+        input.validate()?;
+        let shape = RssmShape::new(cfg, input);
+        let (s, hd, hh, e) = (shape.stoch(), shape.deter, shape.hidden, shape.embed);
+        let (a, c, o) = (input.num_actions, input.reward_cats, input.obs_len());
+        let [ch, side, _] = input.obs_shape;
+        let conv_flat = CONV_CHANNELS[2] * (side / 8) * (side / 8);
+        let (enc_mlp, enc_conv, dec_mlp, dec_conv) = match input.encoder {
+            EncoderKind::Mlp => (
+                Some(MlpEncoder {
+                    l1: linear(o, hh, dev),
+                    l2: linear(hh, e, dev),
+                }),
+                None,
+                Some(MlpDecoder {
+                    l1: linear(hd + s, hh, dev),
+                    l2: linear(hh, hh, dev),
+                    out: linear(hh, o, dev),
+                }),
+                None,
+            ),
+            EncoderKind::Conv => (
+                None,
+                Some(ConvEncoder {
+                    c1: conv(ch, CONV_CHANNELS[0], dev),
+                    c2: conv(CONV_CHANNELS[0], CONV_CHANNELS[1], dev),
+                    c3: conv(CONV_CHANNELS[1], CONV_CHANNELS[2], dev),
+                    out: linear(conv_flat, e, dev),
+                }),
+                None,
+                Some(ConvDecoder {
+                    lin: linear(hd + s, conv_flat, dev),
+                    d1: deconv(CONV_CHANNELS[2], CONV_CHANNELS[1], dev),
+                    d2: deconv(CONV_CHANNELS[1], CONV_CHANNELS[0], dev),
+                    d3: deconv(CONV_CHANNELS[0], ch, dev),
+                }),
+            ),
+        };
+        let ensemble = (0..shape.ensemble)
+            .map(|_| EnsembleMember {
+                l1: linear(hd + s + a, shape.ensemble_hidden, dev),
+                l2: linear(shape.ensemble_hidden, shape.ensemble_hidden, dev),
+                out: linear(shape.ensemble_hidden, e, dev),
+            })
+            .collect();
+        let model = Rssm {
+            enc_mlp,
+            enc_conv,
+            img_in: linear(s + a, hh, dev),
+            gru: GruCell {
+                lin: LinearConfig::new(hh + hd, 3 * hd)
+                    .with_bias(false)
+                    .init(dev),
+                norm: LayerNormConfig::new(3 * hd)
+                    .with_epsilon(GRU_NORM_EPS)
+                    .init(dev),
+            },
+            prior1: linear(hd, hh, dev),
+            prior2: linear(hh, s, dev),
+            post1: linear(hd + e, hh, dev),
+            post2: linear(hh, s, dev),
+            dec_mlp,
+            dec_conv,
+            reward1: linear(hd + s, hh, dev),
+            reward2: linear(hh, c, dev),
+            ensemble,
+            shape,
+        };
+        let mut init = DeterministicInit::new(seed, dev.clone());
+        Ok(model.map(&mut init))
+    }
+
+    /// The sizes of this model.
+    pub fn shape(&self) -> RssmShape {
+        self.shape
+    }
+
+    /// obs: [B, O] (CHW flattened, values in [0, 1]) -> embedding [B, E].
+    pub fn encode(&self, obs: Tensor<2>) -> Tensor<2> {
+        if let Some(enc) = &self.enc_conv {
+            let [c, h, w] = self.shape.input.obs_shape;
+            let [b, _] = obs.dims();
+            enc.forward(obs.reshape([b, c, h, w]))
+        } else if let Some(enc) = &self.enc_mlp {
+            enc.forward(obs)
+        } else {
+            unreachable!("a model is built with exactly one encoder")
+        }
+    }
+
+    /// s_flat: [B, S], a: [B, A] (one-hot, or zeros for "no action") -> elu(img_in(cat(s, a))) [B, Hh].
+    pub fn img_input(&self, s_flat: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+        elu(self.img_in.forward(Tensor::cat(vec![s_flat, a], 1)), 1.0)
+    }
+
+    /// h: [B, Hd], s_flat: [B, S], a: [B, A] -> h' = gru(img_input(s, a), h): [B, Hd].
+    pub fn img_step(&self, h: Tensor<2>, s_flat: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
+        self.gru.forward(self.img_input(s_flat, a), h)
+    }
+
+    /// h: [B, Hd] -> prior logits [B, V, K] of p(s | h).
+    pub fn prior_logits(&self, h: Tensor<2>) -> Tensor<3> {
+        let x = elu(self.prior1.forward(h), 1.0);
+        self.to_vk(self.prior2.forward(x))
+    }
+
+    /// h: [B, Hd], e: [B, E] -> posterior logits [B, V, K] of q(s | h, o) over cat(h, e).
+    pub fn post_logits(&self, h: Tensor<2>, e: Tensor<2>) -> Tensor<3> {
+        let x = elu(self.post1.forward(Tensor::cat(vec![h, e], 1)), 1.0);
+        self.to_vk(self.post2.forward(x))
+    }
+
+    /// h: [B, Hd], s_flat: [B, S] -> cat(h, s): [B, Hd+S].
+    pub fn features(h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
+        Tensor::cat(vec![h, s_flat], 1)
+    }
+
+    /// h: [B, Hd], s_flat: [B, S] -> Bernoulli logits of p(o | h, s): [B, O] (CHW flattened).
+    pub fn decode_logits(&self, h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
+        self.decode_feat(Self::features(h, s_flat))
+    }
+
+    /// feat = cat(h, s): [B, Hd+S] -> Bernoulli logits [B, O].
+    pub fn decode_feat(&self, feat: Tensor<2>) -> Tensor<2> {
+        if let Some(dec) = &self.dec_conv {
+            let side8 = self.shape.input.obs_shape[1] / 8;
+            let x = dec.forward(feat, side8);
+            let [b, c, h, w] = x.dims();
+            x.reshape([b, c * h * w])
+        } else if let Some(dec) = &self.dec_mlp {
+            dec.forward(feat)
+        } else {
+            unreachable!("a model is built with exactly one decoder")
+        }
+    }
+
+    /// h: [B, Hd], s_flat: [B, S] -> reward-category logits of q(r | h, s): [B, C].
+    pub fn reward_logits(&self, h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
+        self.reward_feat(Self::features(h, s_flat))
+    }
+
+    /// feat = cat(h, s): [B, Hd+S] -> reward-category logits [B, C].
+    pub fn reward_feat(&self, feat: Tensor<2>) -> Tensor<2> {
+        self.reward2.forward(elu(self.reward1.forward(feat), 1.0))
+    }
+
+    /// h: [B, Hd], s_flat: [B, S], a: [B, A] one-hot -> M predictions of enc(o_{t+1}), each [B, E].
+    pub fn ensemble_preds(&self, h: Tensor<2>, s_flat: Tensor<2>, a: Tensor<2>) -> Vec<Tensor<2>> {
+        self.ensemble_input(Tensor::cat(vec![h, s_flat, a], 1))
+    }
+
+    /// x = cat(h, s_flat, onehot(a)): [B, Hd+S+A] -> M predictions, each [B, E].
+    pub fn ensemble_input(&self, x: Tensor<2>) -> Vec<Tensor<2>> {
+        self.ensemble.iter().map(|m| m.forward(x.clone())).collect()
+    }
+
+    /// logits [B, S] -> [B, V, K].
+    fn to_vk(&self, x: Tensor<2>) -> Tensor<3> {
+        let [b, _] = x.dims();
+        x.reshape([b, self.shape.latent_vars, self.shape.latent_classes])
+    }
+}
+
+/// Replaces every float parameter, in module order, with a deterministic Glorot-uniform draw
+/// (2-D and 4-D weights), ones (layer-norm `gamma`) or zeros (biases, `beta`), and numbers the
+/// parameter ids 1, 2, 3, ... in the same order.
+pub struct DeterministicInit {
+    rng: ChaCha8Rng,
+    device: Device,
+    next_id: u64,
+    path: Vec<String>,
+}
+
+impl DeterministicInit {
+    /// A new initialiser drawing from `ChaCha8Rng::seed_from_u64(seed)`.
+    pub fn new(seed: u64, device: Device) -> Self {
+        Self {
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            device,
+            next_id: 1,
+            path: Vec::new(),
+        }
+    }
+}
+
+impl ModuleMapper for DeterministicInit {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let shape = param.lazy_shape();
+        let dims: Vec<usize> = shape.iter().copied().collect();
+        let n: usize = dims.iter().product();
+        let values: Vec<f32> = if D == 1 {
+            let is_gain = self.path.last().is_some_and(|p| p == "gamma");
+            vec![if is_gain { 1.0 } else { 0.0 }; n]
+        } else {
+            let receptive: usize = dims.iter().skip(2).product();
+            let fans = (dims[0] + dims[1]) * receptive.max(1);
+            let limit = (6.0f64 / fans as f64).sqrt() as f32;
+            (0..n)
+                .map(|_| self.rng.random_range(-limit..=limit))
+                .collect()
+        };
+        let tensor = Tensor::<D>::from_data(TensorData::new(values, dims), &self.device);
+        let mut fresh = Param::from_tensor(tensor);
+        fresh.id = ParamId::from(self.next_id);
+        self.next_id += 1;
+        fresh
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_cfg() -> ModelConfig {
+        ModelConfig {
+            latent_vars: 3,
+            latent_classes: 4,
+            deter: 8,
+            hidden: 6,
+            embed: 5,
+            ensemble: 2,
+            ensemble_hidden: 7,
+        }
+    }
+
+    fn mlp_dims() -> InputDims {
+        InputDims {
+            obs_shape: [5, 2, 3],
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        }
+    }
+
+    fn vec_of<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().try_into_vec_as::<f32>().unwrap()
+    }
+
+    #[test]
+    fn layer_shapes_follow_the_interface() {
+        let dev = Device::flex();
+        let m = Rssm::new(&tiny_cfg(), mlp_dims(), &dev).unwrap();
+        let (s, a, hd, hh, e, o) = (12, 4, 8, 6, 5, 30);
+        let enc = m.enc_mlp.as_ref().unwrap();
+        assert_eq!(enc.l1.weight.dims(), [o, hh]);
+        assert_eq!(enc.l2.weight.dims(), [hh, e]);
+        assert_eq!(m.img_in.weight.dims(), [s + a, hh]);
+        assert_eq!(m.gru.lin.weight.dims(), [hh + hd, 3 * hd]);
+        assert!(m.gru.lin.bias.is_none());
+        assert_eq!(m.prior2.weight.dims(), [hh, s]);
+        assert_eq!(m.post1.weight.dims(), [hd + e, hh]);
+        let dec = m.dec_mlp.as_ref().unwrap();
+        assert_eq!(dec.l1.weight.dims(), [hd + s, hh]);
+        assert_eq!(dec.out.weight.dims(), [hh, o]);
+        assert_eq!(m.reward2.weight.dims(), [hh, 4]);
+        assert_eq!(m.ensemble.len(), 2);
+        assert_eq!(m.ensemble[0].l1.weight.dims(), [hd + s + a, 7]);
+        assert_eq!(m.ensemble[0].out.weight.dims(), [7, e]);
+        assert!(m.enc_conv.is_none() && m.dec_conv.is_none());
+    }
+
+    #[test]
+    fn forward_pieces_have_documented_shapes() {
+        let dev = Device::flex();
+        let m = Rssm::new(&tiny_cfg(), mlp_dims(), &dev).unwrap();
+        let b = 3;
+        let obs = Tensor::<2>::ones([b, 30], &dev);
+        let e = m.encode(obs);
+        assert_eq!(e.dims(), [b, 5]);
+        let h = Tensor::<2>::zeros([b, 8], &dev);
+        let s = Tensor::<2>::zeros([b, 12], &dev);
+        let a = Tensor::<2>::zeros([b, 4], &dev);
+        let h = m.img_step(h, s.clone(), a.clone());
+        assert_eq!(h.dims(), [b, 8]);
+        assert_eq!(m.prior_logits(h.clone()).dims(), [b, 3, 4]);
+        assert_eq!(m.post_logits(h.clone(), e).dims(), [b, 3, 4]);
+        assert_eq!(m.decode_logits(h.clone(), s.clone()).dims(), [b, 30]);
+        assert_eq!(m.reward_logits(h.clone(), s.clone()).dims(), [b, 4]);
+        let preds = m.ensemble_preds(h, s, a);
+        assert_eq!(preds.len(), 2);
+        assert_eq!(preds[1].dims(), [b, 5]);
+    }
+
+    #[test]
+    fn conv_model_maps_images_to_images() {
+        let dev = Device::flex();
+        let dims = InputDims {
+            obs_shape: [3, 16, 16],
+            num_actions: 3,
+            reward_cats: 3,
+            encoder: EncoderKind::Conv,
+        };
+        let m = Rssm::new(&tiny_cfg(), dims, &dev).unwrap();
+        assert_eq!(
+            m.enc_conv.as_ref().unwrap().out.weight.dims(),
+            [64 * 2 * 2, 5]
+        );
+        let e = m.encode(Tensor::<2>::ones([2, 3 * 16 * 16], &dev));
+        assert_eq!(e.dims(), [2, 5]);
+        let out = m.decode_logits(Tensor::zeros([2, 8], &dev), Tensor::zeros([2, 12], &dev));
+        assert_eq!(out.dims(), [2, 3 * 16 * 16]);
+        let bad = InputDims {
+            obs_shape: [3, 12, 12],
+            ..dims
+        };
+        assert!(matches!(
+            Rssm::new(&tiny_cfg(), bad, &dev),
+            Err(ModelError::Dims(_))
+        ));
+    }
+
+    #[test]
+    fn gru_cell_matches_the_formula() {
+        let dev = Device::flex();
+        let m = Rssm::new(&tiny_cfg(), mlp_dims(), &dev).unwrap();
+        let x = Tensor::<2>::from_data(
+            TensorData::new((0..6).map(|i| i as f32 * 0.1).collect(), [1, 6]),
+            &dev,
+        );
+        let h = Tensor::<2>::from_data(
+            TensorData::new((0..8).map(|i| 0.5 - i as f32 * 0.1).collect(), [1, 8]),
+            &dev,
+        );
+        let got = vec_of(m.gru.forward(x.clone(), h.clone()));
+        // By hand: y = cat(x, h) W, layer norm (gain 1, bias 0), gates.
+        let xs: Vec<f32> = vec_of(Tensor::cat(vec![x, h.clone()], 1));
+        let w = vec_of(m.gru.lin.weight.val());
+        let n = 24;
+        let mut y = vec![0f32; n];
+        for (j, yj) in y.iter_mut().enumerate() {
+            *yj = xs.iter().enumerate().map(|(i, xi)| xi * w[i * n + j]).sum();
+        }
+        let mean = y.iter().sum::<f32>() / n as f32;
+        let var = y.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n as f32;
+        let y: Vec<f32> = y
+            .iter()
+            .map(|v| (v - mean) / (var + GRU_NORM_EPS as f32).sqrt())
+            .collect();
+        let hv = vec_of(h);
+        let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
+        for k in 0..8 {
+            let r = sig(y[k]);
+            let c = (r * y[8 + k]).tanh();
+            let u = sig(y[16 + k] - 1.0);
+            let want = u * c + (1.0 - u) * hv[k];
+            assert!((got[k] - want).abs() < 1e-5, "{k}: {} vs {want}", got[k]);
+        }
+    }
+
+    #[test]
+    fn initialisation_is_a_function_of_the_seed() {
+        let dev = Device::flex();
+        let a = Rssm::with_seed(&tiny_cfg(), mlp_dims(), &dev, 3).unwrap();
+        let b = Rssm::with_seed(&tiny_cfg(), mlp_dims(), &dev, 3).unwrap();
+        let c = Rssm::with_seed(&tiny_cfg(), mlp_dims(), &dev, 4).unwrap();
+        let wa = vec_of(a.post2.weight.val());
+        assert_eq!(wa, vec_of(b.post2.weight.val()));
+        assert_ne!(wa, vec_of(c.post2.weight.val()));
+        assert_eq!(a.post2.weight.id, b.post2.weight.id);
+        assert!(
+            vec_of(a.post2.bias.as_ref().unwrap().val())
+                .iter()
+                .all(|v| *v == 0.0)
+        );
+        assert!(vec_of(a.gru.norm.gamma.val()).iter().all(|v| *v == 1.0));
+        let limit = (6.0f32 / (6 + 12) as f32).sqrt();
+        assert!(wa.iter().all(|v| v.abs() <= limit) && wa.iter().any(|v| v.abs() > limit / 2.0));
+    }
+}
