@@ -19,7 +19,7 @@
 use std::time::Instant;
 
 use pepper_shared::config::{AgentSpec, ExperimentConfig};
-use pepper_shared::efe::{Planner, PrefSample};
+use pepper_shared::efe::{Objective, PlanError, Planner, PrefSample};
 use pepper_shared::env::{self, EnvKind};
 use pepper_shared::infer::{Belief, Imagination};
 use pepper_shared::prefs;
@@ -41,6 +41,9 @@ pub enum EpisodeError {
         /// What is wrong.
         reason: String,
     },
+    /// The planner refused the inputs.
+    #[error("planner: {0}")]
+    Plan(#[from] PlanError),
     /// The agent's config could not be resolved.
     #[error("config: {0}")]
     Config(String),
@@ -73,7 +76,8 @@ pub fn run_episode(
             ),
         });
     }
-    let planner = Planner::new(&agent_cfg.planner, spec.objective);
+    let planner = Planner::new(&agent_cfg.planner, spec.objective)
+        .map_err(|e| EpisodeError::Config(e.to_string()))?;
     let keep_probs = agent_cfg.agent.prefs.state_counts == StateCounts::Probs;
     let mut environment = env::make_env(&agent_cfg.env, cfg.seed, u64::from(spec.seed_index))?;
     let is_tile_world = agent_cfg.env.kind == EnvKind::TileWorld;
@@ -99,11 +103,15 @@ pub fn run_episode(
                 agent: spec.id,
                 reason: e.to_string(),
             })?;
-        let pref_sample = PrefSample::from_probs(prefs_msg.kind, rows, cols, &sample);
+        let pref_sample = match spec.objective {
+            Objective::Efe => PrefSample::None,
+            Objective::Reward => PrefSample::reward_from_probs(&sample),
+            Objective::State => PrefSample::state_from_probs(&sample),
+        };
         let started = Instant::now();
         let decision = {
             let _span = tracing::info_span!("decision", agent = spec.id, episode).entered();
-            planner.plan(model, &belief, &pref_sample, &mut plan_rng)
+            planner.plan(model, &belief, &pref_sample, &mut plan_rng)?
         };
         planning += started.elapsed().as_secs_f64() * 1e3;
         let colour_shares = is_tile_world.then(|| env::tile_world::colour_shares(&obs.obs, resolution));
@@ -116,7 +124,12 @@ pub fn run_episode(
             post_sample: observed.post_sample,
             prior_probs: keep_probs.then_some(observed.prior_probs),
             colour_shares,
-            efe: decision.terms,
+            efe: [
+                decision.best_terms.state_info_gain,
+                decision.best_terms.parameter_info_gain,
+                decision.best_terms.reward_utility,
+                decision.best_terms.ambiguity + decision.best_terms.risk,
+            ],
         });
         obs = environment.step(decision.action);
         task_reward += obs.task_reward;

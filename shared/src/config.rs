@@ -351,15 +351,14 @@ impl ExperimentConfig {
         }
         // Every grid cell must itself be a valid config.
         for spec in self.agents_unchecked() {
-            self.for_agent_inner(&spec)
-                .map_err(|e| match e {
-                    LoadError::Invalid(c) => c,
-                    other => ConfigError::new(
-                        "sweep.grid",
-                        format!("cell {}", spec.condition),
-                        other.to_string(),
-                    ),
-                })?;
+            self.for_agent_inner(&spec).map_err(|e| match e {
+                LoadError::Invalid(c) => c,
+                other => ConfigError::new(
+                    "sweep.grid",
+                    format!("cell {}", spec.condition),
+                    other.to_string(),
+                ),
+            })?;
         }
         Ok(())
     }
@@ -501,10 +500,7 @@ fn set_path(tree: &mut toml::Value, key: &str, value: toml::Value) -> Result<(),
     let mut node = tree;
     for (i, part) in parts.iter().enumerate() {
         let toml::Value::Table(table) = node else {
-            return Err(format!(
-                "`{}` is not a table",
-                parts[..i].join(".")
-            ));
+            return Err(format!("`{}` is not a table", parts[..i].join(".")));
         };
         if i + 1 == parts.len() {
             table.insert(part.clone(), value);
@@ -566,7 +562,7 @@ mod tests {
         let err = load("name = \"t\"\n[agent]\nepisodez = 3\n", &[]).unwrap_err();
         match err {
             LoadError::Field { field, message } => {
-                assert_eq!(field, "agent");
+                assert_eq!(field, "agent.episodez");
                 assert!(message.contains("episodez"), "{message}");
             }
             other => panic!("unexpected {other}"),
@@ -636,7 +632,10 @@ seeds = 3
     fn invalid_grid_value_is_refused() {
         let text = "name = \"s\"\n[sweep.grid]\n\"agent.prefs.alpha\" = [-1.0]\n";
         let err = load(text, &[]).unwrap_err();
-        assert!(matches!(err, LoadError::Invalid(ref e) if e.field.contains("alpha")), "{err}");
+        assert!(
+            matches!(err, LoadError::Invalid(ref e) if e.field.contains("alpha")),
+            "{err}"
+        );
     }
 
     #[test]

@@ -33,9 +33,7 @@ pub fn init(trace_file: Option<&Path>) -> Result<(), TelemetryError> {
     let console = fmt::layer()
         .with_writer(std::io::stderr)
         .with_target(false)
-        .with_filter(
-            EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")),
-        );
+        .with_filter(EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn")));
     let file_layer = match trace_file {
         Some(path) => {
             if let Some(parent) = path.parent() {

@@ -146,6 +146,15 @@ pub enum Objective {
 }
 
 impl Objective {
+    /// The objective's name as written in configs (`efe`, `reward`, `state`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Efe => "efe",
+            Objective::Reward => "reward",
+            Objective::State => "state",
+        }
+    }
+
     /// Which terms `G` uses under this objective.
     pub fn uses(self) -> TermSet {
         match self {
