@@ -52,13 +52,15 @@ pub enum EpisodeError {
 /// Runs episode `prefs.version` of agent `spec` and returns its history.
 ///
 /// `cfg` is the experiment config (the agent's own config is resolved from it); `model` is the
-/// frozen world model; `actor` is recorded in the history.
+/// frozen world model; `actor` is recorded in the history. `tick` is called after every step
+/// (the actor sends heartbeats from it).
 pub fn run_episode(
     cfg: &ExperimentConfig,
     spec: &AgentSpec,
     prefs_msg: &Preferences,
     model: &dyn Imagination,
     actor: u32,
+    tick: &mut dyn FnMut(),
 ) -> Result<EpisodeHistory, EpisodeError> {
     let agent_cfg = cfg
         .for_agent(spec)
@@ -134,6 +136,7 @@ pub fn run_episode(
         obs = environment.step(decision.action);
         task_reward += obs.task_reward;
         prev_action = Some(decision.action);
+        tick();
     }
     Ok(EpisodeHistory {
         agent: spec.id,

@@ -1,0 +1,186 @@
+//! The learner's message loop: publish the snapshot and preferences, apply histories exactly once.
+//!
+//! ```text
+//! publish snapshot; publish preferences (version = next episode) of every agent
+//! loop:
+//!     recv (blocks; wakes at least every heartbeat period)
+//!     History(a, e)  -> store.apply: ok -> publish prefs(a, e + 1)   (the acknowledgement)
+//!                                   duplicate -> publish the current prefs again (lost ack)
+//!                                   other -> rejected: logged, counted, never applied
+//!     Stop           -> return
+//!     every heartbeat period -> Heartbeat; once every agent is done -> Status(Finished)
+//! ```
+//!
+//! The same loop runs as a thread (in-process runs) or as its own process (over iceoryx2).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use pepper_shared::config::ExperimentConfig;
+use pepper_shared::protocol::{
+    Counters, Heartbeat, Message, ModelSnapshot, Role, RoleState, Status, StatusEvent,
+};
+use pepper_shared::transport::{Endpoint, Incoming, TransportError};
+
+use crate::store::{PrefDims, PreferenceStore, StoreError};
+
+/// Why the learner stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnerError {
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Transport(#[from] TransportError),
+    /// The preference store failed (I/O on the run directory, corrupt checkpoint).
+    #[error("preference store: {0}")]
+    Store(#[from] StoreError),
+}
+
+/// How the learner loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LearnerOutcome {
+    /// Histories applied by this process (not counting those restored from checkpoints).
+    pub applied: u64,
+    /// Messages rejected.
+    pub rejected: u64,
+    /// Duplicate histories answered with the current preferences.
+    pub duplicates: u64,
+    /// Whether every agent finished all its episodes.
+    pub all_done: bool,
+}
+
+/// Settings of the learner loop.
+#[derive(Debug, Clone)]
+pub struct LearnerOptions {
+    /// Heartbeat period.
+    pub heartbeat: Duration,
+    /// Restarts of this role so far (reported in counters).
+    pub restarts: u32,
+}
+
+/// Runs the learner until a Stop arrives. `run_dir` holds the checkpoints and records (restored
+/// from, if present); `snapshot` is the frozen world model published to the actors.
+pub fn run_learner(
+    cfg: &ExperimentConfig,
+    dims: PrefDims,
+    run_dir: Option<&Path>,
+    snapshot: &ModelSnapshot,
+    endpoint: &mut dyn Endpoint,
+    opts: &LearnerOptions,
+) -> Result<LearnerOutcome, LearnerError> {
+    let mut store = PreferenceStore::open(cfg, dims, run_dir)?;
+    let pid = std::process::id();
+    let mut counters = Counters {
+        episodes_done: store.episodes_applied(),
+        restarts: opts.restarts,
+        ..Counters::default()
+    };
+    let mut seq = 0u64;
+    let mut outcome = LearnerOutcome {
+        applied: 0,
+        rejected: 0,
+        duplicates: 0,
+        all_done: store.all_done(),
+    };
+    endpoint.publish_snapshot(snapshot)?;
+    let ids: Vec<u32> = store.agent_ids().collect();
+    for &agent in &ids {
+        let prefs = store.current(agent)?;
+        endpoint.send(&Message::Preferences(prefs))?;
+    }
+    endpoint.send(&Message::Status(Status {
+        role: Role::Learner,
+        pid,
+        event: StatusEvent::Ready,
+        counters,
+    }))?;
+    tracing::info!(agents = ids.len(), restored = counters.episodes_done, "learner ready");
+    let mut finished_sent = false;
+    let mut next_beat = Instant::now();
+    loop {
+        if Instant::now() >= next_beat {
+            seq += 1;
+            endpoint.send(&Message::Heartbeat(Heartbeat {
+                role: Role::Learner,
+                pid,
+                seq,
+                state: if outcome.all_done {
+                    RoleState::Waiting
+                } else {
+                    RoleState::Running
+                },
+                counters,
+            }))?;
+            next_beat = Instant::now() + opts.heartbeat;
+        }
+        if outcome.all_done && !finished_sent {
+            endpoint.send(&Message::Status(Status {
+                role: Role::Learner,
+                pid,
+                event: StatusEvent::Finished,
+                counters,
+            }))?;
+            finished_sent = true;
+        }
+        let incoming = {
+            let _span = tracing::info_span!("receive").entered();
+            endpoint.recv_until(next_beat)?
+        };
+        let Some(incoming) = incoming else { continue };
+        match incoming {
+            Incoming::History(h) => {
+                let result = {
+                    let _span =
+                        tracing::info_span!("update", agent = h.agent, episode = h.episode)
+                            .entered();
+                    store.apply(&h)
+                };
+                match result {
+                    Ok((prefs, _record)) => {
+                        {
+                            let _span = tracing::info_span!("send", kind = "preferences").entered();
+                            endpoint.send(&Message::Preferences(prefs))?;
+                        }
+                        outcome.applied += 1;
+                        counters.episodes_done += 1;
+                        endpoint.send(&Message::Status(Status {
+                            role: Role::Learner,
+                            pid,
+                            event: StatusEvent::EpisodeDone {
+                                agent: h.agent,
+                                episode: h.episode,
+                            },
+                            counters,
+                        }))?;
+                        outcome.all_done = store.all_done();
+                    }
+                    Err(StoreError::Duplicate { agent, .. } | StoreError::Finished { agent, .. }) => {
+                        // The acknowledgement was lost: send the current preferences again.
+                        outcome.duplicates += 1;
+                        tracing::info!(agent, episode = h.episode, "duplicate history, re-acknowledged");
+                        endpoint.send(&Message::Preferences(store.current(agent)?))?;
+                    }
+                    Err(e @ StoreError::Io { .. }) => return Err(e.into()),
+                    Err(e) => {
+                        outcome.rejected += 1;
+                        counters.messages_rejected += 1;
+                        tracing::error!(error = %e, "history rejected");
+                    }
+                }
+            }
+            Incoming::Stop(stop) => {
+                tracing::info!(reason = ?stop.reason, "learner stopping");
+                break;
+            }
+            Incoming::Rejected(r) => {
+                outcome.rejected += 1;
+                counters.messages_rejected += 1;
+                tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
+            }
+            other => {
+                counters.messages_received += 1;
+                tracing::debug!(?other, "ignored message");
+            }
+        }
+    }
+    Ok(outcome)
+}
