@@ -23,8 +23,8 @@ use pepper_shared::efe::{Objective, PlanError, Planner, PrefSample};
 use pepper_shared::env::{self, EnvKind};
 use pepper_shared::infer::{Belief, Imagination};
 use pepper_shared::prefs;
-use pepper_shared::protocol::{EpisodeHistory, EpisodeSummary, Preferences, StepRecord};
 use pepper_shared::prefs::StateCounts;
+use pepper_shared::protocol::{EpisodeHistory, EpisodeSummary, Preferences, StepRecord};
 use pepper_shared::rng::{self, Purpose};
 
 /// Why an episode could not run.
@@ -100,11 +100,16 @@ pub fn run_episode(
     let mut task_reward = 0f32;
     for _t in 0..agent_cfg.agent.steps {
         let observed = model.observe(&mut belief, prev_action, &obs.obs, &mut latent_rng);
-        prefs::thompson_sample_into(&prefs_msg.concentrations, cols, &mut thompson_rng, &mut sample)
-            .map_err(|e| EpisodeError::Prefs {
-                agent: spec.id,
-                reason: e.to_string(),
-            })?;
+        prefs::thompson_sample_into(
+            &prefs_msg.concentrations,
+            cols,
+            &mut thompson_rng,
+            &mut sample,
+        )
+        .map_err(|e| EpisodeError::Prefs {
+            agent: spec.id,
+            reason: e.to_string(),
+        })?;
         let pref_sample = match spec.objective {
             Objective::Efe => PrefSample::None,
             Objective::Reward => PrefSample::reward_from_probs(&sample),
@@ -116,7 +121,8 @@ pub fn run_episode(
             planner.plan(model, &belief, &pref_sample, &mut plan_rng)?
         };
         planning += started.elapsed().as_secs_f64() * 1e3;
-        let colour_shares = is_tile_world.then(|| env::tile_world::colour_shares(&obs.obs, resolution));
+        let colour_shares =
+            is_tile_world.then(|| env::tile_world::colour_shares(&obs.obs, resolution));
         steps.push(StepRecord {
             action: decision.action as u8,
             position: obs.position,

@@ -2,5 +2,7 @@
 //!
 //! # Layout
 //! - [`episode`]: one episode of one agent (observe, Thompson-sample, plan, act, record).
+//! - [`role`]: the actor's message loop (snapshot, assignment, preferences in; histories out).
 
-// `episode` is wired in once the protocol module lands.
+pub mod episode;
+pub mod role;

@@ -30,7 +30,7 @@ use crate::episode::{EpisodeError, run_episode};
 
 /// Builds the planning model from snapshot bytes.
 pub type ModelFactory<'a> =
-    dyn Fn(&ModelSnapshot) -> Result<Box<dyn Imagination>, String> + 'a;
+    dyn Fn(&ModelSnapshot) -> Result<Box<dyn Imagination>, String> + Sync + 'a;
 
 /// Why the actor stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -174,7 +174,11 @@ pub fn run_actor(
                 Incoming::Snapshot(snap) => {
                     if model.is_none() || snap.version > model_version {
                         let m = make_model(&snap).map_err(ActorError::Model)?;
-                        tracing::info!(version = snap.version, bytes = snap.bytes.len(), "model snapshot loaded");
+                        tracing::info!(
+                            version = snap.version,
+                            bytes = snap.bytes.len(),
+                            "model snapshot loaded"
+                        );
                         model = Some(m);
                         model_version = snap.version;
                     }
@@ -201,7 +205,11 @@ pub fn run_actor(
                     let agent = p.agent;
                     match slots.get_mut(&agent) {
                         Some(slot) => {
-                            if slot.prefs.as_ref().is_none_or(|old| p.version > old.version) {
+                            if slot
+                                .prefs
+                                .as_ref()
+                                .is_none_or(|old| p.version > old.version)
+                            {
                                 if let Some((h, _)) = &slot.unacked
                                     && p.version > h.episode
                                 {

@@ -3,6 +3,8 @@
 //! # Layout
 //! - [`cli`]: the clap command tree and dispatch (`pepper <command>`).
 //! - [`env_cmd`]: `pepper env` (render and replay environments).
+//! - [`run`]: run directories, assignments, the in-process runtime, the run summary.
 
 pub mod cli;
 pub mod env_cmd;
+pub mod run;

@@ -3,5 +3,7 @@
 //! # Layout
 //! - [`store`]: every agent's Dirichlet preferences, applied exactly once per episode, with
 //!   per-agent records and atomic checkpoints in the run directory.
+//! - [`role`]: the learner's message loop (publish snapshot and preferences, apply histories).
 
-// `store` is wired in once the protocol module lands.
+pub mod role;
+pub mod store;

@@ -93,7 +93,11 @@ pub fn run_learner(
         event: StatusEvent::Ready,
         counters,
     }))?;
-    tracing::info!(agents = ids.len(), restored = counters.episodes_done, "learner ready");
+    tracing::info!(
+        agents = ids.len(),
+        restored = counters.episodes_done,
+        "learner ready"
+    );
     let mut finished_sent = false;
     let mut next_beat = Instant::now();
     loop {
@@ -129,9 +133,8 @@ pub fn run_learner(
         match incoming {
             Incoming::History(h) => {
                 let result = {
-                    let _span =
-                        tracing::info_span!("update", agent = h.agent, episode = h.episode)
-                            .entered();
+                    let _span = tracing::info_span!("update", agent = h.agent, episode = h.episode)
+                        .entered();
                     store.apply(&h)
                 };
                 match result {
@@ -153,10 +156,16 @@ pub fn run_learner(
                         }))?;
                         outcome.all_done = store.all_done();
                     }
-                    Err(StoreError::Duplicate { agent, .. } | StoreError::Finished { agent, .. }) => {
+                    Err(
+                        StoreError::Duplicate { agent, .. } | StoreError::Finished { agent, .. },
+                    ) => {
                         // The acknowledgement was lost: send the current preferences again.
                         outcome.duplicates += 1;
-                        tracing::info!(agent, episode = h.episode, "duplicate history, re-acknowledged");
+                        tracing::info!(
+                            agent,
+                            episode = h.episode,
+                            "duplicate history, re-acknowledged"
+                        );
                         endpoint.send(&Message::Preferences(store.current(agent)?))?;
                     }
                     Err(e @ StoreError::Io { .. }) => return Err(e.into()),

@@ -223,7 +223,8 @@ impl PreferenceStore {
     }
 
     fn checkpoint_path(dir: &Path, agent: u32) -> PathBuf {
-        dir.join("checkpoints").join(format!("agent-{agent:05}.json"))
+        dir.join("checkpoints")
+            .join(format!("agent-{agent:05}.json"))
     }
 
     /// The records file of one agent.
@@ -238,11 +239,10 @@ impl PreferenceStore {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
             Err(source) => return Err(StoreError::Io { path, source }),
         };
-        let ck: AgentCheckpoint =
-            serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
-                path: path.clone(),
-                message: e.to_string(),
-            })?;
+        let ck: AgentCheckpoint = serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
         if ck.spec != *spec {
             return Err(StoreError::Corrupt {
                 path,

@@ -1,0 +1,387 @@
+//! Runs: the run directory, assignments, the in-process runtime and the run summary.
+//!
+//! A run directory `runs/<run-id>/` holds `config.toml` (the resolved config), `traces/`
+//! (one JSON-lines file per process), `agents/` (per-agent episode records), `checkpoints/`
+//! (per-agent learner state) and, after `pepper report`, `report/`.
+//!
+//! [`run_in_process`] runs the learner and `N` actors as threads of this process over the
+//! in-process transport; the process runtime ([`crate::supervise`]) runs the same role loops as
+//! child processes over iceoryx2. Both produce identical records for the same config.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use pepper_actor::role::{ActorOptions, ModelFactory, run_actor};
+use pepper_learner::role::{LearnerOptions, run_learner};
+use pepper_learner::store::{EpisodeRecord, PrefDims, PreferenceStore};
+use pepper_shared::config::ExperimentConfig;
+use pepper_shared::protocol::{
+    Assignment, Message, ModelSnapshot, Role, StatusEvent, Stop, StopReason,
+};
+use pepper_shared::transport::in_process::InProcessTransport;
+use pepper_shared::transport::{Endpoint, Incoming, TransportSettings};
+
+/// A fresh run id: `<name>-<UTC yyyymmdd-hhmmss>-<pid>`.
+pub fn new_run_id(cfg: &ExperimentConfig) -> String {
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
+    let rem = secs % 86_400;
+    let mut name: String = cfg.name.chars().take(32).collect();
+    if name.is_empty() {
+        name.push_str("run");
+    }
+    format!(
+        "{name}-{y:04}{mo:02}{d:02}-{:02}{:02}{:02}-{}",
+        rem / 3600,
+        (rem / 60) % 60,
+        rem % 60,
+        std::process::id() % 100_000
+    )
+}
+
+/// Days since 1970-01-01 to (year, month, day), proleptic Gregorian.
+fn civil_from_days(z: i64) -> (i64, u32, u32) {
+    let z = z + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let y = yoe + era * 400;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
+    (if m <= 2 { y + 1 } else { y }, m, d)
+}
+
+/// Creates `runs_dir/<run_id>/` with its subfolders and writes the resolved config into it.
+pub fn create_run_dir(
+    cfg: &ExperimentConfig,
+    runs_dir: &Path,
+    run_id: &str,
+) -> anyhow::Result<PathBuf> {
+    let dir = runs_dir.join(run_id);
+    if dir.exists() {
+        bail!("run directory {} already exists", dir.display());
+    }
+    for sub in ["traces", "agents", "checkpoints"] {
+        std::fs::create_dir_all(dir.join(sub))
+            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
+    }
+    std::fs::write(dir.join("config.toml"), cfg.to_toml_string())
+        .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
+    Ok(dir)
+}
+
+/// The agents of actor `actor` out of `actors`: agent ids dealt round-robin.
+pub fn agents_of(cfg: &ExperimentConfig, actor: u32, actors: u32) -> Vec<u32> {
+    cfg.agents()
+        .into_iter()
+        .map(|s| s.id)
+        .filter(|id| id % actors == actor)
+        .collect()
+}
+
+/// Number of actors to use: the config's, else one per core.
+pub fn default_actors(cfg: &ExperimentConfig) -> u32 {
+    cfg.runtime.actors.unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map(|n| n.get() as u32)
+            .unwrap_or(1)
+    })
+}
+
+/// A progress bar over the run's episodes.
+pub fn episode_bar(total: u64, done: u64, quiet: bool) -> ProgressBar {
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:32} {pos}/{len} episodes  {msg}  eta {eta}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_position(done);
+    bar
+}
+
+/// Counts from a run: what the coordinator saw.
+#[derive(Debug, Clone, Default)]
+pub struct RunStats {
+    /// Episodes applied by the learner.
+    pub episodes: u64,
+    /// Agent-steps run.
+    pub agent_steps: u64,
+    /// Wall time.
+    pub wall: Duration,
+}
+
+/// The coordinator side of a run over any transport: send assignments, follow the learner's
+/// progress until every agent has finished, then send Stop.
+///
+/// `alive` is polled on every wake-up: it returns an error when a role died in a way the caller
+/// cannot repair (the process runtime restarts children there instead).
+pub fn coordinate(
+    cfg: &ExperimentConfig,
+    endpoint: &mut dyn Endpoint,
+    actors: u32,
+    bar: &ProgressBar,
+    alive: &mut dyn FnMut(&mut dyn Endpoint) -> anyhow::Result<()>,
+) -> anyhow::Result<RunStats> {
+    let started = Instant::now();
+    for actor in 0..actors {
+        endpoint.send(&Message::Assignment(Assignment {
+            actor,
+            agents: agents_of(cfg, actor, actors),
+            epoch: 1,
+        }))?;
+    }
+    let steps = u64::from(cfg.agent.steps);
+    let mut stats = RunStats::default();
+    let done_at_start = bar.position();
+    loop {
+        alive(endpoint)?;
+        let Some(msg) = endpoint.recv(Duration::from_millis(200))? else {
+            continue;
+        };
+        match msg {
+            Incoming::Status(s) if s.role == Role::Learner => match s.event {
+                StatusEvent::EpisodeDone { .. } | StatusEvent::Ready => {
+                    stats.episodes = s.counters.episodes_done;
+                    bar.set_position(stats.episodes);
+                    let secs = started.elapsed().as_secs_f64().max(1e-9);
+                    bar.set_message(format!(
+                        "{:.1} agent-steps/s",
+                        stats.episodes.saturating_sub(done_at_start) as f64 * steps as f64 / secs
+                    ));
+                }
+                StatusEvent::Finished => {
+                    stats.episodes = s.counters.episodes_done;
+                    bar.set_position(stats.episodes);
+                    break;
+                }
+                StatusEvent::Failed(reason) => bail!("learner failed: {reason}"),
+                StatusEvent::AgentFinished { .. } => {}
+            },
+            Incoming::Status(s) => {
+                if let StatusEvent::Failed(reason) = s.event {
+                    bail!("{} failed: {reason}", s.role);
+                }
+            }
+            Incoming::Rejected(r) => {
+                tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
+            }
+            _ => {}
+        }
+    }
+    endpoint.send(&Message::Stop(Stop {
+        reason: StopReason::Finished,
+    }))?;
+    stats.wall = started.elapsed();
+    stats.agent_steps = stats.episodes * steps;
+    Ok(stats)
+}
+
+/// Runs every agent of `cfg` with the learner and `actors` actors as threads of this process.
+///
+/// `run_dir` receives the records and checkpoints; `snapshot` is published by the learner;
+/// `make_model` turns it into the planning model in every actor thread.
+pub fn run_in_process(
+    cfg: &ExperimentConfig,
+    run_dir: &Path,
+    run_id: &str,
+    snapshot: ModelSnapshot,
+    dims: PrefDims,
+    make_model: &ModelFactory<'_>,
+    actors: u32,
+    quiet: bool,
+) -> anyhow::Result<RunStats> {
+    let agents = cfg.agents().len() as u32;
+    let transport = InProcessTransport::new(TransportSettings::new(run_id, agents, actors))?;
+    let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms);
+    let total = u64::from(agents) * u64::from(cfg.agent.episodes);
+    let bar = episode_bar(total, 0, quiet);
+    let mut coordinator = transport.open(Role::Coordinator)?;
+    let snapshot = &snapshot;
+    let result = std::thread::scope(|scope| -> anyhow::Result<RunStats> {
+        let mut learner_ep = transport.open(Role::Learner)?;
+        let learner = std::thread::Builder::new()
+            .name("learner".into())
+            .spawn_scoped(scope, move || {
+                run_learner(
+                    cfg,
+                    dims,
+                    Some(run_dir),
+                    snapshot,
+                    &mut learner_ep,
+                    &LearnerOptions {
+                        heartbeat,
+                        restarts: 0,
+                    },
+                )
+            })?;
+        let mut handles = Vec::new();
+        for actor in 0..actors {
+            let mut ep = transport.open(Role::Actor(actor))?;
+            let factory: &ModelFactory<'_> = make_model;
+            handles.push(
+                std::thread::Builder::new()
+                    .name(format!("actor-{actor}"))
+                    .spawn_scoped(scope, move || {
+                        run_actor(
+                            cfg,
+                            &mut ep,
+                            factory,
+                            &ActorOptions {
+                                actor,
+                                heartbeat,
+                                resend_after: Duration::from_secs(5),
+                                restarts: 0,
+                            },
+                        )
+                    })?,
+            );
+        }
+        let mut alive = |_: &mut dyn Endpoint| -> anyhow::Result<()> {
+            if learner.is_finished() {
+                bail!("the learner thread ended early");
+            }
+            if let Some(i) = handles.iter().position(|h| h.is_finished()) {
+                bail!("actor thread {i} ended early");
+            }
+            Ok(())
+        };
+        let stats = coordinate(cfg, &mut coordinator, actors, &bar, &mut alive);
+        if stats.is_err() {
+            // Make every thread return so the scope can end.
+            let _ = coordinator.send(&Message::Stop(Stop {
+                reason: StopReason::Failed("coordinator error".into()),
+            }));
+        }
+        let learner_result = learner
+            .join()
+            .map_err(|_| anyhow::anyhow!("learner thread panicked"))?;
+        let mut actor_results = Vec::new();
+        for (i, h) in handles.into_iter().enumerate() {
+            actor_results.push(
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("actor thread {i} panicked"))?,
+            );
+        }
+        // Report the root cause first: a role's own error explains a coordinator error.
+        learner_result.context("learner")?;
+        for (i, r) in actor_results.into_iter().enumerate() {
+            r.with_context(|| format!("actor {i}"))?;
+        }
+        stats
+    });
+    bar.finish_and_clear();
+    result
+}
+
+/// Reads every agent's records from a run directory, ordered by agent then episode.
+pub fn read_records(
+    run_dir: &Path,
+    cfg: &ExperimentConfig,
+) -> anyhow::Result<BTreeMap<u32, Vec<EpisodeRecord>>> {
+    let mut out = BTreeMap::new();
+    for spec in cfg.agents() {
+        let path = PreferenceStore::records_path(run_dir, spec.id);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let mut recs = Vec::new();
+        for (i, line) in text.lines().enumerate() {
+            let r: EpisodeRecord = serde_json::from_str(line)
+                .with_context(|| format!("{}:{}: not an episode record", path.display(), i + 1))?;
+            recs.push(r);
+        }
+        out.insert(spec.id, recs);
+    }
+    Ok(out)
+}
+
+/// One line per condition: final preference entropy, mean Hausdorff distance between consecutive
+/// episodes and mean log marginal likelihood per step, each as mean ± standard deviation over
+/// seeds.
+pub fn summary_table(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> String {
+    let mut by_condition: BTreeMap<String, Vec<&Vec<EpisodeRecord>>> = BTreeMap::new();
+    for recs in records.values() {
+        if let Some(first) = recs.first() {
+            by_condition
+                .entry(first.condition.clone())
+                .or_default()
+                .push(recs);
+        }
+    }
+    let mut out = format!(
+        "{:<28} {:>5} {:>8} {:>18} {:>18} {:>18}\n",
+        "condition", "seeds", "episodes", "final entropy", "mean Hausdorff", "lml per step"
+    );
+    let fmt = |v: &[f64]| -> String {
+        if v.is_empty() {
+            return "-".into();
+        }
+        let n = v.len() as f64;
+        let mean = v.iter().sum::<f64>() / n;
+        let sd = if v.len() > 1 {
+            (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)).sqrt()
+        } else {
+            0.0
+        };
+        format!("{mean:.3} ± {sd:.3}")
+    };
+    for (cond, agents) in &by_condition {
+        let entropy: Vec<f64> = agents
+            .iter()
+            .filter_map(|r| r.last().map(|l| l.entropy))
+            .collect();
+        let hausdorff: Vec<f64> = agents
+            .iter()
+            .filter_map(|r| {
+                let h: Vec<f64> = r
+                    .iter()
+                    .filter_map(|e| e.hausdorff_prev.map(f64::from))
+                    .collect();
+                (!h.is_empty()).then(|| h.iter().sum::<f64>() / h.len() as f64)
+            })
+            .collect();
+        let lml: Vec<f64> = agents
+            .iter()
+            .filter_map(|r| {
+                (!r.is_empty())
+                    .then(|| r.iter().map(|e| e.lml_per_step).sum::<f64>() / r.len() as f64)
+            })
+            .collect();
+        let episodes = agents.iter().map(|r| r.len()).max().unwrap_or(0);
+        out.push_str(&format!(
+            "{:<28} {:>5} {:>8} {:>18} {:>18} {:>18}\n",
+            cond,
+            agents.len(),
+            episodes,
+            fmt(&entropy),
+            fmt(&hausdorff),
+            fmt(&lml)
+        ));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn civil_dates() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(19_723), (2024, 1, 1));
+        assert_eq!(civil_from_days(20_819), (2027, 1, 1));
+    }
+}

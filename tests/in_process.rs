@@ -1,0 +1,82 @@
+//! The whole runtime (learner, actors, coordinator) as threads over the in-process transport.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use pepper::testing::{LakeTabular, tiny_config};
+use pepper_coordinator::run::{create_run_dir, read_records, run_in_process};
+use pepper_learner::store::{EpisodeRecord, PrefDims};
+use pepper_shared::infer::Imagination;
+use pepper_shared::protocol::ModelSnapshot;
+
+fn run(actors: u32) -> (tempfile::TempDir, BTreeMap<u32, Vec<EpisodeRecord>>) {
+    let cfg = tiny_config();
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let run_id = format!("tiny-{actors}");
+    let dir = create_run_dir(&cfg, tmp.path(), &run_id).expect("run dir");
+    let snapshot = ModelSnapshot::new(1, Arc::<[u8]>::from(&b"tabular"[..]));
+    let dims = PrefDims {
+        reward_cats: 4,
+        latent_vars: 1,
+        latent_classes: 16,
+    };
+    let factory = |_: &ModelSnapshot| -> Result<Box<dyn Imagination>, String> {
+        Ok(Box::new(LakeTabular::new()))
+    };
+    let stats = run_in_process(&cfg, &dir, &run_id, snapshot, dims, &factory, actors, true)
+        .expect("run finishes");
+    let agents = cfg.agents().len() as u64;
+    assert_eq!(stats.episodes, agents * 3);
+    let records = read_records(&dir, &cfg).expect("records");
+    (tmp, records)
+}
+
+/// What must not depend on how agents are spread over actors.
+fn science(
+    records: &BTreeMap<u32, Vec<EpisodeRecord>>,
+) -> Vec<(u32, u32, Vec<[f32; 2]>, Vec<u8>, Vec<f32>)> {
+    records
+        .values()
+        .flatten()
+        .map(|r| {
+            (
+                r.agent,
+                r.episode,
+                r.trajectory.clone(),
+                r.actions.clone(),
+                r.concentrations.clone(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn every_agent_runs_every_episode_once_with_learnt_preferences() {
+    let (_tmp, records) = run(2);
+    assert_eq!(records.len(), 12);
+    for (agent, recs) in &records {
+        let episodes: Vec<u32> = recs.iter().map(|r| r.episode).collect();
+        assert_eq!(episodes, vec![0, 1, 2], "agent {agent}");
+        for r in recs {
+            assert_eq!(r.trajectory.len(), 6);
+            // After e + 1 episodes of 6 steps each with alpha = 1 and init = 1, the
+            // concentrations of each row sum to cols + 6 (e + 1).
+            let [rows, cols] = r.pref_shape;
+            let total: f32 = r.concentrations.iter().sum();
+            let expected = rows as f32 * (cols as f32 + 6.0 * (r.episode as f32 + 1.0));
+            assert!(
+                (total - expected).abs() < 1e-3,
+                "agent {agent}: {total} vs {expected}"
+            );
+        }
+        assert!(recs[0].hausdorff_prev.is_none());
+        assert!(recs[1].hausdorff_prev.is_some());
+    }
+}
+
+#[test]
+fn results_do_not_depend_on_the_number_of_actors() {
+    let (_a, one) = run(1);
+    let (_b, three) = run(3);
+    assert_eq!(science(&one), science(&three));
+}
