@@ -299,7 +299,7 @@ impl Environment for FrozenLake {
         self.t += 1;
         let k = u64::from(self.volatility_every);
         let mut changed = false;
-        if k > 0 && self.t % k == 0 {
+        if k > 0 && self.t.is_multiple_of(k) {
             match LakeMap::generate(
                 self.base.rows(),
                 self.base.cols(),
@@ -336,6 +336,13 @@ mod tests {
     use crate::env::maps::MapError;
 
     const MAP: [&str; 4] = ["SFFF", "FHUH", "FFFH", "HFFG"];
+
+    fn volatile(k: u32) -> EnvConfig {
+        EnvConfig {
+            volatility_every: k,
+            ..EnvConfig::default()
+        }
+    }
 
     fn at(env: &mut FrozenLake, row: usize, col: usize) {
         env.row = row;
@@ -465,8 +472,7 @@ mod tests {
     #[test]
     fn volatility_replaces_the_map_exactly_every_k_steps() {
         for k in [1u32, 3, 10] {
-            let mut cfg = EnvConfig::default();
-            cfg.volatility_every = k;
+            let cfg = volatile(k);
             let mut env = FrozenLake::new(&cfg, 5, 1).unwrap();
             let start = env.reset(2);
             assert!(!start.map_changed);
@@ -474,7 +480,7 @@ mod tests {
             let mut prev = env.map().clone();
             for t in 1..=35u64 {
                 let s = env.step((t % 4) as usize);
-                let due = t % u64::from(k) == 0;
+                let due = t.is_multiple_of(u64::from(k));
                 assert_eq!(s.map_changed, due, "k {k} step {t}");
                 if due {
                     assert_ne!(env.map(), &prev, "k {k} step {t}: a fresh map");
@@ -503,8 +509,7 @@ mod tests {
 
     #[test]
     fn agent_keeps_its_cell_across_map_changes() {
-        let mut cfg = EnvConfig::default();
-        cfg.volatility_every = 1;
+        let mut cfg = volatile(1);
         cfg.random_start = Some(false);
         let mut env = FrozenLake::new(&cfg, 0, 0).unwrap();
         env.reset(0);
@@ -516,8 +521,7 @@ mod tests {
 
     #[test]
     fn same_seed_same_trajectory() {
-        let mut cfg = EnvConfig::default();
-        cfg.volatility_every = 4;
+        let mut cfg = volatile(4);
         cfg.frozen_lake.slippery = true;
         let run = |run_seed, agent, episode| {
             let mut env = FrozenLake::new(&cfg, run_seed, agent).unwrap();
@@ -558,8 +562,7 @@ mod tests {
 
     #[test]
     fn random_start_lands_on_frozen_tiles() {
-        let mut cfg = EnvConfig::default();
-        cfg.volatility_every = 10;
+        let mut cfg = volatile(10);
         let mut env = FrozenLake::new(&cfg, 3, 0).unwrap();
         let mut starts = std::collections::HashSet::new();
         for episode in 0..300 {
@@ -632,8 +635,7 @@ mod tests {
             EnvError::Map(MapError::Io { .. })
         ));
         // A volatile 2x2 map cannot hold 3 sub-goals: refused at construction.
-        let mut cfg = EnvConfig::default();
-        cfg.volatility_every = 2;
+        let mut cfg = volatile(2);
         cfg.frozen_lake.map = Some(vec!["SF".into(), "FG".into()]);
         cfg.frozen_lake.subgoals = 3;
         assert!(matches!(

@@ -700,7 +700,7 @@ impl Environment for TileWorld {
         self.t += 1;
         let k = u64::from(self.volatility_every);
         let mut changed = false;
-        if k > 0 && self.t % k == 0 {
+        if k > 0 && self.t.is_multiple_of(k) {
             if self.showing_original {
                 self.floor = FloorMap::random(
                     self.original.cols(),
@@ -933,13 +933,13 @@ mod tests {
         let mut randoms = Vec::new();
         for t in 1..=24u64 {
             let s = env.step((t % 3) as usize);
-            assert_eq!(s.map_changed, t % k == 0, "step {t}");
+            assert_eq!(s.map_changed, t.is_multiple_of(k), "step {t}");
             let period = t / k;
-            if period % 2 == 0 {
+            if period.is_multiple_of(2) {
                 assert_eq!(env.floor(), env.original(), "step {t}: original");
             } else {
                 assert_ne!(env.floor(), env.original(), "step {t}: random");
-                if t % k == 0 {
+                if t.is_multiple_of(k) {
                     randoms.push(env.floor().clone());
                 }
             }
