@@ -228,16 +228,31 @@ impl AnyEnv {
     }
 }
 
-fn step_json(kind: EnvKind, t: usize, action: Option<usize>, s: &Step) -> serde_json::Value {
-    serde_json::json!({
-        "step": t,
-        "action": action,
-        "position": s.position,
-        "category": s.category,
-        "category_name": kind.category_name(s.category),
-        "map_changed": s.map_changed,
-        "task_reward": s.task_reward,
-    })
+/// One JSON line of `replay` / `render`, fields in this order.
+#[derive(Debug, serde::Serialize)]
+struct StepLine {
+    step: usize,
+    action: Option<usize>,
+    position: [f32; 2],
+    category: usize,
+    category_name: &'static str,
+    map_changed: bool,
+    task_reward: f32,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    files: Vec<String>,
+}
+
+fn step_line(kind: EnvKind, t: usize, action: Option<usize>, s: &Step) -> StepLine {
+    StepLine {
+        step: t,
+        action,
+        position: s.position,
+        category: s.category,
+        category_name: kind.category_name(s.category),
+        map_changed: s.map_changed,
+        task_reward: s.task_reward,
+        files: Vec::new(),
+    }
 }
 
 /// `pepper env replay`: one JSON line per step to `out`, step 0 being the reset.
@@ -247,10 +262,15 @@ pub fn replay(args: &ReplayArgs, out: &mut impl Write) -> anyhow::Result<()> {
     let env = any.env();
     let actions = parse_actions(&args.actions, env.num_actions())?;
     let s = env.reset(args.source.episode);
-    writeln!(out, "{}", step_json(cfg.kind, 0, None, &s))?;
+    writeln!(
+        out,
+        "{}",
+        serde_json::to_string(&step_line(cfg.kind, 0, None, &s))?
+    )?;
     for (i, &a) in actions.iter().enumerate() {
         let s = env.step(a);
-        writeln!(out, "{}", step_json(cfg.kind, i + 1, Some(a), &s))?;
+        let line = step_line(cfg.kind, i + 1, Some(a), &s);
+        writeln!(out, "{}", serde_json::to_string(&line)?)?;
     }
     Ok(())
 }
@@ -291,9 +311,9 @@ pub fn render(args: &RenderArgs, out: &mut impl Write) -> anyhow::Result<()> {
             files.push(top.display().to_string());
         }
     }
-    let mut line = step_json(cfg.kind, actions.len(), actions.last().copied(), &s);
-    line["files"] = serde_json::json!(files);
-    writeln!(out, "{line}")?;
+    let mut line = step_line(cfg.kind, actions.len(), actions.last().copied(), &s);
+    line.files = files;
+    writeln!(out, "{}", serde_json::to_string(&line)?)?;
     Ok(())
 }
 
@@ -339,6 +359,7 @@ mod tests {
         let l = lines(&out);
         assert_eq!(l.len(), 6);
         assert_eq!(l[0]["step"], 0);
+        assert!(out.starts_with("{\"step\":0,\"action\":null,\"position\":[0.0,0.0],"));
         assert_eq!(l[0]["action"], serde_json::Value::Null);
         assert_eq!(l[0]["category_name"], "frozen");
         assert_eq!(l[2]["position"], serde_json::json!([1.0, 1.0]));
