@@ -1,1 +1,373 @@
-//! Reference imagination through the RSSM's own burn forward (filled in with the model modules).
+//! Reference imagination through the RSSM's own burn forward.
+//!
+//! [`BurnModel`] runs every imagined step as batch tensors through [`Rssm`]'s public forward
+//! pieces (`ensemble_preds`, `img_step`, `prior_logits`, `decode_logits`, `reward_logits`,
+//! `encode`, `post_logits`) on its device (Flex by default). Latent samples are drawn on the host
+//! from the probabilities with [`kernels::sample_categorical`](super::kernels::sample_categorical),
+//! exactly as [`super::fast::FastModel`] does, so both models draw the same classes from the same
+//! stream. It serves as the equality reference of the fast path, as W1's baseline, and as the
+//! planner's model for conv (TileWorld) models.
+
+use burn::tensor::activation::{sigmoid, softmax};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand_chacha::ChaCha8Rng;
+
+use super::kernels::sample_categorical;
+use super::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
+use crate::model::Rssm;
+
+/// The RSSM's burn forward behind [`Imagination`].
+#[derive(Debug)]
+pub struct BurnModel {
+    rssm: Rssm,
+    device: Device,
+    dims: Dims,
+}
+
+impl BurnModel {
+    /// Wraps `rssm`, whose parameters live on `device`.
+    pub fn new(rssm: Rssm, device: Device) -> Self {
+        let dims = Dims::of(&rssm.shape());
+        Self { rssm, device, dims }
+    }
+
+    /// The wrapped model.
+    pub fn rssm(&self) -> &Rssm {
+        &self.rssm
+    }
+
+    /// `values` as a `[rows, cols]` tensor on this model's device.
+    fn tensor(&self, values: Vec<f32>, rows: usize, cols: usize) -> Tensor<2> {
+        Tensor::from_data(TensorData::new(values, [rows, cols]), &self.device)
+    }
+
+    /// `s: [n*V]` class indices -> one-hot `s_flat: [n, V*K]` (indices clamped to `K - 1`).
+    fn one_hot_latent(&self, s: &[u16], n: usize) -> Tensor<2> {
+        let (v, k) = (self.dims.latent_vars, self.dims.latent_classes);
+        let mut x = vec![0.0; n * v * k];
+        for (j, &c) in s.iter().take(n * v).enumerate() {
+            x[j * k + usize::from(c).min(k - 1)] = 1.0;
+        }
+        self.tensor(x, n, v * k)
+    }
+
+    /// `actions: [n]` -> one-hot `[n, A]` (out-of-range actions are zero rows).
+    fn one_hot_actions(&self, actions: &[usize], n: usize) -> Tensor<2> {
+        let a = self.dims.num_actions;
+        let mut x = vec![0.0; n * a];
+        for (i, &act) in actions.iter().take(n).enumerate() {
+            if act < a {
+                x[i * a + act] = 1.0;
+            }
+        }
+        self.tensor(x, n, a)
+    }
+}
+
+/// The values of a tensor, copied into `dst` (as many as fit).
+fn copy_into<const D: usize>(t: Tensor<D>, dst: &mut [f32]) {
+    match t.into_data().try_into_vec::<f32>() {
+        Ok(v) => {
+            let n = v.len().min(dst.len());
+            dst[..n].copy_from_slice(&v[..n]);
+        }
+        Err(e) => tracing::error!("reading a tensor of the burn reference: {e:?}"),
+    }
+}
+
+/// `[n, V, K]` logits -> probabilities over `K`, as a host vector `[n*V*K]`.
+fn probs(logits: Tensor<3>, len: usize) -> Vec<f32> {
+    let mut out = vec![0.0; len];
+    copy_into(softmax(logits, 2), &mut out);
+    out
+}
+
+impl Imagination for BurnModel {
+    fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    fn observe(
+        &self,
+        belief: &mut Belief,
+        prev_action: Option<usize>,
+        obs: &[f32],
+        rng: &mut ChaCha8Rng,
+    ) -> Observed {
+        let d = self.dims;
+        belief.h.resize(d.deter, 0.0);
+        belief.s.resize(d.latent_vars, 0);
+        let h = self.tensor(belief.h.clone(), 1, d.deter);
+        let (s_flat, a) = match prev_action {
+            Some(a) => (
+                self.one_hot_latent(&belief.s, 1),
+                self.one_hot_actions(&[a], 1),
+            ),
+            None => (
+                Tensor::zeros([1, d.stoch()], &self.device),
+                Tensor::zeros([1, d.num_actions], &self.device),
+            ),
+        };
+        let h = self.rssm.img_step(h, s_flat, a);
+        let prior_probs = probs(self.rssm.prior_logits(h.clone()), d.stoch());
+        let mut prior_sample = vec![0; d.latent_vars];
+        sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
+        let mut o = obs.to_vec();
+        o.resize(d.obs_len, 0.0);
+        let e = self.rssm.encode(self.tensor(o, 1, d.obs_len));
+        let post_probs = probs(self.rssm.post_logits(h.clone(), e), d.stoch());
+        let mut post_sample = vec![0; d.latent_vars];
+        sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
+        copy_into(h, &mut belief.h);
+        belief.s.copy_from_slice(&post_sample);
+        Observed {
+            prior_probs,
+            post_probs,
+            prior_sample,
+            post_sample,
+        }
+    }
+
+    fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
+        Rollouts::copies(belief, n)
+    }
+
+    fn step(
+        &self,
+        r: &mut Rollouts,
+        actions: &[usize],
+        rng: &mut ChaCha8Rng,
+        out: &mut ImaginedStep,
+    ) {
+        let d = self.dims;
+        let n = r.n;
+        out.resize(&d, n);
+        r.h.resize(n * d.deter, 0.0);
+        r.s.resize(n * d.latent_vars, 0);
+        let h = self.tensor(r.h.clone(), n, d.deter);
+        let s_flat = self.one_hot_latent(&r.s, n);
+        let a = self.one_hot_actions(actions, n);
+        for (m, pred) in self
+            .rssm
+            .ensemble_preds(h.clone(), s_flat.clone(), a.clone())
+            .into_iter()
+            .enumerate()
+        {
+            let at = m * n * d.embed;
+            copy_into(pred, &mut out.ensemble_pred[at..at + n * d.embed]);
+        }
+        let h = self.rssm.img_step(h, s_flat, a);
+        copy_into(
+            softmax(self.rssm.prior_logits(h.clone()), 2),
+            &mut out.prior_probs,
+        );
+        sample_categorical(&out.prior_probs, d.latent_classes, rng, &mut out.sample);
+        r.s.copy_from_slice(&out.sample);
+        let s_flat = self.one_hot_latent(&r.s, n);
+        let obs = sigmoid(self.rssm.decode_logits(h.clone(), s_flat.clone()));
+        copy_into(obs.clone(), &mut out.obs_probs);
+        copy_into(
+            softmax(self.rssm.reward_logits(h.clone(), s_flat), 1),
+            &mut out.reward_probs,
+        );
+        let e = self.rssm.encode(obs);
+        copy_into(
+            softmax(self.rssm.post_logits(h.clone(), e), 2),
+            &mut out.post_probs,
+        );
+        copy_into(h, &mut r.h);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::infer::fast::FastModel;
+    use crate::model::{EncoderKind, InputDims, ModelConfig};
+    use crate::rng::{Purpose, stream};
+    use burn::module::{Module, ModuleMapper, Param};
+    use rand::Rng;
+
+    /// Adds `U(-a, a)` noise to every parameter (so biases and layer-norm parameters are not 0/1).
+    struct Perturb(ChaCha8Rng, f32, Device);
+
+    impl ModuleMapper for Perturb {
+        fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            let dims: Vec<usize> = p.lazy_shape().iter().copied().collect();
+            let n = dims.iter().product();
+            let a = self.1;
+            let noise: Vec<f32> = (0..n).map(|_| self.0.random_range(-a..a)).collect();
+            let noise = Tensor::<D>::from_data(TensorData::new(noise, dims), &self.2);
+            p.map(|t| t + noise)
+        }
+    }
+
+    fn models(cfg: &ModelConfig, input: InputDims, seed: u64) -> (FastModel, BurnModel) {
+        let dev = Device::flex();
+        let rssm = Rssm::with_seed(cfg, input, &dev, seed).unwrap();
+        let rssm = rssm.map(&mut Perturb(
+            stream(seed, 0, 0, Purpose::Misc),
+            0.05,
+            dev.clone(),
+        ));
+        let dims = Dims::of(&rssm.shape());
+        let fast = FastModel::from_rssm(&rssm, cfg, dims).unwrap();
+        (fast, BurnModel::new(rssm, dev))
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    /// Max difference over the rows (of `width` values) where `keep[row]`.
+    fn max_diff_rows(a: &[f32], b: &[f32], width: usize, keep: &[bool]) -> f32 {
+        let mut m = 0.0f32;
+        for (i, &k) in keep.iter().enumerate() {
+            if k {
+                m = m.max(max_diff(
+                    &a[i * width..(i + 1) * width],
+                    &b[i * width..(i + 1) * width],
+                ));
+            }
+        }
+        m
+    }
+
+    fn compare(cfg: ModelConfig, obs_shape: [usize; 3], n: usize, steps: usize) {
+        let input = InputDims {
+            obs_shape,
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        };
+        let (fast, burn) = models(&cfg, input, 11);
+        let d = fast.dims();
+        assert_eq!(d, burn.dims());
+        let tol = 1e-4;
+
+        // Filtering: the same observations give the same beliefs.
+        let mut orng = stream(3, 0, 0, Purpose::Misc);
+        let mut bf = Belief::initial(&d);
+        let mut bb = Belief::initial(&d);
+        for t in 0..3 {
+            let obs: Vec<f32> = (0..d.obs_len)
+                .map(|_| f32::from(orng.random_bool(0.3)))
+                .collect();
+            let prev = (t > 0).then_some(t % 4);
+            let of = fast.observe(
+                &mut bf,
+                prev,
+                &obs,
+                &mut stream(5, 0, t as u64, Purpose::Latent),
+            );
+            let ob = burn.observe(
+                &mut bb,
+                prev,
+                &obs,
+                &mut stream(5, 0, t as u64, Purpose::Latent),
+            );
+            assert!(
+                max_diff(&of.prior_probs, &ob.prior_probs) < tol,
+                "observe prior"
+            );
+            assert!(
+                max_diff(&of.post_probs, &ob.post_probs) < tol,
+                "observe post"
+            );
+            assert!(max_diff(&bf.h, &bb.h) < tol, "observe h");
+            assert_eq!(of.post_sample, ob.post_sample);
+            bb = bf.clone();
+        }
+
+        // Imagination from a spread of random states.
+        let mut srng = stream(4, 0, 0, Purpose::Misc);
+        let mut rf = fast.begin(&bf, n);
+        let mut rb = burn.begin(&bf, n);
+        for x in &mut rf.h {
+            *x = srng.random_range(-1.0..1.0);
+        }
+        for s in &mut rf.s {
+            *s = srng.random_range(0..d.latent_classes as u16);
+        }
+        rb.h = rf.h.clone();
+        rb.s = rf.s.clone();
+        let mut of = ImaginedStep::new(&d, n);
+        let mut ob = ImaginedStep::new(&d, n);
+        let (mut rows, mut same) = (0, 0);
+        for t in 0..steps {
+            let actions: Vec<usize> = (0..n)
+                .map(|_| srng.random_range(0..d.num_actions))
+                .collect();
+            fast.step(
+                &mut rf,
+                &actions,
+                &mut stream(6, 0, t as u64, Purpose::Latent),
+                &mut of,
+            );
+            burn.step(
+                &mut rb,
+                &actions,
+                &mut stream(6, 0, t as u64, Purpose::Latent),
+                &mut ob,
+            );
+            assert!(
+                max_diff(&of.ensemble_pred, &ob.ensemble_pred) < tol,
+                "ensemble, step {t}"
+            );
+            assert!(max_diff(&rf.h, &rb.h) < tol, "h', step {t}");
+            assert!(
+                max_diff(&of.prior_probs, &ob.prior_probs) < tol,
+                "prior, step {t}"
+            );
+            // Outputs after sampling are compared where both drew the same s'.
+            let v = d.latent_vars;
+            let keep: Vec<bool> = (0..n)
+                .map(|i| of.sample[i * v..(i + 1) * v] == ob.sample[i * v..(i + 1) * v])
+                .collect();
+            rows += n;
+            same += keep.iter().filter(|&&k| k).count();
+            assert!(
+                max_diff_rows(&of.obs_probs, &ob.obs_probs, d.obs_len, &keep) < tol,
+                "obs, step {t}"
+            );
+            assert!(
+                max_diff_rows(&of.reward_probs, &ob.reward_probs, d.reward_cats, &keep) < tol,
+                "reward, step {t}"
+            );
+            assert!(
+                max_diff_rows(&of.post_probs, &ob.post_probs, d.stoch(), &keep) < tol,
+                "post, step {t}"
+            );
+            // Continue both from the fast model's state.
+            rb.h = rf.h.clone();
+            rb.s = rf.s.clone();
+        }
+        assert!(
+            same * 100 >= rows * 99,
+            "samples agreed on {same} of {rows} rollouts"
+        );
+    }
+
+    #[test]
+    fn fast_equals_burn_small() {
+        let cfg = ModelConfig {
+            latent_vars: 3,
+            latent_classes: 5,
+            deter: 7,
+            hidden: 6,
+            embed: 5,
+            ensemble: 3,
+            ensemble_hidden: 4,
+        };
+        compare(cfg, [5, 2, 3], 9, 4);
+    }
+
+    #[test]
+    fn fast_equals_burn_paper_scale() {
+        compare(ModelConfig::default(), [5, 16, 16], 16, 3);
+    }
+}

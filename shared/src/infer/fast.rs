@@ -20,6 +20,9 @@ use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::model::ModelConfig;
+use crate::model::rssm::{GRU_NORM_EPS, Rssm};
+
 use super::kernels::{
     Threads, elu, elu_rows, fill_rows, gather_add, gather_rows_add, layer_norm_rows, matmul,
     sample_categorical, sigmoid, softmax_groups_inplace, tanh,
@@ -38,6 +41,22 @@ pub enum FastError {
         expected: usize,
         /// Element count found.
         got: usize,
+    },
+    /// A parameter tensor could not be read out of the burn module.
+    #[error("reading {layer}: {message}")]
+    Read {
+        /// Layer name.
+        layer: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// The model's sizes differ from the configuration or the planner's dims.
+    #[error("model sizes {model} differ from the expected {expected}")]
+    Mismatch {
+        /// The model's sizes.
+        model: String,
+        /// The expected sizes.
+        expected: String,
     },
     /// The model uses a part the fast path does not implement.
     #[error("unsupported by the fast inference: {0}")]
@@ -227,6 +246,76 @@ impl RssmWeights {
             1.0,
             &mut ChaCha8Rng::seed_from_u64(seed),
         )
+    }
+}
+
+fn read_vec<const D: usize>(
+    layer: &str,
+    p: &burn::module::Param<burn::tensor::Tensor<D>>,
+) -> Result<Vec<f32>, FastError> {
+    p.val()
+        .into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| FastError::Read {
+            layer: layer.to_string(),
+            message: format!("{e:?}"),
+        })
+}
+
+fn read_linear(name: &str, l: &burn::nn::Linear) -> Result<DenseWeights, FastError> {
+    let [d_in, d_out] = l.weight.dims();
+    let w = read_vec(&format!("{name}.weight"), &l.weight)?;
+    let b = match &l.bias {
+        Some(b) => Some(read_vec(&format!("{name}.bias"), b)?),
+        None => None,
+    };
+    Ok(DenseWeights { d_in, d_out, w, b })
+}
+
+impl RssmWeights {
+    /// Reads every weight out of the burn modules of an MLP-encoder model (conv encoders and
+    /// decoders are refused with [`FastError::Unsupported`]).
+    pub fn from_rssm(m: &Rssm) -> Result<Self, FastError> {
+        let (Some(enc), Some(dec)) = (&m.enc_mlp, &m.dec_mlp) else {
+            return Err(FastError::Unsupported(
+                "conv encoder/decoder (TileWorld): use the burn reference".into(),
+            ));
+        };
+        let ensemble = m
+            .ensemble
+            .iter()
+            .enumerate()
+            .map(|(i, mw)| {
+                Ok(MemberWeights {
+                    l1: read_linear(&format!("ensemble.{i}.l1"), &mw.l1)?,
+                    l2: read_linear(&format!("ensemble.{i}.l2"), &mw.l2)?,
+                    out: read_linear(&format!("ensemble.{i}.out"), &mw.out)?,
+                })
+            })
+            .collect::<Result<Vec<_>, FastError>>()?;
+        let gru_norm_beta = match &m.gru.norm.beta {
+            Some(b) => Some(read_vec("gru.norm.beta", b)?),
+            None => None,
+        };
+        Ok(Self {
+            enc1: read_linear("enc_mlp.l1", &enc.l1)?,
+            enc2: read_linear("enc_mlp.l2", &enc.l2)?,
+            img_in: read_linear("img_in", &m.img_in)?,
+            gru: read_linear("gru.lin", &m.gru.lin)?,
+            gru_norm_gamma: read_vec("gru.norm.gamma", &m.gru.norm.gamma)?,
+            gru_norm_beta,
+            gru_norm_eps: GRU_NORM_EPS as f32,
+            prior1: read_linear("prior1", &m.prior1)?,
+            prior2: read_linear("prior2", &m.prior2)?,
+            post1: read_linear("post1", &m.post1)?,
+            post2: read_linear("post2", &m.post2)?,
+            dec1: read_linear("dec_mlp.l1", &dec.l1)?,
+            dec2: read_linear("dec_mlp.l2", &dec.l2)?,
+            dec3: read_linear("dec_mlp.out", &dec.out)?,
+            reward1: read_linear("reward1", &m.reward1)?,
+            reward2: read_linear("reward2", &m.reward2)?,
+            ensemble,
+        })
     }
 }
 
@@ -456,6 +545,43 @@ impl FastModel {
             ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
             ens3: w.ensemble.iter().map(|mw| Layer::from(&mw.out)).collect(),
         })
+    }
+
+    /// The fast model of a burn [`Rssm`] (MLP encoder and decoder only), checking that the model
+    /// was built for `cfg` and that its sizes are `dims`.
+    pub fn from_rssm(m: &Rssm, cfg: &ModelConfig, dims: Dims) -> Result<Self, FastError> {
+        let shape = m.shape();
+        let built = (
+            shape.latent_vars,
+            shape.latent_classes,
+            shape.deter,
+            shape.hidden,
+            shape.embed,
+            shape.ensemble,
+            shape.ensemble_hidden,
+        );
+        let want = (
+            cfg.latent_vars,
+            cfg.latent_classes,
+            cfg.deter,
+            cfg.hidden,
+            cfg.embed,
+            cfg.ensemble,
+            cfg.ensemble_hidden,
+        );
+        if built != want {
+            return Err(FastError::Mismatch {
+                model: format!("{shape:?}"),
+                expected: format!("{cfg:?}"),
+            });
+        }
+        if Dims::of(&shape) != dims {
+            return Err(FastError::Mismatch {
+                model: format!("{:?}", Dims::of(&shape)),
+                expected: format!("{dims:?}"),
+            });
+        }
+        Self::new(&RssmWeights::from_rssm(m)?, dims)
     }
 
     /// The same model with `gemm` using `threads`.

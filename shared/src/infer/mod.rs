@@ -49,6 +49,20 @@ impl Dims {
     pub fn stoch(&self) -> usize {
         self.latent_vars * self.latent_classes
     }
+
+    /// The planner's view of a model's sizes.
+    pub fn of(shape: &crate::model::RssmShape) -> Self {
+        Dims {
+            latent_vars: shape.latent_vars,
+            latent_classes: shape.latent_classes,
+            deter: shape.deter,
+            obs_len: shape.obs_len(),
+            num_actions: shape.num_actions(),
+            reward_cats: shape.reward_cats(),
+            ensemble: shape.ensemble,
+            embed: shape.embed,
+        }
+    }
 }
 
 /// The agent's belief about the current latent state: `h` (deterministic) and one class per
