@@ -3,8 +3,10 @@
 //! # Layout
 //! - [`cli`]: the clap command tree and dispatch (`pepper <command>`).
 //! - [`env_cmd`]: `pepper env` (render and replay environments).
+//! - [`model`]: input sizes, devices, and the planning model decoded from a snapshot.
 //! - [`run`]: run directories, assignments, the in-process runtime, the run summary.
 
 pub mod cli;
 pub mod env_cmd;
+pub mod model;
 pub mod run;
