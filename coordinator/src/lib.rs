@@ -1,3 +1,4 @@
 //! coordinator
 
 pub mod env_cmd;
+pub mod train_cmd;

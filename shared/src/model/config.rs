@@ -101,6 +101,8 @@ impl ModelConfig {
 pub struct EvalConfig {
     /// Held-out episodes evaluated per setting (static map and volatile map).
     pub episodes: usize,
+    /// Steps (actions) per evaluated episode.
+    pub episode_len: usize,
     /// Length of the long open-loop prediction (imagined steps from a filtered state).
     pub open_loop: usize,
     /// Steps filtered on real observations before open-loop prediction starts.
@@ -113,6 +115,7 @@ impl Default for EvalConfig {
     fn default() -> Self {
         Self {
             episodes: 20,
+            episode_len: 50,
             open_loop: 15,
             context: 5,
             figures: true,
@@ -124,8 +127,19 @@ impl EvalConfig {
     /// Checks every field; errors name the field as `train.eval.<name>`.
     pub fn validate(&self) -> Result<(), ConfigError> {
         in_range("train.eval.episodes", self.episodes, 1, 100_000)?;
+        in_range("train.eval.episode_len", self.episode_len, 1, 1_000_000)?;
         in_range("train.eval.open_loop", self.open_loop, 1, 10_000)?;
-        in_range("train.eval.context", self.context, 1, 10_000)?;
+        in_range("train.eval.context", self.context, 0, 10_000)?;
+        if self.context + self.open_loop > self.episode_len {
+            return Err(ConfigError::new(
+                "train.eval.open_loop",
+                self.open_loop,
+                format!(
+                    "at most train.eval.episode_len - train.eval.context ({})",
+                    self.episode_len.saturating_sub(self.context)
+                ),
+            ));
+        }
         Ok(())
     }
 }
@@ -166,6 +180,9 @@ pub struct TrainConfig {
     pub out_dir: String,
     /// Log a tracing event (and a held-out loss) every this many updates.
     pub log_every: u64,
+    /// Stop at the first `log_every` checkpoint whose static-map quality meets the paper
+    /// targets (FrozenLake: posterior reward >= 0.98, 1-step prior >= 0.95, position >= 0.95).
+    pub early_stop: bool,
     /// Quality report settings.
     pub eval: EvalConfig,
 }
@@ -189,6 +206,7 @@ impl Default for TrainConfig {
             heldout_episodes: 50,
             out_dir: "models".to_string(),
             log_every: 100,
+            early_stop: false,
             eval: EvalConfig::default(),
         }
     }
@@ -289,8 +307,13 @@ mod tests {
             ..TrainConfig::default()
         };
         assert_eq!(t.validate().unwrap_err().field, "train.lr");
-        let mut t = TrainConfig::default();
-        t.eval.open_loop = 0;
+        let t = TrainConfig {
+            eval: EvalConfig {
+                open_loop: 0,
+                ..EvalConfig::default()
+            },
+            ..TrainConfig::default()
+        };
         assert_eq!(t.validate().unwrap_err().field, "train.eval.open_loop");
     }
 }

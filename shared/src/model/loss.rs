@@ -38,8 +38,15 @@ pub fn balanced_kl(
     balance: f64,
     free_nats: f64,
 ) -> (Tensor<1>, Tensor<1>) {
-    let lhs = kl_categorical(post.clone().detach(), prior.clone()).mean();
-    let rhs = kl_categorical(post, prior.detach()).mean();
+    let [n, v, k] = post.dims();
+    // Each log-softmax once: lq = ln q(post), lp = ln p(prior).
+    let lq = log_softmax(post, 2);
+    let lp = log_softmax(prior, 2);
+    let q = lq.clone().exp();
+    let (q_sg, lq_sg, lp_sg) = (q.clone().detach(), lq.clone().detach(), lp.clone().detach());
+    let per_row = |x: Tensor<3>| x.reshape([n, v * k]).sum_dim(1).mean();
+    let lhs = per_row(q_sg * (lq_sg - lp));
+    let rhs = per_row(q * (lq - lp_sg));
     let value = lhs.clone().detach();
     let loss = lhs.clamp_min(free_nats) * balance + rhs.clamp_min(free_nats) * (1.0 - balance);
     (loss, value)
@@ -190,6 +197,41 @@ mod tests {
         let (loss, value) = balanced_kl(p.clone(), p.clone() * 1.01, 0.8, 1.0);
         assert!((tensor_values(loss)[0] - 1.0).abs() < 1e-6);
         assert!(tensor_values(value)[0] < 1e-3);
+    }
+
+    #[test]
+    fn balancing_sends_each_share_of_the_gradient_to_its_side() {
+        let dev = Device::flex().autodiff();
+        let raw_q: Vec<f32> = (0..2 * 3 * 4)
+            .map(|i| ((i * 3) % 5) as f32 * 0.5 - 1.0)
+            .collect();
+        let raw_p: Vec<f32> = (0..2 * 3 * 4).map(|i| ((i * 7) % 4) as f32 * 0.3).collect();
+        let q = logits(&dev, raw_q, [2, 3, 4]).require_grad();
+        let p = logits(&dev, raw_p, [2, 3, 4]).require_grad();
+        let want = tensor_values(kl_categorical(q.clone(), p.clone()).mean())[0];
+        let grad_of = |balance: f64| {
+            let (loss, value) = balanced_kl(q.clone(), p.clone(), balance, 0.0);
+            assert!((tensor_values(value)[0] - want).abs() < 1e-5);
+            assert!((tensor_values(loss.clone())[0] - want).abs() < 1e-5);
+            let g = loss.backward();
+            (
+                tensor_values(q.grad(&g).unwrap()),
+                tensor_values(p.grad(&g).unwrap()),
+            )
+        };
+        // balance 1: only the prior learns; balance 0: only the posterior.
+        let (gq1, gp1) = grad_of(1.0);
+        assert!(gq1.iter().all(|x| x.abs() < 1e-7) && gp1.iter().any(|x| x.abs() > 1e-4));
+        let (gq0, gp0) = grad_of(0.0);
+        assert!(gp0.iter().all(|x| x.abs() < 1e-7) && gq0.iter().any(|x| x.abs() > 1e-4));
+        // 0.8: the mixture of the two.
+        let (gq, gp) = grad_of(0.8);
+        for (a, b) in gq.iter().zip(&gq0) {
+            assert!((a - 0.2 * b).abs() < 1e-5);
+        }
+        for (a, b) in gp.iter().zip(&gp1) {
+            assert!((a - 0.8 * b).abs() < 1e-5);
+        }
     }
 
     #[test]

@@ -20,7 +20,7 @@ use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::tensor::activation::{elu, sigmoid, tanh};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::Rng;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -524,6 +524,171 @@ impl Rssm {
     }
 }
 
+/// A batch of one-hot latent samples for the sparse training path: a one-hot row times a
+/// weight matrix is a sum of V weight rows, so `s W_s` costs `N*V*D` instead of `N*S*D`.
+#[derive(Debug, Clone)]
+pub struct OneHotLatent {
+    /// N.
+    pub n: usize,
+    /// V.
+    pub vars: usize,
+    /// Flat class indices `v*K + k_v`, row-major `[N*V]`.
+    pub idx: Tensor<1, Int>,
+    /// Probabilities `[N, S]` that the straight-through estimator passes gradients to
+    /// (`s = onehot + p - sg(p)`); `None` for a sample without gradient.
+    pub probs: Option<Tensor<2>>,
+}
+
+impl OneHotLatent {
+    /// From per-variable class indices `[N*V]` (each `< K`).
+    pub fn new(
+        classes: &[u16],
+        n: usize,
+        vars: usize,
+        k: usize,
+        probs: Option<Tensor<2>>,
+        dev: &Device,
+    ) -> Self {
+        let flat: Vec<i64> = classes
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| ((i % vars) * k + c as usize) as i64)
+            .collect();
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(flat, [n * vars]), dev);
+        Self {
+            n,
+            vars,
+            idx,
+            probs,
+        }
+    }
+
+    /// The same sample without gradient to the probabilities.
+    pub fn detached(&self) -> Self {
+        Self {
+            probs: None,
+            ..self.clone()
+        }
+    }
+}
+
+/// `s W_s` for the one-hot rows `s` of `lat`. w_s: [S, D] -> [N, D].
+///
+/// Value: `y_n = sum_v W_s[v*K + k_nv]` (a gather; its gradient reaches `W_s` by scatter-add,
+/// exactly `s^T dy`). With probabilities, the straight-through term `(p - sg(p)) sg(W_s)` adds
+/// zero to the value and passes `dL/dp = dy W_s^T`, the gradient of `onehot + p - sg(p)`.
+pub fn onehot_matmul(w_s: Tensor<2>, lat: &OneHotLatent) -> Tensor<2> {
+    let [_, d] = w_s.dims();
+    let rows = w_s.clone().select(0, lat.idx.clone());
+    let y = rows
+        .reshape([lat.n, lat.vars, d])
+        .sum_dim(1)
+        .reshape([lat.n, d]);
+    match &lat.probs {
+        Some(p) => y + (p.clone() - p.clone().detach()).matmul(w_s.detach()),
+        None => y,
+    }
+}
+
+/// `cat(pre, s, post) W + b` for a Linear whose input is a dense block of `pre` columns, the
+/// one-hot latent and a dense block of `post` columns, without forming the one-hot rows.
+fn linear_sparse(
+    lin: &Linear,
+    pre: Option<Tensor<2>>,
+    lat: Option<&OneHotLatent>,
+    stoch: usize,
+    post: Option<Tensor<2>>,
+) -> Tensor<2> {
+    let w = lin.weight.val();
+    let mut off = 0;
+    let mut y: Option<Tensor<2>> = None;
+    let mut add = |t: Tensor<2>| {
+        y = Some(match y.take() {
+            Some(acc) => acc + t,
+            None => t,
+        })
+    };
+    if let Some(x) = pre {
+        let [_, c] = x.dims();
+        add(x.matmul(w.clone().narrow(0, off, c)));
+        off += c;
+    }
+    if let Some(l) = lat {
+        add(onehot_matmul(w.clone().narrow(0, off, stoch), l));
+    }
+    off += stoch;
+    if let Some(x) = post {
+        let [_, c] = x.dims();
+        add(x.matmul(w.narrow(0, off, c)));
+    }
+    let y = y.unwrap_or_else(|| unreachable!("callers pass at least one input block"));
+    match &lin.bias {
+        Some(b) => y + b.val().unsqueeze_dim::<2>(0),
+        None => y,
+    }
+}
+
+/// The sparse training path: the same functions as the dense methods, for one-hot latents.
+impl Rssm {
+    /// [`Rssm::img_step`] with `s_{t-1}` as a one-hot latent (`None` = the zero vector).
+    /// h: [N, Hd], a: [N, A] -> [N, Hd].
+    pub fn img_step_sparse(
+        &self,
+        h: Tensor<2>,
+        s: Option<&OneHotLatent>,
+        a: Tensor<2>,
+    ) -> Tensor<2> {
+        let stoch = self.shape.stoch();
+        let x = match s {
+            Some(lat) => linear_sparse(&self.img_in, None, Some(lat), stoch, Some(a)),
+            // The zero latent contributes nothing: x = a W_a + b.
+            None => linear_sparse(&self.img_in, None, None, stoch, Some(a)),
+        };
+        self.gru.forward(elu(x, 1.0), h)
+    }
+
+    /// [`Rssm::decode_logits`] for a one-hot latent. h: [N, Hd] -> [N, O].
+    pub fn decode_sparse(&self, h: Tensor<2>, s: &OneHotLatent) -> Tensor<2> {
+        let stoch = self.shape.stoch();
+        if let Some(dec) = &self.dec_conv {
+            let x = linear_sparse(&dec.lin, Some(h), Some(s), stoch, None);
+            let side8 = self.shape.input.obs_shape[1] / 8;
+            let [b, _] = x.dims();
+            let x = x.reshape([b, CONV_CHANNELS[2], side8, side8]);
+            let x = elu(dec.d1.forward(x), 1.0);
+            let x = elu(dec.d2.forward(x), 1.0);
+            let x = dec.d3.forward(x);
+            let [b, c, hh, w] = x.dims();
+            x.reshape([b, c * hh * w])
+        } else if let Some(dec) = &self.dec_mlp {
+            let x = elu(linear_sparse(&dec.l1, Some(h), Some(s), stoch, None), 1.0);
+            let x = elu(dec.l2.forward(x), 1.0);
+            dec.out.forward(x)
+        } else {
+            unreachable!("a model is built with exactly one decoder")
+        }
+    }
+
+    /// [`Rssm::reward_logits`] for a one-hot latent. h: [N, Hd] -> [N, C].
+    pub fn reward_sparse(&self, h: Tensor<2>, s: &OneHotLatent) -> Tensor<2> {
+        let x = linear_sparse(&self.reward1, Some(h), Some(s), self.shape.stoch(), None);
+        self.reward2.forward(elu(x, 1.0))
+    }
+
+    /// [`Rssm::ensemble_preds`] for a one-hot latent. h: [N, Hd], a: [N, A] -> M x [N, E].
+    pub fn ensemble_sparse(&self, h: Tensor<2>, s: &OneHotLatent, a: Tensor<2>) -> Vec<Tensor<2>> {
+        let stoch = self.shape.stoch();
+        self.ensemble
+            .iter()
+            .map(|m| {
+                let x = linear_sparse(&m.l1, Some(h.clone()), Some(s), stoch, Some(a.clone()));
+                let x = elu(m.l2.forward(elu(x, 1.0)), 1.0);
+                m.out.forward(x)
+            })
+            .collect()
+    }
+}
+
 /// Replaces every float parameter, in module order, with a deterministic Glorot-uniform draw
 /// (2-D and 4-D weights), ones (layer-norm `gamma`) or zeros (biases, `beta`), and numbers the
 /// parameter ids 1, 2, 3, ... in the same order.
@@ -716,6 +881,91 @@ mod tests {
             let want = u * c + (1.0 - u) * hv[k];
             assert!((got[k] - want).abs() < 1e-5, "{k}: {} vs {want}", got[k]);
         }
+    }
+
+    #[test]
+    fn the_sparse_path_equals_the_dense_one_in_values_and_gradients() {
+        let dev = Device::flex().autodiff();
+        let m = Rssm::with_seed(&tiny_cfg(), mlp_dims(), &dev, 5).unwrap();
+        let (n, v, k) = (3, 3, 4);
+        let classes: Vec<u16> = vec![0, 3, 1, 2, 2, 0, 3, 1, 1];
+        let raw: Vec<f32> = (0..n * v * k)
+            .map(|i| ((i * 5) % 7) as f32 * 0.4 - 1.0)
+            .collect();
+        let logits = Tensor::<2>::from_data(TensorData::new(raw, [n, v * k]), &dev).require_grad();
+        // Each graph is built from the leaves on its own (burn consumes a graph on backward).
+        let probs = || {
+            burn::tensor::activation::softmax(logits.clone().reshape([n, v, k]), 2)
+                .reshape([n, v * k])
+        };
+        let mut hot = vec![0f32; n * v * k];
+        for (i, c) in classes.iter().enumerate() {
+            hot[i * k + *c as usize] = 1.0;
+        }
+        let hot = Tensor::<2>::from_data(TensorData::new(hot, [n, v * k]), &dev);
+        let h = Tensor::<2>::from_data(
+            TensorData::new(
+                (0..n * 8).map(|i| (i as f32 * 0.37).sin()).collect(),
+                [n, 8],
+            ),
+            &dev,
+        );
+        let a = Tensor::<2>::from_data(
+            TensorData::new(
+                vec![1f32, 0., 0., 0., 0., 1., 0., 0., 0., 0., 0., 1.],
+                [n, 4],
+            ),
+            &dev,
+        );
+        let p = probs();
+        let st = hot + p.clone() - p.detach();
+        let dense = m.img_step(h.clone(), st.clone(), a.clone()).sum()
+            + m.decode_logits(h.clone(), st.clone()).sum()
+            + m.reward_logits(h.clone(), st.clone()).powi_scalar(2).sum()
+            + m.ensemble_preds(h.clone(), st.clone().detach(), a.clone())[1]
+                .clone()
+                .sum();
+        let lat = OneHotLatent::new(&classes, n, v, k, Some(probs()), &dev);
+        let sparse = m.img_step_sparse(h.clone(), Some(&lat), a.clone()).sum()
+            + m.decode_sparse(h.clone(), &lat).sum()
+            + m.reward_sparse(h.clone(), &lat).powi_scalar(2).sum()
+            + m.ensemble_sparse(h.clone(), &lat.detached(), a.clone())[1]
+                .clone()
+                .sum();
+        let (dv, sv) = (vec_of(dense.clone()), vec_of(sparse.clone()));
+        assert!(
+            (dv[0] - sv[0]).abs() < 1e-4 * (1.0 + dv[0].abs()),
+            "{dv:?} vs {sv:?}"
+        );
+        let gd = dense.backward();
+        let gs = sparse.backward();
+        let close = |a: Vec<f32>, b: Vec<f32>| {
+            assert_eq!(a.len(), b.len());
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-4 * (1.0 + x.abs()), "{x} vs {y}");
+            }
+        };
+        close(
+            vec_of(logits.grad(&gd).unwrap()),
+            vec_of(logits.grad(&gs).unwrap()),
+        );
+        for w in [
+            &m.img_in.weight,
+            &m.reward1.weight,
+            &m.dec_mlp.as_ref().unwrap().l1.weight,
+            &m.ensemble[1].l1.weight,
+        ] {
+            close(
+                vec_of(w.val().grad(&gd).unwrap()),
+                vec_of(w.val().grad(&gs).unwrap()),
+            );
+        }
+        // The zero latent of the first step.
+        let zero = Tensor::<2>::zeros([n, 12], &dev);
+        close(
+            vec_of(m.img_step(h.clone(), zero, a.clone())),
+            vec_of(m.img_step_sparse(h, None, a)),
+        );
     }
 
     #[test]

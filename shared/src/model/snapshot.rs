@@ -141,6 +141,11 @@ pub fn config_hash(cfg: &ModelConfig, dims: &InputDims) -> [u8; 32] {
     Sha256::digest(canonical_config(cfg, dims).as_bytes()).into()
 }
 
+/// Lower-case hex of the sha256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
 /// Lower-case hex of bytes.
 pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()

@@ -1,0 +1,427 @@
+//! `pepper train <config>`: train the world model of a config (or reuse its snapshot), then
+//! write the quality report and figures next to the snapshot.
+//!
+//! Files, with `<prefix> = <train.out_dir>/<name>-<hash8>` and `hash8` covering everything that
+//! changes the trained weights ([`TrainInputs::hash8`]):
+//! - `<prefix>.snapshot`: the checked snapshot bytes (written atomically);
+//! - `<prefix>.quality.json`: training summary, loss curve and the quality report;
+//! - `<prefix>.recon.png`, `<prefix>.rollout.png`: the figures.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use pepper_learner::quality::{self, QualityReport};
+use pepper_learner::train::{self, CurvePoint, Losses, Progress, TrainInputs};
+use pepper_shared::model::Snapshot;
+use pepper_shared::model::snapshot::write_atomic;
+use serde::{Deserialize, Serialize};
+
+/// Arguments of `pepper train`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// The config (TOML with `name`, `seed`, `[env]`, `[model]`, `[train]`; other sections are
+    /// ignored).
+    pub config: PathBuf,
+    /// Retrain even when the snapshot of this config exists.
+    #[arg(long)]
+    pub force: bool,
+    /// burn backend: `flex` (default) or `ndarray` (needs the `ndarray` cargo feature).
+    #[arg(long, default_value = "flex")]
+    pub backend: String,
+}
+
+/// Prints a line above the progress bar, or plainly when the bar is hidden (output is not a
+/// terminal), so logs of background runs keep every line.
+fn say(bar: &ProgressBar, line: String) {
+    if bar.is_hidden() {
+        println!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+/// What `<prefix>.quality.json` holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct QualityFile {
+    /// Model name.
+    pub name: String,
+    /// The config hash in the file names.
+    pub hash8: String,
+    /// The snapshot file.
+    pub snapshot: PathBuf,
+    /// Training summary; absent when the report was made for a reused snapshot.
+    pub training: Option<TrainingSummary>,
+    /// The report.
+    pub quality: QualityReport,
+    /// Everything the model was trained from.
+    pub inputs: TrainInputs,
+}
+
+/// How training went.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    /// Updates done (fewer than `train.steps` when `train.early_stop` stopped it).
+    pub steps: u64,
+    /// Minibatch B x T.
+    pub batch: [usize; 2],
+    /// Seconds collecting data.
+    pub collect_s: f64,
+    /// Seconds training (updates and held-out evaluations).
+    pub train_s: f64,
+    /// W5: ELBO updates per second at B x T.
+    pub updates_per_s: f64,
+    /// Stored training steps.
+    pub data_steps: usize,
+    /// Backend used.
+    pub backend: String,
+    /// The last point of the loss curve.
+    pub last: Option<CurvePoint>,
+    /// Loss curve every `train.log_every` updates.
+    pub curve: Vec<CurvePoint>,
+    /// Static-map quality on a few held-out episodes every `train.log_every` updates.
+    pub probes: Vec<(u64, quality::SettingQuality)>,
+}
+
+/// Reads the training sections of a config file: top-level `name` and `seed` and the
+/// `[env]`, `[model]`, `[train]` tables (every other section is ignored).
+pub fn load_inputs(path: &Path) -> anyhow::Result<TrainInputs> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let table: toml::Table =
+        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let mut keep = toml::Table::new();
+    for key in ["name", "seed", "env", "model", "train"] {
+        if let Some(v) = table.get(key) {
+            keep.insert(key.to_string(), v.clone());
+        }
+    }
+    for (key, default) in [
+        ("env", toml::Value::Table(Default::default())),
+        ("model", toml::Value::Table(Default::default())),
+        ("train", toml::Value::Table(Default::default())),
+        ("seed", toml::Value::Integer(0)),
+    ] {
+        keep.entry(key.to_string()).or_insert(default);
+    }
+    let inputs: TrainInputs = toml::Value::Table(keep)
+        .try_into()
+        .with_context(|| format!("reading the training sections of {}", path.display()))?;
+    inputs.validate()?;
+    Ok(inputs)
+}
+
+/// The device of a backend name.
+pub fn device_for(backend: &str) -> anyhow::Result<Device> {
+    match backend {
+        "flex" => Ok(Device::flex()),
+        #[cfg(feature = "ndarray")]
+        "ndarray" => Ok(Device::ndarray()),
+        #[cfg(not(feature = "ndarray"))]
+        "ndarray" => anyhow::bail!("backend `ndarray` needs a build with the `ndarray` feature"),
+        other => anyhow::bail!("unknown backend `{other}` (flex or ndarray)"),
+    }
+}
+
+/// `<out_dir>/<name>-<hash8>`, the prefix of every file of this config.
+pub fn prefix(inputs: &TrainInputs) -> PathBuf {
+    Path::new(&inputs.train.out_dir).join(format!("{}-{}", inputs.name, inputs.hash8()))
+}
+
+/// The snapshot path of this config.
+pub fn snapshot_path(inputs: &TrainInputs) -> PathBuf {
+    quality::with_suffix(&prefix(inputs), ".snapshot")
+}
+
+/// `pepper train` from parsed arguments.
+pub fn run_args(args: &TrainArgs) -> anyhow::Result<PathBuf> {
+    let inputs = load_inputs(&args.config)?;
+    run_on(
+        &inputs,
+        args.force,
+        &device_for(&args.backend)?,
+        &args.backend,
+    )
+}
+
+/// Trains the world model of `inputs` on Flex unless its snapshot exists (or `force`); returns
+/// the snapshot path.
+pub fn run(inputs: &TrainInputs, force: bool) -> anyhow::Result<PathBuf> {
+    run_on(inputs, force, &Device::flex(), "flex")
+}
+
+fn fmt_losses(l: &Losses) -> String {
+    format!(
+        "loss {:.2} | image {:.2} reward {:.3} kl {:.2} ens {:.4}",
+        l.total, -l.image, -l.reward, l.kl, l.ensemble
+    )
+}
+
+/// [`run`] on `device` (`backend` names it in the summary).
+pub fn run_on(
+    inputs: &TrainInputs,
+    force: bool,
+    device: &Device,
+    backend: &str,
+) -> anyhow::Result<PathBuf> {
+    inputs.validate()?;
+    let prefix = prefix(inputs);
+    let snap_path = snapshot_path(inputs);
+    let quality_path = quality::with_suffix(&prefix, ".quality.json");
+    let dims = train::input_dims(&inputs.env)?;
+
+    if snap_path.exists() && !force {
+        let model = Snapshot::read_file(&snap_path, &inputs.model, dims, device)
+            .with_context(|| format!("reusing {}", snap_path.display()))?;
+        println!(
+            "reusing world model {} (same config; --force retrains)",
+            snap_path.display()
+        );
+        if !quality_path.exists() {
+            let report = quality::report(&model, inputs, &prefix, device)?;
+            write_quality(&quality_path, inputs, &snap_path, None, report)?;
+        }
+        return Ok(snap_path);
+    }
+
+    let tc = &inputs.train;
+    println!(
+        "training world model {} ({} updates of {}x{}, data: {} episodes x {} steps, map change every {})",
+        snap_path.display(),
+        tc.steps,
+        tc.batch,
+        tc.seq_len,
+        tc.collect_episodes,
+        tc.episode_len,
+        tc.volatility_every
+    );
+    let bar = ProgressBar::new(tc.steps);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} ({per_sec}, eta {eta}) {msg}",
+        )
+        .context("progress template")?
+        .progress_chars("=> "),
+    );
+    let started = Instant::now();
+    // Checkpoints: the latest snapshot (so a stopped run keeps its model) and the static-map
+    // quality numbers on a few held-out episodes.
+    let probe_eps = quality::eval_episodes(inputs)?.0;
+    let ckpt_path = quality::with_suffix(&prefix, ".partial.snapshot");
+    let mut probes: Vec<(u64, quality::SettingQuality)> = Vec::new();
+    let mut ckpt_error: Option<anyhow::Error> = None;
+    let mut on_checkpoint = |step: u64, model: &pepper_shared::model::Rssm| {
+        let spec = quality::SettingSpec {
+            name: "static",
+            volatility_every: 0,
+            frozen_lake: inputs.env.kind == pepper_shared::env::EnvKind::FrozenLake,
+            context: tc.eval.context,
+            horizon: tc.eval.open_loop,
+            seed: inputs.seed,
+        };
+        let mut stop = false;
+        match quality::evaluate_setting(model, &probe_eps, spec, device) {
+            Ok(q) => {
+                stop = tc.early_stop && quality::meets_targets(&q);
+                say(
+                    &bar,
+                    format!(
+                        "step {step:>6}: static probe: posterior reward {:.4}, 1-step prior {:.4}, {}-step {:.4}, position {}, image ll {:.1}",
+                        q.posterior_reward_acc,
+                        q.prior_1step_reward_acc,
+                        q.open_loop_reward_acc.len(),
+                        q.open_loop_final_reward_acc,
+                        q.position_acc.map_or("n/a".into(), |p| format!("{p:.4}")),
+                        q.image_log_lik
+                    ),
+                );
+                probes.push((step, q));
+            }
+            Err(e) => ckpt_error = Some(e.into()),
+        }
+        let written = Snapshot::encode(model, &inputs.model, dims)
+            .and_then(|bytes| Snapshot::write_file(&ckpt_path, &bytes));
+        if let Err(e) = written {
+            ckpt_error = Some(e.into());
+        }
+        stop || ckpt_error.is_some()
+    };
+    let trained = train::train_world_model(
+        inputs,
+        device,
+        &mut |p: &Progress| {
+            bar.set_position(p.step);
+            let mut msg = fmt_losses(&p.losses);
+            if let Some(h) = p.heldout {
+                msg.push_str(&format!(" | held-out {:.2}", h.total));
+                say(
+                    &bar,
+                    format!(
+                        "step {:>6}: train {} | held-out {}",
+                        p.step,
+                        fmt_losses(&p.losses),
+                        fmt_losses(&h)
+                    ),
+                );
+            }
+            bar.set_message(msg);
+        },
+        &mut on_checkpoint,
+    )?;
+    bar.finish_and_clear();
+    if let Some(e) = ckpt_error {
+        return Err(e.context("writing a training checkpoint"));
+    }
+    let _ = std::fs::remove_file(&ckpt_path);
+    let bytes = Snapshot::encode(&trained.model, &inputs.model, trained.dims)?;
+    Snapshot::write_file(&snap_path, &bytes)?;
+    println!(
+        "trained {} updates in {:.0} s (collect {:.1} s); W5: {:.3} ELBO updates/s at batch {}x{}; snapshot {} ({} bytes)",
+        trained.steps,
+        trained.train_s,
+        trained.collect_s,
+        trained.updates_per_s,
+        tc.batch,
+        tc.seq_len,
+        snap_path.display(),
+        bytes.len()
+    );
+    let summary = TrainingSummary {
+        steps: trained.steps,
+        batch: [tc.batch, tc.seq_len],
+        collect_s: trained.collect_s,
+        train_s: trained.train_s,
+        updates_per_s: trained.updates_per_s,
+        data_steps: trained.data_steps,
+        backend: backend.to_string(),
+        last: trained.curve.last().copied(),
+        curve: trained.curve,
+        probes,
+    };
+    let report = quality::report(&trained.model, inputs, &prefix, device)?;
+    print_report(&report);
+    write_quality(&quality_path, inputs, &snap_path, Some(summary), report)?;
+    println!(
+        "quality report {} ({:.0} s in all)",
+        quality_path.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(snap_path)
+}
+
+fn print_report(r: &QualityReport) {
+    for s in [&r.static_map, &r.volatile] {
+        println!(
+            "{:>8}: posterior reward {:.4}, 1-step prior {:.4}, {}-step open loop {:.4}, position {}, image ll {:.2}, pixel acc {:.4}",
+            s.setting,
+            s.posterior_reward_acc,
+            s.prior_1step_reward_acc,
+            s.open_loop_reward_acc.len(),
+            s.open_loop_final_reward_acc,
+            s.position_acc
+                .map_or("n/a".to_string(), |p| format!("{p:.4}")),
+            s.image_log_lik,
+            s.pixel_acc,
+        );
+    }
+    println!("targets met: {}", r.targets.all);
+}
+
+fn write_quality(
+    path: &Path,
+    inputs: &TrainInputs,
+    snapshot: &Path,
+    training: Option<TrainingSummary>,
+    quality: QualityReport,
+) -> anyhow::Result<()> {
+    let file = QualityFile {
+        name: inputs.name.clone(),
+        hash8: inputs.hash8(),
+        snapshot: snapshot.to_path_buf(),
+        training,
+        quality,
+        inputs: inputs.clone(),
+    };
+    let text = serde_json::to_string_pretty(&file).context("encoding the quality report")?;
+    write_atomic(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(out: &Path) -> TrainInputs {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/train-tiny.toml");
+        let mut inputs = load_inputs(&path).unwrap();
+        inputs.train.out_dir = out.to_string_lossy().into_owned();
+        inputs.train.steps = 20;
+        inputs.train.log_every = 10;
+        inputs
+    }
+
+    #[test]
+    fn train_writes_snapshot_and_report_then_reuses_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let inputs = tiny(dir.path());
+        let path = run(&inputs, false).unwrap();
+        assert_eq!(path, snapshot_path(&inputs));
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        assert_eq!(name, format!("tiny-{}.snapshot", inputs.hash8()));
+        let qpath = quality::with_suffix(&prefix(&inputs), ".quality.json");
+        let report: QualityFile =
+            serde_json::from_str(&std::fs::read_to_string(&qpath).unwrap()).unwrap();
+        let training = report.training.unwrap();
+        assert_eq!(training.steps, 20);
+        assert_eq!(training.curve.len(), 2);
+        assert_eq!(training.probes.len(), 2);
+        assert!(training.updates_per_s > 0.0);
+        assert_eq!(report.quality.figures.len(), 2);
+        assert!(report.quality.figures.iter().all(|f| f.exists()));
+        assert!(!quality::with_suffix(&prefix(&inputs), ".partial.snapshot").exists());
+
+        // Same config: the snapshot is reused, byte for byte.
+        let before = std::fs::read(&path).unwrap();
+        let modified = std::fs::metadata(&path).unwrap().modified().unwrap();
+        assert_eq!(run(&inputs, false).unwrap(), path);
+        assert_eq!(
+            std::fs::metadata(&path).unwrap().modified().unwrap(),
+            modified
+        );
+        // Forced: retrained deterministically, the same bytes again.
+        run(&inputs, true).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), before);
+
+        // Another config gets another file; eval settings and out_dir do not change the name.
+        let mut other = inputs.clone();
+        other.train.steps = 21;
+        assert_ne!(other.hash8(), inputs.hash8());
+        let mut same = inputs.clone();
+        same.train.eval.episodes = 3;
+        same.train.out_dir = "elsewhere".into();
+        assert_eq!(same.hash8(), inputs.hash8());
+    }
+
+    #[test]
+    fn config_sections_are_read_and_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dir.path().join("c.toml");
+        std::fs::write(
+            &cfg,
+            "name = \"x\"\n[agent]\nwhatever = 1\n[model]\nlatent_vars = 3\n",
+        )
+        .unwrap();
+        let inputs = load_inputs(&cfg).unwrap();
+        assert_eq!(
+            (inputs.name.as_str(), inputs.seed, inputs.model.latent_vars),
+            ("x", 0, 3)
+        );
+        std::fs::write(&cfg, "name = \"x\"\n[model]\nlatent_var = 3\n").unwrap();
+        assert!(load_inputs(&cfg).is_err());
+        std::fs::write(&cfg, "name = \"x\"\n[train]\nbatch = 0\n").unwrap();
+        let err = format!("{:#}", load_inputs(&cfg).unwrap_err());
+        assert!(err.contains("train.batch"), "{err}");
+        assert!(device_for("cuda").is_err());
+    }
+}

@@ -1,0 +1,322 @@
+//! Random-policy data for world-model training, and sequence replay over it.
+//!
+//! Collection is a plain function over an [`Environment`], so it can run in an actor process as
+//! well as here. Actions are uniform, drawn from
+//! `rng::stream(run_seed, agent, episode, Purpose::Collect)`; the environment's own randomness
+//! comes from its streams, so an episode is a pure function of (config, seed, agent, episode).
+
+use pepper_shared::env::{EnvConfig, EnvError, Environment, make_env};
+use pepper_shared::rng::{self, Purpose};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Observation values are stored as `round(x * 255)`; FrozenLake's binary planes are exact.
+const OBS_SCALE: f32 = 255.0;
+
+/// One recorded episode of `len` actions and `len + 1` observations.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// Observation length O.
+    pub obs_len: usize,
+    /// Observations `[(len+1) * O]`, quantised to `u8` (`x * 255`).
+    pub obs: Vec<u8>,
+    /// `actions[t]` is taken after observation `t`: `[len]`.
+    pub actions: Vec<u8>,
+    /// Reward category under the agent at observation `t`: `[len + 1]`.
+    pub categories: Vec<u8>,
+    /// Agent position at observation `t`: `[len + 1]`.
+    pub positions: Vec<[f32; 2]>,
+    /// The map changed at observation `t`: `[len + 1]`.
+    pub map_changed: Vec<bool>,
+}
+
+impl Episode {
+    /// Number of actions (observations minus one).
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    /// Whether the episode has no action.
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// Observation `t` as `f32` values in [0, 1], appended to `out`.
+    pub fn obs_into(&self, t: usize, out: &mut Vec<f32>) {
+        let o = self.obs_len;
+        out.extend(
+            self.obs[t * o..(t + 1) * o]
+                .iter()
+                .map(|&v| v as f32 / OBS_SCALE),
+        );
+    }
+
+    fn push(&mut self, obs: &[f32], category: usize, position: [f32; 2], changed: bool) {
+        self.obs.extend(
+            obs.iter()
+                .map(|&x| (x.clamp(0.0, 1.0) * OBS_SCALE).round() as u8),
+        );
+        self.categories.push(category.min(u8::MAX as usize) as u8);
+        self.positions.push(position);
+        self.map_changed.push(changed);
+    }
+}
+
+/// Plays one episode of `len` uniform random actions: `env.reset(episode)` then `len` steps.
+pub fn collect_episode(
+    env: &mut dyn Environment,
+    episode: u64,
+    len: usize,
+    rng: &mut ChaCha8Rng,
+) -> Episode {
+    let obs_len: usize = env.obs_shape().iter().product();
+    let n_actions = env.num_actions().max(1);
+    let mut ep = Episode {
+        obs_len,
+        obs: Vec::with_capacity((len + 1) * obs_len),
+        actions: Vec::with_capacity(len),
+        categories: Vec::with_capacity(len + 1),
+        positions: Vec::with_capacity(len + 1),
+        map_changed: Vec::with_capacity(len + 1),
+    };
+    let first = env.reset(episode);
+    ep.push(&first.obs, first.category, first.position, false);
+    for _ in 0..len {
+        let a = rng.random_range(0..n_actions);
+        let step = env.step(a);
+        ep.actions.push(a as u8);
+        ep.push(&step.obs, step.category, step.position, step.map_changed);
+    }
+    ep
+}
+
+/// Collects episodes `first..first + count` of `agent` on `cfg` with uniform actions.
+pub fn collect(
+    cfg: &EnvConfig,
+    run_seed: u64,
+    agent: u64,
+    first: u64,
+    count: usize,
+    len: usize,
+) -> Result<Vec<Episode>, EnvError> {
+    let mut env = make_env(cfg, run_seed, agent)?;
+    Ok((first..first + count as u64)
+        .map(|e| {
+            let mut rng = rng::stream(run_seed, agent, e, Purpose::Collect);
+            collect_episode(env.as_mut(), e, len, &mut rng)
+        })
+        .collect())
+}
+
+/// Collects `count` episodes, each from its own agent `agent0 + i` (so each static-map episode
+/// has its own base map).
+pub fn collect_spread(
+    cfg: &EnvConfig,
+    run_seed: u64,
+    agent0: u64,
+    count: usize,
+    len: usize,
+) -> Result<Vec<Episode>, EnvError> {
+    let mut out = Vec::with_capacity(count);
+    for i in 0..count as u64 {
+        out.extend(collect(cfg, run_seed, agent0 + i, 0, 1, len)?);
+    }
+    Ok(out)
+}
+
+/// A minibatch of `B` windows of `T` steps, time-major (row `t*B + b`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Batch {
+    /// B.
+    pub batch: usize,
+    /// T.
+    pub seq_len: usize,
+    /// O.
+    pub obs_len: usize,
+    /// Observations `[T*B*O]` in [0, 1].
+    pub obs: Vec<f32>,
+    /// `actions[t*B + b]` is taken after observation `t`: `[T*B]`.
+    pub actions: Vec<usize>,
+    /// Reward categories `[T*B]`.
+    pub categories: Vec<usize>,
+}
+
+/// Uniform sequence replay over stored episodes.
+#[derive(Debug, Clone, Default)]
+pub struct Replay {
+    episodes: Vec<Episode>,
+}
+
+impl Replay {
+    /// Replay over `episodes`.
+    pub fn new(episodes: Vec<Episode>) -> Self {
+        Self { episodes }
+    }
+
+    /// The stored episodes.
+    pub fn episodes(&self) -> &[Episode] {
+        &self.episodes
+    }
+
+    /// Total stored steps (actions).
+    pub fn steps(&self) -> usize {
+        self.episodes.iter().map(Episode::len).sum()
+    }
+
+    /// Samples `b` windows of `t` observations (and the `t` actions taken after them): an episode
+    /// uniformly, then a start uniformly among those leaving `t` actions. `None` when no episode
+    /// has `t` actions.
+    pub fn sample(&self, b: usize, t: usize, rng: &mut ChaCha8Rng) -> Option<Batch> {
+        let eligible: Vec<&Episode> = self.episodes.iter().filter(|e| e.len() >= t).collect();
+        if eligible.is_empty() || b == 0 || t == 0 {
+            return None;
+        }
+        let picks: Vec<(&Episode, usize)> = (0..b)
+            .map(|_| {
+                let ep = eligible[rng.random_range(0..eligible.len())];
+                (ep, rng.random_range(0..=ep.len() - t))
+            })
+            .collect();
+        Some(Self::assemble(&picks, t))
+    }
+
+    /// The window `[start, start + t)` of each `(episode, start)`, time-major.
+    pub fn assemble(picks: &[(&Episode, usize)], t: usize) -> Batch {
+        let b = picks.len();
+        let obs_len = picks.first().map_or(0, |(e, _)| e.obs_len);
+        let mut obs = Vec::with_capacity(t * b * obs_len);
+        let mut actions = Vec::with_capacity(t * b);
+        let mut categories = Vec::with_capacity(t * b);
+        for step in 0..t {
+            for (ep, start) in picks {
+                let i = start + step;
+                ep.obs_into(i, &mut obs);
+                actions.push(ep.actions.get(i).copied().unwrap_or(0) as usize);
+                categories.push(ep.categories[i] as usize);
+            }
+        }
+        Batch {
+            batch: b,
+            seq_len: t,
+            obs_len,
+            obs,
+            actions,
+            categories,
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use pepper_shared::env::Step;
+    use rand::SeedableRng;
+
+    /// A 1-D corridor of `n` cells: observation = one-hot of the cell (plane 0) and of the
+    /// "colour" of the cell (plane 1, cells alternate categories 0/1); actions left/right.
+    pub(crate) struct Corridor {
+        pub n: usize,
+        pub pos: usize,
+    }
+
+    impl Corridor {
+        fn observe(&self) -> Step {
+            let mut obs = vec![0.0; 2 * self.n];
+            obs[self.pos] = 1.0;
+            obs[self.n + self.pos] = (self.pos % 2) as f32;
+            Step {
+                obs,
+                category: self.pos % 2,
+                position: [self.pos as f32, 0.0],
+                map_changed: false,
+                task_reward: 0.0,
+            }
+        }
+    }
+
+    impl Environment for Corridor {
+        fn num_actions(&self) -> usize {
+            2
+        }
+        fn obs_shape(&self) -> [usize; 3] {
+            [2, 1, self.n]
+        }
+        fn num_categories(&self) -> usize {
+            2
+        }
+        fn reset(&mut self, episode: u64) -> Step {
+            self.pos = episode as usize % self.n;
+            self.observe()
+        }
+        fn step(&mut self, action: usize) -> Step {
+            if action == 0 {
+                self.pos = self.pos.saturating_sub(1);
+            } else {
+                self.pos = (self.pos + 1).min(self.n - 1);
+            }
+            self.observe()
+        }
+    }
+
+    pub(crate) fn corridor_episodes(count: usize, len: usize) -> Vec<Episode> {
+        let mut env = Corridor { n: 6, pos: 0 };
+        (0..count as u64)
+            .map(|e| {
+                let mut rng = rng::stream(1, 0, e, Purpose::Collect);
+                collect_episode(&mut env, e, len, &mut rng)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn episodes_record_every_step_consistently() {
+        let eps = corridor_episodes(3, 10);
+        let ep = &eps[1];
+        assert_eq!(ep.len(), 10);
+        assert_eq!(ep.obs.len(), 11 * 12);
+        assert_eq!(ep.categories.len(), 11);
+        // Replay the actions: positions follow the corridor dynamics.
+        let mut pos = 1usize;
+        for t in 0..10 {
+            assert_eq!(ep.positions[t][0] as usize, pos);
+            assert_eq!(ep.categories[t] as usize, pos % 2);
+            pos = if ep.actions[t] == 0 {
+                pos.saturating_sub(1)
+            } else {
+                (pos + 1).min(5)
+            };
+        }
+        // Deterministic, and different episodes draw different actions.
+        assert_eq!(corridor_episodes(3, 10), eps);
+        assert_ne!(eps[0].actions, eps[2].actions);
+    }
+
+    #[test]
+    fn replay_windows_are_time_major_slices_of_episodes() {
+        let replay = Replay::new(corridor_episodes(4, 12));
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let batch = replay.sample(5, 7, &mut rng).unwrap();
+        assert_eq!((batch.batch, batch.seq_len, batch.obs_len), (5, 7, 12));
+        assert_eq!(batch.obs.len(), 7 * 5 * 12);
+        for t in 0..7 {
+            for b in 0..5 {
+                let row = t * 5 + b;
+                let o = &batch.obs[row * 12..(row + 1) * 12];
+                let cell = o[..6].iter().position(|&x| x == 1.0).unwrap();
+                assert_eq!(batch.categories[row], cell % 2);
+                if t + 1 < 7 {
+                    // The next observation is the effect of this action.
+                    let next = &batch.obs[(row + 5) * 12..(row + 6) * 12];
+                    let cell2 = next[..6].iter().position(|&x| x == 1.0).unwrap();
+                    let want = if batch.actions[row] == 0 {
+                        cell.saturating_sub(1)
+                    } else {
+                        (cell + 1).min(5)
+                    };
+                    assert_eq!(cell2, want);
+                }
+            }
+        }
+        assert!(replay.sample(2, 13, &mut rng).is_none());
+    }
+}

@@ -1,0 +1,829 @@
+//! The world model's quality report on held-out episodes (never trained on), with figures.
+//!
+//! For a set of equally long episodes the model filters every observation with the real
+//! actions (`h_t = gru(img_in(s_{t-1}, a_{t-1}), h_{t-1})`, `s_t ~ q(s | h_t, o_t)`) and reports:
+//! - posterior reward accuracy: `argmax q(r | h_t, s_t) == r_t`, `s_t` the posterior sample;
+//! - 1-step prior reward accuracy: the same with `s_t ~ p(s | h_t)` (h_t has not seen o_t);
+//! - open-loop accuracy after k = 1..=H imagined steps from a filtered state at t0, with the
+//!   real actions and prior samples, `argmax q(r | h, s) == r_{t0+k}`;
+//! - image log-likelihood `sum_o ln Bernoulli(o | dec(h_t, s_t))` per step and per-value accuracy
+//!   (`p > 0.5` iff `o > 0.5`);
+//! - FrozenLake: the agent cell read off the reconstruction (argmax of the agent plane) equals
+//!   the true cell, from the posterior and after k open-loop steps.
+//!
+//! Each on static-map episodes (volatility 0, fixed start, each episode its own base map) and on
+//! volatile ones (the training volatility, random starts).
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::activation::sigmoid;
+use burn::tensor::{Device, Tensor, TensorData};
+use pepper_shared::env::{EnvError, EnvKind};
+use pepper_shared::model::Rssm;
+use pepper_shared::model::loss::{one_hot, sample_indices, tensor_values};
+use pepper_shared::rng::{self, Purpose};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::collect::{self, Episode};
+use crate::train::{EVAL_STATIC_AGENT, EVAL_VOLATILE_AGENT, TrainInputs};
+
+/// FrozenLake observation plane of the agent.
+pub const AGENT_PLANE: usize = 4;
+
+/// Targets of the FrozenLake paper configuration, on static-map episodes.
+pub const TARGET_POSTERIOR_REWARD: f64 = 0.98;
+/// 1-step prior reward-accuracy target.
+pub const TARGET_PRIOR_REWARD: f64 = 0.95;
+/// Agent-position accuracy target.
+pub const TARGET_POSITION: f64 = 0.95;
+
+/// Why the report failed.
+#[derive(Debug, thiserror::Error)]
+pub enum QualityError {
+    /// Episodes could not be collected.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// A figure could not be written.
+    #[error("figure {path}: {message}")]
+    Figure {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// Episodes are unusable (empty, unequal lengths, shorter than the open-loop span).
+    #[error("bad evaluation episodes: {0}")]
+    Episodes(String),
+}
+
+/// Quality numbers of one setting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SettingQuality {
+    /// `static` or `volatile`.
+    pub setting: String,
+    /// Map-change period of the episodes (0 = static).
+    pub volatility_every: u32,
+    /// Episodes evaluated.
+    pub episodes: usize,
+    /// Observations per episode.
+    pub steps_per_episode: usize,
+    /// Reward-category accuracy from the posterior.
+    pub posterior_reward_acc: f64,
+    /// Reward-category accuracy of 1-step prior predictions.
+    pub prior_1step_reward_acc: f64,
+    /// Open-loop reward accuracy after k = 1..=H imagined steps (index k-1).
+    pub open_loop_reward_acc: Vec<f64>,
+    /// Open-loop reward accuracy after H steps (the last of `open_loop_reward_acc`).
+    pub open_loop_final_reward_acc: f64,
+    /// Image log-likelihood per observation (nats, summed over its values).
+    pub image_log_lik: f64,
+    /// Fraction of observation values reconstructed on the right side of 0.5.
+    pub pixel_acc: f64,
+    /// FrozenLake: agent cell read off the posterior reconstruction.
+    pub position_acc: Option<f64>,
+    /// FrozenLake: agent cell read off the open-loop reconstruction after k steps (index k-1).
+    pub open_loop_position_acc: Option<Vec<f64>>,
+    /// Mean KL(posterior || prior) per step (nats).
+    pub kl: f64,
+    /// Open-loop roll-outs evaluated.
+    pub rollouts: usize,
+}
+
+/// Pass/fail against the FrozenLake paper targets (static-map episodes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Targets {
+    /// Posterior reward accuracy >= 0.98.
+    pub posterior_reward: bool,
+    /// 1-step prior reward accuracy >= 0.95.
+    pub prior_1step_reward: bool,
+    /// Position accuracy >= 0.95 (FrozenLake only; true elsewhere).
+    pub position: bool,
+    /// All of the above.
+    pub all: bool,
+}
+
+/// The quality report written next to a snapshot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct QualityReport {
+    /// Static-map held-out episodes.
+    pub static_map: SettingQuality,
+    /// Volatile held-out episodes.
+    pub volatile: SettingQuality,
+    /// The paper targets on `static_map`.
+    pub targets: Targets,
+    /// Figures written (paths).
+    pub figures: Vec<PathBuf>,
+}
+
+/// Per-step filtering results of B episodes.
+struct Filtered {
+    /// h_t per step: [B, Hd] values.
+    h: Vec<Tensor<2>>,
+    /// One-hot posterior samples per step: [B, S].
+    s: Vec<Tensor<2>>,
+    /// Posterior reconstruction probabilities per step: [B, O].
+    recon: Vec<Vec<f32>>,
+}
+
+fn argmax(v: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, x) in v.iter().enumerate() {
+        if *x > v[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+fn rows(t: Tensor<2>) -> (usize, Vec<f32>) {
+    let [_, n] = t.dims();
+    (n, tensor_values(t))
+}
+
+/// onehot actions [B, A] of `actions[b]`.
+fn actions_tensor(actions: &[usize], a: usize, dev: &Device) -> Tensor<2> {
+    let mut data = vec![0f32; actions.len() * a];
+    for (r, &i) in actions.iter().enumerate() {
+        data[r * a + i.min(a - 1)] = 1.0;
+    }
+    Tensor::from_data(TensorData::new(data, [actions.len(), a]), dev)
+}
+
+/// A categorical sample of `logits` [N, V, K] as flat one-hot rows [N, V*K].
+fn sample_flat(logits: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<2> {
+    let [n, v, k] = logits.dims();
+    let idx = sample_indices(&logits, rng);
+    one_hot(&idx, n, v, k, &logits.device()).reshape([n, v * k])
+}
+
+/// Accumulates the numbers of one setting.
+#[derive(Default)]
+struct Tally {
+    post_reward: (usize, usize),
+    prior_reward: (usize, usize),
+    image_ll: f64,
+    pixel: (usize, usize),
+    position: (usize, usize),
+    kl: f64,
+    steps: usize,
+}
+
+fn ratio((hit, n): (usize, usize)) -> f64 {
+    if n == 0 { 0.0 } else { hit as f64 / n as f64 }
+}
+
+/// Position index `row * W + col` of a FrozenLake `(col, row)` position.
+fn cell_index(pos: [f32; 2], width: usize) -> usize {
+    pos[1].round().max(0.0) as usize * width + pos[0].round().max(0.0) as usize
+}
+
+/// Agent cell predicted from reconstruction probabilities of one observation (`None` without
+/// an agent plane).
+fn predicted_cell(recon: &[f32], obs_shape: [usize; 3]) -> Option<usize> {
+    let plane = obs_shape[1] * obs_shape[2];
+    recon
+        .get(AGENT_PLANE * plane..(AGENT_PLANE + 1) * plane)
+        .map(argmax)
+}
+
+/// Filters `eps` (equal lengths) through `model`; tallies posterior and 1-step prior numbers.
+fn filter(
+    model: &Rssm,
+    eps: &[Episode],
+    frozen_lake: bool,
+    rng: &mut ChaCha8Rng,
+    dev: &Device,
+    tally: &mut Tally,
+) -> Filtered {
+    let sh = model.shape();
+    let b = eps.len();
+    let steps = eps[0].len() + 1;
+    let o = sh.obs_len();
+    let mut h = Tensor::<2>::zeros([b, sh.deter], dev);
+    let mut s = Tensor::<2>::zeros([b, sh.stoch()], dev);
+    let mut out = Filtered {
+        h: Vec::new(),
+        s: Vec::new(),
+        recon: Vec::new(),
+    };
+    for t in 0..steps {
+        let a_prev = if t == 0 {
+            Tensor::<2>::zeros([b, sh.num_actions()], dev)
+        } else {
+            let acts: Vec<usize> = eps.iter().map(|e| e.actions[t - 1] as usize).collect();
+            actions_tensor(&acts, sh.num_actions(), dev)
+        };
+        h = model.img_step(h, s, a_prev);
+        let mut obs = Vec::with_capacity(b * o);
+        for e in eps {
+            e.obs_into(t, &mut obs);
+        }
+        let obs_t = Tensor::<2>::from_data(TensorData::new(obs.clone(), [b, o]), dev);
+        let post = model.post_logits(h.clone(), model.encode(obs_t.clone()));
+        let prior = model.prior_logits(h.clone());
+        tally.kl += tensor_values(pepper_shared::model::loss::kl_categorical(
+            post.clone(),
+            prior.clone(),
+        ))
+        .iter()
+        .map(|x| *x as f64)
+        .sum::<f64>();
+        s = sample_flat(post, rng);
+        let s_prior = sample_flat(prior, rng);
+        let (c, post_r) = rows(model.reward_logits(h.clone(), s.clone()));
+        let (_, prior_r) = rows(model.reward_logits(h.clone(), s_prior));
+        let logits = model.decode_logits(h.clone(), s.clone());
+        let ll = pepper_shared::model::loss::bernoulli_log_lik(logits.clone(), obs_t);
+        tally.image_ll += tensor_values(ll).iter().map(|x| *x as f64).sum::<f64>();
+        let recon = tensor_values(sigmoid(logits));
+        for (i, e) in eps.iter().enumerate() {
+            let cat = e.categories[t] as usize;
+            tally.post_reward.0 += (argmax(&post_r[i * c..(i + 1) * c]) == cat) as usize;
+            tally.post_reward.1 += 1;
+            if t > 0 {
+                tally.prior_reward.0 += (argmax(&prior_r[i * c..(i + 1) * c]) == cat) as usize;
+                tally.prior_reward.1 += 1;
+            }
+            let r = &recon[i * o..(i + 1) * o];
+            let x = &obs[i * o..(i + 1) * o];
+            tally.pixel.0 += r
+                .iter()
+                .zip(x)
+                .filter(|(p, v)| (**p > 0.5) == (**v > 0.5))
+                .count();
+            tally.pixel.1 += o;
+            if frozen_lake {
+                let want = cell_index(e.positions[t], sh.input.obs_shape[2]);
+                tally.position.0 += (predicted_cell(r, sh.input.obs_shape) == Some(want)) as usize;
+                tally.position.1 += 1;
+            }
+        }
+        tally.steps += b;
+        out.h.push(h.clone());
+        out.s.push(s.clone());
+        out.recon.push(recon);
+    }
+    out
+}
+
+/// Imagines `horizon` steps from the filtered state at `t0` of every episode with the real
+/// actions; returns per k the reward predictions' hits, the position hits and the decoded
+/// probabilities `[B*O]`.
+fn open_loop(
+    model: &Rssm,
+    eps: &[Episode],
+    filtered: &Filtered,
+    t0: usize,
+    horizon: usize,
+    rng: &mut ChaCha8Rng,
+    dev: &Device,
+) -> Vec<(usize, usize, Vec<f32>)> {
+    let sh = model.shape();
+    let o = sh.obs_len();
+    let mut h = filtered.h[t0].clone();
+    let mut s = filtered.s[t0].clone();
+    let mut out = Vec::with_capacity(horizon);
+    for k in 1..=horizon {
+        let acts: Vec<usize> = eps.iter().map(|e| e.actions[t0 + k - 1] as usize).collect();
+        h = model.img_step(h, s, actions_tensor(&acts, sh.num_actions(), dev));
+        s = sample_flat(model.prior_logits(h.clone()), rng);
+        let (c, r) = rows(model.reward_logits(h.clone(), s.clone()));
+        let recon = tensor_values(sigmoid(model.decode_logits(h.clone(), s.clone())));
+        let mut reward_hits = 0;
+        let mut pos_hits = 0;
+        for (i, e) in eps.iter().enumerate() {
+            reward_hits +=
+                (argmax(&r[i * c..(i + 1) * c]) == e.categories[t0 + k] as usize) as usize;
+            let want = cell_index(e.positions[t0 + k], sh.input.obs_shape[2]);
+            pos_hits += (predicted_cell(&recon[i * o..(i + 1) * o], sh.input.obs_shape)
+                == Some(want)) as usize;
+        }
+        out.push((reward_hits, pos_hits, recon));
+    }
+    out
+}
+
+/// What one evaluated setting is.
+#[derive(Debug, Clone, Copy)]
+pub struct SettingSpec<'a> {
+    /// `static` or `volatile`.
+    pub name: &'a str,
+    /// Map-change period of its episodes.
+    pub volatility_every: u32,
+    /// FrozenLake (position accuracy from the agent plane).
+    pub frozen_lake: bool,
+    /// Filtered steps before the first open-loop start.
+    pub context: usize,
+    /// Open-loop horizon H.
+    pub horizon: usize,
+    /// Run seed (latent-sample streams).
+    pub seed: u64,
+}
+
+/// Evaluates one setting on `eps` (equal lengths, at least `context + horizon` actions).
+pub fn evaluate_setting(
+    model: &Rssm,
+    eps: &[Episode],
+    spec: SettingSpec<'_>,
+    dev: &Device,
+) -> Result<SettingQuality, QualityError> {
+    let SettingSpec {
+        name: setting,
+        volatility_every,
+        frozen_lake,
+        context,
+        horizon,
+        seed,
+    } = spec;
+    let Some(first) = eps.first() else {
+        return Err(QualityError::Episodes("no episode".into()));
+    };
+    let len = first.len();
+    if eps.iter().any(|e| e.len() != len) || len < context + horizon {
+        return Err(QualityError::Episodes(format!(
+            "need equal lengths of at least {} actions",
+            context + horizon
+        )));
+    }
+    let mut rng = rng::stream(
+        seed,
+        EVAL_STATIC_AGENT,
+        volatility_every as u64,
+        Purpose::Latent,
+    );
+    let mut tally = Tally::default();
+    let filtered = filter(model, eps, frozen_lake, &mut rng, dev, &mut tally);
+    // Open-loop roll-outs from every start t0 = context, context + 5, ... that fits.
+    let mut reward_hits = vec![0usize; horizon];
+    let mut pos_hits = vec![0usize; horizon];
+    let mut rollouts = 0usize;
+    let mut t0 = context;
+    while t0 + horizon <= len {
+        for (k, (rh, ph, _)) in open_loop(model, eps, &filtered, t0, horizon, &mut rng, dev)
+            .into_iter()
+            .enumerate()
+        {
+            reward_hits[k] += rh;
+            pos_hits[k] += ph;
+        }
+        rollouts += eps.len();
+        t0 += 5;
+    }
+    let per = |hits: &[usize]| {
+        hits.iter()
+            .map(|h| *h as f64 / rollouts.max(1) as f64)
+            .collect::<Vec<_>>()
+    };
+    let open = per(&reward_hits);
+    Ok(SettingQuality {
+        setting: setting.to_string(),
+        volatility_every,
+        episodes: eps.len(),
+        steps_per_episode: len + 1,
+        posterior_reward_acc: ratio(tally.post_reward),
+        prior_1step_reward_acc: ratio(tally.prior_reward),
+        open_loop_final_reward_acc: open.last().copied().unwrap_or(0.0),
+        open_loop_reward_acc: open,
+        image_log_lik: tally.image_ll / tally.steps.max(1) as f64,
+        pixel_acc: ratio(tally.pixel),
+        position_acc: frozen_lake.then(|| ratio(tally.position)),
+        open_loop_position_acc: frozen_lake.then(|| per(&pos_hits)),
+        kl: tally.kl / tally.steps.max(1) as f64,
+        rollouts,
+    })
+}
+
+/// The static-map and volatile held-out episodes of the report.
+pub fn eval_episodes(inputs: &TrainInputs) -> Result<(Vec<Episode>, Vec<Episode>), QualityError> {
+    let ev = &inputs.train.eval;
+    let len = ev.episode_len;
+    let statics = collect::collect_spread(
+        &inputs.static_env(),
+        inputs.seed,
+        EVAL_STATIC_AGENT,
+        ev.episodes,
+        len,
+    )?;
+    let volatile = collect::collect(
+        &inputs.train_env(),
+        inputs.seed,
+        EVAL_VOLATILE_AGENT,
+        0,
+        ev.episodes,
+        len,
+    )?;
+    Ok((statics, volatile))
+}
+
+/// Runs the report for `model` trained from `inputs`; figures go to `<prefix>.recon.png` and
+/// `<prefix>.rollout.png` when `train.eval.figures` is set.
+pub fn report(
+    model: &Rssm,
+    inputs: &TrainInputs,
+    prefix: &Path,
+    dev: &Device,
+) -> Result<QualityReport, QualityError> {
+    let ev = &inputs.train.eval;
+    let frozen_lake = inputs.env.kind == EnvKind::FrozenLake;
+    let (statics, volatile) = eval_episodes(inputs)?;
+    let spec = SettingSpec {
+        name: "static",
+        volatility_every: 0,
+        frozen_lake,
+        context: ev.context,
+        horizon: ev.open_loop,
+        seed: inputs.seed,
+    };
+    let static_map = evaluate_setting(model, &statics, spec, dev)?;
+    let spec = SettingSpec {
+        name: "volatile",
+        volatility_every: inputs.train.volatility_every,
+        ..spec
+    };
+    let vol = evaluate_setting(model, &volatile, spec, dev)?;
+    let targets = targets_of(&static_map);
+    let mut figures = Vec::new();
+    if ev.figures {
+        let recon_path = with_suffix(prefix, ".recon.png");
+        reconstruction_figure(model, &volatile, frozen_lake, inputs.seed, dev, &recon_path)?;
+        figures.push(recon_path);
+        let roll_path = with_suffix(prefix, ".rollout.png");
+        rollout_figure(
+            model,
+            &statics,
+            frozen_lake,
+            ev.context,
+            ev.open_loop,
+            inputs.seed,
+            dev,
+            &roll_path,
+        )?;
+        figures.push(roll_path);
+    }
+    Ok(QualityReport {
+        static_map,
+        volatile: vol,
+        targets,
+        figures,
+    })
+}
+
+/// The paper targets checked on one setting's numbers.
+pub fn targets_of(q: &SettingQuality) -> Targets {
+    let position = q.position_acc.is_none_or(|p| p >= TARGET_POSITION);
+    let posterior_reward = q.posterior_reward_acc >= TARGET_POSTERIOR_REWARD;
+    let prior_1step_reward = q.prior_1step_reward_acc >= TARGET_PRIOR_REWARD;
+    Targets {
+        posterior_reward,
+        prior_1step_reward,
+        position,
+        all: posterior_reward && prior_1step_reward && position,
+    }
+}
+
+/// Whether `q` meets every paper target.
+pub fn meets_targets(q: &SettingQuality) -> bool {
+    targets_of(q).all
+}
+
+/// `prefix` with `suffix` appended to its file name.
+pub fn with_suffix(prefix: &Path, suffix: &str) -> PathBuf {
+    let mut s = prefix.as_os_str().to_owned();
+    s.push(suffix);
+    PathBuf::from(s)
+}
+
+/// An RGB image under construction.
+struct Canvas {
+    w: usize,
+    h: usize,
+    px: Vec<u8>,
+}
+
+impl Canvas {
+    fn new(w: usize, h: usize) -> Self {
+        Self {
+            w,
+            h,
+            px: vec![255; w * h * 3],
+        }
+    }
+
+    fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, rgb: [u8; 3]) {
+        for yy in y..(y + h).min(self.h) {
+            for xx in x..(x + w).min(self.w) {
+                let i = (yy * self.w + xx) * 3;
+                self.px[i..i + 3].copy_from_slice(&rgb);
+            }
+        }
+    }
+
+    fn save(&self, path: &Path) -> Result<(), QualityError> {
+        let err = |m: String| QualityError::Figure {
+            path: path.to_path_buf(),
+            message: m,
+        };
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+        }
+        let file = File::create(path).map_err(|e| err(e.to_string()))?;
+        let mut enc = png::Encoder::new(BufWriter::new(file), self.w as u32, self.h as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut writer = enc.write_header().map_err(|e| err(e.to_string()))?;
+        writer
+            .write_image_data(&self.px)
+            .map_err(|e| err(e.to_string()))?;
+        writer.finish().map_err(|e| err(e.to_string()))
+    }
+}
+
+/// Tile colours of the FrozenLake planes: frozen, hole, sub-goal, goal; the agent is drawn on
+/// top in red with its plane's probability as opacity.
+const PLANE_RGB: [[f32; 3]; 4] = [
+    [210.0, 235.0, 255.0],
+    [25.0, 45.0, 120.0],
+    [250.0, 200.0, 30.0],
+    [30.0, 170.0, 60.0],
+];
+const AGENT_RGB: [f32; 3] = [220.0, 20.0, 20.0];
+
+/// Draws one observation (values or probabilities) with its top-left corner at (x, y).
+fn draw_obs(
+    c: &mut Canvas,
+    obs: &[f32],
+    shape: [usize; 3],
+    frozen_lake: bool,
+    x: usize,
+    y: usize,
+    cell: usize,
+) {
+    let [ch, hh, ww] = shape;
+    let plane = hh * ww;
+    for r in 0..hh {
+        for col in 0..ww {
+            let i = r * ww + col;
+            let rgb = if frozen_lake && ch >= 5 {
+                let mut acc = [0f32; 3];
+                let mut total = 0f32;
+                for (p, colour) in PLANE_RGB.iter().enumerate() {
+                    let w = obs[p * plane + i].clamp(0.0, 1.0);
+                    total += w;
+                    for j in 0..3 {
+                        acc[j] += w * colour[j];
+                    }
+                }
+                let base: Vec<f32> = acc
+                    .iter()
+                    .map(|v| if total > 0.0 { v / total } else { 255.0 })
+                    .collect();
+                let a = obs[AGENT_PLANE * plane + i].clamp(0.0, 1.0);
+                [0, 1, 2].map(|j| ((1.0 - a) * base[j] + a * AGENT_RGB[j]) as u8)
+            } else {
+                [0, 1, 2].map(|j| (obs[(j % ch) * plane + i].clamp(0.0, 1.0) * 255.0) as u8)
+            };
+            c.rect(x + col * cell, y + r * cell, cell, cell, rgb);
+        }
+    }
+}
+
+/// Two rows, `cols` columns of observations: `top[j]` above `bottom[j]`.
+fn two_rows(
+    top: &[Vec<f32>],
+    bottom: &[Vec<f32>],
+    shape: [usize; 3],
+    frozen_lake: bool,
+    marks: &[bool],
+    path: &Path,
+) -> Result<(), QualityError> {
+    let cell = if frozen_lake { 8 } else { 4 };
+    let (w, h) = (shape[2] * cell, shape[1] * cell);
+    let gap = 6;
+    let mut c = Canvas::new(top.len() * (w + gap) + gap, 2 * (h + gap) + gap + 4);
+    for (j, obs) in top.iter().enumerate() {
+        let x = gap + j * (w + gap);
+        if marks.get(j).copied().unwrap_or(false) {
+            // A map change at this step: a black bar above the column.
+            c.rect(x, 0, w, 4, [0, 0, 0]);
+        }
+        draw_obs(&mut c, obs, shape, frozen_lake, x, gap + 4, cell);
+        if let Some(b) = bottom.get(j) {
+            draw_obs(&mut c, b, shape, frozen_lake, x, 2 * gap + 4 + h, cell);
+        }
+    }
+    c.save(path)
+}
+
+/// True observations (top) and posterior reconstructions (bottom) of the first 10 steps of the
+/// first volatile episode with a map change in them; a bar marks steps where the map changed.
+pub fn reconstruction_figure(
+    model: &Rssm,
+    volatile: &[Episode],
+    frozen_lake: bool,
+    seed: u64,
+    dev: &Device,
+    path: &Path,
+) -> Result<(), QualityError> {
+    let steps = 10;
+    let ep = volatile
+        .iter()
+        .find(|e| e.map_changed.iter().take(steps).any(|m| *m))
+        .or(volatile.first())
+        .ok_or_else(|| QualityError::Episodes("no volatile episode".into()))?;
+    let mut rng = rng::stream(seed, EVAL_VOLATILE_AGENT, 1, Purpose::Latent);
+    let mut tally = Tally::default();
+    let one = std::slice::from_ref(ep);
+    let f = filter(model, one, frozen_lake, &mut rng, dev, &mut tally);
+    let n = steps.min(ep.len() + 1);
+    let truth: Vec<Vec<f32>> = (0..n)
+        .map(|t| {
+            let mut v = Vec::new();
+            ep.obs_into(t, &mut v);
+            v
+        })
+        .collect();
+    let recon: Vec<Vec<f32>> = f.recon.into_iter().take(n).collect();
+    two_rows(
+        &truth,
+        &recon,
+        model.shape().input.obs_shape,
+        frozen_lake,
+        &ep.map_changed[..n],
+        path,
+    )
+}
+
+/// True observations (top) and an imagined roll-out decoded to images (bottom): `horizon` steps
+/// imagined with the real actions from the filtered state at `context` of a static episode.
+#[allow(clippy::too_many_arguments)]
+pub fn rollout_figure(
+    model: &Rssm,
+    statics: &[Episode],
+    frozen_lake: bool,
+    context: usize,
+    horizon: usize,
+    seed: u64,
+    dev: &Device,
+    path: &Path,
+) -> Result<(), QualityError> {
+    let ep = statics
+        .first()
+        .ok_or_else(|| QualityError::Episodes("no static episode".into()))?;
+    if ep.len() < context + horizon {
+        return Err(QualityError::Episodes(
+            "episode shorter than the roll-out".into(),
+        ));
+    }
+    let mut rng = rng::stream(seed, EVAL_STATIC_AGENT, 1, Purpose::Latent);
+    let mut tally = Tally::default();
+    let one = std::slice::from_ref(ep);
+    let f = filter(model, one, frozen_lake, &mut rng, dev, &mut tally);
+    let imagined: Vec<Vec<f32>> = open_loop(model, one, &f, context, horizon, &mut rng, dev)
+        .into_iter()
+        .map(|(_, _, r)| r)
+        .collect();
+    let truth: Vec<Vec<f32>> = (1..=horizon)
+        .map(|k| {
+            let mut v = Vec::new();
+            ep.obs_into(context + k, &mut v);
+            v
+        })
+        .collect();
+    two_rows(
+        &truth,
+        &imagined,
+        model.shape().input.obs_shape,
+        frozen_lake,
+        &[],
+        path,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::collect::Replay;
+    use crate::collect::tests::corridor_episodes;
+    use crate::train::Trainer;
+    use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, TrainConfig};
+
+    fn spec() -> SettingSpec<'static> {
+        SettingSpec {
+            name: "static",
+            volatility_every: 0,
+            frozen_lake: false,
+            context: 2,
+            horizon: 4,
+            seed: 3,
+        }
+    }
+
+    fn tiny() -> (ModelConfig, InputDims, TrainConfig) {
+        let m = ModelConfig {
+            latent_vars: 4,
+            latent_classes: 4,
+            deter: 16,
+            hidden: 16,
+            embed: 16,
+            ensemble: 2,
+            ensemble_hidden: 16,
+        };
+        let d = InputDims {
+            obs_shape: [2, 1, 6],
+            num_actions: 2,
+            reward_cats: 2,
+            encoder: EncoderKind::Mlp,
+        };
+        let t = TrainConfig {
+            batch: 8,
+            seq_len: 8,
+            lr: 3e-3,
+            ensemble_lr: 3e-3,
+            episode_len: 16,
+            ..TrainConfig::default()
+        };
+        (m, d, t)
+    }
+
+    #[test]
+    fn the_agent_cell_is_read_off_the_agent_plane() {
+        let shape = [5, 3, 4];
+        let mut recon = vec![0.1f32; 5 * 12];
+        recon[AGENT_PLANE * 12 + 7] = 0.9; // row 1, col 3
+        recon[7] = 0.95; // a frozen tile there does not count
+        assert_eq!(predicted_cell(&recon, shape), Some(7));
+        assert_eq!(predicted_cell(&recon[..40], shape), None);
+        assert_eq!(cell_index([3.0, 1.0], 4), 7);
+    }
+
+    #[test]
+    fn a_trained_model_scores_better_than_an_untrained_one() {
+        let (m, d, t) = tiny();
+        let dev = Device::flex();
+        let eval = corridor_episodes(6, 12);
+        let mut tr = Trainer::new(&m, d, &t, 1, &dev).unwrap();
+        let before = evaluate_setting(&tr.model(), &eval, spec(), &dev).unwrap();
+        let replay = Replay::new(corridor_episodes(24, 16));
+        for _ in 0..200 {
+            tr.step(&replay).unwrap();
+        }
+        let after = evaluate_setting(&tr.model(), &eval, spec(), &dev).unwrap();
+        for q in [&before, &after] {
+            for x in [
+                q.posterior_reward_acc,
+                q.prior_1step_reward_acc,
+                q.pixel_acc,
+            ] {
+                assert!((0.0..=1.0).contains(&x));
+            }
+            assert_eq!(q.open_loop_reward_acc.len(), 4);
+            assert_eq!((q.episodes, q.steps_per_episode), (6, 13));
+            assert!(q.position_acc.is_none());
+        }
+        assert!(after.posterior_reward_acc > 0.95, "{after:?}");
+        assert!(
+            after.prior_1step_reward_acc > before.prior_1step_reward_acc,
+            "{before:?} {after:?}"
+        );
+        assert!(after.image_log_lik > before.image_log_lik);
+        // Rollouts start at t0 = 2 and 7 (the last that fits 4 steps in 12).
+        assert_eq!(after.rollouts, 12);
+        let again = evaluate_setting(&tr.model(), &eval, spec(), &dev).unwrap();
+        assert_eq!(again, after, "the report is deterministic");
+    }
+
+    #[test]
+    fn figures_are_pngs_of_two_rows() {
+        let (m, d, _) = tiny();
+        let dev = Device::flex();
+        let model = Rssm::new(&m, d, &dev).unwrap();
+        let eps = corridor_episodes(2, 20);
+        let dir = tempfile::tempdir().unwrap();
+        let recon = dir.path().join("r.png");
+        reconstruction_figure(&model, &eps, false, 1, &dev, &recon).unwrap();
+        let roll = dir.path().join("o.png");
+        rollout_figure(&model, &eps, false, 2, 5, 1, &dev, &roll).unwrap();
+        for (path, cols) in [(recon, 10), (roll, 5)] {
+            let bytes = std::fs::read(&path).unwrap();
+            assert_eq!(&bytes[1..4], b"PNG");
+            let w = u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]) as usize;
+            assert_eq!(w, cols * (6 * 4 + 6) + 6);
+        }
+        assert!(matches!(
+            rollout_figure(
+                &model,
+                &eps,
+                false,
+                18,
+                5,
+                1,
+                &dev,
+                &dir.path().join("x.png")
+            ),
+            Err(QualityError::Episodes(_))
+        ));
+    }
+}

@@ -1,0 +1,769 @@
+//! World-model training: the DreamerV2 ELBO over replayed random-policy sequences.
+//!
+//! Per minibatch of B windows of T steps (time-major, row `t*B + b`):
+//! ```text
+//! e_t   = enc(o_t)                                   all T*B rows at once
+//! h_t   = gru(img_in(s_{t-1}, a_{t-1}), h_{t-1})      h_0 = 0, s_{-1} = 0, a_{-1} = 0
+//! s_t   = onehot(k ~ q(.|h_t, e_t)) + q - sg(q)        straight-through sample (Gumbel-max)
+//! image = mean_{t,b} sum_o ln Bernoulli(o | dec(h_t, s_t))
+//! rew   = mean_{t,b} ln Cat(r_t | rew(h_t, s_t))
+//! kl    = a max(mean KL(sg(q)||p), free) + (1-a) max(mean KL(q||sg(p)), free),  p = p(.|h_t)
+//! loss  = -image - rew + kl_scale * kl
+//! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
+//! ```
+//! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
+//! a global norm (`g *= min(1, clip / ||g||_2)` over all of that optimiser's tensors).
+//! Minibatches and Gumbel noise come from `rng::stream(seed, 0, i, Purpose::Train)` streams and
+//! weights from a seeded ChaCha stream, so a run is a function of its configuration.
+
+use std::time::Instant;
+
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor, TensorData};
+use pepper_shared::env::{EnvConfig, EnvError, EnvKind, make_env};
+use pepper_shared::model::loss::{
+    balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices,
+};
+use pepper_shared::model::rssm::OneHotLatent;
+use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, ModelError, Rssm, TrainConfig};
+use pepper_shared::rng::{self, Purpose};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::collect::{self, Batch, Episode, Replay};
+
+/// Agent index of the held-out episodes used for the held-out loss during training.
+pub const HELDOUT_AGENT: u64 = 1 << 40;
+/// First agent index of the static-map episodes of the quality report.
+pub const EVAL_STATIC_AGENT: u64 = 2 << 40;
+/// Agent index of the volatile-map episodes of the quality report.
+pub const EVAL_VOLATILE_AGENT: u64 = 3 << 40;
+
+/// Everything a training run depends on; the snapshot name hashes all of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainInputs {
+    /// Model name, the prefix of the snapshot file.
+    pub name: String,
+    /// Run seed of data collection, initialisation and minibatches.
+    pub seed: u64,
+    /// The environment (its `volatility_every` is replaced by `train.volatility_every` for
+    /// collection; the quality report uses 0 and `train.volatility_every`).
+    pub env: EnvConfig,
+    /// Architecture.
+    pub model: ModelConfig,
+    /// Training settings.
+    pub train: TrainConfig,
+}
+
+impl TrainInputs {
+    /// Validates every section.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        self.env.validate().map_err(EnvError::from)?;
+        self.model.validate().map_err(ModelError::Config)?;
+        self.train.validate().map_err(ModelError::Config)?;
+        Ok(())
+    }
+
+    /// The first 8 hex digits of the sha256 of everything that changes the trained weights
+    /// (name, seed, env, model, train without `out_dir`, `log_every` and `eval`).
+    pub fn hash8(&self) -> String {
+        let mut key = self.clone();
+        key.train.out_dir = String::new();
+        key.train.log_every = 1;
+        key.train.eval = Default::default();
+        // Serialising plain config structs cannot fail; an empty key would only merge names.
+        let text = serde_json::to_string(&key).unwrap_or_default();
+        let mut h = pepper_shared::model::snapshot::sha256_hex(text.as_bytes());
+        h.truncate(8);
+        h
+    }
+
+    /// The training environment: the configured one with `volatility_every =
+    /// train.volatility_every` and random starts when volatile.
+    pub fn train_env(&self) -> EnvConfig {
+        let mut env = self.env.clone();
+        env.volatility_every = self.train.volatility_every;
+        env.random_start = Some(self.train.volatility_every > 0);
+        env
+    }
+
+    /// The static-map evaluation environment (fixed start).
+    pub fn static_env(&self) -> EnvConfig {
+        let mut env = self.env.clone();
+        env.volatility_every = 0;
+        env.random_start = Some(false);
+        env
+    }
+}
+
+/// The input sizes of the model for the environment `cfg`.
+pub fn input_dims(cfg: &EnvConfig) -> Result<InputDims, EnvError> {
+    let env = make_env(cfg, 0, 0)?;
+    Ok(InputDims {
+        obs_shape: env.obs_shape(),
+        num_actions: env.num_actions(),
+        reward_cats: env.num_categories(),
+        encoder: match cfg.kind {
+            EnvKind::FrozenLake => EncoderKind::Mlp,
+            EnvKind::TileWorld => EncoderKind::Conv,
+        },
+    })
+}
+
+/// Why training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The environment could not be built.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// The model could not be built.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// No stored episode is long enough for a window.
+    #[error("no episode has {0} steps for a training window")]
+    NoData(usize),
+    /// A loss became NaN or infinite.
+    #[error("training diverged at step {step}: loss {loss}")]
+    Diverged {
+        /// Update index.
+        step: u64,
+        /// The loss value.
+        loss: f32,
+    },
+}
+
+/// Loss terms of one minibatch (means per step; `image` and `reward` are log-likelihoods).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Losses {
+    /// The world-model loss `-image - reward + kl_scale * kl_loss`.
+    pub total: f32,
+    /// Image log-likelihood per step (sum over O).
+    pub image: f32,
+    /// Reward-category log-likelihood per step.
+    pub reward: f32,
+    /// Mean KL(post || prior) per step (nats, before free nats).
+    pub kl: f32,
+    /// The balanced, free-nats KL loss.
+    pub kl_loss: f32,
+    /// Ensemble loss (sum over members of the mean squared error).
+    pub ensemble: f32,
+    /// Global gradient norm of the world model before clipping (0 when not training).
+    pub grad_norm: f32,
+}
+
+/// The loss tensors of one minibatch.
+struct LossTensors {
+    model: Tensor<1>,
+    ensemble: Tensor<1>,
+    image: Tensor<1>,
+    reward: Tensor<1>,
+    kl: Tensor<1>,
+    kl_loss: Tensor<1>,
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_scalar::<f32>()
+}
+
+/// Onehot rows `[N, n]` of `idx` (each `< n`).
+fn onehot_rows(idx: &[usize], n: usize, dev: &Device) -> Tensor<2> {
+    let mut data = vec![0f32; idx.len() * n];
+    for (r, &i) in idx.iter().enumerate() {
+        data[r * n + i.min(n - 1)] = 1.0;
+    }
+    Tensor::from_data(TensorData::new(data, [idx.len(), n]), dev)
+}
+
+/// The ELBO and ensemble losses of `batch` under `model` (see the module docs).
+///
+/// Latent samples stay sparse ([`OneHotLatent`]): every layer reading `s` gathers V weight
+/// rows instead of multiplying a one-hot [N, S] matrix; the straight-through gradient still
+/// reaches the posterior probabilities.
+fn elbo(
+    model: &Rssm,
+    batch: &Batch,
+    cfg: &TrainConfig,
+    noise: &mut ChaCha8Rng,
+    dev: &Device,
+) -> LossTensors {
+    let sh = model.shape();
+    let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
+    let (v, k, s_len, a_len) = (
+        sh.latent_vars,
+        sh.latent_classes,
+        sh.stoch(),
+        sh.num_actions(),
+    );
+    let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), dev);
+    let act = onehot_rows(&batch.actions, a_len, dev);
+    let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
+    let embed = model.encode(obs.clone());
+
+    let mut h = Tensor::<2>::zeros([b, sh.deter], dev);
+    let mut prev: Option<OneHotLatent> = None;
+    let mut hs = Vec::with_capacity(t);
+    let mut posts = Vec::with_capacity(t);
+    let mut probs = Vec::with_capacity(t);
+    let mut classes = Vec::with_capacity(t * b * v);
+    for step in 0..t {
+        let a_prev = if step == 0 {
+            Tensor::<2>::zeros([b, a_len], dev)
+        } else {
+            act.clone().narrow(0, (step - 1) * b, b)
+        };
+        h = model.img_step_sparse(h, prev.as_ref(), a_prev);
+        let post = model.post_logits(h.clone(), embed.clone().narrow(0, step * b, b));
+        // s_t ~ q(s | h_t, e_t) by Gumbel-max; straight-through to p = softmax(post).
+        let idx = sample_indices(&post, noise);
+        let p = softmax(post.clone(), 2).reshape([b, s_len]);
+        prev = Some(OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev));
+        classes.extend_from_slice(&idx);
+        hs.push(h.clone());
+        posts.push(post);
+        probs.push(p);
+    }
+    let hs = Tensor::cat(hs, 0);
+    let posts = Tensor::cat(posts, 0);
+    let lat = OneHotLatent::new(&classes, t * b, v, k, Some(Tensor::cat(probs, 0)), dev);
+    let prior = model.prior_logits(hs.clone());
+
+    let image = bernoulli_log_lik(model.decode_sparse(hs.clone(), &lat), obs).mean();
+    let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats).mean();
+    let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);
+    let total = image.clone().neg() - reward.clone() + kl_loss.clone() * cfg.kl_scale;
+
+    // Ensemble: from sg(h_t, s_t) and a_t predict sg(e_{t+1}), t = 0..T-2.
+    let n = (t - 1) * b;
+    let lat_in = OneHotLatent::new(&classes[..n * v], n, v, k, None, dev);
+    let h_in = hs.narrow(0, 0, n).detach();
+    let target = embed.narrow(0, b, n).detach();
+    let ensemble = model
+        .ensemble_sparse(h_in, &lat_in, act.narrow(0, 0, n))
+        .into_iter()
+        .map(|p| (p - target.clone()).powi_scalar(2).mean())
+        .reduce(|x, y| x + y)
+        .unwrap_or_else(|| Tensor::zeros([1], dev));
+    LossTensors {
+        model: total,
+        ensemble,
+        image,
+        reward,
+        kl,
+        kl_loss,
+    }
+}
+
+/// Collects the ids of every float parameter.
+#[derive(Default)]
+struct Ids(Vec<ParamId>);
+
+impl ModuleVisitor for Ids {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.push(param.id);
+    }
+}
+
+/// Sums the squares of the gradients of the visited parameters.
+struct SquaredNorm<'a> {
+    grads: &'a GradientsParams,
+    parts: Vec<Tensor<1>>,
+}
+
+impl ModuleVisitor for SquaredNorm<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            self.parts.push(g.powi_scalar(2).sum());
+        }
+    }
+}
+
+/// Multiplies the gradients of the visited parameters by `scale`.
+struct Scale<'a> {
+    grads: &'a mut GradientsParams,
+    scale: f32,
+}
+
+impl ModuleVisitor for Scale<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.remove::<D>(param.id) {
+            self.grads.register::<D>(param.id, g.mul_scalar(self.scale));
+        }
+    }
+}
+
+/// Clips `grads` to global norm `clip`: `g *= min(1, clip / ||g||)`, `||g||^2 = sum of every
+/// squared element of every tensor`. Returns the norm before clipping.
+pub fn clip_global_norm<M: Module>(module: &M, grads: &mut GradientsParams, clip: f64) -> f32 {
+    let mut sq = SquaredNorm {
+        grads,
+        parts: Vec::new(),
+    };
+    module.visit(&mut sq);
+    let Some(total) = sq.parts.into_iter().reduce(|a, b| a + b) else {
+        return 0.0;
+    };
+    let norm = scalar(total).sqrt();
+    if norm.is_finite() && norm as f64 > clip {
+        let scale = (clip / (norm as f64 + 1e-6)) as f32;
+        module.visit(&mut Scale { grads, scale });
+    }
+    norm
+}
+
+/// Trains an [`Rssm`] on replayed sequences.
+pub struct Trainer {
+    model: Option<Rssm>,
+    opt_model: ModuleOptimizer,
+    opt_ens: ModuleOptimizer,
+    cfg: TrainConfig,
+    model_ids: Vec<ParamId>,
+    ens_ids: Vec<ParamId>,
+    batch_rng: ChaCha8Rng,
+    noise_rng: ChaCha8Rng,
+    device: Device,
+    step: u64,
+}
+
+impl Trainer {
+    /// A fresh model (weights from `seed`) on `device` with autodiff enabled.
+    pub fn new(
+        model_cfg: &ModelConfig,
+        dims: InputDims,
+        cfg: &TrainConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self, TrainError> {
+        cfg.validate().map_err(ModelError::Config)?;
+        let device = device.clone().autodiff();
+        let init_seed = rng::stream_seed(seed, 0, 2, Purpose::Train);
+        let model = Rssm::with_seed(model_cfg, dims, &device, init_seed)?;
+        let mut ens = Ids::default();
+        model.ensemble.visit(&mut ens);
+        let mut all = Ids::default();
+        model.visit(&mut all);
+        let model_ids = all.0.into_iter().filter(|id| !ens.0.contains(id)).collect();
+        let adam = AdamConfig::new().with_epsilon(cfg.adam_eps as f32);
+        Ok(Self {
+            model: Some(model),
+            opt_model: adam.init(),
+            opt_ens: adam.init(),
+            cfg: cfg.clone(),
+            model_ids,
+            ens_ids: ens.0,
+            batch_rng: rng::stream(seed, 0, 0, Purpose::Train),
+            noise_rng: rng::stream(seed, 0, 1, Purpose::Train),
+            device,
+            step: 0,
+        })
+    }
+
+    fn model_ref(&self) -> &Rssm {
+        // The model is only taken out for the duration of an optimiser step.
+        self.model
+            .as_ref()
+            .unwrap_or_else(|| unreachable!("model present between steps"))
+    }
+
+    /// Updates done so far.
+    pub fn steps_done(&self) -> u64 {
+        self.step
+    }
+
+    /// A copy of the model without autodiff, for inference and snapshots.
+    pub fn model(&self) -> Rssm {
+        self.model_ref().valid()
+    }
+
+    /// One update on a minibatch sampled from `replay`.
+    pub fn step(&mut self, replay: &Replay) -> Result<Losses, TrainError> {
+        let batch = replay
+            .sample(self.cfg.batch, self.cfg.seq_len, &mut self.batch_rng)
+            .ok_or(TrainError::NoData(self.cfg.seq_len))?;
+        self.step_on(&batch)
+    }
+
+    /// One update on `batch`.
+    pub fn step_on(&mut self, batch: &Batch) -> Result<Losses, TrainError> {
+        let model = self
+            .model
+            .take()
+            .unwrap_or_else(|| unreachable!("model present between steps"));
+        let l = elbo(&model, batch, &self.cfg, &mut self.noise_rng, &self.device);
+        let mut losses = Losses {
+            total: scalar(l.model.clone()),
+            image: scalar(l.image),
+            reward: scalar(l.reward),
+            kl: scalar(l.kl),
+            kl_loss: scalar(l.kl_loss),
+            ensemble: scalar(l.ensemble.clone()),
+            grad_norm: 0.0,
+        };
+        if !losses.total.is_finite() || !losses.ensemble.is_finite() {
+            self.model = Some(model);
+            let loss = if losses.total.is_finite() {
+                losses.ensemble
+            } else {
+                losses.total
+            };
+            return Err(TrainError::Diverged {
+                step: self.step,
+                loss,
+            });
+        }
+        let mut grads = (l.model + l.ensemble).backward();
+        let mut g_model = GradientsParams::from_params(&mut grads, &model, &self.model_ids);
+        let mut g_ens = GradientsParams::from_params(&mut grads, &model, &self.ens_ids);
+        losses.grad_norm = clip_global_norm(&model, &mut g_model, self.cfg.grad_clip);
+        clip_global_norm(&model, &mut g_ens, self.cfg.grad_clip);
+        let model = self.opt_model.step(self.cfg.lr, model, g_model);
+        let model = self.opt_ens.step(self.cfg.ensemble_lr, model, g_ens);
+        self.model = Some(model);
+        self.step += 1;
+        Ok(losses)
+    }
+
+    /// Losses of `batch` without updating (no gradient), with the noise stream `noise`.
+    pub fn evaluate(&self, batch: &Batch, noise: &mut ChaCha8Rng) -> Losses {
+        let model = self.model();
+        let dev = model
+            .devices()
+            .first()
+            .cloned()
+            .unwrap_or_else(Device::flex);
+        evaluate(&model, batch, &self.cfg, noise, &dev)
+    }
+}
+
+/// Losses of `batch` under `model` (no update).
+pub fn evaluate(
+    model: &Rssm,
+    batch: &Batch,
+    cfg: &TrainConfig,
+    noise: &mut ChaCha8Rng,
+    dev: &Device,
+) -> Losses {
+    let l = elbo(model, batch, cfg, noise, dev);
+    Losses {
+        total: scalar(l.model),
+        image: scalar(l.image),
+        reward: scalar(l.reward),
+        kl: scalar(l.kl),
+        kl_loss: scalar(l.kl_loss),
+        ensemble: scalar(l.ensemble),
+        grad_norm: 0.0,
+    }
+}
+
+/// What the progress callback sees after each update.
+#[derive(Debug, Clone, Copy)]
+pub struct Progress {
+    /// Updates done.
+    pub step: u64,
+    /// Updates planned.
+    pub total: u64,
+    /// Losses of the last update.
+    pub losses: Losses,
+    /// Held-out losses, on steps that are a multiple of `train.log_every` (and the last).
+    pub heldout: Option<Losses>,
+    /// Seconds since the first update started.
+    pub elapsed_s: f64,
+}
+
+/// One logged point of the loss curve.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// Updates done.
+    pub step: u64,
+    /// Seconds since training started.
+    pub elapsed_s: f64,
+    /// Mean training losses since the previous point.
+    pub train: Losses,
+    /// Held-out losses.
+    pub heldout: Losses,
+}
+
+/// The result of [`train_world_model`].
+pub struct Trained {
+    /// The trained model (no autodiff).
+    pub model: Rssm,
+    /// Input sizes.
+    pub dims: InputDims,
+    /// Loss curve.
+    pub curve: Vec<CurvePoint>,
+    /// Seconds spent collecting data.
+    pub collect_s: f64,
+    /// Seconds spent in updates (including held-out evaluations).
+    pub train_s: f64,
+    /// Updates done (fewer than `train.steps` when stopped early).
+    pub steps: u64,
+    /// Updates per second (updates / time in updates alone).
+    pub updates_per_s: f64,
+    /// Stored training steps.
+    pub data_steps: usize,
+}
+
+/// The held-out episodes (never trained on) of `inputs`, from the training environment.
+pub fn heldout_episodes(inputs: &TrainInputs) -> Result<Vec<Episode>, TrainError> {
+    Ok(collect::collect(
+        &inputs.train_env(),
+        inputs.seed,
+        HELDOUT_AGENT,
+        0,
+        inputs.train.heldout_episodes,
+        inputs.train.episode_len,
+    )?)
+}
+
+/// Collects random-policy data, trains for `train.steps` updates and returns the model and its
+/// loss curve. `on_progress` sees every update; `on_checkpoint` sees the model (without
+/// autodiff) every `train.log_every` updates and after the last, and stops training early by
+/// returning `true`.
+pub fn train_world_model(
+    inputs: &TrainInputs,
+    device: &Device,
+    on_progress: &mut dyn FnMut(&Progress),
+    on_checkpoint: &mut dyn FnMut(u64, &Rssm) -> bool,
+) -> Result<Trained, TrainError> {
+    inputs.validate()?;
+    let tc = &inputs.train;
+    let env = inputs.train_env();
+    let dims = input_dims(&env)?;
+    let t0 = Instant::now();
+    let episodes = collect::collect(&env, inputs.seed, 0, 0, tc.collect_episodes, tc.episode_len)?;
+    let replay = Replay::new(episodes);
+    let heldout = Replay::new(heldout_episodes(inputs)?);
+    let collect_s = t0.elapsed().as_secs_f64();
+    tracing::info!(
+        episodes = replay.episodes().len(),
+        steps = replay.steps(),
+        seconds = collect_s,
+        "collected random-policy episodes"
+    );
+
+    let mut trainer = Trainer::new(&inputs.model, dims, tc, inputs.seed, device)?;
+    let mut heldout_rng = rng::stream(inputs.seed, HELDOUT_AGENT, 0, Purpose::Train);
+    let mut curve = Vec::new();
+    let mut acc = Losses::default();
+    let mut acc_n = 0u32;
+    let mut update_s = 0f64;
+    let start = Instant::now();
+    let mut stop = false;
+    let mut done = 0;
+    for step in 1..=tc.steps {
+        let u0 = Instant::now();
+        let losses = trainer.step(&replay)?;
+        update_s += u0.elapsed().as_secs_f64();
+        add(&mut acc, &losses);
+        acc_n += 1;
+        let heldout_now = step.is_multiple_of(tc.log_every) || step == tc.steps;
+        let heldout_losses = if heldout_now {
+            let batch = heldout
+                .sample(tc.batch, tc.seq_len, &mut heldout_rng)
+                .ok_or(TrainError::NoData(tc.seq_len))?;
+            let mut noise = rng::stream(inputs.seed, HELDOUT_AGENT, step, Purpose::Train);
+            let h = trainer.evaluate(&batch, &mut noise);
+            let train = scaled(&acc, 1.0 / acc_n as f32);
+            let elapsed_s = start.elapsed().as_secs_f64();
+            tracing::info!(
+                step,
+                elapsed_s,
+                loss = train.total,
+                image = train.image,
+                reward = train.reward,
+                kl = train.kl,
+                ensemble = train.ensemble,
+                grad_norm = train.grad_norm,
+                heldout_loss = h.total,
+                heldout_image = h.image,
+                heldout_reward = h.reward,
+                "world-model training"
+            );
+            curve.push(CurvePoint {
+                step,
+                elapsed_s,
+                train,
+                heldout: h,
+            });
+            stop = on_checkpoint(step, &trainer.model());
+            acc = Losses::default();
+            acc_n = 0;
+            Some(h)
+        } else {
+            None
+        };
+        on_progress(&Progress {
+            step,
+            total: tc.steps,
+            losses,
+            heldout: heldout_losses,
+            elapsed_s: start.elapsed().as_secs_f64(),
+        });
+        done = step;
+        if stop {
+            tracing::info!(step, "training stopped early");
+            break;
+        }
+    }
+    let train_s = start.elapsed().as_secs_f64();
+    Ok(Trained {
+        model: trainer.model(),
+        dims,
+        curve,
+        collect_s,
+        train_s,
+        steps: done,
+        updates_per_s: if update_s > 0.0 {
+            done as f64 / update_s
+        } else {
+            0.0
+        },
+        data_steps: replay.steps(),
+    })
+}
+
+fn add(acc: &mut Losses, l: &Losses) {
+    acc.total += l.total;
+    acc.image += l.image;
+    acc.reward += l.reward;
+    acc.kl += l.kl;
+    acc.kl_loss += l.kl_loss;
+    acc.ensemble += l.ensemble;
+    acc.grad_norm += l.grad_norm;
+}
+
+fn scaled(l: &Losses, f: f32) -> Losses {
+    Losses {
+        total: l.total * f,
+        image: l.image * f,
+        reward: l.reward * f,
+        kl: l.kl * f,
+        kl_loss: l.kl_loss * f,
+        ensemble: l.ensemble * f,
+        grad_norm: l.grad_norm * f,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::collect::tests::corridor_episodes;
+    use rand::SeedableRng;
+
+    fn tiny_model() -> ModelConfig {
+        ModelConfig {
+            latent_vars: 4,
+            latent_classes: 4,
+            deter: 16,
+            hidden: 16,
+            embed: 16,
+            ensemble: 2,
+            ensemble_hidden: 16,
+        }
+    }
+
+    fn corridor_dims() -> InputDims {
+        InputDims {
+            obs_shape: [2, 1, 6],
+            num_actions: 2,
+            reward_cats: 2,
+            encoder: EncoderKind::Mlp,
+        }
+    }
+
+    fn tiny_train() -> TrainConfig {
+        TrainConfig {
+            batch: 8,
+            seq_len: 8,
+            lr: 3e-3,
+            ensemble_lr: 3e-3,
+            episode_len: 16,
+            ..TrainConfig::default()
+        }
+    }
+
+    #[test]
+    fn the_loss_of_a_tiny_model_falls_on_a_tiny_data_set() {
+        let replay = Replay::new(corridor_episodes(16, 16));
+        let dev = Device::flex();
+        let mut tr = Trainer::new(&tiny_model(), corridor_dims(), &tiny_train(), 5, &dev).unwrap();
+        let mut fixed = ChaCha8Rng::seed_from_u64(1);
+        let batch = replay.sample(8, 8, &mut fixed).unwrap();
+        let before = tr.evaluate(&batch, &mut ChaCha8Rng::seed_from_u64(2));
+        let mut last = Losses::default();
+        for _ in 0..150 {
+            last = tr.step(&replay).unwrap();
+        }
+        let after = tr.evaluate(&batch, &mut ChaCha8Rng::seed_from_u64(2));
+        assert!(after.total < 0.5 * before.total, "{before:?} -> {after:?}");
+        assert!(
+            after.image > before.image && after.reward > before.reward,
+            "{before:?} -> {after:?}"
+        );
+        // The ensemble learnt its targets: a fresh ensemble on the trained model does worse.
+        let mut fresh = tr.model();
+        fresh.ensemble = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 99)
+            .unwrap()
+            .ensemble;
+        let cfg = tiny_train();
+        let trained = evaluate(
+            &tr.model(),
+            &batch,
+            &cfg,
+            &mut ChaCha8Rng::seed_from_u64(2),
+            &dev,
+        );
+        let untrained = evaluate(
+            &fresh,
+            &batch,
+            &cfg,
+            &mut ChaCha8Rng::seed_from_u64(2),
+            &dev,
+        );
+        assert!(
+            trained.ensemble < 0.5 * untrained.ensemble,
+            "{trained:?} vs {untrained:?}"
+        );
+        assert!(last.grad_norm > 0.0);
+        assert_eq!(tr.steps_done(), 150);
+    }
+
+    #[test]
+    fn training_is_reproducible_from_the_seed() {
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let dev = Device::flex();
+        let run = |seed| {
+            let mut tr =
+                Trainer::new(&tiny_model(), corridor_dims(), &tiny_train(), seed, &dev).unwrap();
+            let l: Vec<f32> = (0..5).map(|_| tr.step(&replay).unwrap().total).collect();
+            (
+                l,
+                pepper_shared::model::Snapshot::encode(&tr.model(), &tiny_model(), corridor_dims())
+                    .unwrap(),
+            )
+        };
+        let (a, sa) = run(3);
+        let (b, sb) = run(3);
+        let (c, _) = run(4);
+        assert_eq!(a, b);
+        assert_eq!(sa, sb);
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn global_norm_clipping_scales_all_gradients_together() {
+        let dev = Device::flex().autodiff();
+        let m = Rssm::new(&tiny_model(), corridor_dims(), &dev).unwrap();
+        let x = Tensor::<2>::ones([3, 12], &dev);
+        let loss = m.encode(x).sum() * 100.0;
+        let mut grads = GradientsParams::from_grads(loss.backward(), &m);
+        let before = clip_global_norm(&m, &mut grads, 1e9);
+        assert!(before > 1.0);
+        let n1 = clip_global_norm(&m, &mut grads, 1.0);
+        assert!((n1 - before).abs() < 1e-3 * before);
+        let n2 = clip_global_norm(&m, &mut grads, 1e9);
+        assert!((n2 - 1.0).abs() < 1e-3, "norm after clipping: {n2}");
+    }
+}
