@@ -3,6 +3,7 @@
 //! # Layout
 //! - [`cli`]: the clap command tree and dispatch (`pepper <command>`).
 //! - [`env_cmd`]: `pepper env` (render and replay environments).
+//! - [`train_cmd`]: `pepper train` (train or reuse a world-model snapshot, quality report).
 //! - [`model`]: input sizes, devices, and the planning model decoded from a snapshot.
 //! - [`run`]: run directories, assignments, the in-process runtime, the run summary.
 
@@ -10,3 +11,4 @@ pub mod cli;
 pub mod env_cmd;
 pub mod model;
 pub mod run;
+pub mod train_cmd;

@@ -1,9 +1,15 @@
 //! The learner: world-model training, the preference store, checkpoints.
 //!
 //! # Layout
+//! - [`collect`]: random-policy episodes and sequence replay for world-model training.
+//! - [`train`]: the ELBO training loop of the RSSM world model.
+//! - [`quality`]: the world model's quality report on held-out episodes, with figures.
 //! - [`store`]: every agent's Dirichlet preferences, applied exactly once per episode, with
 //!   per-agent records and atomic checkpoints in the run directory.
 //! - [`role`]: the learner's message loop (publish snapshot and preferences, apply histories).
 
+pub mod collect;
+pub mod quality;
 pub mod role;
 pub mod store;
+pub mod train;
