@@ -25,6 +25,7 @@ pub use planner::{Decision, PlanError, Planner, PlannerConfig, ScoreSummary, Ter
 
 use crate::config::ConfigError;
 use crate::infer::kernels::ln;
+use crate::infer::simd;
 
 /// Probabilities are floored at this value before taking logarithms.
 pub const PROB_FLOOR: f32 = 1e-30;
@@ -36,13 +37,7 @@ pub const PROB_FLOOR: f32 = 1e-30;
 /// contribute 0; `p` is floored at [`PROB_FLOOR`]. Enters `G` as `-IG_s`.
 #[inline]
 pub fn state_info_gain(post: &[f32], prior: &[f32]) -> f32 {
-    let mut kl = 0.0;
-    for (&q, &p) in post.iter().zip(prior) {
-        if q > 0.0 {
-            kl += q * (ln(q) - ln(p.max(PROB_FLOOR)));
-        }
-    }
-    kl
+    simd::kl_sum(post, prior, PROB_FLOOR)
 }
 
 /// Parameter information gain (Eq. 4c / 5c), approximated by the disagreement of the deep
@@ -102,13 +97,7 @@ pub fn reward_utility(reward_probs: &[f32], ln_c_tilde: &[f32]) -> f32 {
 /// contributes about 0). Enters `G` as `+H`.
 #[inline]
 pub fn ambiguity(obs_probs: &[f32]) -> f32 {
-    let mut h = 0.0;
-    for &p in obs_probs {
-        let p = p.clamp(PROB_FLOOR, 1.0 - 1e-7);
-        let q = 1.0 - p;
-        h -= p * ln(p) + q * ln(q);
-    }
-    h
+    simd::bernoulli_entropy_sum(obs_probs, PROB_FLOOR)
 }
 
 /// State risk (Eq. 5b) for the sampled state `s`, summed over variables:
@@ -146,6 +135,15 @@ pub enum Objective {
 }
 
 impl Objective {
+    /// The objective's name as written in configs (`efe`, `reward`, `state`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Objective::Efe => "efe",
+            Objective::Reward => "reward",
+            Objective::State => "state",
+        }
+    }
+
     /// Which terms `G` uses under this objective.
     pub fn uses(self) -> TermSet {
         match self {

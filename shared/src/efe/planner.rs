@@ -9,11 +9,11 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{
-    Objective, PrefSample, TermWeights, Terms, ambiguity, free_energy, parameter_info_gain,
-    reward_utility, state_info_gain, state_risk,
+    Objective, PrefSample, TermSet, TermWeights, Terms, ambiguity, free_energy,
+    parameter_info_gain, reward_utility, state_info_gain, state_risk,
 };
 use crate::config::ConfigError;
-use crate::infer::{Belief, Imagination, ImaginedStep};
+use crate::infer::{Belief, Imagination, ImaginedStep, Needs};
 
 /// Largest accepted `planner.candidates`.
 pub const MAX_CANDIDATES: usize = 1 << 16;
@@ -175,6 +175,29 @@ impl Planner {
         })
     }
 
+    /// The terms this planner computes: those its objective uses with a non-zero weight.
+    pub fn terms(&self) -> TermSet {
+        let w = &self.weights;
+        let uses = self.objective.uses();
+        TermSet {
+            state_ig: uses.state_ig && w.state_info_gain != 0.0,
+            param_ig: uses.param_ig && w.parameter_info_gain != 0.0,
+            reward: uses.reward && w.reward != 0.0,
+            ambiguity: uses.ambiguity && w.ambiguity != 0.0,
+            risk: uses.risk && w.risk != 0.0,
+        }
+    }
+
+    /// The optional imagination outputs these terms read.
+    pub fn needs(&self) -> Needs {
+        let t = self.terms();
+        Needs {
+            posterior: t.state_ig,
+            observation: t.ambiguity,
+            reward: t.reward,
+        }
+    }
+
     /// Plans one action from `belief`.
     ///
     /// Random draws, all from `rng` (the agent's planner stream) and in this order: the `N*H`
@@ -231,12 +254,13 @@ impl Planner {
         }
 
         let w = &self.weights;
-        let uses = self.objective.uses();
-        let want_sig = uses.state_ig && w.state_info_gain != 0.0;
-        let want_pig = uses.param_ig && w.parameter_info_gain != 0.0;
-        let want_rew = uses.reward && w.reward != 0.0;
-        let want_amb = uses.ambiguity && w.ambiguity != 0.0;
-        let want_risk = uses.risk && w.risk != 0.0;
+        let TermSet {
+            state_ig: want_sig,
+            param_ig: want_pig,
+            reward: want_rew,
+            ambiguity: want_amb,
+            risk: want_risk,
+        } = self.terms();
 
         let (s_len, v, o, c) = (
             dims.stoch(),
@@ -246,6 +270,11 @@ impl Planner {
         );
         let mut rollouts = model.begin(belief, n);
         let mut out = ImaginedStep::new(&dims, n);
+        out.needs = Needs {
+            posterior: want_sig,
+            observation: want_amb,
+            reward: want_rew,
+        };
         let mut g_sum = vec![0.0f32; n];
         let mut term_sum = vec![Terms::default(); n];
         for tau in 0..horizon {

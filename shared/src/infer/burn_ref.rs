@@ -164,17 +164,22 @@ impl Imagination for BurnModel {
         sample_categorical(&out.prior_probs, d.latent_classes, rng, &mut out.sample);
         r.s.copy_from_slice(&out.sample);
         let s_flat = self.one_hot_latent(&r.s, n);
-        let obs = sigmoid(self.rssm.decode_logits(h.clone(), s_flat.clone()));
-        copy_into(obs.clone(), &mut out.obs_probs);
-        copy_into(
-            softmax(self.rssm.reward_logits(h.clone(), s_flat), 1),
-            &mut out.reward_probs,
-        );
-        let e = self.rssm.encode(obs);
-        copy_into(
-            softmax(self.rssm.post_logits(h.clone(), e), 2),
-            &mut out.post_probs,
-        );
+        let needs = out.needs;
+        if needs.reward {
+            let reward = self.rssm.reward_logits(h.clone(), s_flat.clone());
+            copy_into(softmax(reward, 1), &mut out.reward_probs);
+        }
+        if needs.observation || needs.posterior {
+            let obs = sigmoid(self.rssm.decode_logits(h.clone(), s_flat));
+            copy_into(obs.clone(), &mut out.obs_probs);
+            if needs.posterior {
+                let e = self.rssm.encode(obs);
+                copy_into(
+                    softmax(self.rssm.post_logits(h.clone(), e), 2),
+                    &mut out.post_probs,
+                );
+            }
+        }
         copy_into(h, &mut r.h);
     }
 }
@@ -182,6 +187,7 @@ impl Imagination for BurnModel {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::infer::Needs;
     use crate::infer::fast::FastModel;
     use crate::model::{EncoderKind, InputDims, ModelConfig};
     use crate::rng::{Purpose, stream};
@@ -350,6 +356,86 @@ mod tests {
             same * 100 >= rows * 99,
             "samples agreed on {same} of {rows} rollouts"
         );
+    }
+
+    #[test]
+    fn partial_needs_leave_the_needed_outputs_unchanged() {
+        let cfg = ModelConfig {
+            latent_vars: 3,
+            latent_classes: 5,
+            deter: 7,
+            hidden: 6,
+            embed: 5,
+            ensemble: 3,
+            ensemble_hidden: 4,
+        };
+        let input = InputDims {
+            obs_shape: [5, 2, 3],
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        };
+        let (fast, burn) = models(&cfg, input, 12);
+        let d = fast.dims();
+        let mut b = Belief::initial(&d);
+        fast.observe(
+            &mut b,
+            None,
+            &vec![0.5; d.obs_len],
+            &mut stream(1, 0, 0, Purpose::Latent),
+        );
+        let actions = [0, 1, 2, 3, 1];
+        let models: [&dyn Imagination; 2] = [&fast, &burn];
+        for model in models {
+            let mut full = ImaginedStep::new(&d, 5);
+            let mut r = model.begin(&b, 5);
+            model.step(
+                &mut r,
+                &actions,
+                &mut stream(2, 0, 0, Purpose::Latent),
+                &mut full,
+            );
+            for needs in [
+                Needs {
+                    posterior: false,
+                    observation: true,
+                    reward: false,
+                },
+                Needs {
+                    posterior: true,
+                    observation: false,
+                    reward: false,
+                },
+                Needs {
+                    posterior: false,
+                    observation: false,
+                    reward: true,
+                },
+            ] {
+                let mut part = ImaginedStep::new(&d, 5);
+                part.needs = needs;
+                let mut r2 = model.begin(&b, 5);
+                model.step(
+                    &mut r2,
+                    &actions,
+                    &mut stream(2, 0, 0, Purpose::Latent),
+                    &mut part,
+                );
+                assert_eq!(r2.h, r.h);
+                assert_eq!(part.sample, full.sample);
+                assert_eq!(part.prior_probs, full.prior_probs);
+                assert_eq!(part.ensemble_pred, full.ensemble_pred);
+                if needs.observation {
+                    assert_eq!(part.obs_probs, full.obs_probs);
+                }
+                if needs.posterior {
+                    assert_eq!(part.post_probs, full.post_probs);
+                }
+                if needs.reward {
+                    assert_eq!(part.reward_probs, full.reward_probs);
+                }
+            }
+        }
     }
 
     #[test]

@@ -23,11 +23,11 @@ use rand_chacha::ChaCha8Rng;
 use crate::model::ModelConfig;
 use crate::model::rssm::{GRU_NORM_EPS, Rssm};
 
-use super::kernels::{
-    Threads, elu, elu_rows, fill_rows, gather_add, gather_rows_add, layer_norm_rows, matmul,
-    sample_categorical, sigmoid, softmax_groups_inplace, tanh,
+use super::kernels::{Threads, fill_rows, gather_rows_add, matmul, sample_categorical};
+use super::simd::{
+    elu, elu_rows, gather_add, gru_gates, layer_norm_rows, sigmoid, softmax_groups_inplace,
 };
-use super::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts, Scratch};
+use super::{Belief, Dims, Imagination, ImaginedStep, Needs, Observed, Rollouts, Scratch};
 
 /// Errors building a [`FastModel`].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -600,9 +600,9 @@ impl FastModel {
         (self.hid, self.ens_hid)
     }
 
-    /// Floating-point operations of the matrix products of one imagined step for `n` rollouts
-    /// (`2 m n k` per product; gathers not counted), and the `(m, n, k)` shapes of those products.
-    pub fn step_matmul_shapes(&self, n: usize) -> Vec<(usize, usize, usize)> {
+    /// The `(m, n, k)` shapes of the matrix products of one imagined step for `n` rollouts when
+    /// the outputs `needs` are wanted (gathers not included; each product costs `2 m n k` flops).
+    pub fn step_matmul_shapes(&self, n: usize, needs: Needs) -> Vec<(usize, usize, usize)> {
         let d = &self.dims;
         let (hid, he, hd) = (self.hid, self.ens_hid, d.deter);
         let mut v = vec![
@@ -610,14 +610,20 @@ impl FastModel {
             (n, 3 * hd, hid + hd),    // GRU
             (n, 4 * hid, hd),         // heads
             (n, d.stoch(), hid),      // prior logits
-            (n, hid, hid),            // dec2
-            (n, d.obs_len, hid),      // dec3
-            (n, d.reward_cats, hid),  // reward2
-            (n, hid, d.obs_len),      // enc1
-            (n, d.embed, hid),        // enc2
-            (n, hid, d.embed),        // post1, embedding rows
-            (n, d.stoch(), hid),      // posterior logits
         ];
+        if needs.observation || needs.posterior {
+            v.push((n, hid, hid)); // dec2
+            v.push((n, d.obs_len, hid)); // dec3
+        }
+        if needs.reward {
+            v.push((n, d.reward_cats, hid)); // reward2
+        }
+        if needs.posterior {
+            v.push((n, hid, d.obs_len)); // enc1
+            v.push((n, d.embed, hid)); // enc2
+            v.push((n, hid, d.embed)); // post1, embedding rows
+            v.push((n, d.stoch(), hid)); // posterior logits
+        }
         for _ in 0..d.ensemble {
             v.push((n, he, he));
             v.push((n, d.embed, he));
@@ -733,18 +739,7 @@ impl FastModel {
             self.ln_beta.as_deref(),
             self.ln_eps,
         );
-        for i in 0..n {
-            let p = &f.parts[i * 3 * hd..(i + 1) * 3 * hd];
-            let (reset, rest) = p.split_at(hd);
-            let (cand, update) = rest.split_at(hd);
-            let hrow = &mut h[i * hd..(i + 1) * hd];
-            for j in 0..hd {
-                let r = sigmoid(reset[j]);
-                let c = tanh(r * cand[j]);
-                let u = sigmoid(update[j] - 1.0);
-                hrow[j] = u * c + (1.0 - u) * hrow[j];
-            }
-        }
+        gru_gates(&f.parts[..n * 3 * hd], &mut h[..n * hd], hd);
     }
 
     /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, 4Hh]`; then the prior:
@@ -906,38 +901,53 @@ impl Imagination for FastModel {
         r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
 
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.
-        let wh = 4 * hid;
-        gather_add(
-            &mut f.heads[hid..],
-            wh,
-            &r.s[..n * v],
-            v,
-            d.latent_classes,
-            &self.heads_s,
-            2 * hid,
-            2 * hid,
-        );
-        elu_rows(&mut f.heads[hid..], wh, n, 2 * hid);
-        self.dec2
-            .forward(t, n, &f.heads[hid..], wh, &mut f.tmp, hid);
-        elu(&mut f.tmp[..n * hid]);
-        self.dec3
-            .forward(t, n, &f.tmp, hid, &mut out.obs_probs, d.obs_len);
-        for x in &mut out.obs_probs[..n * d.obs_len] {
-            *x = sigmoid(*x);
+        let needs = out.needs;
+        let decode = needs.observation || needs.posterior;
+        let (c0, c1) = match (decode, needs.reward) {
+            (true, true) => (hid, 3 * hid),
+            (true, false) => (hid, 2 * hid),
+            (false, true) => (2 * hid, 3 * hid),
+            (false, false) => (hid, hid),
+        };
+        if c1 > c0 {
+            let wh = 4 * hid;
+            gather_add(
+                &mut f.heads[c0..],
+                wh,
+                &r.s[..n * v],
+                v,
+                d.latent_classes,
+                &self.heads_s[c0 - hid..],
+                2 * hid,
+                c1 - c0,
+            );
+            elu_rows(&mut f.heads[c0..], wh, n, c1 - c0);
         }
-        self.reward2.forward(
-            t,
-            n,
-            &f.heads[2 * hid..],
-            wh,
-            &mut out.reward_probs,
-            d.reward_cats,
-        );
-        softmax_groups_inplace(&mut out.reward_probs[..n * d.reward_cats], d.reward_cats);
-
+        if decode {
+            let wh = 4 * hid;
+            self.dec2
+                .forward(t, n, &f.heads[hid..], wh, &mut f.tmp, hid);
+            elu(&mut f.tmp[..n * hid]);
+            self.dec3
+                .forward(t, n, &f.tmp, hid, &mut out.obs_probs, d.obs_len);
+            sigmoid(&mut out.obs_probs[..n * d.obs_len]);
+        }
+        if needs.reward {
+            let wh = 4 * hid;
+            self.reward2.forward(
+                t,
+                n,
+                &f.heads[2 * hid..],
+                wh,
+                &mut out.reward_probs,
+                d.reward_cats,
+            );
+            softmax_groups_inplace(&mut out.reward_probs[..n * d.reward_cats], d.reward_cats);
+        }
         // Posterior from re-encoding the decoder mean.
-        self.posterior(f, n, &out.obs_probs[..n * d.obs_len], &mut out.post_probs);
+        if needs.posterior {
+            self.posterior(f, n, &out.obs_probs[..n * d.obs_len], &mut out.post_probs);
+        }
         r.scratch = scratch;
     }
 }

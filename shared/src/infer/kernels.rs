@@ -142,7 +142,7 @@ pub fn gather_add(
     w_rs: usize,
     d: usize,
 ) {
-    let n = if v == 0 { 0 } else { s.len() / v };
+    let n = s.len().checked_div(v).unwrap_or(0);
     assert!(dst.len() >= span(n, d, dst_rs) && w.len() >= span(v * k, d, w_rs));
     for i in 0..n {
         let out = &mut dst[i * dst_rs..i * dst_rs + d];
@@ -197,7 +197,7 @@ pub fn exp(x: f32) -> f32 {
     y = y * r + 8.333_452e-3;
     y = y * r + 4.166_579_6e-2;
     y = y * r + 1.666_666_5e-1;
-    y = y * r + 5.000_000_1e-1;
+    y = y * r + 0.5;
     y = y * z + r + 1.0;
     // n is an integer in [-126, 127] here, so the biased exponent is in [1, 254].
     let bits = ((n as i32 + 127) as u32) << 23;
@@ -211,7 +211,8 @@ pub fn exp(x: f32) -> f32 {
 #[inline(always)]
 pub fn ln(x: f32) -> f32 {
     const LN2: f32 = std::f32::consts::LN_2;
-    let x = x.max(1e-37).min(f32::MAX);
+    // NaN fails the comparison and is treated like 0.
+    let x = if x >= 1e-37 { x.min(f32::MAX) } else { 1e-37 };
     let bits = x.to_bits();
     // Exponent relative to a mantissa in [sqrt(1/2), sqrt(2)): shift by the bits of sqrt(1/2).
     let off = bits.wrapping_sub(0x3f35_04f3);
@@ -333,9 +334,17 @@ pub fn softmax_groups_inplace(x: &mut [f32], k: usize) {
     }
 }
 
+/// Sum of 8 values as a balanced tree.
+#[inline(always)]
+fn sum8(c: &[f32]) -> f32 {
+    ((c[0] + c[1]) + (c[2] + c[3])) + ((c[4] + c[5]) + (c[6] + c[7]))
+}
+
 /// One class per group of `k` probabilities by inverse CDF: one uniform `u ~ U[0, 1)` per group
-/// (in order), the class is the first `j` with `sum_{i<=j} p_i > u * sum_i p_i` (the last class
-/// with non-zero mass if rounding leaves none). `probs: [G*k]` -> `out: [G]`.
+/// (in order); the class is the first `j` whose running sum exceeds `u * total`, where running
+/// sums and `total` add the probabilities in blocks of 8 (each block summed as a balanced tree,
+/// then value by value inside the block that crosses the target); if rounding leaves no such `j`,
+/// the last class with non-zero mass. `probs: [G*k]` -> `out: [G]`.
 ///
 /// Every [`super::Imagination`] implementation samples through this function, so two models
 /// with the same probabilities and the same stream draw the same classes.
@@ -344,24 +353,31 @@ pub fn sample_categorical(probs: &[f32], k: usize, rng: &mut ChaCha8Rng, out: &m
     if k == 0 {
         return;
     }
+    let blocks = k / 8;
     for (p, o) in probs.chunks_exact(k).zip(out.iter_mut()) {
         let u: f32 = rng.random();
-        let total: f32 = p.iter().sum();
+        let (head, tail) = p.split_at(blocks * 8);
+        let total: f32 = head.chunks_exact(8).map(sum8).sum::<f32>() + tail.iter().sum::<f32>();
         let target = u * total;
         let mut acc = 0.0;
-        let mut pick = None;
-        let mut last_nonzero = 0;
-        for (j, &pj) in p.iter().enumerate() {
-            if pj > 0.0 {
-                last_nonzero = j;
+        let mut j = 0;
+        for c in head.chunks_exact(8) {
+            let cs = sum8(c);
+            if acc + cs > target {
+                break;
             }
+            acc += cs;
+            j += 8;
+        }
+        let mut pick = None;
+        for (i, &pj) in p.iter().enumerate().skip(j) {
             acc += pj;
             if acc > target {
-                pick = Some(j);
+                pick = Some(i);
                 break;
             }
         }
-        let j = pick.unwrap_or(last_nonzero);
+        let j = pick.unwrap_or_else(|| p.iter().rposition(|&x| x > 0.0).unwrap_or(0));
         *o = u16::try_from(j).unwrap_or(u16::MAX);
     }
 }
@@ -397,7 +413,14 @@ mod tests {
         }
         assert!(worst < 3e-7, "worst error {worst}");
         for x in [
-            0.5_f32, 0.70710677, 0.7071068, 1.0, 1.4142135, 2.0, 0.999_999, 1.000_001,
+            0.5_f32,
+            std::f32::consts::FRAC_1_SQRT_2,
+            std::f32::consts::FRAC_1_SQRT_2.next_up(),
+            1.0,
+            std::f32::consts::SQRT_2,
+            2.0,
+            0.999_999,
+            1.000_001,
         ] {
             assert!(
                 (ln(x) - x.ln()).abs() < 3e-7,

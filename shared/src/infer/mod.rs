@@ -16,9 +16,11 @@
 //! `M` ensemble members, `E` embedding size. The flattened latent index is `v*K + k`. All batched
 //! buffers are row-major with the rollout index outermost (ensemble: member outermost).
 
+pub mod bench;
 pub mod burn_ref;
 pub mod fast;
 pub mod kernels;
+pub mod simd;
 pub mod tabular;
 
 use rand_chacha::ChaCha8Rng;
@@ -157,6 +159,31 @@ pub struct ImaginedStep {
     pub reward_probs: Vec<f32>,
     /// `[M*N*E]` each member's prediction of `enc(o')` from `(h, s, a)` (member outermost).
     pub ensemble_pred: Vec<f32>,
+    /// Which optional outputs the caller reads (default: all). An implementation may leave the
+    /// buffers of outputs not needed unchanged; `prior_probs`, `sample` and `ensemble_pred` are
+    /// always filled.
+    pub needs: Needs,
+}
+
+/// The optional outputs of an imagined step a caller needs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Needs {
+    /// `post_probs` (re-encoding the decoder mean and the posterior).
+    pub posterior: bool,
+    /// `obs_probs`.
+    pub observation: bool,
+    /// `reward_probs`.
+    pub reward: bool,
+}
+
+impl Default for Needs {
+    fn default() -> Self {
+        Self {
+            posterior: true,
+            observation: true,
+            reward: true,
+        }
+    }
 }
 
 impl ImaginedStep {

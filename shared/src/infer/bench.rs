@@ -1,0 +1,431 @@
+//! Benchmark W1 (DESIGN section 11): one planner decision at FrozenLake paper scale.
+//!
+//! `N = 256` candidates, `H = 15`, GRU 200, hidden 200, latents 50 x 64, observation 16x16x5,
+//! 4 reward categories, ensemble 5 (hidden 200). Reported per objective and per model
+//! ([`FastModel`] with each thread setting, [`BurnModel`] on Flex): milliseconds per decision and
+//! imagined transitions per second (`N*H` per decision); and the machine's sgemm rate at the
+//! matrix shapes of one imagined step, so the planner's matrix work can be put against it.
+//!
+//! [`bench_w1`] is a plain function (the `pepper bench` command and a criterion bench call it);
+//! timings are wall-clock, so they belong in reports, never in test assertions.
+
+use std::time::Instant;
+
+use burn::tensor::Device;
+
+use super::burn_ref::BurnModel;
+use super::fast::{FastError, FastModel};
+use super::kernels::{Threads, matmul};
+use super::{Belief, Dims, Imagination, Needs};
+use crate::efe::{Objective, PlanError, Planner, PlannerConfig, PrefSample};
+use crate::model::{EncoderKind, InputDims, ModelConfig, ModelError, Rssm};
+use crate::rng::{Purpose, stream};
+
+/// What W1 runs.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct W1Config {
+    /// `N` (256).
+    pub candidates: usize,
+    /// `H` (15).
+    pub horizon: usize,
+    /// Timed decisions per objective with the fast model (after one warm-up decision).
+    pub decisions: usize,
+    /// Timed decisions per objective with the burn reference (after one warm-up decision).
+    pub burn_decisions: usize,
+    /// Thread settings of the fast model's `gemm`.
+    pub threads: Vec<Threads>,
+    /// Objectives timed.
+    pub objectives: Vec<Objective>,
+    /// Repetitions of each product when measuring sgemm.
+    pub sgemm_reps: usize,
+}
+
+impl Default for W1Config {
+    fn default() -> Self {
+        Self {
+            candidates: 256,
+            horizon: 15,
+            decisions: 5,
+            burn_decisions: 2,
+            threads: vec![Threads::One, Threads::Rayon(2)],
+            objectives: vec![Objective::Efe, Objective::Reward, Objective::State],
+            sgemm_reps: 20,
+        }
+    }
+}
+
+/// Errors of the benchmark.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// The model could not be built.
+    #[error("model: {0}")]
+    Model(#[from] ModelError),
+    /// The fast model could not be built.
+    #[error("fast model: {0}")]
+    Fast(#[from] FastError),
+    /// A decision failed.
+    #[error("planner: {0}")]
+    Plan(#[from] PlanError),
+    /// The planner config is invalid.
+    #[error("planner config: {0}")]
+    Config(#[from] crate::config::ConfigError),
+}
+
+/// Timing of one (model, threads, objective).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct W1Timing {
+    /// `fast` or `burn`.
+    pub model: String,
+    /// Thread setting of the products (`one`, `rayon(2)`; burn: its own).
+    pub threads: String,
+    /// The objective.
+    pub objective: Objective,
+    /// Timed decisions.
+    pub decisions: usize,
+    /// Mean wall time of a decision, milliseconds.
+    pub ms_per_decision: f64,
+    /// Imagined transitions per second (`N*H / decision time`).
+    pub transitions_per_s: f64,
+    /// Matrix-product rate of the decision: the fast model's product flops for this objective's
+    /// outputs over the decision's wall time (for burn, the same flops: the work it saves nothing
+    /// of, so its own one-hot products are not counted).
+    pub matmul_gflops: f64,
+}
+
+/// sgemm rate at one product shape `[m, k] x [k, n]`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SgemmShape {
+    /// Rows of the product.
+    pub m: usize,
+    /// Columns of the product.
+    pub n: usize,
+    /// Inner size.
+    pub k: usize,
+    /// GFLOP/s (`2 m n k` per product).
+    pub gflops: f64,
+}
+
+/// sgemm at the planner's shapes with one thread setting.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SgemmReport {
+    /// Thread setting.
+    pub threads: String,
+    /// Each product of one imagined step.
+    pub shapes: Vec<SgemmShape>,
+    /// All of one step's products together: total flops over total time.
+    pub step_gflops: f64,
+    /// Time of one step's products alone, milliseconds.
+    pub step_ms: f64,
+    /// A large square product (1024^3), for the machine's peak.
+    pub square_gflops: f64,
+}
+
+/// The W1 results.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct W1Report {
+    /// What was run.
+    pub config: W1Config,
+    /// The planner's sizes.
+    pub dims: Dims,
+    /// Matrix-product flops of one imagined step for `N` rollouts with every output.
+    pub step_flops: f64,
+    /// Every timing.
+    pub timings: Vec<W1Timing>,
+    /// sgemm at the planner's shapes, per thread setting.
+    pub sgemm: Vec<SgemmReport>,
+}
+
+impl W1Report {
+    /// Fast-over-burn speed-up of each objective for each fast thread setting:
+    /// `(objective, threads, burn ms / fast ms)`.
+    pub fn speedups(&self) -> Vec<(Objective, String, f64)> {
+        let mut out = Vec::new();
+        for f in self.timings.iter().filter(|t| t.model == "fast") {
+            if let Some(b) = self
+                .timings
+                .iter()
+                .find(|t| t.model == "burn" && t.objective == f.objective)
+            {
+                out.push((
+                    f.objective,
+                    f.threads.clone(),
+                    b.ms_per_decision / f.ms_per_decision,
+                ));
+            }
+        }
+        out
+    }
+
+    /// A plain-text table of the results.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "W1: N={} H={} V={} K={} Hd={} O={} C={} M={}; matmul {:.1} MFLOP per step\n",
+            self.config.candidates,
+            self.config.horizon,
+            self.dims.latent_vars,
+            self.dims.latent_classes,
+            self.dims.deter,
+            self.dims.obs_len,
+            self.dims.reward_cats,
+            self.dims.ensemble,
+            self.step_flops / 1e6
+        );
+        s.push_str("model  threads   objective  ms/decision  transitions/s  matmul GFLOP/s\n");
+        for t in &self.timings {
+            s.push_str(&format!(
+                "{:<6} {:<9} {:<10} {:>11.1} {:>14.0} {:>15.1}\n",
+                t.model,
+                t.threads,
+                t.objective.name(),
+                t.ms_per_decision,
+                t.transitions_per_s,
+                t.matmul_gflops
+            ));
+        }
+        for g in &self.sgemm {
+            s.push_str(&format!(
+                "sgemm {}: step shapes {:.1} GFLOP/s ({:.2} ms per step), 1024^3 {:.1} GFLOP/s\n",
+                g.threads, g.step_gflops, g.step_ms, g.square_gflops
+            ));
+        }
+        for (obj, th, x) in self.speedups() {
+            s.push_str(&format!(
+                "speed-up fast({th}) / burn, {}: {x:.1}x\n",
+                obj.name()
+            ));
+        }
+        s
+    }
+}
+
+fn threads_name(t: Threads) -> String {
+    match t {
+        Threads::One => "one".into(),
+        Threads::Rayon(n) => format!("rayon({n})"),
+    }
+}
+
+/// The paper-scale FrozenLake model of W1 (seeded initial weights).
+pub fn w1_model() -> Result<(Rssm, ModelConfig, InputDims), BenchError> {
+    let cfg = ModelConfig::default();
+    let input = InputDims {
+        obs_shape: [5, 16, 16],
+        num_actions: 4,
+        reward_cats: 4,
+        encoder: EncoderKind::Mlp,
+    };
+    let rssm = Rssm::with_seed(&cfg, input, &Device::flex(), 1)?;
+    Ok((rssm, cfg, input))
+}
+
+/// A belief after a few filtered random observations, and preference samples for each kind.
+fn setup(model: &dyn Imagination) -> (Belief, PrefSample, PrefSample) {
+    use rand::Rng;
+    let d = model.dims();
+    let mut rng = stream(0, 0, 0, Purpose::Misc);
+    let mut belief = Belief::initial(&d);
+    for t in 0..3 {
+        let obs: Vec<f32> = (0..d.obs_len)
+            .map(|_| f32::from(rng.random_bool(0.2)))
+            .collect();
+        model.observe(&mut belief, (t > 0).then_some(t % 4), &obs, &mut rng);
+    }
+    let c: Vec<f32> = vec![0.1, 0.1, 0.7, 0.1];
+    let dd: Vec<f32> = (0..d.stoch())
+        .map(|i| {
+            if i % d.latent_classes == 3 {
+                0.5
+            } else {
+                0.5 / 63.0
+            }
+        })
+        .collect();
+    (
+        belief,
+        PrefSample::reward_from_probs(&c),
+        PrefSample::state_from_probs(&dd),
+    )
+}
+
+/// Mean decision time in milliseconds over `reps` decisions after one warm-up.
+fn time_decisions(
+    planner: &Planner,
+    model: &dyn Imagination,
+    belief: &Belief,
+    prefs: &PrefSample,
+    reps: usize,
+) -> Result<f64, BenchError> {
+    let mut rng = stream(1, 0, 0, Purpose::Planner);
+    planner.plan(model, belief, prefs, &mut rng)?;
+    let start = Instant::now();
+    for _ in 0..reps.max(1) {
+        std::hint::black_box(planner.plan(model, belief, prefs, &mut rng)?);
+    }
+    Ok(start.elapsed().as_secs_f64() * 1e3 / reps.max(1) as f64)
+}
+
+/// sgemm GFLOP/s of `[m, k] x [k, n]` over `reps` products.
+fn sgemm_rate(t: Threads, m: usize, n: usize, k: usize, reps: usize) -> (f64, f64) {
+    let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+    let mut c = vec![0.0f32; m * n];
+    matmul(t, m, n, k, &mut c, n, false, &a, k, &b, n);
+    let start = Instant::now();
+    for _ in 0..reps.max(1) {
+        matmul(t, m, n, k, &mut c, n, false, &a, k, &b, n);
+        std::hint::black_box(&mut c);
+    }
+    let secs = start.elapsed().as_secs_f64() / reps.max(1) as f64;
+    (2.0 * (m * n * k) as f64 / secs / 1e9, secs)
+}
+
+/// Runs W1 and returns the report (takes tens of seconds at the default settings).
+pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
+    let (rssm, mcfg, _) = w1_model()?;
+    let dims = Dims::of(&rssm.shape());
+    let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?;
+    let flops = |shapes: &[(usize, usize, usize)]| -> f64 {
+        shapes
+            .iter()
+            .map(|&(m, n, k)| 2.0 * (m * n * k) as f64)
+            .sum()
+    };
+    let shapes = fast.step_matmul_shapes(cfg.candidates, Needs::default());
+    let step_flops = flops(&shapes);
+    let burn = BurnModel::new(rssm, Device::flex());
+    let (belief, reward_prefs, state_prefs) = setup(&fast);
+    let prefs_for = |o: Objective| match o {
+        Objective::Efe => PrefSample::None,
+        Objective::Reward => reward_prefs.clone(),
+        Objective::State => state_prefs.clone(),
+    };
+    let transitions = (cfg.candidates * cfg.horizon) as f64;
+    let pcfg = PlannerConfig {
+        candidates: cfg.candidates,
+        horizon: cfg.horizon,
+        ..PlannerConfig::default()
+    };
+    let mut timings = Vec::new();
+    let timing = |model: &str, threads: String, objective, reps, ms: f64, flops: f64| W1Timing {
+        model: model.into(),
+        threads,
+        objective,
+        decisions: reps,
+        ms_per_decision: ms,
+        transitions_per_s: transitions / (ms / 1e3),
+        matmul_gflops: flops * cfg.horizon as f64 / (ms / 1e3) / 1e9,
+    };
+    for &objective in &cfg.objectives {
+        let planner = Planner::new(&pcfg, objective)?;
+        let obj_flops = flops(&fast.step_matmul_shapes(cfg.candidates, planner.needs()));
+        let prefs = prefs_for(objective);
+        for &t in &cfg.threads {
+            let model = fast.clone().with_threads(t);
+            let ms = time_decisions(&planner, &model, &belief, &prefs, cfg.decisions)?;
+            timings.push(timing(
+                "fast",
+                threads_name(t),
+                objective,
+                cfg.decisions,
+                ms,
+                obj_flops,
+            ));
+        }
+        if cfg.burn_decisions > 0 {
+            let ms = time_decisions(&planner, &burn, &belief, &prefs, cfg.burn_decisions)?;
+            timings.push(timing(
+                "burn",
+                "burn".into(),
+                objective,
+                cfg.burn_decisions,
+                ms,
+                obj_flops,
+            ));
+        }
+    }
+    let mut sgemm = Vec::new();
+    for &t in &cfg.threads {
+        let mut rows = Vec::new();
+        let mut secs = 0.0;
+        for &(m, n, k) in &shapes {
+            let (gflops, s) = sgemm_rate(t, m, n, k, cfg.sgemm_reps);
+            secs += s;
+            rows.push(SgemmShape { m, n, k, gflops });
+        }
+        let (square, _) = sgemm_rate(t, 1024, 1024, 1024, 3);
+        sgemm.push(SgemmReport {
+            threads: threads_name(t),
+            shapes: rows,
+            step_gflops: step_flops / secs / 1e9,
+            step_ms: secs * 1e3,
+            square_gflops: square,
+        });
+    }
+    Ok(W1Report {
+        config: cfg.clone(),
+        dims,
+        step_flops,
+        timings,
+        sgemm,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// W1 at full size; run by hand:
+    /// `pepper_shared-<hash> --ignored --nocapture infer::bench::tests::w1`.
+    #[test]
+    #[ignore]
+    fn w1() {
+        let report = bench_w1(&W1Config::default()).unwrap();
+        println!("{}", report.table());
+        println!("{}", serde_json::to_string_pretty(&report).unwrap());
+    }
+
+    /// The fast model only, one thread (for profiling by hand).
+    #[test]
+    #[ignore]
+    fn w1_fast() {
+        let cfg = W1Config {
+            burn_decisions: 0,
+            threads: vec![Threads::One],
+            sgemm_reps: 5,
+            ..W1Config::default()
+        };
+        println!("{}", bench_w1(&cfg).unwrap().table());
+    }
+
+    /// The burn reference only (for profiling by hand).
+    #[test]
+    #[ignore]
+    fn w1_burn() {
+        let cfg = W1Config {
+            threads: vec![],
+            objectives: vec![Objective::Efe],
+            ..W1Config::default()
+        };
+        println!("{}", bench_w1(&cfg).unwrap().table());
+    }
+
+    #[test]
+    fn w1_runs_at_tiny_settings() {
+        let cfg = W1Config {
+            candidates: 4,
+            horizon: 2,
+            decisions: 1,
+            burn_decisions: 1,
+            threads: vec![Threads::One],
+            objectives: vec![Objective::State],
+            sgemm_reps: 1,
+        };
+        let r = bench_w1(&cfg).unwrap();
+        assert_eq!(r.timings.len(), 2);
+        assert_eq!(r.sgemm.len(), 1);
+        assert_eq!(r.sgemm[0].shapes.len(), 11 + 2 * 5);
+        assert!(r.step_flops > 0.0);
+        assert!(r.table().contains("state"));
+    }
+}
