@@ -1,0 +1,311 @@
+//! Figure 8: latent PCA scatter (paper Figure 2D-E): posterior latent samples
+//! `s ~ q(s_t | h_t, o_t)`, one-hot encoded (`[V * K]`, index `v * K + s_v`), projected onto
+//! their first two principal components (`pepper_shared::metrics::pca2`, fitted once on the
+//! pooled points of all agents), one panel per objective, dots coloured by the tile category the
+//! agent observed at that step, black circles the k-means centroids (`metrics::kmeans`) of each
+//! panel's points.
+//!
+//! The points are a deterministic, evenly strided subsample of all recorded steps (agents in id
+//! order, then episodes, then steps), at most [`ReportOptions::pca_max_points`] of them.
+
+use std::path::Path;
+
+use pepper_shared::env::EnvKind;
+use pepper_shared::metrics;
+use pepper_shared::rng::{self, Purpose};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use super::{
+    FONT, LegendEntry, Mark, Outcome, Plot, PlotFail, legend_height, legend_strip, padded, render,
+    skipped, tick,
+};
+use crate::report::load::RunData;
+use crate::report::{ReportError, ReportOptions};
+
+/// One panel of projected points.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct PcaPanel {
+    /// Panel title.
+    pub title: String,
+    /// `(pc1, pc2, observed category)`.
+    pub points: Vec<(f64, f64, usize)>,
+    /// k-means centroids.
+    pub centroids: Vec<(f64, f64)>,
+}
+
+/// The scatter figure.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct PcaPlot {
+    /// Figure title.
+    pub title: String,
+    /// Axis descriptions (with the explained variance).
+    pub axes: [String; 2],
+    /// Category names and colours, indexed by category.
+    pub categories: Vec<(String, RGBColor)>,
+    /// The panels.
+    pub panels: Vec<PcaPanel>,
+}
+
+impl PcaPlot {
+    fn grid(&self) -> (usize, usize) {
+        let n = self.panels.len().max(1);
+        let cols = n.min(3);
+        (n.div_ceil(cols), cols)
+    }
+
+    fn legend(&self) -> Vec<LegendEntry> {
+        let mut out: Vec<LegendEntry> = self
+            .categories
+            .iter()
+            .map(|(n, c)| LegendEntry::new(n.clone(), *c, Mark::Dot))
+            .collect();
+        out.push(LegendEntry::new("k-means centroid", BLACK, Mark::Ring));
+        out
+    }
+
+    fn ranges(&self) -> ((f64, f64), (f64, f64)) {
+        let pts = || self.panels.iter().flat_map(|p| &p.points);
+        let fold = |f: fn(&(f64, f64, usize)) -> f64| {
+            let lo = pts().map(f).fold(f64::INFINITY, f64::min);
+            let hi = pts().map(f).fold(f64::NEG_INFINITY, f64::max);
+            padded(lo, hi, 0.06)
+        };
+        (fold(|p| p.0), fold(|p| p.1))
+    }
+}
+
+impl Plot for PcaPlot {
+    fn size(&self) -> (u32, u32) {
+        let (rows, cols) = self.grid();
+        let w = (520 * cols as u32).max(640);
+        (w, 60 + 460 * rows as u32 + legend_height(&self.legend(), w))
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), PlotFail> {
+        let area = root.titled(&self.title, (FONT, 22))?;
+        let legend = self.legend();
+        let (w, h) = area.dim_in_pixel();
+        let (plots, strip) = area.split_vertically(h.saturating_sub(legend_height(&legend, w)));
+        legend_strip(&strip, &legend)?;
+        let ((x0, x1), (y0, y1)) = self.ranges();
+        let cells = plots.split_evenly(self.grid());
+        for (panel, cell) in self.panels.iter().zip(&cells) {
+            let mut chart = ChartBuilder::on(cell)
+                .caption(&panel.title, (FONT, 17))
+                .margin(10)
+                .x_label_area_size(44)
+                .y_label_area_size(60)
+                .build_cartesian_2d(x0..x1, y0..y1)?;
+            chart
+                .configure_mesh()
+                .x_desc(self.axes[0].as_str())
+                .y_desc(self.axes[1].as_str())
+                .x_label_formatter(&tick)
+                .y_label_formatter(&tick)
+                .max_light_lines(0)
+                .label_style((FONT, 12))
+                .axis_desc_style((FONT, 13))
+                .draw()?;
+            let fallback = RGBColor(128, 128, 128);
+            chart.draw_series(panel.points.iter().map(|p| {
+                let colour = self.categories.get(p.2).map_or(fallback, |c| c.1);
+                Circle::new((p.0, p.1), 3, colour.mix(0.6).filled())
+            }))?;
+            chart.draw_series(
+                panel
+                    .centroids
+                    .iter()
+                    .map(|&c| Circle::new(c, 9, BLACK.stroke_width(3))),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// Dot colours of the observed categories (distinct on white).
+fn category_colours(kind: EnvKind) -> Vec<(String, RGBColor)> {
+    let names = kind.category_names();
+    let colours = match kind {
+        EnvKind::FrozenLake => vec![
+            RGBColor(70, 130, 180),
+            RGBColor(28, 44, 84),
+            RGBColor(245, 150, 40),
+            RGBColor(50, 170, 70),
+        ],
+        EnvKind::TileWorld => vec![
+            RGBColor(190, 160, 100),
+            RGBColor(215, 48, 48),
+            RGBColor(51, 170, 77),
+        ],
+    };
+    names
+        .iter()
+        .zip(colours)
+        .map(|(n, c)| (format!("on {}", n.replace('_', "-")), c))
+        .collect()
+}
+
+/// Indices `0, s, 2s, ...` below `total` with `s = ceil(total / max)`: at most `max` of them.
+pub(crate) fn strided(total: usize, max: usize) -> impl Iterator<Item = usize> {
+    let stride = total.div_ceil(max.max(1)).max(1);
+    (0..total).step_by(stride)
+}
+
+/// One step chosen for the scatter.
+struct Point {
+    group: usize,
+    category: usize,
+    sample: Vec<u16>,
+}
+
+/// The PCA figure (skipped when the records hold no posterior samples).
+pub(crate) fn build(
+    run: &RunData,
+    opts: &ReportOptions,
+    dir: &Path,
+) -> Result<Vec<Outcome>, ReportError> {
+    let name = "latent_pca";
+    let mut group_of = vec![0; run.agents.len()];
+    for c in &run.conditions {
+        for &i in &c.agents {
+            group_of[i] = c.group;
+        }
+    }
+    // (agent, episode, step) of every recorded posterior sample.
+    let mut steps = Vec::new();
+    let mut dims = None;
+    for (i, a) in run.agents.iter().enumerate() {
+        for (e, r) in a.records.iter().enumerate() {
+            for t in 0..r.post_samples.len() {
+                steps.push((i, e, t));
+            }
+            if !r.post_samples.is_empty() {
+                let d = (a.cfg.model.latent_vars, a.cfg.model.latent_classes);
+                if dims.is_some_and(|x| x != d) {
+                    return Ok(vec![skipped(
+                        name,
+                        "agents have different latent sizes; one PCA cannot hold them",
+                    )]);
+                }
+                dims = Some(d);
+            }
+        }
+    }
+    let Some((vars, classes)) = dims else {
+        return Ok(vec![skipped(
+            name,
+            "the records hold no posterior latent samples",
+        )]);
+    };
+    let points: Vec<Point> = strided(steps.len(), opts.pca_max_points)
+        .map(|j| {
+            let (i, e, t) = steps[j];
+            let r = &run.agents[i].records[e];
+            Point {
+                group: group_of[i],
+                category: usize::from(r.categories[t]),
+                sample: r.post_samples[t].clone(),
+            }
+        })
+        .collect();
+    let n = points.len();
+    let d = vars * classes;
+    if n < 2 || d < 2 {
+        return Ok(vec![skipped(
+            name,
+            format!("{n} latent points of dimension {d} are too few for a PCA"),
+        )]);
+    }
+    // One-hot rows: x[v * K + s_v] = 1.
+    let mut data = vec![0f32; n * d];
+    for (row, p) in data.chunks_exact_mut(d).zip(&points) {
+        for (v, &s) in p.sample.iter().enumerate() {
+            row[v * classes + usize::from(s)] = 1.0;
+        }
+    }
+    let metric = |source| ReportError::Metrics {
+        what: name.to_string(),
+        source,
+    };
+    let pca = metrics::pca2(&data, n, d).map_err(metric)?;
+    let mut panels = Vec::new();
+    for (g, group) in run.groups.iter().enumerate() {
+        let pts: Vec<(f64, f64, usize)> = points
+            .iter()
+            .zip(&pca.projected)
+            .filter(|(p, _)| p.group == g)
+            .map(|(p, q)| (f64::from(q[0]), f64::from(q[1]), p.category))
+            .collect();
+        if pts.is_empty() {
+            continue;
+        }
+        let xy: Vec<[f32; 2]> = pts.iter().map(|p| [p.0 as f32, p.1 as f32]).collect();
+        let k = opts.pca_clusters.clamp(1, xy.len());
+        let mut stream = rng::stream(run.cfg.seed, g as u64, 0, Purpose::Misc);
+        let km = metrics::kmeans(&xy, k, &mut stream, 100).map_err(metric)?;
+        panels.push(PcaPanel {
+            title: format!("{} ({} points)", group.label, pts.len()),
+            points: pts,
+            centroids: km
+                .centroids
+                .iter()
+                .map(|c| (f64::from(c[0]), f64::from(c[1])))
+                .collect(),
+        });
+    }
+    let share = |i: usize| {
+        if pca.total_variance > 0.0 {
+            100.0 * f64::from(pca.explained_variance[i]) / f64::from(pca.total_variance)
+        } else {
+            0.0
+        }
+    };
+    let plot = PcaPlot {
+        title: "Posterior latent states on their first two principal components".into(),
+        axes: [
+            format!("PC 1 ({:.1} % of variance)", share(0)),
+            format!("PC 2 ({:.1} % of variance)", share(1)),
+        ],
+        categories: category_colours(run.env_kind),
+        panels,
+    };
+    let caption = format!(
+        "Posterior samples s ~ q(s_t | h_t, o_t) of {n} steps (an even subsample of {} recorded \
+         steps), one-hot encoded over {vars} latent variables x {classes} classes ({d} \
+         dimensions) and projected on the first two principal components of the pooled points. \
+         Colour: the tile category the agent observed at that step; black circles: k-means \
+         centroids (k = {}) of each panel's points.",
+        steps.len(),
+        opts.pca_clusters
+    );
+    Ok(vec![Outcome::Drawn(render(
+        &plot,
+        dir,
+        name,
+        &plot.title,
+        caption,
+    )?)])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strided_subsample_is_bounded_and_even() {
+        assert_eq!(strided(10, 4).collect::<Vec<_>>(), vec![0, 3, 6, 9]);
+        assert_eq!(strided(3, 10).collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(strided(0, 10).count(), 0);
+        for total in [1, 7, 100, 1001] {
+            assert!(strided(total, 50).count() <= 50);
+        }
+    }
+
+    #[test]
+    fn every_category_has_a_colour() {
+        for kind in [EnvKind::FrozenLake, EnvKind::TileWorld] {
+            assert_eq!(category_colours(kind).len(), kind.category_names().len());
+        }
+    }
+}

@@ -1,0 +1,421 @@
+//! The summary tables of a report (CSV, comma-separated, one header line, RFC 4180 quoting;
+//! numbers in Rust's shortest round-trip form; an empty cell is a value that does not exist).
+//!
+//! # `episodes.csv`: one row per agent x episode
+//!
+//! | column | meaning |
+//! |---|---|
+//! | `agent` | agent id |
+//! | `condition` | condition label, e.g. `state/K=20` |
+//! | `objective` | `efe`, `reward` or `state` |
+//! | `volatility_every` | map change period K in steps (0 = never) |
+//! | `seed_index` | seed index within the condition |
+//! | `episode` | episode index (0-based) |
+//! | `steps` | decisions in the episode |
+//! | `pref_kind` | learnt preferences: `reward` (C) or `state` (D) |
+//! | `entropy` | mean over rows of the entropy of the expected preferences after the update (nats) |
+//! | `log_marginal_likelihood` | Dirichlet-multinomial log marginal likelihood of the episode's counts (nats) |
+//! | `lml_per_step` | `log_marginal_likelihood / steps` (nats per step) |
+//! | `hausdorff_prev` | Hausdorff distance to the previous episode's trajectory (tiles); empty for episode 0 |
+//! | `task_reward` | sum of the environment's task reward (metrics only) |
+//! | `map_changes` | number of map changes in the episode |
+//! | `red_share` | TileWorld mean share of red pixels in the view (0-1); empty for FrozenLake |
+//! | `green_share` | TileWorld mean share of green pixels (0-1); empty for FrozenLake |
+//! | `wall_share` | TileWorld mean share of grey wall pixels (0-1); empty for FrozenLake |
+//! | `efe_state_info_gain` | mean over steps of the chosen plan's state information gain term |
+//! | `efe_param_info_gain` | mean over steps of the parameter information gain term |
+//! | `efe_reward_pref` | mean over steps of the reward preference term |
+//! | `efe_state_pref` | mean over steps of the state preference term |
+//! | `planning_ms` | planner wall time over the episode (ms) |
+//! | `actor` | actor that ran the episode |
+//!
+//! # `conditions.csv`: one row per condition
+//!
+//! Each seed gives one value per metric; the row holds their mean and the two-sided 95 %
+//! Student-t interval of the mean over seeds (`pepper_shared::metrics::summary`; equal bounds with
+//! one seed).
+//!
+//! | column | meaning |
+//! |---|---|
+//! | `condition` | condition label |
+//! | `objective` | `efe`, `reward` or `state` |
+//! | `volatility_every` | map change period K in steps (0 = never) |
+//! | `volatility` | K as a label, with the paper's percentage where it has one |
+//! | `seeds` | number of seeds (agents) |
+//! | `episodes` | episodes per agent |
+//! | `final_entropy_mean` | mean over seeds of the preference entropy after the last episode (nats) |
+//! | `final_entropy_ci_low` | lower 95 % bound of that mean |
+//! | `final_entropy_ci_high` | upper 95 % bound |
+//! | `hausdorff_mean` | mean over seeds of each seed's mean Hausdorff distance between consecutive episodes (tiles); empty with one episode |
+//! | `hausdorff_ci_low` | lower 95 % bound |
+//! | `hausdorff_ci_high` | upper 95 % bound |
+//! | `lml_per_step_mean` | mean over seeds of each seed's mean log marginal likelihood per step (nats per step) |
+//! | `lml_per_step_ci_low` | lower 95 % bound |
+//! | `lml_per_step_ci_high` | upper 95 % bound |
+//! | `task_reward_mean` | mean over seeds of each seed's mean task reward per episode |
+//! | `task_reward_ci_low` | lower 95 % bound |
+//! | `task_reward_ci_high` | upper 95 % bound |
+
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use pepper_shared::metrics::{self, Summary};
+use pepper_shared::prefs::PrefKind;
+
+use super::ReportError;
+use super::load::{RunData, volatility_label};
+
+/// File name of the per-episode table.
+pub const EPISODES_CSV: &str = "episodes.csv";
+/// File name of the per-condition table.
+pub const CONDITIONS_CSV: &str = "conditions.csv";
+
+/// The columns of `episodes.csv`, in order, with their meaning.
+pub const EPISODES_COLUMNS: &[(&str, &str)] = &[
+    ("agent", "agent id"),
+    ("condition", "condition label, e.g. state/K=20"),
+    ("objective", "efe, reward or state"),
+    (
+        "volatility_every",
+        "map change period K in steps (0 = never)",
+    ),
+    ("seed_index", "seed index within the condition"),
+    ("episode", "episode index (0-based)"),
+    ("steps", "decisions in the episode"),
+    ("pref_kind", "learnt preferences: reward (C) or state (D)"),
+    (
+        "entropy",
+        "mean over rows of the entropy of the expected preferences after the update (nats)",
+    ),
+    (
+        "log_marginal_likelihood",
+        "Dirichlet-multinomial log marginal likelihood of the episode's counts (nats)",
+    ),
+    (
+        "lml_per_step",
+        "log_marginal_likelihood / steps (nats per step)",
+    ),
+    (
+        "hausdorff_prev",
+        "Hausdorff distance to the previous episode's trajectory (tiles); empty for episode 0",
+    ),
+    (
+        "task_reward",
+        "sum of the environment's task reward (metrics only)",
+    ),
+    ("map_changes", "number of map changes in the episode"),
+    (
+        "red_share",
+        "TileWorld mean share of red pixels in the view (0-1); empty for FrozenLake",
+    ),
+    (
+        "green_share",
+        "TileWorld mean share of green pixels (0-1); empty for FrozenLake",
+    ),
+    (
+        "wall_share",
+        "TileWorld mean share of grey wall pixels (0-1); empty for FrozenLake",
+    ),
+    (
+        "efe_state_info_gain",
+        "mean over steps of the chosen plan's state information gain term",
+    ),
+    (
+        "efe_param_info_gain",
+        "mean over steps of the parameter information gain term",
+    ),
+    (
+        "efe_reward_pref",
+        "mean over steps of the reward preference term",
+    ),
+    (
+        "efe_state_pref",
+        "mean over steps of the state preference term",
+    ),
+    ("planning_ms", "planner wall time over the episode (ms)"),
+    ("actor", "actor that ran the episode"),
+];
+
+/// The columns of `conditions.csv`, in order, with their meaning.
+pub const CONDITIONS_COLUMNS: &[(&str, &str)] = &[
+    ("condition", "condition label"),
+    ("objective", "efe, reward or state"),
+    (
+        "volatility_every",
+        "map change period K in steps (0 = never)",
+    ),
+    (
+        "volatility",
+        "K as a label, with the paper's percentage where it has one",
+    ),
+    ("seeds", "number of seeds (agents)"),
+    ("episodes", "episodes per agent"),
+    (
+        "final_entropy_mean",
+        "mean over seeds of the preference entropy after the last episode (nats)",
+    ),
+    ("final_entropy_ci_low", "lower 95 % bound of that mean"),
+    ("final_entropy_ci_high", "upper 95 % bound"),
+    (
+        "hausdorff_mean",
+        "mean over seeds of each seed's mean Hausdorff distance between consecutive episodes (tiles); empty with one episode",
+    ),
+    ("hausdorff_ci_low", "lower 95 % bound"),
+    ("hausdorff_ci_high", "upper 95 % bound"),
+    (
+        "lml_per_step_mean",
+        "mean over seeds of each seed's mean log marginal likelihood per step (nats per step)",
+    ),
+    ("lml_per_step_ci_low", "lower 95 % bound"),
+    ("lml_per_step_ci_high", "upper 95 % bound"),
+    (
+        "task_reward_mean",
+        "mean over seeds of each seed's mean task reward per episode",
+    ),
+    ("task_reward_ci_low", "lower 95 % bound"),
+    ("task_reward_ci_high", "upper 95 % bound"),
+];
+
+/// One row of `conditions.csv`, kept for the HTML table.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct ConditionRow {
+    /// The cells, in [`CONDITIONS_COLUMNS`] order.
+    pub cells: Vec<String>,
+}
+
+/// Quotes a CSV field when it holds a comma, a quote or a line break (RFC 4180).
+pub(crate) fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+fn csv_line(out: &mut String, cells: &[String]) {
+    let line: Vec<String> = cells.iter().map(|c| csv_field(c)).collect();
+    out.push_str(&line.join(","));
+    out.push('\n');
+}
+
+fn header(columns: &[(&str, &str)]) -> Vec<String> {
+    columns.iter().map(|(c, _)| c.to_string()).collect()
+}
+
+fn opt<T: ToString>(v: Option<T>) -> String {
+    v.map(|v| v.to_string()).unwrap_or_default()
+}
+
+fn pref_kind_name(k: PrefKind) -> &'static str {
+    match k {
+        PrefKind::Reward => "reward",
+        PrefKind::State => "state",
+    }
+}
+
+/// The text of `episodes.csv`.
+pub(crate) fn episodes_csv(run: &RunData) -> String {
+    let mut out = String::new();
+    csv_line(&mut out, &header(EPISODES_COLUMNS));
+    for a in &run.agents {
+        for (r, h) in a.records.iter().zip(&a.hausdorff) {
+            let shares = r.colour_shares;
+            let cells = vec![
+                r.agent.to_string(),
+                r.condition.clone(),
+                r.objective.clone(),
+                r.volatility_every.to_string(),
+                r.seed_index.to_string(),
+                r.episode.to_string(),
+                r.trajectory.len().to_string(),
+                pref_kind_name(r.pref_kind).to_string(),
+                r.entropy.to_string(),
+                r.log_marginal_likelihood.to_string(),
+                r.lml_per_step.to_string(),
+                opt(*h),
+                r.task_reward.to_string(),
+                r.map_changes.len().to_string(),
+                opt(shares.map(|s| s[0])),
+                opt(shares.map(|s| s[1])),
+                opt(shares.map(|s| s[2])),
+                r.efe_terms[0].to_string(),
+                r.efe_terms[1].to_string(),
+                r.efe_terms[2].to_string(),
+                r.efe_terms[3].to_string(),
+                r.planning_ms.to_string(),
+                r.actor.to_string(),
+            ];
+            debug_assert_eq!(cells.len(), EPISODES_COLUMNS.len());
+            csv_line(&mut out, &cells);
+        }
+    }
+    out
+}
+
+fn mean(xs: &[f64]) -> Option<f64> {
+    (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
+}
+
+/// Summary over seeds of one value per seed, as three cells (mean, low, high), empty when no
+/// seed has a value.
+fn summary_cells(per_seed: &[f64]) -> Result<[String; 3], ReportError> {
+    if per_seed.is_empty() {
+        return Ok([String::new(), String::new(), String::new()]);
+    }
+    let s: Summary = metrics::summary(per_seed).map_err(|source| ReportError::Metrics {
+        what: CONDITIONS_CSV.to_string(),
+        source,
+    })?;
+    Ok([
+        s.mean.to_string(),
+        s.ci95_low.to_string(),
+        s.ci95_high.to_string(),
+    ])
+}
+
+/// The rows of `conditions.csv` (without the header).
+pub(crate) fn condition_rows(run: &RunData) -> Result<Vec<ConditionRow>, ReportError> {
+    let mut rows = Vec::new();
+    for c in &run.conditions {
+        let agents: Vec<_> = c.agents.iter().map(|&i| &run.agents[i]).collect();
+        let final_entropy: Vec<f64> = agents
+            .iter()
+            .filter_map(|a| a.records.last().map(|r| r.entropy))
+            .collect();
+        let hausdorff: Vec<f64> = agents
+            .iter()
+            .filter_map(|a| {
+                mean(
+                    &a.hausdorff
+                        .iter()
+                        .flatten()
+                        .map(|&h| f64::from(h))
+                        .collect::<Vec<_>>(),
+                )
+            })
+            .collect();
+        let lml: Vec<f64> = agents
+            .iter()
+            .filter_map(|a| mean(&a.records.iter().map(|r| r.lml_per_step).collect::<Vec<_>>()))
+            .collect();
+        let reward: Vec<f64> = agents
+            .iter()
+            .filter_map(|a| {
+                mean(
+                    &a.records
+                        .iter()
+                        .map(|r| f64::from(r.task_reward))
+                        .collect::<Vec<_>>(),
+                )
+            })
+            .collect();
+        let episodes = agents.iter().map(|a| a.records.len()).max().unwrap_or(0);
+        let mut cells = vec![
+            c.label.clone(),
+            c.objective.name().to_string(),
+            c.volatility_every.to_string(),
+            volatility_label(c.volatility_every),
+            agents.len().to_string(),
+            episodes.to_string(),
+        ];
+        for values in [&final_entropy, &hausdorff, &lml, &reward] {
+            cells.extend(summary_cells(values)?);
+        }
+        debug_assert_eq!(cells.len(), CONDITIONS_COLUMNS.len());
+        rows.push(ConditionRow { cells });
+    }
+    Ok(rows)
+}
+
+/// The text of `conditions.csv`.
+pub(crate) fn conditions_csv(rows: &[ConditionRow]) -> String {
+    let mut out = String::new();
+    csv_line(&mut out, &header(CONDITIONS_COLUMNS));
+    for r in rows {
+        csv_line(&mut out, &r.cells);
+    }
+    out
+}
+
+/// Writes both tables into `dir`; returns their paths and the condition rows.
+pub(crate) fn write_tables(
+    run: &RunData,
+    dir: &Path,
+) -> Result<(Vec<PathBuf>, Vec<ConditionRow>), ReportError> {
+    let rows = condition_rows(run)?;
+    let mut paths = Vec::new();
+    for (name, text) in [
+        (EPISODES_CSV, episodes_csv(run)),
+        (CONDITIONS_CSV, conditions_csv(&rows)),
+    ] {
+        let path = dir.join(name);
+        fs::write(&path, text).map_err(|source| ReportError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        paths.push(path);
+    }
+    Ok((paths, rows))
+}
+
+/// The column documentation as an HTML definition list (for the report's README section).
+pub(crate) fn columns_html(columns: &[(&str, &str)]) -> String {
+    let mut out = String::from("<dl class=\"columns\">\n");
+    for (name, meaning) in columns {
+        let _ = writeln!(
+            out,
+            "<dt><code>{}</code></dt><dd>{}</dd>",
+            super::html::escape(name),
+            super::html::escape(meaning)
+        );
+    }
+    out.push_str("</dl>\n");
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fields_are_quoted_only_when_needed() {
+        assert_eq!(csv_field("state/K=20"), "state/K=20");
+        assert_eq!(csv_field("a,b"), "\"a,b\"");
+        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
+        assert_eq!(csv_field("two\nlines"), "\"two\nlines\"");
+    }
+
+    #[test]
+    fn module_docs_list_every_column_in_order() {
+        let source = include_str!("tables.rs");
+        for (section, columns) in [
+            ("//! # `episodes.csv`", EPISODES_COLUMNS),
+            ("//! # `conditions.csv`", CONDITIONS_COLUMNS),
+        ] {
+            let mut from = source.find(section).expect("section heading");
+            for (name, _) in columns {
+                let row = format!("//! | `{name}` |");
+                let at = source[from..]
+                    .find(&row)
+                    .unwrap_or_else(|| panic!("column {name} is not documented in order"));
+                from += at + row.len();
+            }
+        }
+    }
+
+    #[test]
+    fn summary_cells_are_empty_without_values_and_degenerate_with_one() {
+        assert_eq!(summary_cells(&[]).unwrap(), ["", "", ""].map(String::from));
+        assert_eq!(
+            summary_cells(&[2.5]).unwrap(),
+            ["2.5", "2.5", "2.5"].map(String::from)
+        );
+        let [m, lo, hi] = summary_cells(&[1.0, 2.0, 3.0]).unwrap();
+        assert_eq!(m, "2");
+        let (lo, hi): (f64, f64) = (lo.parse().unwrap(), hi.parse().unwrap());
+        // t_{0.975, 2} = 4.302653; s = 1; half width = 4.302653 / sqrt(3).
+        assert!((hi - 2.0 - 4.302_653 / 3f64.sqrt()).abs() < 1e-5);
+        assert!((2.0 - lo - (hi - 2.0)).abs() < 1e-12);
+    }
+}
