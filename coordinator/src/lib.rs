@@ -6,9 +6,10 @@
 //! - [`train_cmd`]: `pepper train` (train or reuse a world-model snapshot, quality report).
 //! - [`model`]: input sizes, devices, and the planning model decoded from a snapshot.
 //! - [`run`]: run directories, assignments, the in-process runtime, the run summary.
-
+//! - [`report`]: `pepper report` (figures, CSV tables, index.html of a run).
 pub mod cli;
 pub mod env_cmd;
 pub mod model;
+pub mod report;
 pub mod run;
 pub mod train_cmd;
