@@ -5,8 +5,10 @@
 //! - [`env_cmd`]: `pepper env` (render and replay environments).
 //! - [`model`]: input sizes, devices, and the planning model decoded from a snapshot.
 //! - [`run`]: run directories, assignments, the in-process runtime, the run summary.
+//! - [`trace`]: `pepper trace` (per-process table from the traces, Chrome trace-event export).
 
 pub mod cli;
 pub mod env_cmd;
 pub mod model;
 pub mod run;
+pub mod trace;

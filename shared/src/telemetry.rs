@@ -55,7 +55,8 @@ pub fn init(trace_file: Option<&Path>) -> Result<(), TelemetryError> {
                     .json()
                     .with_writer(Mutex::new(file))
                     .with_span_events(FmtSpan::CLOSE)
-                    .with_current_span(false)
+                    // `span` names the span a close line reports (`spans` lists only its parents).
+                    .with_current_span(true)
                     .with_span_list(true)
                     .with_thread_names(true)
                     .with_filter(EnvFilter::new("info,iceoryx2=warn")),
