@@ -3,6 +3,10 @@
 //! # Layout
 //! - [`episode`]: one episode of one agent (observe, Thompson-sample, plan, act, record).
 //! - [`role`]: the actor's message loop (snapshot, assignment, preferences in; histories out).
+//! - [`model`]: the planning models an actor builds from the snapshot (trained or tabular).
+//! - [`process`]: the actor as a process of its own (arguments, tracing, transport, signals).
 
 pub mod episode;
+pub mod model;
+pub mod process;
 pub mod role;

@@ -9,6 +9,7 @@
 //!     pick the next agent (round-robin) holding preferences of version e with e not yet sent
 //!         and e < episodes: run episode e, send its history (kept until acknowledged)
 //!     nothing to run: block on recv; on timeout resend unacknowledged histories
+//!     Stop: last heartbeat (final counters), return
 //! ```
 //!
 //! Episode `e` of an agent starts only when the actor holds preferences version `e` for it, so
@@ -115,6 +116,14 @@ impl Beat {
         self.next = Instant::now() + self.period;
         Ok(())
     }
+
+    /// The last heartbeat (state `Stopping`): carries the final counters to the coordinator.
+    fn last(&mut self, endpoint: &mut dyn Endpoint) {
+        self.next = Instant::now();
+        if let Err(e) = self.due(endpoint, RoleState::Stopping) {
+            tracing::warn!(error = %e, "cannot send the last heartbeat");
+        }
+    }
 }
 
 /// Runs the actor until a Stop arrives.
@@ -216,6 +225,13 @@ pub fn run_actor(
                                     slot.unacked = None;
                                 }
                                 slot.prefs = Some(p);
+                            } else if slot.prefs.as_ref().is_some_and(|old| p.version < old.version) {
+                                // Older than what this actor already acted on: never applied.
+                                tracing::info!(
+                                    agent,
+                                    version = p.version,
+                                    "stale preferences ignored"
+                                );
                             }
                         }
                         None => {
@@ -228,6 +244,7 @@ pub fn run_actor(
                 }
                 Incoming::Stop(stop) => {
                     tracing::info!(reason = ?stop.reason, "actor stopping");
+                    beat.last(endpoint);
                     return Ok(outcome);
                 }
                 Incoming::Rejected(r) => {

@@ -6,9 +6,17 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
 use clap::{Args, Parser, Subcommand};
 use pepper_shared::config::ExperimentConfig;
+use pepper_shared::protocol::Role;
+use pepper_shared::runtime::{CONFIG_FILE, trace_path};
+
+use crate::rogue::RogueCase;
+use crate::run::{default_actors, episode_bar, new_run_id};
+use crate::supervise::{Hold, ModelKind, RunManifest, run_processes};
 
 /// Pepper: reward-free preference learning for active-inference agents.
 #[derive(Debug, Parser)]
@@ -26,6 +34,69 @@ pub enum Command {
     Env(crate::env_cmd::EnvArgs),
     /// Print the resolved config (after `--set` overlays and validation).
     Config(ConfigArgs),
+    /// The learner process of a run (spawned by the coordinator).
+    #[command(name = "__learner", hide = true)]
+    Learner(pepper_learner::process::LearnerArgs),
+    /// An actor process of a run (spawned by the coordinator).
+    #[command(name = "__actor", hide = true)]
+    Actor(pepper_actor::process::ActorArgs),
+    /// Run a config over supervised processes in a given directory (tests, debugging).
+    #[command(name = "__processes", hide = true)]
+    Processes(ProcessesArgs),
+    /// Send hostile messages to a running run (tests).
+    #[command(name = "__rogue", hide = true)]
+    Rogue(RogueArgs),
+}
+
+/// Arguments of `pepper __processes`.
+#[derive(Debug, Args)]
+pub struct ProcessesArgs {
+    /// The config and overlays.
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// The run directory (created if missing; must not hold a run yet).
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: PathBuf,
+    /// Run id (names the shared memory); default: a fresh one from the config's name.
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// Actor processes; default: the config's, else one per core.
+    #[arg(long)]
+    pub actors: Option<u32>,
+    /// Planning model: `tabular` (FrozenLake fixed map, no training) or `snapshot`.
+    #[arg(long, default_value = "tabular", value_parser = parse_model_kind)]
+    pub model: ModelKind,
+    /// World-model snapshot file (model `snapshot`); `tabular` writes a marker file.
+    #[arg(long, value_name = "FILE")]
+    pub snapshot: Option<PathBuf>,
+    /// Hold the learner once this many episodes are applied, until `DIR/hold.release` exists.
+    #[arg(long, value_name = "EPISODES")]
+    pub hold_after: Option<u64>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Arguments of `pepper __rogue`.
+#[derive(Debug, Args)]
+pub struct RogueArgs {
+    /// The run directory of a running run.
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: PathBuf,
+    /// What to send.
+    #[arg(long, value_enum)]
+    pub case: RogueCase,
+    /// Give up after this many seconds.
+    #[arg(long, default_value_t = 60)]
+    pub timeout_s: u64,
+}
+
+fn parse_model_kind(s: &str) -> Result<ModelKind, String> {
+    match s {
+        "tabular" => Ok(ModelKind::Tabular),
+        "snapshot" => Ok(ModelKind::Snapshot),
+        other => Err(format!("{other:?} (allowed: tabular, snapshot)")),
+    }
 }
 
 /// A config file plus `--set` overlays; shared by every command that reads a config.
@@ -59,6 +130,12 @@ pub struct ConfigArgs {
 /// Parses the command line, runs the command and turns an error into one line and exit code 1.
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
+    // The role processes report their own errors (and trace them).
+    match &cli.command {
+        Command::Learner(args) => return pepper_learner::process::exit_code(args),
+        Command::Actor(args) => return pepper_actor::process::exit_code(args),
+        _ => {}
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -83,5 +160,66 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Learner(args) => pepper_learner::process::run_process(&args).map(|_| ()),
+        Command::Actor(args) => pepper_actor::process::run_process(&args).map(|_| ()),
+        Command::Processes(args) => run_processes_cmd(&args),
+        Command::Rogue(args) => {
+            let report = crate::rogue::run_rogue(
+                &args.run_dir,
+                args.case,
+                Duration::from_secs(args.timeout_s),
+            )?;
+            println!(
+                "{}",
+                serde_json::to_string(&report).context("encoding the report")?
+            );
+            Ok(())
+        }
     }
+}
+
+/// `pepper __processes`: prepares the run directory and runs the process runtime in it.
+fn run_processes_cmd(args: &ProcessesArgs) -> anyhow::Result<()> {
+    let cfg = args.source.load()?;
+    let dir = &args.run_dir;
+    if dir.join(CONFIG_FILE).exists() {
+        bail!("{} already holds a run", dir.display());
+    }
+    for sub in ["traces", "agents", "checkpoints"] {
+        std::fs::create_dir_all(dir.join(sub))
+            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
+    }
+    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
+        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    pepper_shared::telemetry::init(Some(&trace_path(dir, Role::Coordinator)))?;
+    let snapshot = match (&args.snapshot, args.model) {
+        (Some(path), _) => path.clone(),
+        (None, ModelKind::Tabular) => {
+            let path = PathBuf::from("model.snapshot");
+            std::fs::write(dir.join(&path), b"tabular\n")
+                .with_context(|| format!("writing {}", dir.join(&path).display()))?;
+            path
+        }
+        (None, ModelKind::Snapshot) => bail!("--model snapshot needs --snapshot FILE"),
+    };
+    let actors = args.actors.unwrap_or_else(|| default_actors(&cfg));
+    let manifest = RunManifest {
+        run_id: args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg)),
+        actors,
+        snapshot,
+        model: args.model,
+        hold: args.hold_after.map(|after_episodes| Hold { after_episodes }),
+    };
+    let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
+    let bar = episode_bar(total, 0, args.quiet);
+    let result = run_processes(&cfg, dir, &manifest, actors, &bar);
+    bar.finish_and_clear();
+    let stats = result?;
+    println!(
+        "{} episodes, {} agent-steps in {:.2} s on {actors} actor processes",
+        stats.episodes,
+        stats.agent_steps,
+        stats.wall.as_secs_f64()
+    );
+    Ok(())
 }

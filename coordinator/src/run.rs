@@ -19,7 +19,7 @@ use pepper_learner::role::{LearnerOptions, run_learner};
 use pepper_learner::store::{EpisodeRecord, PrefDims, PreferenceStore};
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::protocol::{
-    Assignment, Message, ModelSnapshot, Role, StatusEvent, Stop, StopReason,
+    Assignment, Message, ModelSnapshot, Role, RoleState, StatusEvent, Stop, StopReason,
 };
 use pepper_shared::transport::in_process::InProcessTransport;
 use pepper_shared::transport::{Endpoint, Incoming, TransportSettings};
@@ -127,14 +127,18 @@ pub struct RunStats {
 /// The coordinator side of a run over any transport: send assignments, follow the learner's
 /// progress until every agent has finished, then send Stop.
 ///
-/// `alive` is polled on every wake-up: it returns an error when a role died in a way the caller
-/// cannot repair (the process runtime restarts children there instead).
+/// `alive` is called after every receive (at least every 200 ms) with what arrived (`None` on a
+/// timeout): it sees every heartbeat and status, and returns an error when a role died in a way
+/// the caller cannot repair (the process runtime restarts children there instead).
+///
+/// The run is finished when the learner reports `Finished`, or sends a heartbeat in state
+/// `Waiting` with every episode applied (in case the status report was dropped).
 pub fn coordinate(
     cfg: &ExperimentConfig,
     endpoint: &mut dyn Endpoint,
     actors: u32,
     bar: &ProgressBar,
-    alive: &mut dyn FnMut(&mut dyn Endpoint) -> anyhow::Result<()>,
+    alive: &mut dyn FnMut(&mut dyn Endpoint, Option<&Incoming>) -> anyhow::Result<()>,
 ) -> anyhow::Result<RunStats> {
     let started = Instant::now();
     for actor in 0..actors {
@@ -145,14 +149,25 @@ pub fn coordinate(
         }))?;
     }
     let steps = u64::from(cfg.agent.steps);
+    let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
     let mut stats = RunStats::default();
     let done_at_start = bar.position();
     loop {
-        alive(endpoint)?;
-        let Some(msg) = endpoint.recv(Duration::from_millis(200))? else {
+        let msg = endpoint.recv(Duration::from_millis(200))?;
+        alive(endpoint, msg.as_ref())?;
+        let Some(msg) = msg else {
             continue;
         };
         match msg {
+            Incoming::Heartbeat(h)
+                if h.role == Role::Learner
+                    && h.state == RoleState::Waiting
+                    && h.counters.episodes_done >= total =>
+            {
+                stats.episodes = h.counters.episodes_done;
+                bar.set_position(stats.episodes);
+                break;
+            }
             Incoming::Status(s) if s.role == Role::Learner => match s.event {
                 StatusEvent::EpisodeDone { .. } | StatusEvent::Ready => {
                     stats.episodes = s.counters.episodes_done;
@@ -250,7 +265,7 @@ pub fn run_in_process(
                     })?,
             );
         }
-        let mut alive = |_: &mut dyn Endpoint| -> anyhow::Result<()> {
+        let mut alive = |_: &mut dyn Endpoint, _: Option<&Incoming>| -> anyhow::Result<()> {
             if learner.is_finished() {
                 bail!("the learner thread ended early");
             }

@@ -1,1 +1,5 @@
-fn main() {}
+//! `pepper-learner`: the learner process of a run (the same as `pepper __learner`).
+
+fn main() -> std::process::ExitCode {
+    pepper_learner::process::main()
+}

@@ -7,7 +7,7 @@
 //!     History(a, e)  -> store.apply: ok -> publish prefs(a, e + 1)   (the acknowledgement)
 //!                                   duplicate -> publish the current prefs again (lost ack)
 //!                                   other -> rejected: logged, counted, never applied
-//!     Stop           -> return
+//!     Stop           -> last heartbeat (final counters), return
 //!     every heartbeat period -> Heartbeat; once every agent is done -> Status(Finished)
 //! ```
 //!
@@ -178,6 +178,18 @@ pub fn run_learner(
             }
             Incoming::Stop(stop) => {
                 tracing::info!(reason = ?stop.reason, "learner stopping");
+                // A last heartbeat carries the final counters to the coordinator.
+                seq += 1;
+                let last = Message::Heartbeat(Heartbeat {
+                    role: Role::Learner,
+                    pid,
+                    seq,
+                    state: RoleState::Stopping,
+                    counters,
+                });
+                if let Err(e) = endpoint.send(&last) {
+                    tracing::warn!(error = %e, "cannot send the last heartbeat");
+                }
                 break;
             }
             Incoming::Rejected(r) => {

@@ -13,6 +13,7 @@
 //! - [`protocol`]: message types and service names shared by all processes.
 //! - [`wire`]: the one module that encodes and decodes messages (bincode 2).
 //! - [`transport`]: message transport over iceoryx2 or in-process crossbeam channels.
+//! - [`runtime`]: what role processes share at start: run manifest, model kind, cancellation.
 
 pub mod config;
 pub mod efe;
@@ -23,6 +24,7 @@ pub mod model;
 pub mod prefs;
 pub mod protocol;
 pub mod rng;
+pub mod runtime;
 pub mod telemetry;
 pub mod transport;
 pub mod wire;

@@ -1,0 +1,412 @@
+//! What the processes of a run share when they start: the run manifest (`run.json`), the kind of
+//! planning model, the run directory's file names, and cancellation on signals.
+//!
+//! # Run directory files used by the process runtime
+//! | file | written by | read by |
+//! |---|---|---|
+//! | `config.toml` | coordinator | every role |
+//! | `run.json` ([`RunManifest`]) | coordinator | every role |
+//! | `traces/<role>.jsonl` | each role (tracing) | `pepper trace` |
+//! | `traces/<role>.stderr` | each role's stdout and stderr | people |
+//! | `runtime.json` | coordinator (restarts, rejections, pids) | `pepper trace`, tests |
+//! | `hold.release` | whoever releases a [`Hold`] | learner |
+//!
+//! # Cancellation
+//! A role process stops cleanly on SIGINT, SIGTERM or SIGHUP, and when its parent process goes
+//! away: [`Cancel::on_signals`] and [`Cancel::watch_parent`] set a flag that a
+//! [`CancellableEndpoint`] turns into a local [`Stop`] message, so the role loop ends as if the
+//! coordinator had stopped it and the iceoryx2 node is dropped (no stale shared memory).
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ExperimentConfig, LoadError};
+use crate::protocol::{Message, ModelSnapshot, Role, Stop, StopReason, validate_run_id};
+use crate::transport::{Endpoint, EndpointStats, Incoming, MAX_ACTORS, TransportError};
+
+/// Name of the manifest file in a run directory.
+pub const MANIFEST_FILE: &str = "run.json";
+/// Name of the resolved config in a run directory.
+pub const CONFIG_FILE: &str = "config.toml";
+/// Name of the coordinator's runtime report in a run directory.
+pub const RUNTIME_FILE: &str = "runtime.json";
+/// Name of the file that releases a [`Hold`].
+pub const HOLD_RELEASE_FILE: &str = "hold.release";
+
+/// Errors reading what a role process needs to start.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The manifest does not decode or is invalid.
+    #[error("{path}: bad run manifest: {message}")]
+    Manifest {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The run's config does not load.
+    #[error(transparent)]
+    Config(#[from] LoadError),
+    /// Signal handlers could not be installed.
+    #[error("cannot install signal handlers: {0}")]
+    Signals(String),
+}
+
+/// Which planning model the actors build from the published snapshot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelKind {
+    /// The trained world model: the snapshot holds its weights.
+    #[default]
+    Snapshot,
+    /// A tabular stand-in for FrozenLake with a fixed map (`env.frozen_lake.map`): latent state =
+    /// the agent's cell, no training needed; the snapshot bytes are only a marker. For tests and
+    /// debugging of the runtime.
+    Tabular,
+}
+
+impl ModelKind {
+    /// The name used in `run.json` and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelKind::Snapshot => "snapshot",
+            ModelKind::Tabular => "tabular",
+        }
+    }
+}
+
+/// Debugging and tests: the learner stops applying histories once `after_episodes` episodes (over
+/// all agents) are applied, until the file [`HOLD_RELEASE_FILE`] exists in the run directory. It
+/// keeps doing everything else (heartbeats, replays to restarted actors, rejections); deferred
+/// histories are applied in arrival order once released. This gives a run a well-defined
+/// mid-point at which processes can be killed or fed hostile input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Hold {
+    /// Episodes applied before the learner holds.
+    pub after_episodes: u64,
+}
+
+/// `run.json`: what the coordinator tells every role process about the run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunManifest {
+    /// Run id (names the iceoryx2 services and prefixes their shared memory).
+    pub run_id: String,
+    /// Number of actor processes.
+    pub actors: u32,
+    /// The snapshot file the learner publishes; relative paths are relative to the run directory.
+    pub snapshot: PathBuf,
+    /// How actors turn the snapshot into a planning model.
+    pub model: ModelKind,
+    /// Optional hold of the learner (debugging and tests).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hold: Option<Hold>,
+}
+
+impl RunManifest {
+    /// Path of the manifest in `run_dir`.
+    pub fn path(run_dir: &Path) -> PathBuf {
+        run_dir.join(MANIFEST_FILE)
+    }
+
+    /// Checks the run id and the number of actors.
+    pub fn validate(&self) -> Result<(), String> {
+        validate_run_id(&self.run_id).map_err(|e| e.to_string())?;
+        if !(1..=MAX_ACTORS).contains(&self.actors) {
+            return Err(format!(
+                "actors = {} (allowed 1..={MAX_ACTORS})",
+                self.actors
+            ));
+        }
+        Ok(())
+    }
+
+    /// Reads and validates `run_dir/run.json`.
+    pub fn read(run_dir: &Path) -> Result<Self, RuntimeError> {
+        let path = Self::path(run_dir);
+        let text = std::fs::read_to_string(&path).map_err(|source| RuntimeError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let m: RunManifest =
+            serde_json::from_str(&text).map_err(|e| RuntimeError::Manifest {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+        m.validate()
+            .map_err(|message| RuntimeError::Manifest { path, message })?;
+        Ok(m)
+    }
+
+    /// Writes `run_dir/run.json` (pretty JSON).
+    pub fn write(&self, run_dir: &Path) -> Result<(), RuntimeError> {
+        let path = Self::path(run_dir);
+        let text = serde_json::to_string_pretty(self).map_err(|e| RuntimeError::Manifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(&path, text + "\n").map_err(|source| RuntimeError::Io { path, source })
+    }
+
+    /// The snapshot file, resolved against `run_dir`.
+    pub fn snapshot_path(&self, run_dir: &Path) -> PathBuf {
+        if self.snapshot.is_absolute() {
+            self.snapshot.clone()
+        } else {
+            run_dir.join(&self.snapshot)
+        }
+    }
+
+    /// Reads the snapshot file as snapshot version 1.
+    pub fn read_snapshot(&self, run_dir: &Path) -> Result<ModelSnapshot, RuntimeError> {
+        let path = self.snapshot_path(run_dir);
+        let bytes = std::fs::read(&path).map_err(|source| RuntimeError::Io { path, source })?;
+        Ok(ModelSnapshot::new(1, bytes))
+    }
+}
+
+/// Reads `run_dir/config.toml`.
+pub fn load_config(run_dir: &Path) -> Result<ExperimentConfig, RuntimeError> {
+    Ok(ExperimentConfig::load(&run_dir.join(CONFIG_FILE), &[])?)
+}
+
+/// The trace file of `role`: `run_dir/traces/<role>.jsonl`.
+pub fn trace_path(run_dir: &Path, role: Role) -> PathBuf {
+    run_dir.join("traces").join(format!("{role}.jsonl"))
+}
+
+/// Where `role`'s stdout and stderr go: `run_dir/traces/<role>.stderr`.
+pub fn stderr_path(run_dir: &Path, role: Role) -> PathBuf {
+    run_dir.join("traces").join(format!("{role}.stderr"))
+}
+
+/// A cancellation flag shared by the threads of a process.
+#[derive(Debug, Clone, Default)]
+pub struct Cancel(Arc<AtomicBool>);
+
+static SIGNALS: OnceLock<Result<Cancel, String>> = OnceLock::new();
+
+impl Cancel {
+    /// A fresh flag, not set.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// The process-wide flag set by SIGINT, SIGTERM and SIGHUP. The handlers are installed on the
+    /// first call; later calls return the same flag.
+    pub fn on_signals() -> Result<Cancel, RuntimeError> {
+        SIGNALS
+            .get_or_init(|| {
+                let flag = Cancel::new();
+                let set = flag.clone();
+                ctrlc::set_handler(move || set.cancel())
+                    .map(|()| flag)
+                    .map_err(|e| e.to_string())
+            })
+            .clone()
+            .map_err(RuntimeError::Signals)
+    }
+
+    /// Sets the flag.
+    pub fn cancel(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+
+    /// Clears the flag (a new run in the same process).
+    pub fn reset(&self) {
+        self.0.store(false, Ordering::SeqCst);
+    }
+
+    /// Whether the flag is set.
+    pub fn is_cancelled(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+
+    /// Sets the flag when this process's parent exits (the process is re-parented), checking every
+    /// `period` from a background thread. A role process uses it so that it never outlives its
+    /// coordinator.
+    pub fn watch_parent(&self, period: Duration) {
+        let parent = std::os::unix::process::parent_id();
+        let flag = self.clone();
+        let spawned = std::thread::Builder::new()
+            .name("parent-watch".into())
+            .spawn(move || {
+                loop {
+                    std::thread::sleep(period);
+                    if std::os::unix::process::parent_id() != parent {
+                        tracing::warn!(parent, "parent process is gone; stopping");
+                        flag.cancel();
+                        return;
+                    }
+                }
+            });
+        if let Err(e) = spawned {
+            tracing::warn!(error = %e, "cannot watch the parent process");
+        }
+    }
+}
+
+/// An [`Endpoint`] that receives a local `Stop(Interrupted)` once its [`Cancel`] flag is set.
+///
+/// Blocking receives are cut into slices of at most `slice` so that the flag is seen promptly.
+pub struct CancellableEndpoint<E> {
+    inner: E,
+    cancel: Cancel,
+    slice: Duration,
+}
+
+impl<E: Endpoint> CancellableEndpoint<E> {
+    /// Wraps `inner`; the flag is checked at least every `slice`.
+    pub fn new(inner: E, cancel: Cancel, slice: Duration) -> Self {
+        Self {
+            inner,
+            cancel,
+            slice: slice.max(Duration::from_millis(1)),
+        }
+    }
+
+    /// The wrapped endpoint.
+    pub fn inner_mut(&mut self) -> &mut E {
+        &mut self.inner
+    }
+}
+
+impl<E: Endpoint> Endpoint for CancellableEndpoint<E> {
+    fn role(&self) -> Role {
+        self.inner.role()
+    }
+
+    fn send(&mut self, msg: &Message) -> Result<(), TransportError> {
+        self.inner.send(msg)
+    }
+
+    fn publish_snapshot(&mut self, snapshot: &ModelSnapshot) -> Result<(), TransportError> {
+        self.inner.publish_snapshot(snapshot)
+    }
+
+    fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError> {
+        let deadline = Instant::now().checked_add(timeout);
+        loop {
+            if self.cancel.is_cancelled() {
+                return Ok(Some(Incoming::Stop(Stop {
+                    reason: StopReason::Interrupted,
+                })));
+            }
+            let remaining = match deadline {
+                Some(d) => d.saturating_duration_since(Instant::now()),
+                None => Duration::MAX,
+            };
+            let step = remaining.min(self.slice);
+            if let Some(msg) = self.inner.recv(step)? {
+                return Ok(Some(msg));
+            }
+            if remaining <= step {
+                return Ok(None);
+            }
+        }
+    }
+
+    fn stats(&self) -> EndpointStats {
+        self.inner.stats()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::transport::TransportSettings;
+    use crate::transport::in_process::InProcessTransport;
+
+    fn manifest() -> RunManifest {
+        RunManifest {
+            run_id: "run-1".into(),
+            actors: 2,
+            snapshot: PathBuf::from("model.snapshot"),
+            model: ModelKind::Tabular,
+            hold: Some(Hold { after_episodes: 4 }),
+        }
+    }
+
+    #[test]
+    fn manifest_round_trips_and_validates() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = manifest();
+        m.write(dir.path()).unwrap();
+        let text = std::fs::read_to_string(RunManifest::path(dir.path())).unwrap();
+        assert!(text.contains("\"model\": \"tabular\""), "{text}");
+        assert_eq!(RunManifest::read(dir.path()).unwrap(), m);
+        assert_eq!(
+            m.snapshot_path(dir.path()),
+            dir.path().join("model.snapshot")
+        );
+        let mut bad = m.clone();
+        bad.actors = 0;
+        assert!(bad.validate().is_err());
+        bad = m;
+        bad.run_id = "no spaces".into();
+        bad.write(dir.path()).unwrap();
+        assert!(matches!(
+            RunManifest::read(dir.path()),
+            Err(RuntimeError::Manifest { .. })
+        ));
+        std::fs::write(RunManifest::path(dir.path()), "{\"run_id\": 3}").unwrap();
+        assert!(matches!(
+            RunManifest::read(dir.path()),
+            Err(RuntimeError::Manifest { .. })
+        ));
+    }
+
+    #[test]
+    fn manifest_without_hold_omits_it() {
+        let mut m = manifest();
+        m.hold = None;
+        let text = serde_json::to_string(&m).unwrap();
+        assert!(!text.contains("hold"), "{text}");
+        let back: RunManifest = serde_json::from_str(&text).unwrap();
+        assert_eq!(back, m);
+    }
+
+    #[test]
+    fn paths_name_the_role() {
+        let dir = Path::new("/runs/r");
+        assert_eq!(
+            trace_path(dir, Role::Actor(3)),
+            PathBuf::from("/runs/r/traces/actor-3.jsonl")
+        );
+        assert_eq!(
+            stderr_path(dir, Role::Learner),
+            PathBuf::from("/runs/r/traces/learner.stderr")
+        );
+    }
+
+    #[test]
+    fn a_cancelled_endpoint_receives_a_local_stop() {
+        let t = InProcessTransport::new(TransportSettings::new("cancel", 2, 1)).unwrap();
+        let cancel = Cancel::new();
+        let mut ep =
+            CancellableEndpoint::new(t.open(Role::Actor(0)).unwrap(), cancel.clone(), Duration::from_millis(5));
+        assert_eq!(ep.recv(Duration::from_millis(20)).unwrap(), None);
+        cancel.cancel();
+        assert_eq!(
+            ep.recv(Duration::from_secs(3600)).unwrap(),
+            Some(Incoming::Stop(Stop {
+                reason: StopReason::Interrupted
+            }))
+        );
+        cancel.reset();
+        assert!(!cancel.is_cancelled());
+    }
+}
