@@ -9,8 +9,14 @@ use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::EnvKind;
 use pepper_shared::protocol::ModelSnapshot;
 
+use pepper_shared::runtime::{ModelKind, RunManifest};
+
 use crate::model::{load_planning_model, pref_dims};
-use crate::run::{create_run_dir, default_actors, new_run_id, read_records, run_in_process, summary_table};
+use crate::run::{
+    create_run_dir, default_actors, episode_bar, new_run_id, read_records, run_in_process,
+    summary_table,
+};
+use crate::supervise::run_processes;
 
 /// Arguments of `pepper run`.
 #[derive(Debug, Clone, clap::Args)]
@@ -75,7 +81,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
     let run_id = new_run_id(&cfg);
     let dir = create_run_dir(&cfg, &cfg.runtime.runs_dir, &run_id)?;
     pepper_shared::telemetry::init(Some(&dir.join("traces").join("coordinator.jsonl")))?;
-    let dims = pref_dims(&cfg).map_err(anyhow::Error::msg)?;
+    let dims = pref_dims(ModelKind::Snapshot, &cfg).map_err(anyhow::Error::msg)?;
     let agents = cfg.agents().len();
     println!(
         "run {run_id}: {agents} agents x {} episodes x {} steps on {actors} actor{} ({}), model {}",
@@ -89,7 +95,19 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
     let stats = if args.in_process {
         run_in_process(&cfg, &dir, &run_id, snapshot, dims, &factory, actors, args.quiet)?
     } else {
-        crate::supervise::run_processes(&cfg, &dir, &run_id, &snapshot_path, actors, args.quiet)?
+        let manifest = RunManifest {
+            run_id: run_id.clone(),
+            actors,
+            snapshot: std::path::absolute(&snapshot_path)
+                .with_context(|| format!("resolving {}", snapshot_path.display()))?,
+            model: ModelKind::Snapshot,
+            hold: None,
+        };
+        let total = agents as u64 * u64::from(cfg.agent.episodes);
+        let bar = episode_bar(total, 0, args.quiet);
+        let result = run_processes(&cfg, &dir, &manifest, actors, &bar);
+        bar.finish_and_clear();
+        result?
     };
     let records = read_records(&dir, &cfg)?;
     print!("{}", summary_table(&records));
@@ -101,5 +119,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
         stats.agent_steps as f64 / stats.wall.as_secs_f64().max(1e-9)
     );
     println!("run directory: {}", dir.display());
+    match crate::report::report(&dir) {
+        Ok(summary) => println!("report: {}", summary.index.display()),
+        Err(e) => println!("report not written: {e}"),
+    }
     Ok(dir)
 }
