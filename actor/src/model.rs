@@ -11,9 +11,9 @@ use pepper_shared::config::{Backend, ExperimentConfig};
 use pepper_shared::env::{EnvConfig, EnvKind, make_env};
 use pepper_shared::infer::burn_ref::BurnModel;
 use pepper_shared::infer::fast::FastModel;
-use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, Snapshot};
 use pepper_shared::infer::tabular::{TabularError, TabularModel};
 use pepper_shared::infer::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
+use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, Snapshot};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::ModelKind;
 use rand_chacha::ChaCha8Rng;
@@ -209,6 +209,13 @@ mod tests {
     #[test]
     fn snapshot_models_are_not_wired_yet() {
         let c = cfg(Some("\"SF\", \"FG\""));
-        assert!(planning_model(ModelKind::Snapshot, &ModelSnapshot::new(1, vec![0u8; 3]), &c).is_err());
+        assert!(
+            planning_model(
+                ModelKind::Snapshot,
+                &ModelSnapshot::new(1, vec![0u8; 3]),
+                &c
+            )
+            .is_err()
+        );
     }
 }

@@ -32,8 +32,8 @@ use iceoryx2::prelude::*;
 use pepper_learner::store::PreferenceStore;
 use pepper_shared::protocol::{
     Assignment, Channel, Counters, EpisodeHistory, EpisodeSummary, Heartbeat, Message,
-    PREF_KIND_REWARD, Preferences, Role, RoleState, SnapshotHeader, StepRecord,
-    event_service_name, service_name,
+    PREF_KIND_REWARD, Preferences, Role, RoleState, SnapshotHeader, StepRecord, event_service_name,
+    service_name,
 };
 use pepper_shared::runtime::{RunManifest, load_config};
 use pepper_shared::transport::TransportSettings;
@@ -224,7 +224,10 @@ impl Watch {
     ) -> anyhow::Result<()> {
         while !done(&self.latest) {
             if Instant::now() >= deadline {
-                bail!("timed out waiting for {what}; last reports: {:?}", self.latest);
+                bail!(
+                    "timed out waiting for {what}; last reports: {:?}",
+                    self.latest
+                );
             }
             self.pump(Duration::from_millis(100))?;
         }
@@ -291,7 +294,11 @@ fn applied_agent(run_dir: &Path, agents: u32) -> Option<u32> {
 }
 
 /// Runs one case against the run in `run_dir`; see the module docs.
-pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::Result<RogueReport> {
+pub fn run_rogue(
+    run_dir: &Path,
+    case: RogueCase,
+    timeout: Duration,
+) -> anyhow::Result<RogueReport> {
     let deadline = Instant::now() + timeout;
     let cfg = load_config(run_dir)?;
     let manifest = RunManifest::read(run_dir)?;
@@ -333,11 +340,18 @@ pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::
     let mut note = |s: &str| sent.push(s.to_string());
     match case {
         RogueCase::UnknownAgent => {
-            FramePort::open(&node, run_id, Channel::History)?
-                .send(&encode(&history(agents + 3, 0, steps, [0.0, 0.0]))?)?;
+            FramePort::open(&node, run_id, Channel::History)?.send(&encode(&history(
+                agents + 3,
+                0,
+                steps,
+                [0.0, 0.0],
+            ))?)?;
             note("history for an unknown agent");
-            FramePort::open(&node, run_id, Channel::Prefs)?
-                .send(&encode(&prefs(agents + 3, 0, 1.0))?)?;
+            FramePort::open(&node, run_id, Channel::Prefs)?.send(&encode(&prefs(
+                agents + 3,
+                0,
+                1.0,
+            ))?)?;
             note("preferences for an unknown agent");
             let hb = Message::Heartbeat(Heartbeat {
                 role: Role::Actor(actors + 5),
@@ -354,7 +368,9 @@ pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::
             let pref = FramePort::open(&node, run_id, Channel::Prefs)?;
             let control = FramePort::open(&node, run_id, Channel::Control)?;
             hist.send(&encode(&history(target, 0, steps, [3.0, 3.0]))?)?;
-            note(&format!("duplicate history of agent {target} episode 0 (forged steps)"));
+            note(&format!(
+                "duplicate history of agent {target} episode 0 (forged steps)"
+            ));
             pref.send(&encode(&prefs(target, 0, 50.0))?)?;
             note(&format!("stale preferences of agent {target} version 0"));
             control.send(&encode(&Message::Assignment(Assignment {
@@ -388,11 +404,18 @@ pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::
             note("garbage on status");
         }
         RogueCase::NonFinite => {
-            FramePort::open(&node, run_id, Channel::History)?
-                .send(&encode(&history(target, 0, steps, [f32::NAN, 1.0]))?)?;
+            FramePort::open(&node, run_id, Channel::History)?.send(&encode(&history(
+                target,
+                0,
+                steps,
+                [f32::NAN, 1.0],
+            ))?)?;
             note("history with a NaN position");
-            FramePort::open(&node, run_id, Channel::Prefs)?
-                .send(&encode(&prefs(target, 1, f32::INFINITY))?)?;
+            FramePort::open(&node, run_id, Channel::Prefs)?.send(&encode(&prefs(
+                target,
+                1,
+                f32::INFINITY,
+            ))?)?;
             note("preferences with an infinite concentration");
         }
         RogueCase::BadChecksum => {
@@ -428,9 +451,8 @@ pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::
         }
     }
     let expected = case.expected();
-    let rejected = |l: &BTreeMap<Role, Counters>, role: Role| {
-        l.get(&role).map_or(0, |c| c.messages_rejected)
-    };
+    let rejected =
+        |l: &BTreeMap<Role, Counters>, role: Role| l.get(&role).map_or(0, |c| c.messages_rejected);
     watch.wait_until(deadline, "the rejections to be reported", |l| {
         rejected(l, Role::Learner) >= rejected(&before, Role::Learner) + expected.learner
             && (0..actors).all(|i| {

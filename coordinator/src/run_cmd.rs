@@ -61,7 +61,8 @@ pub fn ensure_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<PathBuf> {
 
 /// Reads a snapshot file into a message (version 1: the model is frozen for the whole run).
 pub fn read_snapshot(path: &Path) -> anyhow::Result<ModelSnapshot> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading snapshot {}", path.display()))?;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("reading snapshot {}", path.display()))?;
     Ok(ModelSnapshot::new(1, Arc::<[u8]>::from(bytes)))
 }
 
@@ -72,7 +73,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
     let snapshot = read_snapshot(&snapshot_path)?;
     // Refuse a snapshot that does not fit before starting anything.
     load_planning_model(&snapshot, &cfg).map_err(|e| {
-        anyhow::anyhow!("snapshot {} does not fit this config: {e}", snapshot_path.display())
+        anyhow::anyhow!(
+            "snapshot {} does not fit this config: {e}",
+            snapshot_path.display()
+        )
     })?;
     let actors = args.actors.unwrap_or_else(|| default_actors(&cfg));
     if !(1..=64).contains(&actors) {
@@ -88,12 +92,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
         cfg.agent.episodes,
         cfg.agent.steps,
         if actors == 1 { "" } else { "s" },
-        if args.in_process { "in-process" } else { "iceoryx2" },
+        if args.in_process {
+            "in-process"
+        } else {
+            "iceoryx2"
+        },
         snapshot_path.display()
     );
     let factory = |s: &ModelSnapshot| load_planning_model(s, &cfg);
     let stats = if args.in_process {
-        run_in_process(&cfg, &dir, &run_id, snapshot, dims, &factory, actors, args.quiet)?
+        run_in_process(
+            &cfg, &dir, &run_id, snapshot, dims, &factory, actors, args.quiet,
+        )?
     } else {
         let manifest = RunManifest {
             run_id: run_id.clone(),

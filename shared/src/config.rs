@@ -63,7 +63,7 @@ impl fmt::Display for ConfigError {
 #[derive(Debug, thiserror::Error)]
 pub enum LoadError {
     /// The file could not be read.
-    #[error("cannot read config file {path}: {source}")]
+    #[error("cannot read config file {path}")]
     Read {
         /// The file.
         path: PathBuf,
@@ -274,7 +274,15 @@ impl ExperimentConfig {
                 } else {
                     field
                 },
-                message: e.into_inner().to_string(),
+                // The TOML deserialiser appends "in `path`" on a second line; the path is
+                // already in `field`.
+                message: e
+                    .into_inner()
+                    .to_string()
+                    .lines()
+                    .next()
+                    .unwrap_or_default()
+                    .to_string(),
             }
         })
     }
