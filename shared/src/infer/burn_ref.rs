@@ -244,11 +244,16 @@ mod tests {
     }
 
     fn compare(cfg: ModelConfig, obs_shape: [usize; 3], n: usize, steps: usize) {
+        let encoder = if obs_shape[0] == 3 {
+            EncoderKind::Conv
+        } else {
+            EncoderKind::Mlp
+        };
         let input = InputDims {
             obs_shape,
             num_actions: 4,
             reward_cats: 4,
-            encoder: EncoderKind::Mlp,
+            encoder,
         };
         let (fast, burn) = models(&cfg, input, 11);
         let d = fast.dims();
@@ -450,6 +455,29 @@ mod tests {
             ensemble_hidden: 4,
         };
         compare(cfg, [5, 2, 3], 9, 4);
+    }
+
+    #[test]
+    fn fast_equals_burn_conv() {
+        let cfg = ModelConfig {
+            latent_vars: 4,
+            latent_classes: 6,
+            deter: 9,
+            hidden: 7,
+            embed: 5,
+            ensemble: 2,
+            ensemble_hidden: 4,
+        };
+        compare(cfg, [3, 16, 16], 5, 3);
+    }
+
+    #[test]
+    fn fast_equals_burn_tile_world_scale() {
+        let cfg = ModelConfig {
+            latent_classes: 32,
+            ..ModelConfig::default()
+        };
+        compare(cfg, [3, 32, 32], 4, 2);
     }
 
     #[test]

@@ -4,320 +4,33 @@
 //! a decision through each imagined step as one batch: dense products go through `gemm` into
 //! buffers kept in the rollouts' [`Scratch`](super::Scratch) (no allocation per step), and every
 //! product of a one-hot input (latent state or action) with a weight matrix is a row gather
-//! (`s_flat @ W = sum_v W[v*K + s_v]`).
+//! (`s_flat @ W = sum_v W[v*K + s_v]`). Element-wise maths runs vectorised ([`super::simd`]).
 //!
 //! Layers that read the same input are fused into one wider matrix:
 //! - before the step, from `(s, a)`: `img_in | ens_1[0] | ... | ens_1[M-1]` (gathered rows), and
 //!   the ensemble's first layers' `h` rows as one `[Hd, M*He]` product;
-//! - after the step, from `h'`: `prior1 | dec1 | reward1 | post1` as one `[Hd, 4*Hh]` product,
-//!   and from `s'`: the latent rows of `dec1 | reward1` (gathered).
+//! - after the step, from `h'`: `prior1 | dec1 | reward1 | post1` as one product, and from `s'`:
+//!   the latent rows of `dec1 | reward1` (gathered).
 //!
-//! Only the MLP (FrozenLake) encoder and decoder are implemented here; a model with the conv
-//! (TileWorld) encoder or decoder is refused with [`FastError::Unsupported`] (use
-//! [`super::burn_ref::BurnModel`] for it).
+//! Both encoder/decoder kinds are supported: the MLP (FrozenLake) and the conv (TileWorld) one,
+//! whose convolutions run as im2col / col2im products ([`super::conv`]) on channels-last
+//! activations (the conv decoder's first layer and the encoder's output layer are permuted once,
+//! when packing, from burn's channels-first flattening).
 
-use rand::Rng;
-use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::model::ModelConfig;
-use crate::model::rssm::{GRU_NORM_EPS, Rssm};
-
+use super::conv::{Conv, ConvT, Geom, Layout};
 use super::kernels::{Threads, fill_rows, gather_rows_add, matmul, sample_categorical};
 use super::simd::{
     elu, elu_rows, gather_add, gru_gates, layer_norm_rows, sigmoid, softmax_groups_inplace,
 };
+pub use super::weights::{
+    ConvWeights, DecoderWeights, DenseWeights, EncoderWeights, FastError, MemberWeights,
+    RssmWeights,
+};
 use super::{Belief, Dims, Imagination, ImaginedStep, Needs, Observed, Rollouts, Scratch};
-
-/// Errors building a [`FastModel`].
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub enum FastError {
-    /// A weight matrix or vector has the wrong size.
-    #[error("layer {layer}: expected {expected} values, got {got}")]
-    Shape {
-        /// Layer name, e.g. `prior2.weight`.
-        layer: String,
-        /// Expected element count.
-        expected: usize,
-        /// Element count found.
-        got: usize,
-    },
-    /// A parameter tensor could not be read out of the burn module.
-    #[error("reading {layer}: {message}")]
-    Read {
-        /// Layer name.
-        layer: String,
-        /// What went wrong.
-        message: String,
-    },
-    /// The model's sizes differ from the configuration or the planner's dims.
-    #[error("model sizes {model} differ from the expected {expected}")]
-    Mismatch {
-        /// The model's sizes.
-        model: String,
-        /// The expected sizes.
-        expected: String,
-    },
-    /// The model uses a part the fast path does not implement.
-    #[error("unsupported by the fast inference: {0}")]
-    Unsupported(String),
-}
-
-/// One dense layer `y = x W + b` with `W: [d_in, d_out]` row-major (burn's `Linear` layout).
-#[derive(Debug, Clone, PartialEq)]
-pub struct DenseWeights {
-    /// Input size.
-    pub d_in: usize,
-    /// Output size.
-    pub d_out: usize,
-    /// `[d_in * d_out]` row-major weight.
-    pub w: Vec<f32>,
-    /// `[d_out]` bias, if the layer has one.
-    pub b: Option<Vec<f32>>,
-}
-
-impl DenseWeights {
-    /// A layer with weights and bias drawn from `U(-1/sqrt(d_in), 1/sqrt(d_in))` (burn's default
-    /// initialisation), scaled by `gain`.
-    pub fn random(d_in: usize, d_out: usize, bias: bool, gain: f32, rng: &mut ChaCha8Rng) -> Self {
-        let k = gain / (d_in.max(1) as f32).sqrt();
-        let w = (0..d_in * d_out).map(|_| rng.random_range(-k..k)).collect();
-        let b = bias.then(|| (0..d_out).map(|_| rng.random_range(-k..k)).collect());
-        Self { d_in, d_out, w, b }
-    }
-
-    fn check(&self, name: &str, d_in: usize, d_out: usize) -> Result<(), FastError> {
-        let shape = |layer: &str, expected: usize, got: usize| {
-            if expected == got {
-                Ok(())
-            } else {
-                Err(FastError::Shape {
-                    layer: layer.to_string(),
-                    expected,
-                    got,
-                })
-            }
-        };
-        shape(&format!("{name}.d_in"), d_in, self.d_in)?;
-        shape(&format!("{name}.d_out"), d_out, self.d_out)?;
-        shape(&format!("{name}.weight"), d_in * d_out, self.w.len())?;
-        if let Some(b) = &self.b {
-            shape(&format!("{name}.bias"), d_out, b.len())?;
-        }
-        Ok(())
-    }
-
-    /// The bias, or zeros.
-    fn bias(&self) -> Vec<f32> {
-        self.b.clone().unwrap_or_else(|| vec![0.0; self.d_out])
-    }
-
-    /// Rows `r0..r1` of the weight.
-    fn rows(&self, r0: usize, r1: usize) -> &[f32] {
-        &self.w[r0 * self.d_out..r1 * self.d_out]
-    }
-}
-
-/// One ensemble member's layers: `l1 [Hd+S+A, He]`, `l2 [He, He]`, `out [He, E]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct MemberWeights {
-    /// First layer over `cat(h, s_flat, onehot(a))`, ELU.
-    pub l1: DenseWeights,
-    /// Second layer, ELU.
-    pub l2: DenseWeights,
-    /// Output layer: the predicted embedding.
-    pub out: DenseWeights,
-}
-
-/// All weights of the RSSM with an MLP encoder and decoder, as plain matrices.
-///
-/// Layer shapes (see `shared::model`): `enc1 [O, Hh]`, `enc2 [Hh, E]`, `img_in [S+A, Hh]`,
-/// `gru [Hh+Hd, 3Hd]` (no bias) with layer norm `[3Hd]`, `prior1 [Hd, Hh]`, `prior2 [Hh, S]`,
-/// `post1 [Hd+E, Hh]`, `post2 [Hh, S]`, `dec1 [Hd+S, Hh]`, `dec2 [Hh, Hh]`, `dec3 [Hh, O]`,
-/// `reward1 [Hd+S, Hh]`, `reward2 [Hh, C]`, ensemble members as [`MemberWeights`].
-#[derive(Debug, Clone, PartialEq)]
-pub struct RssmWeights {
-    /// Encoder layer 1, ELU.
-    pub enc1: DenseWeights,
-    /// Encoder layer 2, ELU: the embedding.
-    pub enc2: DenseWeights,
-    /// Image-step input over `cat(s_flat, onehot(a))`, ELU.
-    pub img_in: DenseWeights,
-    /// GRU input projection over `cat(x, h)`, no bias.
-    pub gru: DenseWeights,
-    /// GRU layer-norm scale `[3Hd]`.
-    pub gru_norm_gamma: Vec<f32>,
-    /// GRU layer-norm shift `[3Hd]`, if any.
-    pub gru_norm_beta: Option<Vec<f32>>,
-    /// GRU layer-norm epsilon.
-    pub gru_norm_eps: f32,
-    /// Prior layer 1 over `h`, ELU.
-    pub prior1: DenseWeights,
-    /// Prior logits.
-    pub prior2: DenseWeights,
-    /// Posterior layer 1 over `cat(h, embed)`, ELU.
-    pub post1: DenseWeights,
-    /// Posterior logits.
-    pub post2: DenseWeights,
-    /// Decoder layer 1 over `cat(h, s_flat)`, ELU.
-    pub dec1: DenseWeights,
-    /// Decoder layer 2, ELU.
-    pub dec2: DenseWeights,
-    /// Decoder output: Bernoulli logits.
-    pub dec3: DenseWeights,
-    /// Reward layer 1 over `cat(h, s_flat)`, ELU.
-    pub reward1: DenseWeights,
-    /// Reward logits.
-    pub reward2: DenseWeights,
-    /// Ensemble members.
-    pub ensemble: Vec<MemberWeights>,
-}
-
-impl RssmWeights {
-    /// Random weights for `dims` with hidden size `hidden` (Hh) and ensemble hidden size
-    /// `ens_hidden` (He), drawn from the given stream (for tests and benchmarks). `gain` scales
-    /// every layer's initial range (1 is burn's default).
-    pub fn random(
-        dims: &Dims,
-        hidden: usize,
-        ens_hidden: usize,
-        gain: f32,
-        rng: &mut ChaCha8Rng,
-    ) -> Self {
-        let (s, a, hd, e, o) = (
-            dims.stoch(),
-            dims.num_actions,
-            dims.deter,
-            dims.embed,
-            dims.obs_len,
-        );
-        let mut d = |i, o, b| DenseWeights::random(i, o, b, gain, rng);
-        let enc1 = d(o, hidden, true);
-        let enc2 = d(hidden, e, true);
-        let img_in = d(s + a, hidden, true);
-        let gru = d(hidden + hd, 3 * hd, false);
-        let prior1 = d(hd, hidden, true);
-        let prior2 = d(hidden, s, true);
-        let post1 = d(hd + e, hidden, true);
-        let post2 = d(hidden, s, true);
-        let dec1 = d(hd + s, hidden, true);
-        let dec2 = d(hidden, hidden, true);
-        let dec3 = d(hidden, o, true);
-        let reward1 = d(hd + s, hidden, true);
-        let reward2 = d(hidden, dims.reward_cats, true);
-        let ensemble = (0..dims.ensemble)
-            .map(|_| MemberWeights {
-                l1: d(hd + s + a, ens_hidden, true),
-                l2: d(ens_hidden, ens_hidden, true),
-                out: d(ens_hidden, e, true),
-            })
-            .collect();
-        let gamma = (0..3 * hd)
-            .map(|_| 1.0 + rng.random_range(-0.1..0.1))
-            .collect();
-        let beta = Some((0..3 * hd).map(|_| rng.random_range(-0.1..0.1)).collect());
-        Self {
-            enc1,
-            enc2,
-            img_in,
-            gru,
-            gru_norm_gamma: gamma,
-            gru_norm_beta: beta,
-            gru_norm_eps: 1e-5,
-            prior1,
-            prior2,
-            post1,
-            post2,
-            dec1,
-            dec2,
-            dec3,
-            reward1,
-            reward2,
-            ensemble,
-        }
-    }
-
-    /// Random weights from a seed (see [`RssmWeights::random`]).
-    pub fn random_seeded(dims: &Dims, hidden: usize, ens_hidden: usize, seed: u64) -> Self {
-        Self::random(
-            dims,
-            hidden,
-            ens_hidden,
-            1.0,
-            &mut ChaCha8Rng::seed_from_u64(seed),
-        )
-    }
-}
-
-fn read_vec<const D: usize>(
-    layer: &str,
-    p: &burn::module::Param<burn::tensor::Tensor<D>>,
-) -> Result<Vec<f32>, FastError> {
-    p.val()
-        .into_data()
-        .try_into_vec::<f32>()
-        .map_err(|e| FastError::Read {
-            layer: layer.to_string(),
-            message: format!("{e:?}"),
-        })
-}
-
-fn read_linear(name: &str, l: &burn::nn::Linear) -> Result<DenseWeights, FastError> {
-    let [d_in, d_out] = l.weight.dims();
-    let w = read_vec(&format!("{name}.weight"), &l.weight)?;
-    let b = match &l.bias {
-        Some(b) => Some(read_vec(&format!("{name}.bias"), b)?),
-        None => None,
-    };
-    Ok(DenseWeights { d_in, d_out, w, b })
-}
-
-impl RssmWeights {
-    /// Reads every weight out of the burn modules of an MLP-encoder model (conv encoders and
-    /// decoders are refused with [`FastError::Unsupported`]).
-    pub fn from_rssm(m: &Rssm) -> Result<Self, FastError> {
-        let (Some(enc), Some(dec)) = (&m.enc_mlp, &m.dec_mlp) else {
-            return Err(FastError::Unsupported(
-                "conv encoder/decoder (TileWorld): use the burn reference".into(),
-            ));
-        };
-        let ensemble = m
-            .ensemble
-            .iter()
-            .enumerate()
-            .map(|(i, mw)| {
-                Ok(MemberWeights {
-                    l1: read_linear(&format!("ensemble.{i}.l1"), &mw.l1)?,
-                    l2: read_linear(&format!("ensemble.{i}.l2"), &mw.l2)?,
-                    out: read_linear(&format!("ensemble.{i}.out"), &mw.out)?,
-                })
-            })
-            .collect::<Result<Vec<_>, FastError>>()?;
-        let gru_norm_beta = match &m.gru.norm.beta {
-            Some(b) => Some(read_vec("gru.norm.beta", b)?),
-            None => None,
-        };
-        Ok(Self {
-            enc1: read_linear("enc_mlp.l1", &enc.l1)?,
-            enc2: read_linear("enc_mlp.l2", &enc.l2)?,
-            img_in: read_linear("img_in", &m.img_in)?,
-            gru: read_linear("gru.lin", &m.gru.lin)?,
-            gru_norm_gamma: read_vec("gru.norm.gamma", &m.gru.norm.gamma)?,
-            gru_norm_beta,
-            gru_norm_eps: GRU_NORM_EPS as f32,
-            prior1: read_linear("prior1", &m.prior1)?,
-            prior2: read_linear("prior2", &m.prior2)?,
-            post1: read_linear("post1", &m.post1)?,
-            post2: read_linear("post2", &m.post2)?,
-            dec1: read_linear("dec_mlp.l1", &dec.l1)?,
-            dec2: read_linear("dec_mlp.l2", &dec.l2)?,
-            dec3: read_linear("dec_mlp.out", &dec.out)?,
-            reward1: read_linear("reward1", &m.reward1)?,
-            reward2: read_linear("reward2", &m.reward2)?,
-            ensemble,
-        })
-    }
-}
+use crate::model::ModelConfig;
+use crate::model::rssm::Rssm;
 
 /// A dense layer packed for the hot loop: weight `[d_in, d_out]` and a bias (zeros if none).
 #[derive(Debug, Clone)]
@@ -340,7 +53,6 @@ impl Layer {
 
     /// `dst = x @ W + b`: `x: [n, d_in]` (row stride `x_rs`) -> `dst: [n, d_out]` (row stride
     /// `dst_rs`).
-    #[allow(clippy::too_many_arguments)]
     #[inline]
     fn forward(
         &self,
@@ -356,6 +68,40 @@ impl Layer {
             t, n, self.d_out, self.d_in, dst, dst_rs, true, x, x_rs, &self.w, self.d_out,
         );
     }
+}
+
+/// The packed observation encoder.
+#[derive(Debug, Clone)]
+enum Encoder {
+    /// `emb = ELU(ELU(o l1) l2)`.
+    Mlp { l1: Layer, l2: Layer },
+    /// Three convolutions (ELU), HWC flatten, `out` (ELU; rows permuted to HWC order).
+    Conv { convs: Box<[Conv; 3]>, out: Layer },
+}
+
+/// The packed observation decoder after its first layer (which is fused into the heads).
+#[derive(Debug, Clone)]
+enum Decoder {
+    /// `logits = ELU(ELU(x1) l2) l3`.
+    Mlp { l2: Layer, l3: Layer },
+    /// `x1` (no activation; columns permuted to HWC) -> two transposed convolutions (ELU) -> the
+    /// last one (CHW logits).
+    Conv { deconvs: Box<[ConvT; 3]> },
+}
+
+/// Column offsets of the fused after-step heads `prior1 | dec1 | reward1 | post1`.
+#[derive(Debug, Clone, Copy)]
+struct Heads {
+    /// Start of `dec1` (= Hh).
+    dec: usize,
+    /// Width of `dec1` (Hh for the MLP decoder, `64 (R/8)^2` for the conv decoder).
+    dec_w: usize,
+    /// Start of `reward1`.
+    reward: usize,
+    /// Start of `post1`.
+    post: usize,
+    /// Total width.
+    width: usize,
 }
 
 /// The RSSM's frozen weights as plain matrices, implementing [`Imagination`] with batched `gemm`
@@ -379,21 +125,20 @@ pub struct FastModel {
     ln_gamma: Vec<f32>,
     ln_beta: Option<Vec<f32>>,
     ln_eps: f32,
-    /// `[Hd, 4Hh]`: the `h` rows of `prior1 | dec1 | reward1 | post1`.
+    heads: Heads,
+    /// `[Hd, width]`: the `h` rows of `prior1 | dec1 | reward1 | post1`.
     heads_w: Vec<f32>,
-    /// `[4Hh]` their biases.
+    /// `[width]` their biases.
     heads_b: Vec<f32>,
-    /// `[S, 2Hh]`: the latent rows of `dec1 | reward1`.
+    /// `[S, dec_w + Hh]`: the latent rows of `dec1 | reward1`.
     heads_s: Vec<f32>,
     /// `[E, Hh]`: the embedding rows of `post1`.
     post1_e: Vec<f32>,
     prior2: Layer,
     post2: Layer,
-    dec2: Layer,
-    dec3: Layer,
     reward2: Layer,
-    enc1: Layer,
-    enc2: Layer,
+    encoder: Encoder,
+    decoder: Decoder,
     ens2: Vec<Layer>,
     ens3: Vec<Layer>,
 }
@@ -408,14 +153,121 @@ pub struct FastScratch {
     xh: Vec<f32>,
     /// `[N, 3Hd]` GRU gate pre-activations.
     parts: Vec<f32>,
-    /// `[N, 4Hh]` first layers of prior, decoder, reward and posterior.
+    /// `[N, width]` first layers of prior, decoder, reward and posterior.
     heads: Vec<f32>,
-    /// `[N, Hh]` second decoder layer, then first encoder layer.
+    /// `[N, Hh]` second decoder layer, then first encoder layer (MLP).
     tmp: Vec<f32>,
     /// `[N, E]` embedding of the imagined observation.
     emb: Vec<f32>,
     /// `[N, M*He]` members' second layers.
     ens2: Vec<f32>,
+    /// Conv activations (two ping-pong images per rollout) and the patch/column matrix.
+    img_a: Vec<f32>,
+    img_b: Vec<f32>,
+    cols: Vec<f32>,
+}
+
+fn shape_err(layer: &str, expected: usize, got: usize) -> FastError {
+    FastError::Shape {
+        layer: layer.to_string(),
+        expected,
+        got,
+    }
+}
+
+/// Output side of a convolution: `(h + 2p - k) / s + 1`.
+fn conv_out(h: usize, k: usize, s: usize, p: usize) -> Option<usize> {
+    (h + 2 * p).checked_sub(k).map(|x| x / s.max(1) + 1)
+}
+
+/// Output side of a transposed convolution: `(h - 1) s - 2p + k + p_out`.
+fn deconv_out(h: usize, k: usize, s: usize, p: usize, p_out: usize) -> Option<usize> {
+    ((h.max(1) - 1) * s + k + p_out).checked_sub(2 * p)
+}
+
+/// The geometry of a convolution with burn weight `[c_out, c_in, kh, kw]` on `[c, h, w]` input.
+fn conv_geom(
+    name: &str,
+    cw: &ConvWeights,
+    c: usize,
+    h: usize,
+    w: usize,
+) -> Result<Geom, FastError> {
+    let [c_out, c_in, kh, kw] = cw.shape;
+    if c_in != c {
+        return Err(shape_err(&format!("{name} input channels"), c, c_in));
+    }
+    let bad = || FastError::Unsupported(format!("{name}: kernel larger than its padded input"));
+    Ok(Geom {
+        c_in,
+        c_out,
+        h_in: h,
+        w_in: w,
+        h_out: conv_out(h, kh, cw.stride[0], cw.padding[0]).ok_or_else(bad)?,
+        w_out: conv_out(w, kw, cw.stride[1], cw.padding[1]).ok_or_else(bad)?,
+        kh,
+        kw,
+        stride: cw.stride,
+        pad: cw.padding,
+    })
+}
+
+/// The geometry of a transposed convolution with burn weight `[c_in, c_out, kh, kw]`.
+fn deconv_geom(
+    name: &str,
+    cw: &ConvWeights,
+    c: usize,
+    h: usize,
+    w: usize,
+) -> Result<Geom, FastError> {
+    let [c_in, c_out, kh, kw] = cw.shape;
+    if c_in != c {
+        return Err(shape_err(&format!("{name} input channels"), c, c_in));
+    }
+    let bad = || FastError::Unsupported(format!("{name}: padding larger than its output"));
+    Ok(Geom {
+        c_in,
+        c_out,
+        h_in: h,
+        w_in: w,
+        h_out: deconv_out(h, kh, cw.stride[0], cw.padding[0], cw.padding_out[0]).ok_or_else(bad)?,
+        w_out: deconv_out(w, kw, cw.stride[1], cw.padding[1], cw.padding_out[1]).ok_or_else(bad)?,
+        kh,
+        kw,
+        stride: cw.stride,
+        pad: cw.padding,
+    })
+}
+
+fn pack_conv(name: &str, cw: &ConvWeights, g: Geom) -> Result<Conv, FastError> {
+    Conv::new(g, &cw.weight, cw.bias.as_deref()).ok_or_else(|| {
+        shape_err(
+            &format!("{name}.weight"),
+            g.c_out * g.c_in * g.kh * g.kw,
+            cw.weight.len(),
+        )
+    })
+}
+
+fn pack_deconv(name: &str, cw: &ConvWeights, g: Geom) -> Result<ConvT, FastError> {
+    ConvT::new(g, &cw.weight, cw.bias.as_deref()).ok_or_else(|| {
+        shape_err(
+            &format!("{name}.weight"),
+            g.c_out * g.c_in * g.kh * g.kw,
+            cw.weight.len(),
+        )
+    })
+}
+
+/// `perm[j_hwc] = j_chw` for a `[c, h, w]` image flattened channels-first vs channels-last.
+fn chw_to_hwc(c: usize, h: usize, w: usize) -> Vec<usize> {
+    let mut perm = vec![0; c * h * w];
+    for ch in 0..c {
+        for p in 0..h * w {
+            perm[p * c + ch] = ch * h * w + p;
+        }
+    }
+    perm
 }
 
 impl FastModel {
@@ -434,41 +286,28 @@ impl FastModel {
         let s = v * k;
         let hid = w.prior1.d_out;
         let ens_hid = w.ensemble.first().map_or(0, |mw| mw.l1.d_out);
-        w.enc1.check("enc1", o, hid)?;
-        w.enc2.check("enc2", hid, e)?;
+        let [oc, oh, ow] = w.obs_shape;
+        if oc * oh * ow != o {
+            return Err(shape_err("obs_shape", o, oc * oh * ow));
+        }
         w.img_in.check("img_in", s + a, hid)?;
         w.gru.check("gru.lin", hid + hd, 3 * hd)?;
         if w.gru_norm_gamma.len() != 3 * hd {
-            return Err(FastError::Shape {
-                layer: "gru.norm.gamma".into(),
-                expected: 3 * hd,
-                got: w.gru_norm_gamma.len(),
-            });
+            return Err(shape_err("gru.norm.gamma", 3 * hd, w.gru_norm_gamma.len()));
         }
         if let Some(b) = &w.gru_norm_beta
             && b.len() != 3 * hd
         {
-            return Err(FastError::Shape {
-                layer: "gru.norm.beta".into(),
-                expected: 3 * hd,
-                got: b.len(),
-            });
+            return Err(shape_err("gru.norm.beta", 3 * hd, b.len()));
         }
         w.prior1.check("prior1", hd, hid)?;
         w.prior2.check("prior2", hid, s)?;
         w.post1.check("post1", hd + e, hid)?;
         w.post2.check("post2", hid, s)?;
-        w.dec1.check("dec_mlp.l1", hd + s, hid)?;
-        w.dec2.check("dec_mlp.l2", hid, hid)?;
-        w.dec3.check("dec_mlp.out", hid, o)?;
         w.reward1.check("reward1", hd + s, hid)?;
         w.reward2.check("reward2", hid, c)?;
         if w.ensemble.len() != m {
-            return Err(FastError::Shape {
-                layer: "ensemble".into(),
-                expected: m,
-                got: w.ensemble.len(),
-            });
+            return Err(shape_err("ensemble", m, w.ensemble.len()));
         }
         for (i, mw) in w.ensemble.iter().enumerate() {
             mw.l1
@@ -476,6 +315,85 @@ impl FastModel {
             mw.l2.check(&format!("ensemble.{i}.l2"), ens_hid, ens_hid)?;
             mw.out.check(&format!("ensemble.{i}.out"), ens_hid, e)?;
         }
+
+        let encoder = match &w.encoder {
+            EncoderWeights::Mlp { l1, l2 } => {
+                l1.check("enc_mlp.l1", o, hid)?;
+                l2.check("enc_mlp.l2", hid, e)?;
+                Encoder::Mlp {
+                    l1: Layer::from(l1),
+                    l2: Layer::from(l2),
+                }
+            }
+            EncoderWeights::Conv { convs, out } => {
+                let g1 = conv_geom("enc_conv.c1", &convs[0], oc, oh, ow)?;
+                let g2 = conv_geom("enc_conv.c2", &convs[1], g1.c_out, g1.h_out, g1.w_out)?;
+                let g3 = conv_geom("enc_conv.c3", &convs[2], g2.c_out, g2.h_out, g2.w_out)?;
+                out.check("enc_conv.out", g3.out_len(), e)?;
+                // Rows of `out` from channels-first to channels-last flattening.
+                let perm = chw_to_hwc(g3.c_out, g3.h_out, g3.w_out);
+                let mut packed = Layer::from(out);
+                for (j, &src) in perm.iter().enumerate() {
+                    packed.w[j * e..(j + 1) * e].copy_from_slice(out.rows(src, src + 1));
+                }
+                Encoder::Conv {
+                    convs: Box::new([
+                        pack_conv("enc_conv.c1", &convs[0], g1)?,
+                        pack_conv("enc_conv.c2", &convs[1], g2)?,
+                        pack_conv("enc_conv.c3", &convs[2], g3)?,
+                    ]),
+                    out: packed,
+                }
+            }
+        };
+
+        // The decoder's first layer (fused into the heads), with its columns permuted for conv.
+        let (dec1, dec_perm, decoder) = match &w.decoder {
+            DecoderWeights::Mlp { l1, l2, out } => {
+                l1.check("dec_mlp.l1", hd + s, hid)?;
+                l2.check("dec_mlp.l2", hid, hid)?;
+                out.check("dec_mlp.out", hid, o)?;
+                let perm: Vec<usize> = (0..hid).collect();
+                (
+                    l1,
+                    perm,
+                    Decoder::Mlp {
+                        l2: Layer::from(l2),
+                        l3: Layer::from(out),
+                    },
+                )
+            }
+            DecoderWeights::Conv { lin, deconvs } => {
+                let c0 = deconvs[0].shape[0];
+                let side = ((lin.d_out / c0.max(1)) as f64).sqrt().round() as usize;
+                lin.check("dec_conv.lin", hd + s, c0 * side * side)?;
+                let g1 = deconv_geom("dec_conv.d1", &deconvs[0], c0, side, side)?;
+                let g2 = deconv_geom("dec_conv.d2", &deconvs[1], g1.c_out, g1.h_out, g1.w_out)?;
+                let g3 = deconv_geom("dec_conv.d3", &deconvs[2], g2.c_out, g2.h_out, g2.w_out)?;
+                if [g3.c_out, g3.h_out, g3.w_out] != w.obs_shape {
+                    return Err(FastError::Mismatch {
+                        model: format!("decoder output {:?}", [g3.c_out, g3.h_out, g3.w_out]),
+                        expected: format!("observation {:?}", w.obs_shape),
+                    });
+                }
+                let decoder = Decoder::Conv {
+                    deconvs: Box::new([
+                        pack_deconv("dec_conv.d1", &deconvs[0], g1)?,
+                        pack_deconv("dec_conv.d2", &deconvs[1], g2)?,
+                        pack_deconv("dec_conv.d3", &deconvs[2], g3)?,
+                    ]),
+                };
+                (lin, chw_to_hwc(c0, side, side), decoder)
+            }
+        };
+        let dec_w = dec1.d_out;
+        let heads = Heads {
+            dec: hid,
+            dec_w,
+            reward: hid + dec_w,
+            post: 2 * hid + dec_w,
+            width: 3 * hid + dec_w,
+        };
 
         // Pre-step block: columns img_in | ens_1[0] | ... over rows (latent rows, action rows).
         let wpre = hid + m * ens_hid;
@@ -498,25 +416,34 @@ impl FastModel {
             }
         }
 
-        // After-step heads: h rows of prior1 | dec1 | reward1 | post1, latent rows of dec1 | reward1.
-        let wh = 4 * hid;
+        // After-step heads: h rows of prior1 | dec1 | reward1 | post1, latent rows of
+        // dec1 | reward1.
+        let wh = heads.width;
+        let permuted = |row: &[f32], dst: &mut [f32]| {
+            for (d, &src) in dst.iter_mut().zip(&dec_perm) {
+                *d = row[src];
+            }
+        };
         let mut heads_w = vec![0.0; hd * wh];
         for r in 0..hd {
             let row = &mut heads_w[r * wh..(r + 1) * wh];
             row[..hid].copy_from_slice(w.prior1.rows(r, r + 1));
-            row[hid..2 * hid].copy_from_slice(w.dec1.rows(r, r + 1));
-            row[2 * hid..3 * hid].copy_from_slice(w.reward1.rows(r, r + 1));
-            row[3 * hid..].copy_from_slice(w.post1.rows(r, r + 1));
+            permuted(dec1.rows(r, r + 1), &mut row[heads.dec..heads.reward]);
+            row[heads.reward..heads.post].copy_from_slice(w.reward1.rows(r, r + 1));
+            row[heads.post..].copy_from_slice(w.post1.rows(r, r + 1));
         }
         let mut heads_b = w.prior1.bias();
-        heads_b.extend(w.dec1.bias());
+        let mut db = vec![0.0; dec_w];
+        permuted(&dec1.bias(), &mut db);
+        heads_b.extend(db);
         heads_b.extend(w.reward1.bias());
         heads_b.extend(w.post1.bias());
-        let mut heads_s = vec![0.0; s * 2 * hid];
+        let ws = dec_w + hid;
+        let mut heads_s = vec![0.0; s * ws];
         for r in 0..s {
-            let row = &mut heads_s[r * 2 * hid..(r + 1) * 2 * hid];
-            row[..hid].copy_from_slice(w.dec1.rows(hd + r, hd + r + 1));
-            row[hid..].copy_from_slice(w.reward1.rows(hd + r, hd + r + 1));
+            let row = &mut heads_s[r * ws..(r + 1) * ws];
+            permuted(dec1.rows(hd + r, hd + r + 1), &mut row[..dec_w]);
+            row[dec_w..].copy_from_slice(w.reward1.rows(hd + r, hd + r + 1));
         }
 
         Ok(Self {
@@ -531,24 +458,23 @@ impl FastModel {
             ln_gamma: w.gru_norm_gamma.clone(),
             ln_beta: w.gru_norm_beta.clone(),
             ln_eps: w.gru_norm_eps,
+            heads,
             heads_w,
             heads_b,
             heads_s,
             post1_e: w.post1.rows(hd, hd + e).to_vec(),
             prior2: Layer::from(&w.prior2),
             post2: Layer::from(&w.post2),
-            dec2: Layer::from(&w.dec2),
-            dec3: Layer::from(&w.dec3),
             reward2: Layer::from(&w.reward2),
-            enc1: Layer::from(&w.enc1),
-            enc2: Layer::from(&w.enc2),
+            encoder,
+            decoder,
             ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
             ens3: w.ensemble.iter().map(|mw| Layer::from(&mw.out)).collect(),
         })
     }
 
-    /// The fast model of a burn [`Rssm`] (MLP encoder and decoder only), checking that the model
-    /// was built for `cfg` and that its sizes are `dims`.
+    /// The fast model of a burn [`Rssm`], checking that the model was built for `cfg` and that
+    /// its sizes are `dims`.
     pub fn from_rssm(m: &Rssm, cfg: &ModelConfig, dims: Dims) -> Result<Self, FastError> {
         let shape = m.shape();
         let built = (
@@ -606,21 +532,42 @@ impl FastModel {
         let d = &self.dims;
         let (hid, he, hd) = (self.hid, self.ens_hid, d.deter);
         let mut v = vec![
-            (n, d.ensemble * he, hd), // ensemble first layers, h rows
-            (n, 3 * hd, hid + hd),    // GRU
-            (n, 4 * hid, hd),         // heads
-            (n, d.stoch(), hid),      // prior logits
+            (n, d.ensemble * he, hd),  // ensemble first layers, h rows
+            (n, 3 * hd, hid + hd),     // GRU
+            (n, self.heads.width, hd), // heads
+            (n, d.stoch(), hid),       // prior logits
         ];
         if needs.observation || needs.posterior {
-            v.push((n, hid, hid)); // dec2
-            v.push((n, d.obs_len, hid)); // dec3
+            match &self.decoder {
+                Decoder::Mlp { .. } => {
+                    v.push((n, hid, hid));
+                    v.push((n, d.obs_len, hid));
+                }
+                Decoder::Conv { deconvs } => {
+                    for ct in deconvs.iter() {
+                        let g = ct.g;
+                        v.push((n * g.h_in * g.w_in, g.kh * g.kw * g.c_out, g.c_in));
+                    }
+                }
+            }
         }
         if needs.reward {
-            v.push((n, d.reward_cats, hid)); // reward2
+            v.push((n, d.reward_cats, hid));
         }
         if needs.posterior {
-            v.push((n, hid, d.obs_len)); // enc1
-            v.push((n, d.embed, hid)); // enc2
+            match &self.encoder {
+                Encoder::Mlp { .. } => {
+                    v.push((n, hid, d.obs_len));
+                    v.push((n, d.embed, hid));
+                }
+                Encoder::Conv { convs, out } => {
+                    for cv in convs.iter() {
+                        let g = cv.g;
+                        v.push((n * g.h_out * g.w_out, g.c_out, g.kh * g.kw * g.c_in));
+                    }
+                    v.push((n, d.embed, out.d_in));
+                }
+            }
             v.push((n, hid, d.embed)); // post1, embedding rows
             v.push((n, d.stoch(), hid)); // posterior logits
         }
@@ -631,24 +578,49 @@ impl FastModel {
         v
     }
 
+    /// Values per rollout of the conv ping-pong buffers and of the patch/column matrix.
+    fn conv_sizes(&self) -> (usize, usize) {
+        let (mut img, mut cols) = (0, 0);
+        if let Encoder::Conv { convs, .. } = &self.encoder {
+            for cv in convs.iter() {
+                img = img.max(cv.g.out_len());
+                cols = cols.max(cv.cols_len(1));
+            }
+        }
+        if let Decoder::Conv { deconvs } = &self.decoder {
+            img = img.max(self.heads.dec_w);
+            for ct in deconvs.iter() {
+                img = img.max(ct.g.out_len());
+                cols = cols.max(ct.cols_len(1));
+            }
+        }
+        (img, cols)
+    }
+
     fn scratch<'a>(&self, sc: &'a mut Scratch, n: usize) -> &'a mut FastScratch {
         let f = sc.fast.get_or_insert_with(Default::default);
-        if f.n != n || f.pre.len() != n * (self.hid + self.dims.ensemble * self.ens_hid) {
+        let wpre = self.hid + self.dims.ensemble * self.ens_hid;
+        if f.n != n || f.pre.len() != n * wpre || f.heads.len() != n * self.heads.width {
             let d = &self.dims;
+            let (img, cols) = self.conv_sizes();
             f.n = n;
-            f.pre = vec![0.0; n * (self.hid + d.ensemble * self.ens_hid)];
+            f.pre = vec![0.0; n * wpre];
             f.xh = vec![0.0; n * (self.hid + d.deter)];
             f.parts = vec![0.0; n * 3 * d.deter];
-            f.heads = vec![0.0; n * 4 * self.hid];
+            f.heads = vec![0.0; n * self.heads.width];
             f.tmp = vec![0.0; n * self.hid];
             f.emb = vec![0.0; n * d.embed];
             f.ens2 = vec![0.0; n * d.ensemble * self.ens_hid];
+            f.img_a = vec![0.0; n * img];
+            f.img_b = vec![0.0; n * img];
+            f.cols = vec![0.0; n * cols];
         }
         f
     }
 
     /// The pre-step block for `n` rollouts: `pre = ELU(b + gather(s) + row(a) [+ h @ ens1_h])`,
-    /// `[n, Hh + M*He]`. `s: [n*V]` and `actions: [n]`, or `None` for zero vectors.
+    /// `[n, Hh + M*He]`. `s: [n*V]` and `actions: [n]` (missing actions add nothing), or `None`
+    /// for zero vectors.
     fn pre_step(
         &self,
         f: &mut FastScratch,
@@ -664,22 +636,15 @@ impl FastModel {
         let cols = if ensemble { wpre } else { hid };
         fill_rows(&mut f.pre, wpre, n, &self.pre_b[..cols]);
         if let Some(s) = s {
-            gather_add(
-                &mut f.pre,
-                wpre,
-                &s[..n * d.latent_vars],
-                d.latent_vars,
-                d.latent_classes,
-                &self.pre_w,
-                wpre,
-                cols,
-            );
+            let (v, k) = (d.latent_vars, d.latent_classes);
+            gather_add(&mut f.pre, wpre, &s[..n * v], v, k, &self.pre_w, wpre, cols);
         }
         if let Some(a) = actions {
+            let a = &a[..n.min(a.len())];
             gather_rows_add(
                 &mut f.pre,
                 wpre,
-                &a[..n.min(a.len())],
+                a,
                 d.num_actions,
                 &self.pre_w[sdim * wpre..],
                 wpre,
@@ -742,11 +707,11 @@ impl FastModel {
         gru_gates(&f.parts[..n * 3 * hd], &mut h[..n * hd], hd);
     }
 
-    /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, 4Hh]`; then the prior:
+    /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, width]`; then the prior:
     /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b)`, `[n, V*K]`.
     fn heads_and_prior(&self, f: &mut FastScratch, n: usize, h: &[f32], prior: &mut [f32]) {
         let (hid, hd) = (self.hid, self.dims.deter);
-        let wh = 4 * hid;
+        let wh = self.heads.width;
         fill_rows(&mut f.heads, wh, n, &self.heads_b);
         matmul(
             self.threads,
@@ -770,22 +735,61 @@ impl FastModel {
         );
     }
 
-    /// Encoder and posterior from `obs: [n, O]`:
-    /// `emb = ELU(ELU(obs @ enc1 + b) @ enc2 + b)`,
-    /// `post_probs = softmax_K(ELU(heads[:, 3Hh:] + emb @ post1_e) @ post2 + b)`, `[n, V*K]`.
+    /// Decoder after its first layer (`heads[:, dec..]`, activated for the MLP decoder) ->
+    /// Bernoulli means `obs: [n, O]` (CHW).
+    fn decode(&self, f: &mut FastScratch, n: usize, obs: &mut [f32]) {
+        let (t, hid, o) = (self.threads, self.hid, self.dims.obs_len);
+        let (wh, h) = (self.heads.width, self.heads);
+        match &self.decoder {
+            Decoder::Mlp { l2, l3 } => {
+                l2.forward(t, n, &f.heads[h.dec..], wh, &mut f.tmp, hid);
+                elu(&mut f.tmp[..n * hid]);
+                l3.forward(t, n, &f.tmp, hid, obs, o);
+            }
+            Decoder::Conv { deconvs } => {
+                let [d1, d2, d3] = &**deconvs;
+                for i in 0..n {
+                    let src = &f.heads[i * wh + h.dec..i * wh + h.dec + h.dec_w];
+                    f.img_a[i * h.dec_w..(i + 1) * h.dec_w].copy_from_slice(src);
+                }
+                d1.forward(t, n, &f.img_a, &mut f.cols, Layout::Hwc, &mut f.img_b);
+                elu(&mut f.img_b[..n * d1.g.out_len()]);
+                d2.forward(t, n, &f.img_b, &mut f.cols, Layout::Hwc, &mut f.img_a);
+                elu(&mut f.img_a[..n * d2.g.out_len()]);
+                d3.forward(t, n, &f.img_a, &mut f.cols, Layout::Chw, obs);
+            }
+        }
+        sigmoid(&mut obs[..n * o]);
+    }
+
+    /// Encoder and posterior from `obs: [n, O]` (CHW):
+    /// `emb = enc(obs)`, `post_probs = softmax_K(ELU(heads[:, post..] + emb @ post1_e) @ post2 + b)`,
+    /// `[n, V*K]`.
     fn posterior(&self, f: &mut FastScratch, n: usize, obs: &[f32], post: &mut [f32]) {
         let d = &self.dims;
-        let hid = self.hid;
-        let wh = 4 * hid;
-        self.enc1
-            .forward(self.threads, n, obs, d.obs_len, &mut f.tmp, hid);
-        elu(&mut f.tmp[..n * hid]);
-        self.enc2
-            .forward(self.threads, n, &f.tmp, hid, &mut f.emb, d.embed);
+        let (t, hid) = (self.threads, self.hid);
+        match &self.encoder {
+            Encoder::Mlp { l1, l2 } => {
+                l1.forward(t, n, obs, d.obs_len, &mut f.tmp, hid);
+                elu(&mut f.tmp[..n * hid]);
+                l2.forward(t, n, &f.tmp, hid, &mut f.emb, d.embed);
+            }
+            Encoder::Conv { convs, out } => {
+                let [c1, c2, c3] = &**convs;
+                c1.forward(t, n, obs, Layout::Chw, &mut f.cols, &mut f.img_a);
+                elu(&mut f.img_a[..n * c1.g.out_len()]);
+                c2.forward(t, n, &f.img_a, Layout::Hwc, &mut f.cols, &mut f.img_b);
+                elu(&mut f.img_b[..n * c2.g.out_len()]);
+                c3.forward(t, n, &f.img_b, Layout::Hwc, &mut f.cols, &mut f.img_a);
+                elu(&mut f.img_a[..n * c3.g.out_len()]);
+                out.forward(t, n, &f.img_a, out.d_in, &mut f.emb, d.embed);
+            }
+        }
         elu(&mut f.emb[..n * d.embed]);
-        let heads = &mut f.heads[3 * hid..];
+        let wh = self.heads.width;
+        let heads = &mut f.heads[self.heads.post..];
         matmul(
-            self.threads,
+            t,
             n,
             hid,
             d.embed,
@@ -798,8 +802,7 @@ impl FastModel {
             hid,
         );
         elu_rows(heads, wh, n, hid);
-        self.post2
-            .forward(self.threads, n, heads, wh, post, d.stoch());
+        self.post2.forward(t, n, heads, wh, post, d.stoch());
         softmax_groups_inplace(&mut post[..n * d.stoch()], d.latent_classes);
     }
 }
@@ -853,7 +856,9 @@ impl Imagination for FastModel {
 
     /// Per step, for `N` rollouts: the pre-step block from `(h, s, a)`, the ensemble from it,
     /// the GRU to `h'`, the heads from `h'`, the prior and its sample `s'`, decoder and reward
-    /// heads from `(h', s')`, the re-encoded decoder mean and the posterior.
+    /// heads from `(h', s')`, the re-encoded decoder mean and the posterior (outputs not in
+    /// `out.needs` are skipped). A rollout without an action (`actions` shorter than `N`) steps
+    /// with the zero action vector.
     fn step(
         &self,
         r: &mut Rollouts,
@@ -864,9 +869,9 @@ impl Imagination for FastModel {
         let d = self.dims;
         let n = r.n;
         let (hid, he, hd, v) = (self.hid, self.ens_hid, d.deter, d.latent_vars);
-        out.resize(&d, r.n);
-        r.h.resize(r.n * hd, 0.0);
-        r.s.resize(r.n * v, 0);
+        out.resize(&d, n);
+        r.h.resize(n * hd, 0.0);
+        r.s.resize(n * v, 0);
         let mut scratch = std::mem::take(&mut r.scratch);
         let f = self.scratch(&mut scratch, n);
         let t = self.threads;
@@ -885,7 +890,7 @@ impl Imagination for FastModel {
                 mh,
             );
             elu_rows(&mut f.ens2[m * he..], mh, n, he);
-            let dst = &mut out.ensemble_pred[m * r.n * d.embed..];
+            let dst = &mut out.ensemble_pred[m * n * d.embed..];
             l3.forward(t, n, &f.ens2[m * he..], mh, dst, d.embed);
         }
 
@@ -903,46 +908,41 @@ impl Imagination for FastModel {
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.
         let needs = out.needs;
         let decode = needs.observation || needs.posterior;
-        let (c0, c1) = match (decode, needs.reward) {
-            (true, true) => (hid, 3 * hid),
-            (true, false) => (hid, 2 * hid),
-            (false, true) => (2 * hid, 3 * hid),
-            (false, false) => (hid, hid),
-        };
+        let h = self.heads;
+        let wh = h.width;
+        let c0 = if decode { h.dec } else { h.reward };
+        let c1 = if needs.reward { h.post } else { h.reward };
         if c1 > c0 {
-            let wh = 4 * hid;
+            let ws = h.dec_w + hid;
+            let heads_s = &self.heads_s[c0 - h.dec..];
             gather_add(
                 &mut f.heads[c0..],
                 wh,
                 &r.s[..n * v],
                 v,
                 d.latent_classes,
-                &self.heads_s[c0 - hid..],
-                2 * hid,
+                heads_s,
+                ws,
                 c1 - c0,
             );
-            elu_rows(&mut f.heads[c0..], wh, n, c1 - c0);
         }
-        if decode {
-            let wh = 4 * hid;
-            self.dec2
-                .forward(t, n, &f.heads[hid..], wh, &mut f.tmp, hid);
-            elu(&mut f.tmp[..n * hid]);
-            self.dec3
-                .forward(t, n, &f.tmp, hid, &mut out.obs_probs, d.obs_len);
-            sigmoid(&mut out.obs_probs[..n * d.obs_len]);
+        if decode && matches!(self.decoder, Decoder::Mlp { .. }) {
+            elu_rows(&mut f.heads[h.dec..], wh, n, h.dec_w);
         }
         if needs.reward {
-            let wh = 4 * hid;
+            elu_rows(&mut f.heads[h.reward..], wh, n, hid);
             self.reward2.forward(
                 t,
                 n,
-                &f.heads[2 * hid..],
+                &f.heads[h.reward..],
                 wh,
                 &mut out.reward_probs,
                 d.reward_cats,
             );
             softmax_groups_inplace(&mut out.reward_probs[..n * d.reward_cats], d.reward_cats);
+        }
+        if decode {
+            self.decode(f, n, &mut out.obs_probs);
         }
         // Posterior from re-encoding the decoder mean.
         if needs.posterior {

@@ -18,10 +18,12 @@
 
 pub mod bench;
 pub mod burn_ref;
+pub mod conv;
 pub mod fast;
 pub mod kernels;
 pub mod simd;
 pub mod tabular;
+pub mod weights;
 
 use rand_chacha::ChaCha8Rng;
 

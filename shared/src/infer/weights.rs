@@ -1,0 +1,437 @@
+//! The RSSM's weights as plain `f32` arrays, read out of the burn modules, for the fast
+//! inference ([`super::fast::FastModel`]).
+
+use burn::module::Param;
+use burn::nn::PaddingConfig2d;
+use burn::nn::conv::{Conv2d, ConvTranspose2d};
+use burn::tensor::Tensor;
+use rand::Rng;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::Dims;
+use crate::model::rssm::{GRU_NORM_EPS, Rssm};
+
+/// Errors reading weights or building a [`super::fast::FastModel`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum FastError {
+    /// A weight matrix or vector has the wrong size.
+    #[error("layer {layer}: expected {expected} values, got {got}")]
+    Shape {
+        /// Layer name, e.g. `prior2.weight`.
+        layer: String,
+        /// Expected element count.
+        expected: usize,
+        /// Element count found.
+        got: usize,
+    },
+    /// A parameter tensor could not be read out of the burn module.
+    #[error("reading {layer}: {message}")]
+    Read {
+        /// Layer name.
+        layer: String,
+        /// What went wrong.
+        message: String,
+    },
+    /// The model's sizes differ from the configuration or the planner's dims.
+    #[error("model sizes {model} differ from the expected {expected}")]
+    Mismatch {
+        /// The model's sizes.
+        model: String,
+        /// The expected sizes.
+        expected: String,
+    },
+    /// The model uses a part the fast path does not implement.
+    #[error("unsupported by the fast inference: {0}")]
+    Unsupported(String),
+}
+
+/// One dense layer `y = x W + b` with `W: [d_in, d_out]` row-major (burn's `Linear` layout).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DenseWeights {
+    /// Input size.
+    pub d_in: usize,
+    /// Output size.
+    pub d_out: usize,
+    /// `[d_in * d_out]` row-major weight.
+    pub w: Vec<f32>,
+    /// `[d_out]` bias, if the layer has one.
+    pub b: Option<Vec<f32>>,
+}
+
+impl DenseWeights {
+    /// A layer with weights and bias drawn from `U(-1/sqrt(d_in), 1/sqrt(d_in))` (burn's default
+    /// initialisation), scaled by `gain`.
+    pub fn random(d_in: usize, d_out: usize, bias: bool, gain: f32, rng: &mut ChaCha8Rng) -> Self {
+        let k = gain / (d_in.max(1) as f32).sqrt();
+        let w = (0..d_in * d_out).map(|_| rng.random_range(-k..k)).collect();
+        let b = bias.then(|| (0..d_out).map(|_| rng.random_range(-k..k)).collect());
+        Self { d_in, d_out, w, b }
+    }
+
+    pub(crate) fn check(&self, name: &str, d_in: usize, d_out: usize) -> Result<(), FastError> {
+        let shape = |layer: &str, expected: usize, got: usize| {
+            if expected == got {
+                Ok(())
+            } else {
+                Err(FastError::Shape {
+                    layer: layer.to_string(),
+                    expected,
+                    got,
+                })
+            }
+        };
+        shape(&format!("{name}.d_in"), d_in, self.d_in)?;
+        shape(&format!("{name}.d_out"), d_out, self.d_out)?;
+        shape(&format!("{name}.weight"), d_in * d_out, self.w.len())?;
+        if let Some(b) = &self.b {
+            shape(&format!("{name}.bias"), d_out, b.len())?;
+        }
+        Ok(())
+    }
+
+    /// The bias, or zeros.
+    pub(crate) fn bias(&self) -> Vec<f32> {
+        self.b.clone().unwrap_or_else(|| vec![0.0; self.d_out])
+    }
+
+    /// Rows `r0..r1` of the weight.
+    pub(crate) fn rows(&self, r0: usize, r1: usize) -> &[f32] {
+        &self.w[r0 * self.d_out..r1 * self.d_out]
+    }
+}
+
+/// One ensemble member's layers: `l1 [Hd+S+A, He]`, `l2 [He, He]`, `out [He, E]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MemberWeights {
+    /// First layer over `cat(h, s_flat, onehot(a))`, ELU.
+    pub l1: DenseWeights,
+    /// Second layer, ELU.
+    pub l2: DenseWeights,
+    /// Output layer: the predicted embedding.
+    pub out: DenseWeights,
+}
+
+/// One convolution layer as burn stores it: `Conv2d` weight `[c_out, c_in, kh, kw]`, or
+/// `ConvTranspose2d` weight `[c_in, c_out, kh, kw]`; row-major values.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConvWeights {
+    /// The weight's shape, in burn's order for the layer kind.
+    pub shape: [usize; 4],
+    /// Row-major weight values.
+    pub weight: Vec<f32>,
+    /// `[c_out]` bias, if any.
+    pub bias: Option<Vec<f32>>,
+    /// Stride (rows, columns).
+    pub stride: [usize; 2],
+    /// Symmetric padding (rows, columns).
+    pub padding: [usize; 2],
+    /// Extra output rows/columns of a transposed convolution (0 for a convolution).
+    pub padding_out: [usize; 2],
+}
+
+/// The observation encoder's weights.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EncoderWeights {
+    /// `l1 [O, Hh]` ELU, `l2 [Hh, E]` ELU.
+    Mlp {
+        /// First layer.
+        l1: DenseWeights,
+        /// Second layer: the embedding.
+        l2: DenseWeights,
+    },
+    /// Three `Conv2d` ELU over the `[3, R, R]` image, flatten (CHW order), `out [64 (R/8)^2, E]`
+    /// ELU.
+    Conv {
+        /// The convolutions, in order.
+        convs: Box<[ConvWeights; 3]>,
+        /// The output layer.
+        out: DenseWeights,
+    },
+}
+
+/// The observation decoder's weights.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DecoderWeights {
+    /// `l1 [Hd+S, Hh]` ELU, `l2 [Hh, Hh]` ELU, `out [Hh, O]` (Bernoulli logits).
+    Mlp {
+        /// First layer over `cat(h, s_flat)`.
+        l1: DenseWeights,
+        /// Second layer.
+        l2: DenseWeights,
+        /// Output layer.
+        out: DenseWeights,
+    },
+    /// `lin [Hd+S, 64 (R/8)^2]` (no activation) reshaped to `[64, R/8, R/8]`, two
+    /// `ConvTranspose2d` ELU and a last one giving `[3, R, R]` logits.
+    Conv {
+        /// First layer over `cat(h, s_flat)`.
+        lin: DenseWeights,
+        /// The transposed convolutions, in order.
+        deconvs: Box<[ConvWeights; 3]>,
+    },
+}
+
+/// All weights of the RSSM as plain arrays.
+///
+/// Layer shapes (see `shared::model`): `img_in [S+A, Hh]`, `gru [Hh+Hd, 3Hd]` (no bias) with
+/// layer norm `[3Hd]`, `prior1 [Hd, Hh]`, `prior2 [Hh, S]`, `post1 [Hd+E, Hh]`, `post2 [Hh, S]`,
+/// `reward1 [Hd+S, Hh]`, `reward2 [Hh, C]`, the encoder and decoder as [`EncoderWeights`] and
+/// [`DecoderWeights`], ensemble members as [`MemberWeights`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RssmWeights {
+    /// Observation shape `[C, H, W]`.
+    pub obs_shape: [usize; 3],
+    /// Observation encoder.
+    pub encoder: EncoderWeights,
+    /// Observation decoder.
+    pub decoder: DecoderWeights,
+    /// Image-step input over `cat(s_flat, onehot(a))`, ELU.
+    pub img_in: DenseWeights,
+    /// GRU input projection over `cat(x, h)`, no bias.
+    pub gru: DenseWeights,
+    /// GRU layer-norm scale `[3Hd]`.
+    pub gru_norm_gamma: Vec<f32>,
+    /// GRU layer-norm shift `[3Hd]`, if any.
+    pub gru_norm_beta: Option<Vec<f32>>,
+    /// GRU layer-norm epsilon.
+    pub gru_norm_eps: f32,
+    /// Prior layer 1 over `h`, ELU.
+    pub prior1: DenseWeights,
+    /// Prior logits.
+    pub prior2: DenseWeights,
+    /// Posterior layer 1 over `cat(h, embed)`, ELU.
+    pub post1: DenseWeights,
+    /// Posterior logits.
+    pub post2: DenseWeights,
+    /// Reward layer 1 over `cat(h, s_flat)`, ELU.
+    pub reward1: DenseWeights,
+    /// Reward logits.
+    pub reward2: DenseWeights,
+    /// Ensemble members.
+    pub ensemble: Vec<MemberWeights>,
+}
+
+impl RssmWeights {
+    /// Random weights of an MLP-encoder model for `dims` with hidden size `hidden` (Hh) and
+    /// ensemble hidden size `ens_hidden` (He), drawn from the given stream (for tests and
+    /// benchmarks). `gain` scales every layer's initial range (1 is burn's default).
+    pub fn random(
+        dims: &Dims,
+        hidden: usize,
+        ens_hidden: usize,
+        gain: f32,
+        rng: &mut ChaCha8Rng,
+    ) -> Self {
+        let (s, a, hd, e, o) = (
+            dims.stoch(),
+            dims.num_actions,
+            dims.deter,
+            dims.embed,
+            dims.obs_len,
+        );
+        let mut d = |i, o, b| DenseWeights::random(i, o, b, gain, rng);
+        let encoder = EncoderWeights::Mlp {
+            l1: d(o, hidden, true),
+            l2: d(hidden, e, true),
+        };
+        let img_in = d(s + a, hidden, true);
+        let gru = d(hidden + hd, 3 * hd, false);
+        let prior1 = d(hd, hidden, true);
+        let prior2 = d(hidden, s, true);
+        let post1 = d(hd + e, hidden, true);
+        let post2 = d(hidden, s, true);
+        let decoder = DecoderWeights::Mlp {
+            l1: d(hd + s, hidden, true),
+            l2: d(hidden, hidden, true),
+            out: d(hidden, o, true),
+        };
+        let reward1 = d(hd + s, hidden, true);
+        let reward2 = d(hidden, dims.reward_cats, true);
+        let ensemble = (0..dims.ensemble)
+            .map(|_| MemberWeights {
+                l1: d(hd + s + a, ens_hidden, true),
+                l2: d(ens_hidden, ens_hidden, true),
+                out: d(ens_hidden, e, true),
+            })
+            .collect();
+        let gamma = (0..3 * hd)
+            .map(|_| 1.0 + rng.random_range(-0.1..0.1))
+            .collect();
+        let beta = Some((0..3 * hd).map(|_| rng.random_range(-0.1..0.1)).collect());
+        Self {
+            obs_shape: [o, 1, 1],
+            encoder,
+            decoder,
+            img_in,
+            gru,
+            gru_norm_gamma: gamma,
+            gru_norm_beta: beta,
+            gru_norm_eps: 1e-5,
+            prior1,
+            prior2,
+            post1,
+            post2,
+            reward1,
+            reward2,
+            ensemble,
+        }
+    }
+
+    /// Random weights from a seed (see [`RssmWeights::random`]).
+    pub fn random_seeded(dims: &Dims, hidden: usize, ens_hidden: usize, seed: u64) -> Self {
+        Self::random(
+            dims,
+            hidden,
+            ens_hidden,
+            1.0,
+            &mut ChaCha8Rng::seed_from_u64(seed),
+        )
+    }
+
+    /// Reads every weight out of the burn modules.
+    pub fn from_rssm(m: &Rssm) -> Result<Self, FastError> {
+        let encoder = match (&m.enc_mlp, &m.enc_conv) {
+            (Some(enc), None) => EncoderWeights::Mlp {
+                l1: read_linear("enc_mlp.l1", &enc.l1)?,
+                l2: read_linear("enc_mlp.l2", &enc.l2)?,
+            },
+            (None, Some(enc)) => EncoderWeights::Conv {
+                convs: Box::new([
+                    read_conv("enc_conv.c1", &enc.c1)?,
+                    read_conv("enc_conv.c2", &enc.c2)?,
+                    read_conv("enc_conv.c3", &enc.c3)?,
+                ]),
+                out: read_linear("enc_conv.out", &enc.out)?,
+            },
+            _ => {
+                return Err(FastError::Unsupported(
+                    "a model needs exactly one encoder".into(),
+                ));
+            }
+        };
+        let decoder = match (&m.dec_mlp, &m.dec_conv) {
+            (Some(dec), None) => DecoderWeights::Mlp {
+                l1: read_linear("dec_mlp.l1", &dec.l1)?,
+                l2: read_linear("dec_mlp.l2", &dec.l2)?,
+                out: read_linear("dec_mlp.out", &dec.out)?,
+            },
+            (None, Some(dec)) => DecoderWeights::Conv {
+                lin: read_linear("dec_conv.lin", &dec.lin)?,
+                deconvs: Box::new([
+                    read_deconv("dec_conv.d1", &dec.d1)?,
+                    read_deconv("dec_conv.d2", &dec.d2)?,
+                    read_deconv("dec_conv.d3", &dec.d3)?,
+                ]),
+            },
+            _ => {
+                return Err(FastError::Unsupported(
+                    "a model needs exactly one decoder".into(),
+                ));
+            }
+        };
+        let ensemble = m
+            .ensemble
+            .iter()
+            .enumerate()
+            .map(|(i, mw)| {
+                Ok(MemberWeights {
+                    l1: read_linear(&format!("ensemble.{i}.l1"), &mw.l1)?,
+                    l2: read_linear(&format!("ensemble.{i}.l2"), &mw.l2)?,
+                    out: read_linear(&format!("ensemble.{i}.out"), &mw.out)?,
+                })
+            })
+            .collect::<Result<Vec<_>, FastError>>()?;
+        let gru_norm_beta = match &m.gru.norm.beta {
+            Some(b) => Some(read_vec("gru.norm.beta", b)?),
+            None => None,
+        };
+        Ok(Self {
+            obs_shape: m.shape().input.obs_shape,
+            encoder,
+            decoder,
+            img_in: read_linear("img_in", &m.img_in)?,
+            gru: read_linear("gru.lin", &m.gru.lin)?,
+            gru_norm_gamma: read_vec("gru.norm.gamma", &m.gru.norm.gamma)?,
+            gru_norm_beta,
+            gru_norm_eps: GRU_NORM_EPS as f32,
+            prior1: read_linear("prior1", &m.prior1)?,
+            prior2: read_linear("prior2", &m.prior2)?,
+            post1: read_linear("post1", &m.post1)?,
+            post2: read_linear("post2", &m.post2)?,
+            reward1: read_linear("reward1", &m.reward1)?,
+            reward2: read_linear("reward2", &m.reward2)?,
+            ensemble,
+        })
+    }
+}
+
+fn read_vec<const D: usize>(layer: &str, p: &Param<Tensor<D>>) -> Result<Vec<f32>, FastError> {
+    p.val()
+        .into_data()
+        .try_into_vec::<f32>()
+        .map_err(|e| FastError::Read {
+            layer: layer.to_string(),
+            message: format!("{e:?}"),
+        })
+}
+
+fn read_linear(name: &str, l: &burn::nn::Linear) -> Result<DenseWeights, FastError> {
+    let [d_in, d_out] = l.weight.dims();
+    let w = read_vec(&format!("{name}.weight"), &l.weight)?;
+    let b = match &l.bias {
+        Some(b) => Some(read_vec(&format!("{name}.bias"), b)?),
+        None => None,
+    };
+    Ok(DenseWeights { d_in, d_out, w, b })
+}
+
+fn unsupported(name: &str, what: &str) -> FastError {
+    FastError::Unsupported(format!("{name}: {what}"))
+}
+
+fn read_conv(name: &str, c: &Conv2d) -> Result<ConvWeights, FastError> {
+    if c.dilation != [1, 1] || c.groups != 1 {
+        return Err(unsupported(name, "dilation or groups other than 1"));
+    }
+    let padding = match c.padding {
+        PaddingConfig2d::Valid => [0, 0],
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => {
+            [top, left]
+        }
+        _ => {
+            return Err(unsupported(
+                name,
+                "padding other than symmetric explicit or valid",
+            ));
+        }
+    };
+    Ok(ConvWeights {
+        shape: c.weight.dims(),
+        weight: read_vec(&format!("{name}.weight"), &c.weight)?,
+        bias: match &c.bias {
+            Some(b) => Some(read_vec(&format!("{name}.bias"), b)?),
+            None => None,
+        },
+        stride: c.stride,
+        padding,
+        padding_out: [0, 0],
+    })
+}
+
+fn read_deconv(name: &str, c: &ConvTranspose2d) -> Result<ConvWeights, FastError> {
+    if c.dilation != [1, 1] || c.groups != 1 {
+        return Err(unsupported(name, "dilation or groups other than 1"));
+    }
+    Ok(ConvWeights {
+        shape: c.weight.dims(),
+        weight: read_vec(&format!("{name}.weight"), &c.weight)?,
+        bias: match &c.bias {
+            Some(b) => Some(read_vec(&format!("{name}.bias"), b)?),
+            None => None,
+        },
+        stride: c.stride,
+        padding: c.padding,
+        padding_out: c.padding_out,
+    })
+}
