@@ -9,7 +9,6 @@
 use burn::tensor::Device;
 use pepper_shared::config::{Backend, ExperimentConfig};
 use pepper_shared::env::{EnvConfig, EnvKind, make_env};
-use pepper_shared::infer::burn_ref::BurnModel;
 use pepper_shared::infer::fast::FastModel;
 use pepper_shared::infer::tabular::{TabularError, TabularModel};
 use pepper_shared::infer::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
@@ -138,8 +137,8 @@ pub fn device(backend: Backend) -> Result<Device, String> {
 
 /// Builds the planning model from a trained world model's snapshot bytes and the run's config
 /// (which fixes the architecture and the environment's dimensions): the snapshot's checksum,
-/// format and config hash are checked, then MLP models (FrozenLake) get the fast batched
-/// inference and convolutional ones (TileWorld) burn's own forward.
+/// format and config hash are checked, then the weights go into the fast batched inference (MLP
+/// encoder/decoder for FrozenLake, convolutional for TileWorld).
 pub fn load_planning_model(
     snapshot: &ModelSnapshot,
     cfg: &ExperimentConfig,
@@ -149,12 +148,9 @@ pub fn load_planning_model(
     let rssm =
         Snapshot::decode(&snapshot.bytes, &cfg.model, input, &dev).map_err(|e| e.to_string())?;
     let dims = planning_dims(&cfg.model, &input);
-    match input.encoder {
-        EncoderKind::Mlp => Ok(Box::new(
-            FastModel::from_rssm(&rssm, &cfg.model, dims).map_err(|e| e.to_string())?,
-        )),
-        EncoderKind::Conv => Ok(Box::new(BurnModel::new(rssm, dev))),
-    }
+    Ok(Box::new(
+        FastModel::from_rssm(&rssm, &cfg.model, dims).map_err(|e| e.to_string())?,
+    ))
 }
 
 /// The planning model of a run of kind `kind` for `snapshot`.
