@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use pepper::testing::{LakeTabular, tiny_config};
-use pepper_coordinator::run::{create_run_dir, read_records, run_in_process};
+use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_learner::store::{EpisodeRecord, PrefDims};
 use pepper_shared::infer::Imagination;
 use pepper_shared::protocol::ModelSnapshot;
@@ -23,18 +23,30 @@ fn run(actors: u32) -> (tempfile::TempDir, BTreeMap<u32, Vec<EpisodeRecord>>) {
     let factory = |_: &ModelSnapshot| -> Result<Box<dyn Imagination>, String> {
         Ok(Box::new(LakeTabular::new()))
     };
-    let stats = run_in_process(&cfg, &dir, &run_id, snapshot, dims, &factory, actors, true)
-        .expect("run finishes");
+    let stats = run_in_process(
+        &cfg,
+        &dir,
+        &run_id,
+        snapshot,
+        dims,
+        &factory,
+        InProcessOptions {
+            actors,
+            quiet: true,
+        },
+    )
+    .expect("run finishes");
     let agents = cfg.agents().len() as u64;
     assert_eq!(stats.episodes, agents * 3);
     let records = read_records(&dir, &cfg).expect("records");
     (tmp, records)
 }
 
+/// One episode's results: agent, episode, trajectory, actions, concentrations.
+type Science = (u32, u32, Vec<[f32; 2]>, Vec<u8>, Vec<f32>);
+
 /// What must not depend on how agents are spread over actors.
-fn science(
-    records: &BTreeMap<u32, Vec<EpisodeRecord>>,
-) -> Vec<(u32, u32, Vec<[f32; 2]>, Vec<u8>, Vec<f32>)> {
+fn science(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> Vec<Science> {
     records
         .values()
         .flatten()

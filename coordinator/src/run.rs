@@ -113,6 +113,20 @@ pub fn episode_bar(total: u64, done: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
+/// The coordinator's liveness hook: called on every wake-up with what arrived (if anything); an
+/// error ends the run.
+pub type AliveCheck<'a> =
+    dyn FnMut(&mut dyn Endpoint, Option<&Incoming>) -> anyhow::Result<()> + 'a;
+
+/// How an in-process run is laid out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InProcessOptions {
+    /// Actor threads.
+    pub actors: u32,
+    /// No progress bar.
+    pub quiet: bool,
+}
+
 /// Counts from a run: what the coordinator saw.
 #[derive(Debug, Clone, Default)]
 pub struct RunStats {
@@ -138,7 +152,7 @@ pub fn coordinate(
     endpoint: &mut dyn Endpoint,
     actors: u32,
     bar: &ProgressBar,
-    alive: &mut dyn FnMut(&mut dyn Endpoint, Option<&Incoming>) -> anyhow::Result<()>,
+    alive: &mut AliveCheck<'_>,
 ) -> anyhow::Result<RunStats> {
     let started = Instant::now();
     for actor in 0..actors {
@@ -216,9 +230,9 @@ pub fn run_in_process(
     snapshot: ModelSnapshot,
     dims: PrefDims,
     make_model: &ModelFactory<'_>,
-    actors: u32,
-    quiet: bool,
+    opts: InProcessOptions,
 ) -> anyhow::Result<RunStats> {
+    let InProcessOptions { actors, quiet } = opts;
     let agents = cfg.agents().len() as u32;
     let transport = InProcessTransport::new(TransportSettings::new(run_id, agents, actors))?;
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms);
@@ -370,10 +384,8 @@ pub fn summary_table(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> String {
             .collect();
         let lml: Vec<f64> = agents
             .iter()
-            .filter_map(|r| {
-                (!r.is_empty())
-                    .then(|| r.iter().map(|e| e.lml_per_step).sum::<f64>() / r.len() as f64)
-            })
+            .filter(|r| !r.is_empty())
+            .map(|r| r.iter().map(|e| e.lml_per_step).sum::<f64>() / r.len() as f64)
             .collect();
         let episodes = agents.iter().map(|r| r.len()).max().unwrap_or(0);
         out.push_str(&format!(

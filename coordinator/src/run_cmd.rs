@@ -13,8 +13,8 @@ use pepper_shared::runtime::{ModelKind, RunManifest};
 
 use crate::model::{load_planning_model, pref_dims};
 use crate::run::{
-    create_run_dir, default_actors, episode_bar, new_run_id, read_records, run_in_process,
-    summary_table,
+    InProcessOptions, create_run_dir, default_actors, episode_bar, new_run_id, read_records,
+    run_in_process, summary_table,
 };
 use crate::supervise::run_processes;
 
@@ -101,9 +101,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
     );
     let factory = |s: &ModelSnapshot| load_planning_model(s, &cfg);
     let stats = if args.in_process {
-        run_in_process(
-            &cfg, &dir, &run_id, snapshot, dims, &factory, actors, args.quiet,
-        )?
+        let opts = InProcessOptions {
+            actors,
+            quiet: args.quiet,
+        };
+        run_in_process(&cfg, &dir, &run_id, snapshot, dims, &factory, opts)?
     } else {
         let manifest = RunManifest {
             run_id: run_id.clone(),
