@@ -1,9 +1,25 @@
 //! Helpers for the end-to-end tests: a tiny FrozenLake config and a tabular planning model that
-//! reads FrozenLake observations, so the runtime can be exercised without a trained world model.
+//! reads FrozenLake observations, so the runtime can be exercised without a trained world model;
+//! and, for the tests that start real processes, a handle on a run of `pepper __processes`
+//! ([`ProcessRun`]) with probes for what a run may leave behind ([`leftovers`]).
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use pepper_actor::model::planning_model;
+use pepper_coordinator::run::{create_run_dir, read_records, run_in_process};
+use pepper_coordinator::supervise::RuntimeReport;
+use pepper_learner::process::pref_dims;
+use pepper_learner::store::EpisodeRecord;
 use pepper_shared::config::ExperimentConfig;
-use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::infer::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
+use pepper_shared::protocol::ModelSnapshot;
+use pepper_shared::runtime::{HOLD_RELEASE_FILE, ModelKind};
+use pepper_shared::transport::TransportSettings;
+use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 use rand_chacha::ChaCha8Rng;
 
 /// The 4x4 map of the tiny config.
@@ -11,6 +27,12 @@ pub const MAP: [&str; 4] = ["SFFF", "FHFH", "FFFU", "HFFG"];
 
 /// A tiny sweep: 3 objectives x 2 volatility levels x 2 seeds on a 4x4 lake, 3 episodes x 6 steps.
 pub fn tiny_config() -> ExperimentConfig {
+    tiny_config_with(&[])
+}
+
+/// [`tiny_config`] with `--set`-style overlays (`runtime.heartbeat_ms=100`).
+pub fn tiny_config_with(overlays: &[&str]) -> ExperimentConfig {
+    let overlays: Vec<String> = overlays.iter().map(|s| s.to_string()).collect();
     let text = format!(
         r#"
 name = "tiny"
@@ -37,22 +59,23 @@ seeds = 2
             .collect::<Vec<_>>()
             .join(", ")
     );
-    match ExperimentConfig::from_toml_str(&text, "tiny", &[]) {
+    match ExperimentConfig::from_toml_str(&text, "tiny", &overlays) {
         Ok(cfg) => cfg,
         Err(e) => panic!("the tiny config is valid: {e}"),
     }
 }
 
-/// [`TabularModel`] of [`MAP`] that reads the agent plane (plane 4) of FrozenLake observations.
+/// The tabular planning model of [`MAP`] (the runtime's [`ModelKind::Tabular`] model of the
+/// tiny config), reading the agent plane of FrozenLake observations.
 #[derive(Debug, Clone)]
 pub struct LakeTabular {
-    inner: TabularModel,
+    inner: pepper_actor::model::LakeTabular,
 }
 
 impl LakeTabular {
     /// The tabular model of [`MAP`].
     pub fn new() -> Self {
-        match TabularModel::from_map(&MAP) {
+        match pepper_actor::model::LakeTabular::from_map(&MAP) {
             Ok(inner) => Self { inner },
             Err(e) => panic!("the tiny map is valid: {e}"),
         }
@@ -78,9 +101,7 @@ impl Imagination for LakeTabular {
         obs: &[f32],
         rng: &mut ChaCha8Rng,
     ) -> Observed {
-        let cells = self.inner.cells();
-        let plane = obs.get(4 * cells..5 * cells).unwrap_or(obs);
-        self.inner.observe(belief, prev_action, plane, rng)
+        self.inner.observe(belief, prev_action, obs, rng)
     }
 
     fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
@@ -96,4 +117,435 @@ impl Imagination for LakeTabular {
     ) {
         self.inner.step(r, actions, rng, out)
     }
+}
+
+/// What must not depend on how a run was executed: per record the agent, the episode, the
+/// trajectory, the actions and the concentrations, floats compared bit for bit.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Science {
+    /// Agent id.
+    pub agent: u32,
+    /// Episode index.
+    pub episode: u32,
+    /// Trajectory positions as `f32` bit patterns.
+    pub trajectory: Vec<[u32; 2]>,
+    /// Actions taken.
+    pub actions: Vec<u8>,
+    /// Concentrations after the episode, as `f32` bit patterns.
+    pub concentrations: Vec<u32>,
+}
+
+/// The [`Science`] of every record, ordered by agent then episode.
+pub fn science(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> Vec<Science> {
+    records
+        .values()
+        .flatten()
+        .map(|r| Science {
+            agent: r.agent,
+            episode: r.episode,
+            trajectory: r
+                .trajectory
+                .iter()
+                .map(|p| [p[0].to_bits(), p[1].to_bits()])
+                .collect(),
+            actions: r.actions.clone(),
+            concentrations: r.concentrations.iter().map(|c| c.to_bits()).collect(),
+        })
+        .collect()
+}
+
+/// Runs `cfg` in-process (threads, crossbeam transport) with the tabular model in `dir` and
+/// returns its records: the reference the process runtime must reproduce.
+pub fn in_process_records(
+    cfg: &ExperimentConfig,
+    dir: &Path,
+    actors: u32,
+) -> BTreeMap<u32, Vec<EpisodeRecord>> {
+    let run_id = format!("ref-{actors}");
+    let run_dir = match create_run_dir(cfg, dir, &run_id) {
+        Ok(d) => d,
+        Err(e) => panic!("creating the reference run directory: {e:#}"),
+    };
+    let dims = match pref_dims(ModelKind::Tabular, cfg) {
+        Ok(d) => d,
+        Err(e) => panic!("tabular dims: {e}"),
+    };
+    let factory = |snap: &ModelSnapshot| planning_model(ModelKind::Tabular, snap, cfg);
+    let snapshot = ModelSnapshot::new(1, Arc::<[u8]>::from(&b"tabular\n"[..]));
+    if let Err(e) = run_in_process(
+        cfg, &run_dir, &run_id, snapshot, dims, &factory, actors, true,
+    ) {
+        panic!("the in-process reference run failed: {e:#}");
+    }
+    match read_records(&run_dir, cfg) {
+        Ok(r) => r,
+        Err(e) => panic!("reading the reference records: {e:#}"),
+    }
+}
+
+/// How long a test waits for a run to reach a state before it fails.
+pub const PROCESS_WAIT: Duration = Duration::from_secs(120);
+
+/// The `pepper` binary next to the running test executable: tests run from
+/// `target/<profile>/deps/`, the binary is `target/<profile>/pepper`; the environment variable
+/// `PEPPER_BIN` overrides it. Panics with a clear message when it is missing (build it first:
+/// `cargo build --bins`).
+pub fn pepper_bin() -> PathBuf {
+    if let Some(bin) = std::env::var_os("PEPPER_BIN") {
+        let bin = PathBuf::from(bin);
+        if !bin.is_file() {
+            panic!("PEPPER_BIN={} is not a file", bin.display());
+        }
+        return bin;
+    }
+    let exe = match std::env::current_exe() {
+        Ok(e) => e,
+        Err(e) => panic!("cannot locate the test executable: {e}"),
+    };
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .unwrap_or(Path::new("."));
+    let bin = profile_dir.join("pepper");
+    if !bin.is_file() {
+        panic!(
+            "the pepper binary is missing at {}: build it before running these tests \
+             (cargo build --bins)",
+            bin.display()
+        );
+    }
+    bin
+}
+
+/// Sends `signal` (`KILL`, `STOP`, `CONT`, `TERM`, `INT`) to process `pid` with `kill(1)`.
+pub fn send_signal(pid: u32, signal: &str) {
+    match Command::new("kill")
+        .args(["-s", signal, &pid.to_string()])
+        .status()
+    {
+        Ok(s) if s.success() => {}
+        other => panic!("kill -s {signal} {pid} failed: {other:?}"),
+    }
+}
+
+/// Polls `cond` every 10 ms until it holds (`true`) or [`PROCESS_WAIT`] has passed (`false`).
+pub fn wait_for(mut cond: impl FnMut() -> bool) -> bool {
+    let until = Instant::now() + PROCESS_WAIT;
+    while !cond() {
+        if Instant::now() >= until {
+            return false;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    true
+}
+
+/// A run of `pepper __processes` (the coordinator supervising a learner and actor processes over
+/// iceoryx2) with the tabular model, in its own directory and under its own run id.
+#[derive(Debug)]
+pub struct ProcessRun {
+    /// Run id (`pt<test pid>-<name>`; iceoryx2 prefix `pepper_<run id>_`).
+    pub run_id: String,
+    /// Run directory.
+    pub dir: PathBuf,
+    /// The coordinator's stdout and stderr.
+    pub output: PathBuf,
+    /// The run's config.
+    pub cfg: ExperimentConfig,
+    /// Actor processes.
+    pub actors: u32,
+    child: Option<Child>,
+}
+
+impl ProcessRun {
+    /// Starts `cfg` on `actors` actor processes in `root/<name>`; with `hold_after`, the learner
+    /// holds once that many episodes are applied until [`ProcessRun::release`].
+    pub fn start(
+        root: &Path,
+        name: &str,
+        cfg: &ExperimentConfig,
+        actors: u32,
+        hold_after: Option<u64>,
+    ) -> Self {
+        let run_id = format!("pt{}-{name}", std::process::id());
+        let dir = root.join(name);
+        let config = root.join(format!("{name}.toml"));
+        let output = root.join(format!("{name}.out"));
+        if let Err(e) = std::fs::write(&config, cfg.to_toml_string()) {
+            panic!("writing {}: {e}", config.display());
+        }
+        let out = match std::fs::File::create(&output) {
+            Ok(f) => f,
+            Err(e) => panic!("creating {}: {e}", output.display()),
+        };
+        let err = match out.try_clone() {
+            Ok(f) => f,
+            Err(e) => panic!("cloning {}: {e}", output.display()),
+        };
+        let mut cmd = Command::new(pepper_bin());
+        cmd.arg("__processes")
+            .arg(&config)
+            .arg("--run-dir")
+            .arg(&dir)
+            .args(["--run-id", &run_id, "--actors", &actors.to_string()])
+            .args(["--model", "tabular", "--quiet"])
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err);
+        if let Some(k) = hold_after {
+            cmd.args(["--hold-after", &k.to_string()]);
+        }
+        let child = match cmd.spawn() {
+            Ok(c) => c,
+            Err(e) => panic!("starting pepper __processes: {e}"),
+        };
+        Self {
+            run_id,
+            dir,
+            output,
+            cfg: cfg.clone(),
+            actors,
+            child: Some(child),
+        }
+    }
+
+    /// The coordinator's process id.
+    pub fn coordinator_pid(&self) -> u32 {
+        self.child.as_ref().map_or(0, Child::id)
+    }
+
+    /// Episodes applied so far (lines in the records files).
+    pub fn applied(&self) -> usize {
+        let Ok(entries) = std::fs::read_dir(self.dir.join("agents")) else {
+            return 0;
+        };
+        entries
+            .filter_map(Result::ok)
+            .filter_map(|e| std::fs::read_to_string(e.path()).ok())
+            .map(|t| t.matches('\n').count())
+            .sum()
+    }
+
+    /// Whether the coordinator has exited (it is reaped then).
+    fn exited(&mut self) -> Option<ExitStatus> {
+        self.child
+            .as_mut()
+            .and_then(|c| c.try_wait().ok().flatten())
+    }
+
+    /// Waits until `cond` holds; panics with the run's context on a timeout or if the
+    /// coordinator exits first.
+    pub fn wait_until(&mut self, what: &str, mut cond: impl FnMut(&Self) -> bool) {
+        let mut exited = None;
+        let ok = wait_for(|| {
+            if cond(self) {
+                return true;
+            }
+            exited = self.exited();
+            exited.is_some()
+        });
+        if !ok {
+            panic!("timed out waiting for {what}\n{}", self.context());
+        }
+        if let Some(status) = exited {
+            panic!(
+                "the coordinator exited ({status}) before {what}\n{}",
+                self.context()
+            );
+        }
+    }
+
+    /// Waits until `runtime.json` satisfies `cond` and returns it.
+    pub fn wait_report(
+        &mut self,
+        what: &str,
+        cond: impl Fn(&RuntimeReport) -> bool,
+    ) -> RuntimeReport {
+        self.wait_until(what, |run| run.report().is_some_and(|r| cond(&r)));
+        match self.report() {
+            Some(r) => r,
+            None => panic!("runtime.json vanished\n{}", self.context()),
+        }
+    }
+
+    /// Waits until at least `n` episodes are applied.
+    pub fn wait_applied(&mut self, n: usize) {
+        self.wait_until(&format!("{n} applied episodes"), |run| run.applied() >= n);
+    }
+
+    /// `runtime.json` as it is now, if readable.
+    pub fn report(&self) -> Option<RuntimeReport> {
+        RuntimeReport::read(&self.dir).ok()
+    }
+
+    /// What a failure message shows: the coordinator's output and the roles' stderr files.
+    pub fn context(&self) -> String {
+        let mut out = format!(
+            "run {} in {}\n--- coordinator output:\n{}",
+            self.run_id,
+            self.dir.display(),
+            std::fs::read_to_string(&self.output).unwrap_or_default()
+        );
+        if let Ok(entries) = std::fs::read_dir(self.dir.join("traces")) {
+            for e in entries.filter_map(Result::ok) {
+                let p = e.path();
+                if p.extension().is_some_and(|x| x == "stderr") {
+                    let text = std::fs::read_to_string(&p).unwrap_or_default();
+                    if !text.is_empty() {
+                        out.push_str(&format!("--- {}:\n{text}", p.display()));
+                    }
+                }
+            }
+        }
+        if let Some(r) = self.report() {
+            out.push_str(&format!("--- runtime.json: {r:?}\n"));
+        }
+        out
+    }
+
+    /// The current process id of `role` (`learner`, `actor-1`).
+    pub fn pid(&mut self, role: &str) -> u32 {
+        let r = self.wait_report(&format!("a pid of {role}"), |r| {
+            r.roles.get(role).is_some_and(|x| !x.pids.is_empty())
+        });
+        r.roles
+            .get(role)
+            .and_then(|x| x.pids.last().copied())
+            .unwrap_or(0)
+    }
+
+    /// Ends a hold: creates `DIR/hold.release`.
+    pub fn release(&self) {
+        let path = self.dir.join(HOLD_RELEASE_FILE);
+        if let Err(e) = std::fs::write(&path, b"") {
+            panic!("writing {}: {e}", path.display());
+        }
+    }
+
+    /// Waits for the coordinator to exit (killing it after [`PROCESS_WAIT`]); returns its exit
+    /// status.
+    pub fn wait(&mut self) -> ExitStatus {
+        let Some(mut child) = self.child.take() else {
+            panic!("the coordinator was already waited for");
+        };
+        let until = Instant::now() + PROCESS_WAIT;
+        loop {
+            match child.try_wait() {
+                Ok(Some(status)) => return status,
+                Ok(None) if Instant::now() < until => std::thread::sleep(Duration::from_millis(10)),
+                Ok(None) => {
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    panic!("the coordinator did not finish\n{}", self.context());
+                }
+                Err(e) => panic!("waiting for the coordinator: {e}"),
+            }
+        }
+    }
+
+    /// Waits for a successful end and returns the final `runtime.json`.
+    pub fn finish(&mut self) -> RuntimeReport {
+        let status = self.wait();
+        if !status.success() {
+            panic!("the run failed with {status}\n{}", self.context());
+        }
+        match self.report() {
+            Some(r) => r,
+            None => panic!("no runtime.json\n{}", self.context()),
+        }
+    }
+
+    /// The records of every agent.
+    pub fn records(&self) -> BTreeMap<u32, Vec<EpisodeRecord>> {
+        match read_records(&self.dir, &self.cfg) {
+            Ok(r) => r,
+            Err(e) => panic!("reading records: {e:#}\n{}", self.context()),
+        }
+    }
+
+    /// Whatever the run left behind: see [`leftovers`].
+    pub fn leftovers(&self) -> Vec<String> {
+        let pids: Vec<u32> = self
+            .report()
+            .map(|r| r.roles.values().flat_map(|x| x.pids.clone()).collect())
+            .unwrap_or_default();
+        leftovers(&self.run_id, &self.dir, &pids)
+    }
+}
+
+impl Drop for ProcessRun {
+    fn drop(&mut self) {
+        let Some(mut child) = self.child.take() else {
+            return;
+        };
+        // A failed test: the coordinator's children stop by themselves once it is gone; then
+        // the run's shared memory is cleaned through iceoryx2 (never by hand).
+        let _ = child.kill();
+        let _ = child.wait();
+        let dir = self.dir.to_string_lossy().to_string();
+        let gone = wait_for(|| {
+            leftovers(&self.run_id, Path::new(&dir), &[])
+                .iter()
+                .all(|l| !l.starts_with("process"))
+        });
+        let agents = self.cfg.agents().len() as u32;
+        if gone
+            && let Ok(t) = Iceoryx2Transport::new(TransportSettings::new(
+                self.run_id.clone(),
+                agents,
+                self.actors,
+            ))
+        {
+            let _ = t.cleanup_stale();
+            let _ = t.remove_run_residue();
+        }
+    }
+}
+
+/// What a finished run must not leave behind: shared-memory files of its iceoryx2 prefix
+/// (`pepper_<run_id>_`) in `/dev/shm` or under `/tmp/iceoryx2`, processes whose command line
+/// names its directory, zombies among its `pids`. Each finding is one line.
+pub fn leftovers(run_id: &str, dir: &Path, pids: &[u32]) -> Vec<String> {
+    let prefix = format!("pepper_{run_id}_");
+    let mut found = Vec::new();
+    let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
+    while let Some(d) = stack.pop() {
+        let Ok(entries) = std::fs::read_dir(&d) else {
+            continue;
+        };
+        for e in entries.filter_map(Result::ok) {
+            let p = e.path();
+            if p.file_name()
+                .is_some_and(|n| n.to_string_lossy().contains(&prefix))
+            {
+                found.push(format!("shared-memory file {}", p.display()));
+            } else if e.file_type().is_ok_and(|t| t.is_dir()) {
+                stack.push(p);
+            }
+        }
+    }
+    let dir = dir.to_string_lossy().to_string();
+    if let Ok(entries) = std::fs::read_dir("/proc") {
+        for e in entries.filter_map(Result::ok) {
+            let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+                continue;
+            };
+            let cmdline = std::fs::read(e.path().join("cmdline"))
+                .map(|b| String::from_utf8_lossy(&b).replace('\0', " "))
+                .unwrap_or_default();
+            if cmdline.contains(&dir) {
+                found.push(format!("process {pid} still runs: {cmdline}"));
+            }
+        }
+    }
+    for pid in pids {
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+        // `pid (comm) state ...`: the state follows the last ')'.
+        if let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r.trim_start())
+            && rest.starts_with('Z')
+        {
+            found.push(format!("zombie process {pid}"));
+        }
+    }
+    found
 }

@@ -156,6 +156,13 @@ mod tests {
     #[test]
     fn snapshot_models_are_not_wired_yet() {
         let c = cfg(Some("\"SF\", \"FG\""));
-        assert!(planning_model(ModelKind::Snapshot, &ModelSnapshot::new(1, vec![0u8; 3]), &c).is_err());
+        assert!(
+            planning_model(
+                ModelKind::Snapshot,
+                &ModelSnapshot::new(1, vec![0u8; 3]),
+                &c
+            )
+            .is_err()
+        );
     }
 }

@@ -225,7 +225,11 @@ pub fn run_actor(
                                     slot.unacked = None;
                                 }
                                 slot.prefs = Some(p);
-                            } else if slot.prefs.as_ref().is_some_and(|old| p.version < old.version) {
+                            } else if slot
+                                .prefs
+                                .as_ref()
+                                .is_some_and(|old| p.version < old.version)
+                            {
                                 // Older than what this actor already acted on: never applied.
                                 tracing::info!(
                                     agent,

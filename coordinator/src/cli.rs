@@ -208,7 +208,9 @@ fn run_processes_cmd(args: &ProcessesArgs) -> anyhow::Result<()> {
         actors,
         snapshot,
         model: args.model,
-        hold: args.hold_after.map(|after_episodes| Hold { after_episodes }),
+        hold: args
+            .hold_after
+            .map(|after_episodes| Hold { after_episodes }),
     };
     let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
     let bar = episode_bar(total, 0, args.quiet);

@@ -32,8 +32,8 @@ use iceoryx2::prelude::*;
 use pepper_learner::store::PreferenceStore;
 use pepper_shared::protocol::{
     Assignment, Channel, Counters, EpisodeHistory, EpisodeSummary, Heartbeat, Message,
-    PREF_KIND_REWARD, Preferences, Role, RoleState, SnapshotHeader, StepRecord,
-    event_service_name, service_name,
+    PREF_KIND_REWARD, Preferences, Role, RoleState, SnapshotHeader, StepRecord, event_service_name,
+    service_name,
 };
 use pepper_shared::runtime::{RunManifest, load_config};
 use pepper_shared::transport::TransportSettings;
@@ -159,6 +159,58 @@ impl FramePort {
     }
 }
 
+/// The rogue's open ports, by channel (kept open until the end).
+struct Ports<'n> {
+    node: &'n Node<Svc>,
+    run_id: &'n str,
+    open: BTreeMap<Channel, FramePort>,
+    snapshot: Option<(Publisher<Svc, [u8], SnapshotHeader>, Notifier<Svc>)>,
+}
+
+impl Ports<'_> {
+    /// Sends raw `frame` bytes on `channel` and wakes its receivers.
+    fn send(&mut self, channel: Channel, frame: &[u8]) -> anyhow::Result<()> {
+        if !self.open.contains_key(&channel) {
+            let port = FramePort::open(self.node, self.run_id, channel)?;
+            self.open.insert(channel, port);
+        }
+        match self.open.get(&channel) {
+            Some(port) => port.send(frame),
+            None => bail!("no port on {channel}"),
+        }
+    }
+
+    /// Publishes `bytes` on the model channel with `header` (unchecked) and wakes the actors.
+    fn send_snapshot(&mut self, header: SnapshotHeader, bytes: &[u8]) -> anyhow::Result<()> {
+        let name = service_name(self.run_id, Channel::Model);
+        let publisher = self
+            .node
+            .service_builder(&service(&name)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<SnapshotHeader>()
+            .open()
+            .map_err(|e| anyhow::anyhow!("opening {name}: {e:?}"))?
+            .publisher_builder()
+            .initial_max_slice_len(bytes.len())
+            .create()
+            .map_err(|e| anyhow::anyhow!("publisher on {name}: {e:?}"))?;
+        let mut sample = publisher
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
+        *sample.user_header_mut() = header;
+        sample
+            .write_from_slice(bytes)
+            .send()
+            .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
+        let notifier = notifier(self.node, self.run_id, Channel::Model)?;
+        notifier
+            .notify_with_custom_event_id(EventId::new(0))
+            .map_err(|e| anyhow::anyhow!("notify: {e:?}"))?;
+        self.snapshot = Some((publisher, notifier));
+        Ok(())
+    }
+}
+
 /// Follows the heartbeats and status reports on the status channel.
 struct Watch {
     subscriber: Subscriber<Svc, [u8], ()>,
@@ -224,7 +276,10 @@ impl Watch {
     ) -> anyhow::Result<()> {
         while !done(&self.latest) {
             if Instant::now() >= deadline {
-                bail!("timed out waiting for {what}; last reports: {:?}", self.latest);
+                bail!(
+                    "timed out waiting for {what}; last reports: {:?}",
+                    self.latest
+                );
             }
             self.pump(Duration::from_millis(100))?;
         }
@@ -291,7 +346,11 @@ fn applied_agent(run_dir: &Path, agents: u32) -> Option<u32> {
 }
 
 /// Runs one case against the run in `run_dir`; see the module docs.
-pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::Result<RogueReport> {
+pub fn run_rogue(
+    run_dir: &Path,
+    case: RogueCase,
+    timeout: Duration,
+) -> anyhow::Result<RogueReport> {
     let deadline = Instant::now() + timeout;
     let cfg = load_config(run_dir)?;
     let manifest = RunManifest::read(run_dir)?;
@@ -329,15 +388,24 @@ pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::
     let target = target.unwrap_or(0);
     let before = watch.latest.clone();
     let steps = cfg.agent.steps as usize;
+    // Every port stays open until the rejections are reported: samples of a publisher that is
+    // gone may never be delivered.
+    let mut ports = Ports {
+        node: &node,
+        run_id,
+        open: BTreeMap::new(),
+        snapshot: None,
+    };
     let mut sent = Vec::new();
     let mut note = |s: &str| sent.push(s.to_string());
     match case {
         RogueCase::UnknownAgent => {
-            FramePort::open(&node, run_id, Channel::History)?
-                .send(&encode(&history(agents + 3, 0, steps, [0.0, 0.0]))?)?;
+            ports.send(
+                Channel::History,
+                &encode(&history(agents + 3, 0, steps, [0.0, 0.0]))?,
+            )?;
             note("history for an unknown agent");
-            FramePort::open(&node, run_id, Channel::Prefs)?
-                .send(&encode(&prefs(agents + 3, 0, 1.0))?)?;
+            ports.send(Channel::Prefs, &encode(&prefs(agents + 3, 0, 1.0))?)?;
             note("preferences for an unknown agent");
             let hb = Message::Heartbeat(Heartbeat {
                 role: Role::Actor(actors + 5),
@@ -346,91 +414,76 @@ pub fn run_rogue(run_dir: &Path, case: RogueCase, timeout: Duration) -> anyhow::
                 state: RoleState::Running,
                 counters: Counters::default(),
             });
-            FramePort::open(&node, run_id, Channel::Status)?.send(&encode(&hb)?)?;
+            ports.send(Channel::Status, &encode(&hb)?)?;
             note("heartbeat of an unknown actor");
         }
         RogueCase::StaleVersion => {
-            let hist = FramePort::open(&node, run_id, Channel::History)?;
-            let pref = FramePort::open(&node, run_id, Channel::Prefs)?;
-            let control = FramePort::open(&node, run_id, Channel::Control)?;
-            hist.send(&encode(&history(target, 0, steps, [3.0, 3.0]))?)?;
-            note(&format!("duplicate history of agent {target} episode 0 (forged steps)"));
-            pref.send(&encode(&prefs(target, 0, 50.0))?)?;
+            ports.send(
+                Channel::History,
+                &encode(&history(target, 0, steps, [3.0, 3.0]))?,
+            )?;
+            note(&format!(
+                "duplicate history of agent {target} episode 0 (forged steps)"
+            ));
+            ports.send(Channel::Prefs, &encode(&prefs(target, 0, 50.0))?)?;
             note(&format!("stale preferences of agent {target} version 0"));
-            control.send(&encode(&Message::Assignment(Assignment {
+            let stale = Message::Assignment(Assignment {
                 actor: 0,
                 agents: Vec::new(),
                 epoch: 0,
-            }))?)?;
+            });
+            ports.send(Channel::Control, &encode(&stale)?)?;
             note("assignment of actor 0 with epoch 0 and no agents");
             // Sent last on the same publishers: once these are rejected, the above were handled.
             let old = |m: &Message| {
                 wire::encode_with_version(m, 0).map_err(|e| anyhow::anyhow!("encoding: {e}"))
             };
-            hist.send(&old(&history(target, 0, steps, [0.0, 0.0]))?)?;
+            ports.send(
+                Channel::History,
+                &old(&history(target, 0, steps, [0.0, 0.0]))?,
+            )?;
             note("history frame of protocol version 0");
-            pref.send(&old(&prefs(target, 0, 1.0))?)?;
+            ports.send(Channel::Prefs, &old(&prefs(target, 0, 1.0))?)?;
             note("preferences frame of protocol version 0");
         }
         RogueCase::Undecodable => {
             let garbage = b"\xde\xad\xbe\xef not a pepper frame";
-            let hist = FramePort::open(&node, run_id, Channel::History)?;
-            hist.send(garbage)?;
+            ports.send(Channel::History, garbage)?;
             let mut truncated = encode(&history(target, 0, steps, [0.0, 0.0]))?;
             truncated.truncate(truncated.len() / 2);
-            hist.send(&truncated)?;
+            ports.send(Channel::History, &truncated)?;
             note("garbage and a truncated frame on history");
-            FramePort::open(&node, run_id, Channel::Prefs)?.send(garbage)?;
+            ports.send(Channel::Prefs, garbage)?;
             note("garbage on prefs");
-            FramePort::open(&node, run_id, Channel::Control)?.send(garbage)?;
+            ports.send(Channel::Control, garbage)?;
             note("garbage on control");
-            FramePort::open(&node, run_id, Channel::Status)?.send(garbage)?;
+            ports.send(Channel::Status, garbage)?;
             note("garbage on status");
         }
         RogueCase::NonFinite => {
-            FramePort::open(&node, run_id, Channel::History)?
-                .send(&encode(&history(target, 0, steps, [f32::NAN, 1.0]))?)?;
+            ports.send(
+                Channel::History,
+                &encode(&history(target, 0, steps, [f32::NAN, 1.0]))?,
+            )?;
             note("history with a NaN position");
-            FramePort::open(&node, run_id, Channel::Prefs)?
-                .send(&encode(&prefs(target, 1, f32::INFINITY))?)?;
+            ports.send(Channel::Prefs, &encode(&prefs(target, 1, f32::INFINITY))?)?;
             note("preferences with an infinite concentration");
         }
         RogueCase::BadChecksum => {
-            let name = service_name(run_id, Channel::Model);
-            let bytes = b"tampered world model".to_vec();
-            let publisher = node
-                .service_builder(&service(&name)?)
-                .publish_subscribe::<[u8]>()
-                .user_header::<SnapshotHeader>()
-                .open()
-                .map_err(|e| anyhow::anyhow!("opening {name}: {e:?}"))?
-                .publisher_builder()
-                .initial_max_slice_len(bytes.len())
-                .create()
-                .map_err(|e| anyhow::anyhow!("publisher on {name}: {e:?}"))?;
-            let mut sample = publisher
-                .loan_slice_uninit(bytes.len())
-                .map_err(|e| anyhow::anyhow!("loan: {e:?}"))?;
-            *sample.user_header_mut() = SnapshotHeader {
+            let bytes = b"tampered world model";
+            let header = SnapshotHeader {
                 protocol: pepper_shared::protocol::PROTOCOL_VERSION,
-                checksum: wire::checksum(&bytes) ^ 1,
+                checksum: wire::checksum(bytes) ^ 1,
                 version: 1000,
                 len: bytes.len() as u64,
             };
-            sample
-                .write_from_slice(&bytes)
-                .send()
-                .map_err(|e| anyhow::anyhow!("send: {e:?}"))?;
-            notifier(&node, run_id, Channel::Model)?
-                .notify_with_custom_event_id(EventId::new(0))
-                .map_err(|e| anyhow::anyhow!("notify: {e:?}"))?;
+            ports.send_snapshot(header, bytes)?;
             note("snapshot version 1000 with a wrong checksum");
         }
     }
     let expected = case.expected();
-    let rejected = |l: &BTreeMap<Role, Counters>, role: Role| {
-        l.get(&role).map_or(0, |c| c.messages_rejected)
-    };
+    let rejected =
+        |l: &BTreeMap<Role, Counters>, role: Role| l.get(&role).map_or(0, |c| c.messages_rejected);
     watch.wait_until(deadline, "the rejections to be reported", |l| {
         rejected(l, Role::Learner) >= rejected(&before, Role::Learner) + expected.learner
             && (0..actors).all(|i| {

@@ -145,8 +145,8 @@ impl RuntimeReport {
     /// Reads `run_dir/runtime.json`.
     pub fn read(run_dir: &Path) -> anyhow::Result<Self> {
         let path = Self::path(run_dir);
-        let text =
-            std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("decoding {}", path.display()))
     }
 
@@ -188,7 +188,11 @@ impl Slot {
     }
 
     fn report(&self) -> RoleReport {
-        let rejected = self.lives.iter().map(|l| l.counters.messages_rejected).sum();
+        let rejected = self
+            .lives
+            .iter()
+            .map(|l| l.counters.messages_rejected)
+            .sum();
         let episodes = match self.role {
             // The learner's count includes what it restored from its checkpoints.
             Role::Learner => self
@@ -398,7 +402,12 @@ impl Supervisor<'_> {
     }
 
     /// Slot `idx`'s process has ended (and was reaped): clean its resources and start another.
-    fn restart(&mut self, idx: usize, how: String, endpoint: &mut dyn Endpoint) -> anyhow::Result<()> {
+    fn restart(
+        &mut self,
+        idx: usize,
+        how: String,
+        endpoint: &mut dyn Endpoint,
+    ) -> anyhow::Result<()> {
         let slot = &mut self.slots[idx];
         let role = slot.role;
         let pid = slot.pid().unwrap_or(0);
@@ -417,7 +426,12 @@ impl Supervisor<'_> {
             );
         }
         match self.transport.cleanup_stale() {
-            Ok(r) => tracing::info!(removed = r.removed, failed = r.failed, alive = r.alive, "stale nodes cleaned"),
+            Ok(r) => tracing::info!(
+                removed = r.removed,
+                failed = r.failed,
+                alive = r.alive,
+                "stale nodes cleaned"
+            ),
             Err(e) => tracing::warn!(error = %e, "cannot clean stale nodes"),
         }
         self.slots[idx].restarts += 1;
@@ -545,7 +559,11 @@ pub fn run_processes_with(
     ))?;
     let report = transport.cleanup_stale()?;
     if report.removed + report.failed > 0 {
-        tracing::warn!(removed = report.removed, failed = report.failed, "stale nodes at start");
+        tracing::warn!(
+            removed = report.removed,
+            failed = report.failed,
+            "stale nodes at start"
+        );
     }
     let cancel = match Cancel::on_signals() {
         Ok(c) => {
@@ -637,7 +655,10 @@ pub fn run_processes_with(
 fn cleanup(transport: &Iceoryx2Transport) -> anyhow::Result<()> {
     let report = transport.cleanup_stale()?;
     if report.failed > 0 {
-        bail!("{} stale iceoryx2 nodes could not be removed", report.failed);
+        bail!(
+            "{} stale iceoryx2 nodes could not be removed",
+            report.failed
+        );
     }
     if !transport.remove_run_residue()? {
         let nodes = transport.nodes()?;
@@ -672,7 +693,11 @@ mod tests {
         assert_eq!((r.episodes, r.rejected, r.restarts), (7, 3, 1));
         assert_eq!(r.pids, vec![10, 11]);
         slot.role = Role::Learner;
-        assert_eq!(slot.report().episodes, 4, "the learner's count is cumulative");
+        assert_eq!(
+            slot.report().episodes,
+            4,
+            "the learner's count is cumulative"
+        );
     }
 
     #[test]
@@ -701,7 +726,10 @@ mod tests {
             state: RunState::Finished,
             error: None,
             actors: 2,
-            coordinator: CoordinatorReport { pid: 1, rejected: 3 },
+            coordinator: CoordinatorReport {
+                pid: 1,
+                rejected: 3,
+            },
             roles,
         };
         r.write(dir.path()).unwrap();

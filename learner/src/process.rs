@@ -26,7 +26,9 @@ use pepper_shared::runtime::{
 };
 use pepper_shared::telemetry;
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
-use pepper_shared::transport::{Endpoint, EndpointStats, Incoming, TransportError, TransportSettings};
+use pepper_shared::transport::{
+    Endpoint, EndpointStats, Incoming, TransportError, TransportSettings,
+};
 
 use crate::role::{LearnerOptions, LearnerOutcome, run_learner};
 use crate::store::PrefDims;
@@ -209,7 +211,8 @@ pub fn run_process(args: &LearnerArgs) -> anyhow::Result<LearnerOutcome> {
         agents,
         manifest.actors,
     ))?;
-    let endpoint = CancellableEndpoint::new(transport.open(Role::Learner)?, cancel.clone(), heartbeat);
+    let endpoint =
+        CancellableEndpoint::new(transport.open(Role::Learner)?, cancel.clone(), heartbeat);
     tracing::info!(
         restarts = args.restarts,
         pid = std::process::id(),
@@ -275,8 +278,9 @@ mod tests {
         } else {
             ""
         };
-        let text =
-            format!("name = \"l\"\n[env]\nkind = \"frozen_lake\"\n[env.frozen_lake]\nsize = 4\n{map}\n");
+        let text = format!(
+            "name = \"l\"\n[env]\nkind = \"frozen_lake\"\n[env.frozen_lake]\nsize = 4\n{map}\n"
+        );
         ExperimentConfig::from_toml_str(&text, "test", &[]).unwrap()
     }
 

@@ -141,11 +141,10 @@ impl RunManifest {
             path: path.clone(),
             source,
         })?;
-        let m: RunManifest =
-            serde_json::from_str(&text).map_err(|e| RuntimeError::Manifest {
-                path: path.clone(),
-                message: e.to_string(),
-            })?;
+        let m: RunManifest = serde_json::from_str(&text).map_err(|e| RuntimeError::Manifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
         m.validate()
             .map_err(|message| RuntimeError::Manifest { path, message })?;
         Ok(m)
@@ -396,8 +395,11 @@ mod tests {
     fn a_cancelled_endpoint_receives_a_local_stop() {
         let t = InProcessTransport::new(TransportSettings::new("cancel", 2, 1)).unwrap();
         let cancel = Cancel::new();
-        let mut ep =
-            CancellableEndpoint::new(t.open(Role::Actor(0)).unwrap(), cancel.clone(), Duration::from_millis(5));
+        let mut ep = CancellableEndpoint::new(
+            t.open(Role::Actor(0)).unwrap(),
+            cancel.clone(),
+            Duration::from_millis(5),
+        );
         assert_eq!(ep.recv(Duration::from_millis(20)).unwrap(), None);
         cancel.cancel();
         assert_eq!(

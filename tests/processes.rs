@@ -1,0 +1,297 @@
+//! The process runtime end to end: `pepper __processes` starts a coordinator that supervises a
+//! learner and actor processes over iceoryx2; the tests kill, freeze and attack those processes
+//! and check that the records stay identical to an in-process run and that nothing is left
+//! behind.
+//!
+//! The binary must have been built (`cargo build --bins`). Every test uses its own run id (so its
+//! own iceoryx2 prefix) and directory, so the tests run in parallel. Mid-run interventions happen
+//! while the learner holds (`--hold-after`): it stops applying histories at a fixed episode count
+//! until the test releases it, so "mid-run" never depends on timing.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::OnceLock;
+
+use pepper::testing::{
+    ProcessRun, Science, in_process_records, science, send_signal, tiny_config, tiny_config_with,
+};
+use pepper_coordinator::rogue::RogueCase;
+use pepper_coordinator::supervise::{RunState, RuntimeReport};
+use pepper_shared::config::ExperimentConfig;
+
+/// Episodes of the tiny config: 12 agents x 3 episodes.
+const TOTAL: u64 = 36;
+/// Where the learner holds in the tests that intervene mid-run: a third of the run.
+const HOLD: u64 = 12;
+
+/// The tiny config with fast heartbeats (the records do not depend on the runtime settings).
+fn config() -> ExperimentConfig {
+    tiny_config_with(&["runtime.heartbeat_ms=100"])
+}
+
+/// The in-process run's records (2 threads), computed once.
+fn reference() -> &'static [Science] {
+    static REF: OnceLock<Vec<Science>> = OnceLock::new();
+    REF.get_or_init(|| {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let records = in_process_records(&tiny_config(), tmp.path(), 2);
+        let s = science(&records);
+        assert_eq!(s.len() as u64, TOTAL);
+        s
+    })
+}
+
+/// Checks a finished run: identical records, a finished report with every episode, no
+/// leftovers. Returns the report.
+fn check_finished(run: &mut ProcessRun) -> RuntimeReport {
+    let report = run.finish();
+    assert_eq!(report.state, RunState::Finished, "{report:?}");
+    assert_eq!(report.error, None);
+    assert_eq!(report.roles["learner"].episodes, TOTAL, "{report:?}");
+    let got = science(&run.records());
+    assert!(
+        got == reference(),
+        "records differ from the in-process run\n{}",
+        first_difference(&got, reference())
+    );
+    let left = run.leftovers();
+    assert!(left.is_empty(), "the run left: {left:#?}");
+    report
+}
+
+fn first_difference(a: &[Science], b: &[Science]) -> String {
+    if a.len() != b.len() {
+        return format!("{} records vs {}", a.len(), b.len());
+    }
+    a.iter()
+        .zip(b)
+        .find(|(x, y)| x != y)
+        .map_or_else(String::new, |(x, y)| format!("{x:?}\nvs\n{y:?}"))
+}
+
+fn every_process_exited_cleanly(report: &RuntimeReport) {
+    for (role, r) in &report.roles {
+        assert_eq!(
+            r.exits.last().map(String::as_str),
+            Some("exit code 0"),
+            "{role}: {r:?}"
+        );
+    }
+}
+
+#[test]
+fn records_are_identical_on_1_2_and_4_actor_processes_and_in_process() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    for actors in [1, 2, 4] {
+        let mut run =
+            ProcessRun::start(tmp.path(), &format!("det{actors}"), &config(), actors, None);
+        let report = check_finished(&mut run);
+        assert_eq!(report.roles.len() as u32, actors + 1);
+        let run_by_actors: u64 = (0..actors)
+            .map(|i| report.roles[&format!("actor-{i}")].episodes)
+            .sum();
+        assert_eq!(run_by_actors, TOTAL, "no restart, no episode run twice");
+        for (role, r) in &report.roles {
+            assert_eq!(r.restarts, 0, "{role}");
+            assert_eq!(r.pids.len(), 1, "{role}");
+        }
+        every_process_exited_cleanly(&report);
+        // Every record was made by the actor its agent was dealt to.
+        for recs in run.records().values() {
+            for r in recs {
+                assert_eq!(r.actor, r.agent % actors);
+            }
+        }
+    }
+}
+
+/// Starts a held run, waits for the hold, applies `act`, releases and checks the outcome.
+fn mid_run(
+    root: &Path,
+    name: &str,
+    cfg: &ExperimentConfig,
+    act: impl FnOnce(&mut ProcessRun),
+) -> RuntimeReport {
+    let mut run = ProcessRun::start(root, name, cfg, 2, Some(HOLD));
+    run.wait_applied(HOLD as usize);
+    act(&mut run);
+    run.release();
+    check_finished(&mut run)
+}
+
+#[test]
+fn an_actor_killed_mid_run_is_restarted_and_the_results_are_identical() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let report = mid_run(tmp.path(), "killactor", &config(), |run| {
+        let pid = run.pid("actor-1");
+        send_signal(pid, "KILL");
+        run.wait_report("actor-1 to be restarted", |r| {
+            r.roles["actor-1"].pids.len() == 2
+        });
+        assert_eq!(run.applied() as u64, HOLD, "still holding");
+    });
+    let a1 = &report.roles["actor-1"];
+    assert_eq!(a1.restarts, 1, "{a1:?}");
+    assert_eq!(a1.exits.first().map(String::as_str), Some("signal 9"));
+    assert_eq!(report.roles["learner"].restarts, 0);
+    assert_eq!(report.roles["actor-0"].restarts, 0);
+    every_process_exited_cleanly(&report);
+}
+
+#[test]
+fn the_learner_killed_mid_run_restarts_from_its_checkpoints_with_identical_results() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let report = mid_run(tmp.path(), "killlearner", &config(), |run| {
+        let pid = run.pid("learner");
+        send_signal(pid, "KILL");
+        run.wait_report("the learner to be restarted", |r| {
+            r.roles["learner"].pids.len() == 2
+        });
+    });
+    let l = &report.roles["learner"];
+    assert_eq!(l.restarts, 1, "{l:?}");
+    assert_eq!(l.exits.first().map(String::as_str), Some("signal 9"));
+    assert_eq!(report.roles["actor-0"].restarts, 0);
+    assert_eq!(report.roles["actor-1"].restarts, 0);
+    every_process_exited_cleanly(&report);
+}
+
+#[test]
+fn a_silent_actor_is_killed_after_the_deadline_and_restarted() {
+    let cfg = tiny_config_with(&["runtime.heartbeat_ms=100", "runtime.deadline_ms=2000"]);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let report = mid_run(tmp.path(), "silent", &cfg, |run| {
+        let pid = run.pid("actor-0");
+        // Frozen, not dead: only the missing heartbeats tell.
+        send_signal(pid, "STOP");
+        run.wait_report("the frozen actor to be replaced", |r| {
+            r.roles["actor-0"].pids.len() >= 2
+        });
+    });
+    let a0 = &report.roles["actor-0"];
+    assert!(a0.restarts >= 1, "{a0:?}");
+    assert!(
+        a0.exits[0].starts_with("killed after") && a0.exits[0].contains("without a heartbeat"),
+        "{a0:?}"
+    );
+}
+
+#[test]
+fn sigterm_stops_the_run_cleanly_and_reports_the_interruption() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut run = ProcessRun::start(tmp.path(), "sigterm", &config(), 2, Some(HOLD));
+    run.wait_applied(HOLD as usize);
+    let children: Vec<u32> = ["learner", "actor-0", "actor-1"]
+        .iter()
+        .map(|r| run.pid(r))
+        .collect();
+    send_signal(run.coordinator_pid(), "TERM");
+    let status = run.wait();
+    assert!(!status.success(), "an interrupted run fails: {status}");
+    let out = std::fs::read_to_string(&run.output).expect("output");
+    assert!(out.contains("error: interrupted"), "{out}");
+    let report = run.report().expect("runtime.json");
+    assert_eq!(report.state, RunState::Interrupted);
+    // The children stopped through the protocol, not by being killed.
+    for (role, r) in &report.roles {
+        assert_eq!(r.restarts, 0, "{role}");
+        assert_eq!(r.exits.len(), 1, "{role}: {r:?}");
+    }
+    assert_eq!(
+        report
+            .roles
+            .values()
+            .flat_map(|r| r.pids.clone())
+            .collect::<Vec<_>>()
+            .len(),
+        children.len()
+    );
+    let left = run.leftovers();
+    assert!(left.is_empty(), "the run left: {left:#?}");
+    // What was applied before the interruption is intact.
+    assert_eq!(run.applied() as u64, HOLD);
+}
+
+fn rogue(dir: &Path, case: RogueCase) -> String {
+    let name = match serde_json::to_value(case) {
+        Ok(serde_json::Value::String(s)) => s,
+        other => panic!("case name: {other:?}"),
+    };
+    let out = std::process::Command::new(pepper::testing::pepper_bin())
+        .args(["__rogue", "--run-dir"])
+        .arg(dir)
+        .args(["--case", &name, "--timeout-s", "100"])
+        .output()
+        .expect("running pepper __rogue");
+    assert!(
+        out.status.success(),
+        "rogue {name} failed: {}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn trace(dir: &Path, role: &str) -> String {
+    std::fs::read_to_string(dir.join("traces").join(format!("{role}.jsonl"))).unwrap_or_default()
+}
+
+#[test]
+fn hostile_input_from_a_rogue_process_is_rejected_counted_and_never_applied() {
+    let mut dir = None;
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let report = mid_run(tmp.path(), "rogue", &config(), |run| {
+        dir = Some(run.dir.clone());
+        for case in RogueCase::ALL {
+            let out = rogue(&run.dir, case);
+            assert!(out.contains("\"after\""), "{out}");
+        }
+        assert_eq!(run.applied() as u64, HOLD, "nothing forged was applied");
+    });
+    let dir = dir.expect("run dir");
+    let expected = RogueCase::ALL.iter().fold(BTreeMap::new(), |mut acc, c| {
+        let e = c.expected();
+        *acc.entry("learner").or_insert(0) += e.learner;
+        *acc.entry("actor-0").or_insert(0) += e.actor;
+        *acc.entry("actor-1").or_insert(0) += e.actor;
+        acc
+    });
+    for (role, n) in &expected {
+        let r = &report.roles[*role];
+        assert!(
+            r.rejected >= *n,
+            "{role} rejected {} < {n}: {r:?}",
+            r.rejected
+        );
+        assert_eq!(r.restarts, 0, "{role}");
+    }
+    // The coordinator rejected the status-channel garbage and the unknown actor's heartbeat.
+    assert!(report.coordinator.rejected >= 2, "{report:?}");
+    // Logged with their reasons.
+    let learner = trace(&dir, "learner");
+    for needle in [
+        "unknown agent",
+        "protocol version 0",
+        "bad magic",
+        "truncated frame",
+        "non-finite",
+        "duplicate history",
+    ] {
+        assert!(learner.contains(needle), "learner trace lacks {needle:?}");
+    }
+    for actor in ["actor-0", "actor-1"] {
+        let t = trace(&dir, actor);
+        for needle in [
+            "checksum",
+            "unknown agent",
+            "protocol version 0",
+            "non-finite",
+            "bad magic",
+        ] {
+            assert!(t.contains(needle), "{actor} trace lacks {needle:?}");
+        }
+    }
+    let coordinator = trace(&dir, "coordinator");
+    assert!(coordinator.contains("unknown actor"), "coordinator trace");
+    every_process_exited_cleanly(&report);
+}
