@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use pepper_actor::model::planning_model;
-use pepper_coordinator::run::{create_run_dir, read_records, run_in_process};
+use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_coordinator::supervise::RuntimeReport;
 use pepper_learner::process::pref_dims;
 use pepper_learner::store::EpisodeRecord;
@@ -173,7 +173,16 @@ pub fn in_process_records(
     let factory = |snap: &ModelSnapshot| planning_model(ModelKind::Tabular, snap, cfg);
     let snapshot = ModelSnapshot::new(1, Arc::<[u8]>::from(&b"tabular\n"[..]));
     if let Err(e) = run_in_process(
-        cfg, &run_dir, &run_id, snapshot, dims, &factory, actors, true,
+        cfg,
+        &run_dir,
+        &run_id,
+        snapshot,
+        dims,
+        &factory,
+        InProcessOptions {
+            actors,
+            quiet: true,
+        },
     ) {
         panic!("the in-process reference run failed: {e:#}");
     }

@@ -236,7 +236,15 @@ impl PreferenceStore {
         let path = Self::checkpoint_path(dir, spec.id);
         let text = match fs::read_to_string(&path) {
             Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                // No checkpoint: no episode of this agent was confirmed, so any record lines
+                // (written just before a crash) are unconfirmed and dropped.
+                let rec_path = Self::records_path(dir, spec.id);
+                if rec_path.exists() {
+                    write_atomic(&rec_path, b"")?;
+                }
+                return Ok(None);
+            }
             Err(source) => return Err(StoreError::Io { path, source }),
         };
         let ck: AgentCheckpoint = serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
