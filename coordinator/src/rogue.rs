@@ -159,12 +159,15 @@ impl FramePort {
     }
 }
 
+/// The rogue's snapshot publisher and its paired notifier.
+type SnapshotPort = (Publisher<Svc, [u8], SnapshotHeader>, Notifier<Svc>);
+
 /// The rogue's open ports, by channel (kept open until the end).
 struct Ports<'n> {
     node: &'n Node<Svc>,
     run_id: &'n str,
     open: BTreeMap<Channel, FramePort>,
-    snapshot: Option<(Publisher<Svc, [u8], SnapshotHeader>, Notifier<Svc>)>,
+    snapshot: Option<SnapshotPort>,
 }
 
 impl Ports<'_> {
