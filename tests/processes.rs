@@ -47,6 +47,7 @@ fn check_finished(run: &mut ProcessRun) -> RuntimeReport {
     let report = run.finish();
     assert_eq!(report.state, RunState::Finished, "{report:?}");
     assert_eq!(report.error, None);
+    assert_eq!(report.cleanup, None, "everything was cleaned up");
     assert_eq!(report.roles["learner"].episodes, TOTAL, "{report:?}");
     let got = science(&run.records());
     assert!(

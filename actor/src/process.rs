@@ -65,6 +65,7 @@ pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
     }
     let role = Role::Actor(args.index);
     telemetry::init(Some(&trace_path(dir, role)))?;
+    pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
     let cancel = Cancel::on_signals()?;
     cancel.watch_parent(heartbeat);

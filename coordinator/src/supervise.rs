@@ -107,6 +107,10 @@ pub struct RoleReport {
     /// How each process that ended ended, oldest first (`exit code 0`, `signal 9`,
     /// `killed: ...`).
     pub exits: Vec<String>,
+    /// Whether the role's current process is running and has reported (heartbeat or status),
+    /// i.e. has opened its endpoint.
+    #[serde(default)]
+    pub reported: bool,
 }
 
 /// The coordinator's own line in `runtime.json`.
@@ -134,6 +138,9 @@ pub struct RuntimeReport {
     pub coordinator: CoordinatorReport,
     /// Per role (`learner`, `actor-0`, ...).
     pub roles: BTreeMap<String, RoleReport>,
+    /// What could not be cleaned up at the end, if anything (shared memory of the run is left).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cleanup: Option<String>,
 }
 
 impl RuntimeReport {
@@ -169,6 +176,8 @@ impl RuntimeReport {
 struct Life {
     pid: u32,
     counters: Counters,
+    /// It has sent a heartbeat or a status (its endpoint is open).
+    reported: bool,
 }
 
 /// A supervised role.
@@ -209,6 +218,7 @@ impl Slot {
             episodes,
             pids: self.lives.iter().map(|l| l.pid).collect(),
             exits: self.exits.clone(),
+            reported: self.child.is_some() && self.lives.last().is_some_and(|l| l.reported),
         }
     }
 }
@@ -243,6 +253,7 @@ struct Supervisor<'a> {
     last_tick: Instant,
     cancel: Cancel,
     dirty: bool,
+    cleanup: Option<String>,
 }
 
 impl Supervisor<'_> {
@@ -256,6 +267,7 @@ impl Supervisor<'_> {
 
     fn report(&self, state: RunState, error: Option<String>) -> RuntimeReport {
         RuntimeReport {
+            cleanup: self.cleanup.clone(),
             run_id: self.manifest.run_id.clone(),
             state,
             error,
@@ -324,6 +336,7 @@ impl Supervisor<'_> {
         slot.lives.push(Life {
             pid: child.id(),
             counters: Counters::default(),
+            reported: false,
         });
         slot.child = Some(child);
         slot.silent_for = Duration::ZERO;
@@ -352,10 +365,11 @@ impl Supervisor<'_> {
         }
         // Reports of an earlier process of the role may still arrive after its restart.
         if let Some(life) = slot.lives.iter_mut().rev().find(|l| l.pid == pid) {
-            if life.counters.messages_rejected != counters.messages_rejected {
+            if life.counters.messages_rejected != counters.messages_rejected || !life.reported {
                 self.dirty = true;
             }
             life.counters = counters;
+            life.reported = true;
         }
     }
 
@@ -546,6 +560,7 @@ pub fn run_processes_with(
         );
     }
     manifest.validate().map_err(anyhow::Error::msg)?;
+    pepper_shared::runtime::init_iceoryx2_logging();
     let run_dir = run_dir
         .canonicalize()
         .with_context(|| format!("run directory {}", run_dir.display()))?;
@@ -604,6 +619,7 @@ pub fn run_processes_with(
         last_tick: Instant::now(),
         cancel,
         dirty: true,
+        cleanup: None,
     };
     let mut endpoint = transport.open(Role::Coordinator)?;
     let started = (0..sup.slots.len()).try_for_each(|idx| sup.spawn(idx));
@@ -634,24 +650,22 @@ pub fn run_processes_with(
     }
     sup.wait_children(&mut endpoint);
     drop(endpoint);
-    let cleanup = cleanup(&transport);
-    let error = match (&error, &cleanup) {
-        (None, Err(e)) => Some(format!("{e:#}")),
-        _ => error,
-    };
-    let state = if state == RunState::Finished && error.is_some() {
-        RunState::Failed
-    } else {
-        state
-    };
+    // A leftover does not change the results: it is reported, not fatal.
+    if let Err(e) = cleanup(&transport) {
+        let e = format!("{e:#}");
+        tracing::warn!(error = %e, "the run's shared memory could not be removed completely");
+        sup.cleanup = Some(e);
+    }
     sup.write_report(state, error)?;
-    let stats = result?;
-    cleanup?;
-    Ok(stats)
+    result
 }
 
 /// Removes what the run left in shared memory: resources of dead nodes, then the run's node
 /// counter once no node is left.
+///
+/// iceoryx2 0.10 cannot clean a node whose process died while it was creating a port (the port's
+/// tag file outlives the cleanup, and the node stays listed as dead); such a node, and so the
+/// run's node counter, stays behind and is reported here.
 fn cleanup(transport: &Iceoryx2Transport) -> anyhow::Result<()> {
     let report = transport.cleanup_stale()?;
     if report.failed > 0 {
@@ -680,6 +694,7 @@ mod tests {
                 messages_rejected: rejected,
                 ..Counters::default()
             },
+            reported: true,
         };
         let mut slot = Slot {
             role: Role::Actor(0),
@@ -719,6 +734,7 @@ mod tests {
                 episodes: 36,
                 pids: vec![5, 6],
                 exits: vec!["signal 9".into(), "exit code 0".into()],
+                reported: false,
             },
         );
         let r = RuntimeReport {
@@ -731,6 +747,7 @@ mod tests {
                 rejected: 3,
             },
             roles,
+            cleanup: None,
         };
         r.write(dir.path()).unwrap();
         assert_eq!(RuntimeReport::read(dir.path()).unwrap(), r);

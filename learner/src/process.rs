@@ -200,6 +200,7 @@ pub fn run_process(args: &LearnerArgs) -> anyhow::Result<LearnerOutcome> {
     let cfg = load_config(dir)?;
     let manifest = RunManifest::read(dir)?;
     telemetry::init(Some(&trace_path(dir, Role::Learner)))?;
+    pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
     let cancel = Cancel::on_signals()?;
     cancel.watch_parent(heartbeat);

@@ -236,7 +236,12 @@ impl PreferenceStore {
         let path = Self::checkpoint_path(dir, spec.id);
         let text = match fs::read_to_string(&path) {
             Ok(t) => t,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                // No checkpoint: no episode was applied, even if a crash between the first
+                // append and the first checkpoint left a record line.
+                Self::trim_records(dir, spec.id, 0)?;
+                return Ok(None);
+            }
             Err(source) => return Err(StoreError::Io { path, source }),
         };
         let ck: AgentCheckpoint = serde_json::from_str(&text).map_err(|e| StoreError::Corrupt {
@@ -252,9 +257,14 @@ impl PreferenceStore {
                 ),
             });
         }
-        // Drop record lines the checkpoint does not contain (crash between append and checkpoint).
-        let applied = ck.prefs.episode();
-        let rec_path = Self::records_path(dir, spec.id);
+        Self::trim_records(dir, spec.id, ck.prefs.episode())?;
+        Ok(Some(ck))
+    }
+
+    /// Drops record lines of episodes `>= applied`, which the checkpoint does not contain (a
+    /// crash between the append and the checkpoint), and unreadable lines.
+    fn trim_records(dir: &Path, agent: u32, applied: u64) -> Result<(), StoreError> {
+        let rec_path = Self::records_path(dir, agent);
         if let Ok(file) = File::open(&rec_path) {
             let mut keep = Vec::new();
             let mut dropped = false;
@@ -280,7 +290,7 @@ impl PreferenceStore {
                 write_atomic(&rec_path, text.as_bytes())?;
             }
         }
-        Ok(Some(ck))
+        Ok(())
     }
 
     /// The sizes this store was opened with.
@@ -555,4 +565,86 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
         f.sync_data().map_err(io)?;
     }
     fs::rename(&tmp, path).map_err(io)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pepper_shared::protocol::{EpisodeSummary, StepRecord};
+
+    fn cfg() -> ExperimentConfig {
+        let text = "name = \"s\"\n[agent]\nobjective = \"reward\"\nepisodes = 3\nsteps = 2\n";
+        ExperimentConfig::from_toml_str(text, "test", &[]).unwrap()
+    }
+
+    const DIMS: PrefDims = PrefDims {
+        reward_cats: 4,
+        latent_vars: 1,
+        latent_classes: 4,
+    };
+
+    fn history(episode: u32) -> EpisodeHistory {
+        let step = StepRecord {
+            action: 1,
+            position: [0.0, 1.0],
+            category: 2,
+            map_changed: false,
+            prior_sample: vec![0],
+            post_sample: vec![0],
+            prior_probs: None,
+            colour_shares: None,
+            efe: [0.0; 4],
+        };
+        EpisodeHistory {
+            agent: 0,
+            episode,
+            actor: 0,
+            steps: vec![step; 2],
+            summary: EpisodeSummary {
+                task_reward: 0.0,
+                decisions: 2,
+                planning_ms: 0.0,
+            },
+        }
+    }
+
+    fn lines(dir: &Path) -> usize {
+        fs::read_to_string(PreferenceStore::records_path(dir, 0))
+            .unwrap()
+            .lines()
+            .count()
+    }
+
+    #[test]
+    fn a_record_without_its_checkpoint_is_dropped_on_restore() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        let (_, first) = store.apply(&history(0)).unwrap();
+        drop(store);
+        // A crash between the first record's append and the first checkpoint.
+        fs::remove_file(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        assert_eq!(store.next_episode(0).unwrap(), 0);
+        assert_eq!(lines(dir.path()), 0);
+        let (_, again) = store.apply(&history(0)).unwrap();
+        assert_eq!(again, first);
+        assert_eq!(lines(dir.path()), 1);
+    }
+
+    #[test]
+    fn a_record_ahead_of_the_checkpoint_is_dropped_on_restore() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        store.apply(&history(0)).unwrap();
+        let ck = fs::read(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        store.apply(&history(1)).unwrap();
+        drop(store);
+        // A crash after the second append, before its checkpoint replaced the first one.
+        fs::write(PreferenceStore::checkpoint_path(dir.path(), 0), ck).unwrap();
+        let store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        assert_eq!(store.next_episode(0).unwrap(), 1);
+        assert_eq!(lines(dir.path()), 1);
+    }
 }

@@ -192,6 +192,13 @@ pub fn stderr_path(run_dir: &Path, role: Role) -> PathBuf {
     run_dir.join("traces").join(format!("{role}.stderr"))
 }
 
+/// Sets iceoryx2's own log level from the environment variable `IOX2_LOG_LEVEL` (`Trace`,
+/// `Debug`, `Info`, `Warn`, `Error`, `Fatal`), `Warn` when unset. iceoryx2 logs to stderr, which
+/// the coordinator routes to `traces/<role>.stderr`.
+pub fn init_iceoryx2_logging() {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Warn);
+}
+
 /// A cancellation flag shared by the threads of a process.
 #[derive(Debug, Clone, Default)]
 pub struct Cancel(Arc<AtomicBool>);
