@@ -403,10 +403,12 @@ impl ProcessRun {
         out
     }
 
-    /// The current process id of `role` (`learner`, `actor-1`).
+    /// The process id of `role` (`learner`, `actor-1`) once its current process has reported
+    /// (its endpoint is open: killing a process while it creates its iceoryx2 ports leaves
+    /// resources iceoryx2 0.10 cannot clean).
     pub fn pid(&mut self, role: &str) -> u32 {
-        let r = self.wait_report(&format!("a pid of {role}"), |r| {
-            r.roles.get(role).is_some_and(|x| !x.pids.is_empty())
+        let r = self.wait_report(&format!("{role} to be up"), |r| {
+            r.roles.get(role).is_some_and(|x| x.reported)
         });
         r.roles
             .get(role)

@@ -668,15 +668,14 @@ pub fn run_processes_with(
 /// run's node counter, stays behind and is reported here.
 fn cleanup(transport: &Iceoryx2Transport) -> anyhow::Result<()> {
     let report = transport.cleanup_stale()?;
-    if report.failed > 0 {
-        bail!(
-            "{} stale iceoryx2 nodes could not be removed",
-            report.failed
-        );
-    }
     if !transport.remove_run_residue()? {
         let nodes = transport.nodes()?;
-        bail!("iceoryx2 nodes of the run remain after every process stopped: {nodes:?}");
+        bail!(
+            "{} iceoryx2 node(s) of the run remain after every process stopped \
+             ({} could not be cleaned): {nodes:?}",
+            nodes.len(),
+            report.failed
+        );
     }
     Ok(())
 }
