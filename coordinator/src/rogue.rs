@@ -159,12 +159,15 @@ impl FramePort {
     }
 }
 
+/// A snapshot publisher and the notifier of the model channel.
+type SnapshotPort = (Publisher<Svc, [u8], SnapshotHeader>, Notifier<Svc>);
+
 /// The rogue's open ports, by channel (kept open until the end).
 struct Ports<'n> {
     node: &'n Node<Svc>,
     run_id: &'n str,
     open: BTreeMap<Channel, FramePort>,
-    snapshot: Option<(Publisher<Svc, [u8], SnapshotHeader>, Notifier<Svc>)>,
+    snapshot: Option<SnapshotPort>,
 }
 
 impl Ports<'_> {

@@ -237,9 +237,12 @@ impl PreferenceStore {
         let text = match fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                // No checkpoint: no episode was applied, even if a crash between the first
-                // append and the first checkpoint left a record line.
-                Self::trim_records(dir, spec.id, 0)?;
+                // No checkpoint: no episode of this agent was confirmed, so any record lines
+                // (written just before a crash) are unconfirmed and dropped.
+                let rec_path = Self::records_path(dir, spec.id);
+                if rec_path.exists() {
+                    write_atomic(&rec_path, b"")?;
+                }
                 return Ok(None);
             }
             Err(source) => return Err(StoreError::Io { path, source }),
@@ -257,14 +260,9 @@ impl PreferenceStore {
                 ),
             });
         }
-        Self::trim_records(dir, spec.id, ck.prefs.episode())?;
-        Ok(Some(ck))
-    }
-
-    /// Drops record lines of episodes `>= applied`, which the checkpoint does not contain (a
-    /// crash between the append and the checkpoint), and unreadable lines.
-    fn trim_records(dir: &Path, agent: u32, applied: u64) -> Result<(), StoreError> {
-        let rec_path = Self::records_path(dir, agent);
+        // Drop record lines the checkpoint does not contain (crash between append and checkpoint).
+        let applied = ck.prefs.episode();
+        let rec_path = Self::records_path(dir, spec.id);
         if let Ok(file) = File::open(&rec_path) {
             let mut keep = Vec::new();
             let mut dropped = false;
@@ -290,7 +288,7 @@ impl PreferenceStore {
                 write_atomic(&rec_path, text.as_bytes())?;
             }
         }
-        Ok(())
+        Ok(Some(ck))
     }
 
     /// The sizes this store was opened with.
