@@ -258,14 +258,31 @@ pub struct ProcessRun {
 }
 
 impl ProcessRun {
-    /// Starts `cfg` on `actors` actor processes in `root/<name>`; with `hold_after`, the learner
-    /// holds once that many episodes are applied until [`ProcessRun::release`].
+    /// Starts `cfg` on `actors` actor processes in `root/<name>` with the tabular model; with
+    /// `hold_after`, the learner holds once that many episodes are applied until
+    /// [`ProcessRun::release`].
     pub fn start(
         root: &Path,
         name: &str,
         cfg: &ExperimentConfig,
         actors: u32,
         hold_after: Option<u64>,
+    ) -> Self {
+        let mut args = vec!["--model".to_string(), "tabular".to_string()];
+        if let Some(k) = hold_after {
+            args.extend(["--hold-after".to_string(), k.to_string()]);
+        }
+        Self::start_with(root, name, cfg, actors, &args)
+    }
+
+    /// Starts `pepper __processes` for `cfg` on `actors` actor processes in `root/<name>` with
+    /// extra arguments (`--model`, `--snapshot`, `--hold-after`).
+    pub fn start_with(
+        root: &Path,
+        name: &str,
+        cfg: &ExperimentConfig,
+        actors: u32,
+        args: &[String],
     ) -> Self {
         let run_id = format!("pt{}-{name}", std::process::id());
         let dir = root.join(name);
@@ -282,20 +299,24 @@ impl ProcessRun {
             Ok(f) => f,
             Err(e) => panic!("cloning {}: {e}", output.display()),
         };
-        let mut cmd = Command::new(pepper_bin());
-        cmd.arg("__processes")
+        let child = Command::new(pepper_bin())
+            .arg("__processes")
             .arg(&config)
             .arg("--run-dir")
             .arg(&dir)
-            .args(["--run-id", &run_id, "--actors", &actors.to_string()])
-            .args(["--model", "tabular", "--quiet"])
+            .args([
+                "--run-id",
+                &run_id,
+                "--actors",
+                &actors.to_string(),
+                "--quiet",
+            ])
+            .args(args)
             .stdin(Stdio::null())
             .stdout(out)
-            .stderr(err);
-        if let Some(k) = hold_after {
-            cmd.args(["--hold-after", &k.to_string()]);
-        }
-        let child = match cmd.spawn() {
+            .stderr(err)
+            .spawn();
+        let child = match child {
             Ok(c) => c,
             Err(e) => panic!("starting pepper __processes: {e}"),
         };

@@ -296,3 +296,45 @@ fn hostile_input_from_a_rogue_process_is_rejected_counted_and_never_applied() {
     assert!(coordinator.contains("unknown actor"), "coordinator trace");
     every_process_exited_cleanly(&report);
 }
+
+#[test]
+fn a_role_that_keeps_failing_ends_the_run_after_its_restarts_with_a_clear_message() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    // Not a world-model snapshot: every actor fails to build its planning model.
+    let garbage = tmp.path().join("garbage.snapshot");
+    std::fs::write(&garbage, b"not a world model").expect("write");
+    let args = [
+        "--model".to_string(),
+        "snapshot".to_string(),
+        "--snapshot".to_string(),
+        garbage.to_string_lossy().into_owned(),
+    ];
+    let mut run = ProcessRun::start_with(tmp.path(), "failing", &config(), 2, &args);
+    let status = run.wait();
+    assert!(!status.success(), "{status}");
+    let out = std::fs::read_to_string(&run.output).expect("output");
+    assert!(out.contains("giving up after 5 restarts"), "{out}");
+    assert!(
+        out.contains("model snapshot"),
+        "the role's own error is quoted: {out}"
+    );
+    let report = run.report().expect("runtime.json");
+    assert_eq!(report.state, RunState::Failed);
+    assert!(
+        report
+            .error
+            .as_deref()
+            .is_some_and(|e| e.contains("giving up")),
+        "{report:?}"
+    );
+    assert!(
+        report
+            .roles
+            .values()
+            .any(|r| r.restarts == 5 && r.exits.len() == 6),
+        "{report:?}"
+    );
+    assert_eq!(run.applied(), 0);
+    let left = run.leftovers();
+    assert!(left.is_empty(), "the run left: {left:#?}");
+}
