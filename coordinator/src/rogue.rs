@@ -159,7 +159,7 @@ impl FramePort {
     }
 }
 
-/// The rogue's snapshot publisher and its paired notifier.
+/// A snapshot publisher and the notifier of the model channel.
 type SnapshotPort = (Publisher<Svc, [u8], SnapshotHeader>, Notifier<Svc>);
 
 /// The rogue's open ports, by channel (kept open until the end).

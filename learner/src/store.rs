@@ -564,3 +564,85 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     }
     fs::rename(&tmp, path).map_err(io)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pepper_shared::protocol::{EpisodeSummary, StepRecord};
+
+    fn cfg() -> ExperimentConfig {
+        let text = "name = \"s\"\n[agent]\nobjective = \"reward\"\nepisodes = 3\nsteps = 2\n";
+        ExperimentConfig::from_toml_str(text, "test", &[]).unwrap()
+    }
+
+    const DIMS: PrefDims = PrefDims {
+        reward_cats: 4,
+        latent_vars: 1,
+        latent_classes: 4,
+    };
+
+    fn history(episode: u32) -> EpisodeHistory {
+        let step = StepRecord {
+            action: 1,
+            position: [0.0, 1.0],
+            category: 2,
+            map_changed: false,
+            prior_sample: vec![0],
+            post_sample: vec![0],
+            prior_probs: None,
+            colour_shares: None,
+            efe: [0.0; 4],
+        };
+        EpisodeHistory {
+            agent: 0,
+            episode,
+            actor: 0,
+            steps: vec![step; 2],
+            summary: EpisodeSummary {
+                task_reward: 0.0,
+                decisions: 2,
+                planning_ms: 0.0,
+            },
+        }
+    }
+
+    fn lines(dir: &Path) -> usize {
+        fs::read_to_string(PreferenceStore::records_path(dir, 0))
+            .unwrap()
+            .lines()
+            .count()
+    }
+
+    #[test]
+    fn a_record_without_its_checkpoint_is_dropped_on_restore() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        let (_, first) = store.apply(&history(0)).unwrap();
+        drop(store);
+        // A crash between the first record's append and the first checkpoint.
+        fs::remove_file(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        assert_eq!(store.next_episode(0).unwrap(), 0);
+        assert_eq!(lines(dir.path()), 0);
+        let (_, again) = store.apply(&history(0)).unwrap();
+        assert_eq!(again, first);
+        assert_eq!(lines(dir.path()), 1);
+    }
+
+    #[test]
+    fn a_record_ahead_of_the_checkpoint_is_dropped_on_restore() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        store.apply(&history(0)).unwrap();
+        let ck = fs::read(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        store.apply(&history(1)).unwrap();
+        drop(store);
+        // A crash after the second append, before its checkpoint replaced the first one.
+        fs::write(PreferenceStore::checkpoint_path(dir.path(), 0), ck).unwrap();
+        let store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        assert_eq!(store.next_episode(0).unwrap(), 1);
+        assert_eq!(lines(dir.path()), 1);
+    }
+}
