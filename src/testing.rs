@@ -182,6 +182,7 @@ pub fn in_process_records(
         InProcessOptions {
             actors,
             quiet: true,
+            done: 0,
         },
     ) {
         panic!("the in-process reference run failed: {e:#}");
@@ -337,6 +338,91 @@ impl ProcessRun {
             actors,
             child: Some(child),
         }
+    }
+
+    /// Starts `pepper sweep` for `cfg` with the tabular model on `actors` actor processes; the run
+    /// directory is `root/<run id>` (the sweep's own layout under `runtime.runs_dir`). Extra
+    /// arguments follow (`--hold-after`).
+    pub fn start_sweep(
+        root: &Path,
+        name: &str,
+        cfg: &ExperimentConfig,
+        actors: u32,
+        args: &[String],
+    ) -> Self {
+        let run_id = format!("pt{}-{name}", std::process::id());
+        let config = root.join(format!("{name}.toml"));
+        if let Err(e) = std::fs::write(&config, cfg.to_toml_string()) {
+            panic!("writing {}: {e}", config.display());
+        }
+        let mut argv = vec![
+            "sweep".to_string(),
+            config.to_string_lossy().to_string(),
+            "--set".to_string(),
+            format!("runtime.runs_dir=\"{}\"", root.display()),
+            "--run-id".to_string(),
+            run_id.clone(),
+        ];
+        argv.extend(args.iter().cloned());
+        let mut run = Self {
+            dir: root.join(&run_id),
+            run_id,
+            output: root.join(format!("{name}.out")),
+            cfg: cfg.clone(),
+            actors,
+            child: None,
+        };
+        run.spawn(&argv, false);
+        run
+    }
+
+    /// Starts `pepper sweep --resume DIR` on this run's directory (after the previous
+    /// coordinator has exited); its output is appended to the same file.
+    pub fn resume(&mut self, args: &[String]) {
+        if self.child.is_some() {
+            panic!("resume: the previous coordinator was not waited for");
+        }
+        let mut argv = vec![
+            "sweep".to_string(),
+            "--resume".to_string(),
+            self.dir.to_string_lossy().to_string(),
+        ];
+        argv.extend(args.iter().cloned());
+        self.spawn(&argv, true);
+    }
+
+    /// Spawns `pepper <argv> --actors N --quiet` with its output in `self.output`.
+    fn spawn(&mut self, argv: &[String], append: bool) {
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(append)
+            .write(true)
+            .truncate(!append)
+            .open(&self.output);
+        let out = match out {
+            Ok(f) => f,
+            Err(e) => panic!("opening {}: {e}", self.output.display()),
+        };
+        let err = match out.try_clone() {
+            Ok(f) => f,
+            Err(e) => panic!("cloning {}: {e}", self.output.display()),
+        };
+        let child = Command::new(pepper_bin())
+            .args(argv)
+            .args(["--actors", &self.actors.to_string(), "--quiet"])
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            .spawn();
+        match child {
+            Ok(c) => self.child = Some(c),
+            Err(e) => panic!("starting pepper {argv:?}: {e}"),
+        }
+    }
+
+    /// The coordinator's output so far.
+    pub fn output_text(&self) -> String {
+        std::fs::read_to_string(&self.output).unwrap_or_default()
     }
 
     /// The coordinator's process id.

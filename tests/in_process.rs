@@ -33,6 +33,7 @@ fn run(actors: u32) -> (tempfile::TempDir, BTreeMap<u32, Vec<EpisodeRecord>>) {
         InProcessOptions {
             actors,
             quiet: true,
+            done: 0,
         },
     )
     .expect("run finishes");

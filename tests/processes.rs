@@ -338,3 +338,70 @@ fn a_role_that_keeps_failing_ends_the_run_after_its_restarts_with_a_clear_messag
     let left = run.leftovers();
     assert!(left.is_empty(), "the run left: {left:#?}");
 }
+
+#[test]
+fn an_interrupted_sweep_resumes_from_the_checkpoints_with_identical_results_beside_another_sweep() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let hold = vec!["--model".to_string(), "tabular".to_string()];
+    let mut held = hold.clone();
+    held.extend(["--hold-after".to_string(), HOLD.to_string()]);
+    // Two sweeps of the same config at once: one is interrupted mid-run, the other runs through.
+    let mut other = ProcessRun::start_sweep(tmp.path(), "sweep-b", &config(), 2, &hold);
+    let mut run = ProcessRun::start_sweep(tmp.path(), "sweep-a", &config(), 2, &held);
+    run.wait_applied(HOLD as usize);
+    // The run directory is locked while its coordinator lives.
+    let second = std::process::Command::new(pepper::testing::pepper_bin())
+        .args(["sweep", "--resume"])
+        .arg(&run.dir)
+        .arg("--quiet")
+        .output()
+        .expect("second coordinator");
+    assert!(!second.status.success());
+    let msg = String::from_utf8_lossy(&second.stderr);
+    assert!(msg.contains("in use by another coordinator"), "{msg}");
+    run.pid("learner");
+    send_signal(run.coordinator_pid(), "INT");
+    let status = run.wait();
+    assert!(!status.success(), "an interrupted sweep fails: {status}");
+    assert!(
+        run.output_text().contains("error: interrupted"),
+        "{}",
+        run.context()
+    );
+    assert_eq!(run.applied() as u64, HOLD);
+    assert!(run.leftovers().is_empty(), "{:#?}", run.leftovers());
+
+    run.resume(&[]);
+    let report = run.finish();
+    let out = run.output_text();
+    assert!(
+        out.contains(&format!("{HOLD} of {TOTAL} episodes done")),
+        "{out}"
+    );
+    assert!(out.contains("report: "), "{out}");
+    assert_eq!(report.state, RunState::Finished);
+    let got = science(&run.records());
+    assert!(
+        got == reference(),
+        "resumed sweep differs from the in-process reference: {}",
+        first_difference(&got, reference())
+    );
+    assert!(run.leftovers().is_empty(), "{:#?}", run.leftovers());
+    // Resuming a finished sweep runs nothing and reports again.
+    run.resume(&[]);
+    run.finish();
+    assert!(
+        run.output_text().contains("already"),
+        "{}",
+        run.output_text()
+    );
+
+    other.finish();
+    let got = science(&other.records());
+    assert!(
+        got == reference(),
+        "the concurrent sweep differs: {}",
+        first_difference(&got, reference())
+    );
+    assert!(other.dir.join("report").join("index.html").is_file());
+}

@@ -37,6 +37,9 @@ pub enum Command {
     /// Run every agent of a config: learner and actors over iceoryx2 (or threads), then a summary
     /// and a report.
     Run(crate::run_cmd::RunArgs),
+    /// Run a grid of conditions (objective x volatility x any config key) x seeds with a
+    /// progress bar and results tables; `--resume RUN_DIR` continues an interrupted sweep.
+    Sweep(crate::run_cmd::SweepArgs),
     /// Write the figures, tables and index.html of a run directory.
     Report(crate::report::ReportArgs),
     /// Summarise a run's per-process traces; optionally export Chrome trace-event JSON.
@@ -100,7 +103,8 @@ pub struct RogueArgs {
     pub timeout_s: u64,
 }
 
-fn parse_model_kind(s: &str) -> Result<ModelKind, String> {
+/// Parses `--model` (`tabular` or `snapshot`).
+pub fn parse_model_kind(s: &str) -> Result<ModelKind, String> {
     match s {
         "tabular" => Ok(ModelKind::Tabular),
         "snapshot" => Ok(ModelKind::Snapshot),
@@ -180,6 +184,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             crate::train_cmd::run_on(&inputs, args.force, &dev, backend).map(|_| ())
         }
         Command::Run(args) => crate::run_cmd::run(&args).map(|_| ()),
+        Command::Sweep(args) => crate::run_cmd::sweep(&args).map(|_| ()),
         Command::Report(args) => crate::report::run(&args),
         Command::Trace(args) => crate::trace::run(&args),
         Command::Config(args) => {

@@ -119,12 +119,14 @@ pub type AliveCheck<'a> =
     dyn FnMut(&mut dyn Endpoint, Option<&Incoming>) -> anyhow::Result<()> + 'a;
 
 /// How an in-process run is laid out.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct InProcessOptions {
     /// Actor threads.
     pub actors: u32,
     /// No progress bar.
     pub quiet: bool,
+    /// Episodes already done (a resumed run): where the progress bar starts.
+    pub done: u64,
 }
 
 /// Counts from a run: what the coordinator saw.
@@ -232,12 +234,16 @@ pub fn run_in_process(
     make_model: &ModelFactory<'_>,
     opts: InProcessOptions,
 ) -> anyhow::Result<RunStats> {
-    let InProcessOptions { actors, quiet } = opts;
+    let InProcessOptions {
+        actors,
+        quiet,
+        done,
+    } = opts;
     let agents = cfg.agents().len() as u32;
     let transport = InProcessTransport::new(TransportSettings::new(run_id, agents, actors))?;
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms);
     let total = u64::from(agents) * u64::from(cfg.agent.episodes);
-    let bar = episode_bar(total, 0, quiet);
+    let bar = episode_bar(total, done, quiet);
     let mut coordinator = transport.open(Role::Coordinator)?;
     let snapshot = &snapshot;
     let result = std::thread::scope(|scope| -> anyhow::Result<RunStats> {

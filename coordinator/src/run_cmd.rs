@@ -1,20 +1,36 @@
-//! `pepper run`: train (or reuse) the world model, run every agent of the config, summarise.
+//! `pepper run` and `pepper sweep`: train (or reuse) the world model, run every agent of the
+//! config's grid (conditions x seeds) on the learner and N actors, summarise, report.
+//!
+//! ```text
+//! pepper sweep <config> [--set k=v]... [--seeds N] [--actors N] [--in-process]
+//!     resolve the grid -> runs/<run-id>/ (config.toml, run.json) -> learner + N actors
+//!     -> progress bar (episodes done of total, agent-steps/s, ETA) -> summary table
+//!     -> report/ (episodes.csv: one row per agent x episode; conditions.csv; figures)
+//! pepper sweep --resume runs/<run-id> [--actors N] [--in-process]
+//!     reads the run's own config.toml and run.json; the learner restores every agent from its
+//!     checkpoint and the actors continue each agent at its next episode, so the records end up
+//!     byte-identical to an uninterrupted sweep.
+//! ```
+//! `pepper run` is `pepper sweep` without `--resume` and `--seeds`. A run directory is locked
+//! (`coordinator.lock` holds the coordinator's pid) while a coordinator works in it, so a resume
+//! never races a live run; two sweeps in different run directories never share resources (each
+//! run id is the prefix of its shared memory).
 
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use pepper_learner::train::TrainInputs;
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::EnvKind;
 use pepper_shared::protocol::ModelSnapshot;
+use pepper_shared::runtime::{Hold, ModelKind, RunManifest, load_config};
 
-use pepper_shared::runtime::{ModelKind, RunManifest};
-
-use crate::model::{load_planning_model, pref_dims};
+use crate::model::{load_planning_model, planning_model, pref_dims};
 use crate::run::{
-    InProcessOptions, create_run_dir, default_actors, episode_bar, new_run_id, read_records,
-    run_in_process, summary_table,
+    InProcessOptions, RunStats, create_run_dir, default_actors, episode_bar, new_run_id,
+    read_records, run_in_process, summary_table,
 };
 use crate::supervise::run_processes;
 
@@ -33,6 +49,44 @@ pub struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// Arguments of `pepper sweep`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SweepArgs {
+    /// The sweep's config (TOML: `[sweep]` names objectives, volatility levels, seeds and any
+    /// other key's values); not given with `--resume`.
+    #[arg(required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
+    /// Overlay a config field, e.g. `--set 'sweep.volatility=[0, 10]'` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
+    pub set: Vec<String>,
+    /// Seeds per condition (the same as `--set sweep.seeds=N`).
+    #[arg(long, conflicts_with = "resume")]
+    pub seeds: Option<u32>,
+    /// Actors (default: the run's, else `runtime.actors`, else one per core).
+    #[arg(long)]
+    pub actors: Option<u32>,
+    /// Run the learner and actors as threads of this process (in-process transport).
+    #[arg(long)]
+    pub in_process: bool,
+    /// Continue the interrupted sweep in this run directory from the learner's checkpoints.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Planning model: `snapshot` (the config's world model) or `tabular` (FrozenLake with a
+    /// fixed map, no training; tests and debugging).
+    #[arg(long, hide = true, default_value = "snapshot", value_parser = crate::cli::parse_model_kind)]
+    pub model: ModelKind,
+    /// Run id (default: `<name>-<UTC time>-<pid>`); names the directory under `runtime.runs_dir`.
+    #[arg(long, hide = true, conflicts_with = "resume")]
+    pub run_id: Option<String>,
+    /// Hold the learner once this many episodes are applied, until `DIR/hold.release` exists
+    /// (process runtime; tests).
+    #[arg(long, hide = true, value_name = "EPISODES")]
+    pub hold_after: Option<u64>,
 }
 
 /// The training inputs of an experiment config. The model is named after the environment, so
@@ -66,74 +120,339 @@ pub fn read_snapshot(path: &Path) -> anyhow::Result<ModelSnapshot> {
     Ok(ModelSnapshot::new(1, Arc::<[u8]>::from(bytes)))
 }
 
+/// The marker file that stands for the snapshot of a tabular run.
+const TABULAR_SNAPSHOT: &str = "model.snapshot";
+
 /// `pepper run`.
 pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
-    let cfg = args.source.load()?;
-    let snapshot_path = ensure_snapshot(&cfg)?;
-    let snapshot = read_snapshot(&snapshot_path)?;
-    // Refuse a snapshot that does not fit before starting anything.
-    load_planning_model(&snapshot, &cfg).map_err(|e| {
-        anyhow::anyhow!(
-            "snapshot {} does not fit this config: {e}",
-            snapshot_path.display()
-        )
-    })?;
-    let actors = args.actors.unwrap_or_else(|| default_actors(&cfg));
-    if !(1..=64).contains(&actors) {
-        anyhow::bail!("--actors {actors}: allowed 1 to 64");
-    }
-    let run_id = new_run_id(&cfg);
-    let dir = create_run_dir(&cfg, &cfg.runtime.runs_dir, &run_id)?;
+    sweep(&SweepArgs {
+        config: Some(args.source.config.clone()),
+        set: args.source.set.clone(),
+        seeds: None,
+        actors: args.actors,
+        in_process: args.in_process,
+        resume: None,
+        quiet: args.quiet,
+        model: ModelKind::Snapshot,
+        run_id: None,
+        hold_after: None,
+    })
+}
+
+/// `pepper sweep` (and `pepper run`): returns the run directory.
+pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
+    let (cfg, dir, manifest) = match &args.resume {
+        Some(dir) => prepare_resume(dir, args)?,
+        None => prepare_new(args)?,
+    };
+    let _lock = RunLock::acquire(&dir)?;
     pepper_shared::telemetry::init(Some(&dir.join("traces").join("coordinator.jsonl")))?;
-    let dims = pref_dims(ModelKind::Snapshot, &cfg).map_err(anyhow::Error::msg)?;
     let agents = cfg.agents().len();
+    let total = agents as u64 * u64::from(cfg.agent.episodes);
+    let done = episodes_done(&dir, &cfg);
+    let transport = if args.in_process {
+        "in-process"
+    } else {
+        "iceoryx2"
+    };
     println!(
-        "run {run_id}: {agents} agents x {} episodes x {} steps on {actors} actor{} ({}), model {}",
+        "{} {}: {agents} agents x {} episodes x {} steps on {} actor{} ({transport}), model {}",
+        if args.resume.is_some() {
+            "resuming run"
+        } else {
+            "run"
+        },
+        manifest.run_id,
         cfg.agent.episodes,
         cfg.agent.steps,
-        if actors == 1 { "" } else { "s" },
-        if args.in_process {
-            "in-process"
-        } else {
-            "iceoryx2"
-        },
-        snapshot_path.display()
+        manifest.actors,
+        if manifest.actors == 1 { "" } else { "s" },
+        manifest.snapshot_path(&dir).display()
     );
-    let factory = |s: &ModelSnapshot| load_planning_model(s, &cfg);
-    let stats = if args.in_process {
-        let opts = InProcessOptions {
-            actors,
-            quiet: args.quiet,
-        };
-        run_in_process(&cfg, &dir, &run_id, snapshot, dims, &factory, opts)?
+    tracing::info!(
+        run_id = %manifest.run_id,
+        agents,
+        total,
+        done,
+        actors = manifest.actors,
+        resumed = args.resume.is_some(),
+        "sweep"
+    );
+    if done >= total {
+        println!("all {total} episodes are done already");
     } else {
-        let manifest = RunManifest {
-            run_id: run_id.clone(),
-            actors,
-            snapshot: std::path::absolute(&snapshot_path)
-                .with_context(|| format!("resolving {}", snapshot_path.display()))?,
-            model: ModelKind::Snapshot,
-            hold: None,
-        };
-        let total = agents as u64 * u64::from(cfg.agent.episodes);
-        let bar = episode_bar(total, 0, args.quiet);
-        let result = run_processes(&cfg, &dir, &manifest, actors, &bar);
-        bar.finish_and_clear();
-        result?
-    };
+        if done > 0 {
+            println!("{done} of {total} episodes done; continuing from the learner's checkpoints");
+        }
+        let stats = execute(&cfg, &dir, &manifest, args.in_process, args.quiet, done)?;
+        println!(
+            "{} episodes, {} agent-steps in {:.1} s ({:.1} agent-steps/s)",
+            stats.episodes.saturating_sub(done),
+            stats
+                .agent_steps
+                .saturating_sub(done * u64::from(cfg.agent.steps)),
+            stats.wall.as_secs_f64(),
+            stats.episodes.saturating_sub(done) as f64 * f64::from(cfg.agent.steps)
+                / stats.wall.as_secs_f64().max(1e-9)
+        );
+    }
     let records = read_records(&dir, &cfg)?;
     print!("{}", summary_table(&records));
-    println!(
-        "{} episodes, {} agent-steps in {:.1} s ({:.1} agent-steps/s)",
-        stats.episodes,
-        stats.agent_steps,
-        stats.wall.as_secs_f64(),
-        stats.agent_steps as f64 / stats.wall.as_secs_f64().max(1e-9)
-    );
     println!("run directory: {}", dir.display());
     match crate::report::report(&dir) {
         Ok(summary) => println!("report: {}", summary.index.display()),
-        Err(e) => println!("report not written: {e}"),
+        Err(e) => println!("report not written: {e:#}"),
     }
     Ok(dir)
+}
+
+/// A new sweep: resolve the config, make sure its model exists, create the run directory.
+fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, RunManifest)> {
+    let Some(config) = &args.config else {
+        bail!("a config file is needed (or --resume RUN_DIR)");
+    };
+    let mut overlays = args.set.clone();
+    if let Some(seeds) = args.seeds {
+        overlays.push(format!("sweep.seeds={seeds}"));
+    }
+    let cfg = ExperimentConfig::load(config, &overlays)?;
+    let actors = check_actors(args.actors.unwrap_or_else(|| default_actors(&cfg)))?;
+    let snapshot = match args.model {
+        ModelKind::Snapshot => {
+            let path = ensure_snapshot(&cfg)?;
+            let snapshot = read_snapshot(&path)?;
+            // Refuse a snapshot that does not fit before starting anything.
+            load_planning_model(&snapshot, &cfg).map_err(|e| {
+                anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
+            })?;
+            Some(
+                std::path::absolute(&path)
+                    .with_context(|| format!("resolving {}", path.display()))?,
+            )
+        }
+        ModelKind::Tabular => None,
+    };
+    let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
+    let dir = create_run_dir(&cfg, &cfg.runtime.runs_dir, &run_id)?;
+    let snapshot = match snapshot {
+        Some(path) => path,
+        None => {
+            std::fs::write(dir.join(TABULAR_SNAPSHOT), b"tabular\n")
+                .with_context(|| format!("writing {}", dir.join(TABULAR_SNAPSHOT).display()))?;
+            PathBuf::from(TABULAR_SNAPSHOT)
+        }
+    };
+    let manifest = RunManifest {
+        run_id,
+        actors,
+        snapshot,
+        model: args.model,
+        hold: args
+            .hold_after
+            .map(|after_episodes| Hold { after_episodes }),
+    };
+    manifest.validate().map_err(anyhow::Error::msg)?;
+    manifest.write(&dir)?;
+    Ok((cfg, dir, manifest))
+}
+
+/// A resumed sweep: the run directory's own config and manifest.
+fn prepare_resume(
+    dir: &Path,
+    args: &SweepArgs,
+) -> anyhow::Result<(ExperimentConfig, PathBuf, RunManifest)> {
+    if !dir.is_dir() {
+        bail!("--resume {}: no such run directory", dir.display());
+    }
+    let cfg = load_config(dir).with_context(|| format!("--resume {}", dir.display()))?;
+    let mut manifest = RunManifest::read(dir).with_context(|| {
+        format!(
+            "--resume {}: not a run directory with a manifest",
+            dir.display()
+        )
+    })?;
+    if let Some(actors) = args.actors {
+        manifest.actors = check_actors(actors)?;
+    }
+    manifest.hold = args
+        .hold_after
+        .map(|after_episodes| Hold { after_episodes });
+    let snapshot = manifest.snapshot_path(dir);
+    if !snapshot.is_file() {
+        bail!(
+            "--resume {}: the run's model snapshot {} is missing",
+            dir.display(),
+            snapshot.display()
+        );
+    }
+    if manifest.model == ModelKind::Snapshot {
+        let bytes = read_snapshot(&snapshot)?;
+        load_planning_model(&bytes, &cfg).map_err(|e| {
+            anyhow::anyhow!(
+                "--resume {}: snapshot {} does not fit the run's config: {e}",
+                dir.display(),
+                snapshot.display()
+            )
+        })?;
+    }
+    manifest.write(dir)?;
+    Ok((cfg, dir.to_path_buf(), manifest))
+}
+
+fn check_actors(actors: u32) -> anyhow::Result<u32> {
+    if !(1..=64).contains(&actors) {
+        bail!("--actors {actors}: allowed 1 to 64");
+    }
+    Ok(actors)
+}
+
+/// Runs the learner and actors of `manifest` until every agent has its episodes.
+fn execute(
+    cfg: &ExperimentConfig,
+    dir: &Path,
+    manifest: &RunManifest,
+    in_process: bool,
+    quiet: bool,
+    done: u64,
+) -> anyhow::Result<RunStats> {
+    if in_process {
+        if manifest.hold.is_some() {
+            bail!("--hold-after needs the process runtime");
+        }
+        let snapshot = read_snapshot(&manifest.snapshot_path(dir))?;
+        let dims = pref_dims(manifest.model, cfg).map_err(anyhow::Error::msg)?;
+        let kind = manifest.model;
+        let factory = |s: &ModelSnapshot| planning_model(kind, s, cfg);
+        let opts = InProcessOptions {
+            actors: manifest.actors,
+            quiet,
+            done,
+        };
+        return run_in_process(cfg, dir, &manifest.run_id, snapshot, dims, &factory, opts);
+    }
+    let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
+    let bar = episode_bar(total, done, quiet);
+    let result = run_processes(cfg, dir, manifest, manifest.actors, &bar);
+    bar.finish_and_clear();
+    result
+}
+
+/// Episodes recorded so far in `dir` (0 for an agent without records).
+pub fn episodes_done(dir: &Path, cfg: &ExperimentConfig) -> u64 {
+    cfg.agents()
+        .iter()
+        .map(|spec| {
+            let path = pepper_learner::store::PreferenceStore::records_path(dir, spec.id);
+            std::fs::read_to_string(path)
+                .map(|t| t.lines().filter(|l| !l.trim().is_empty()).count() as u64)
+                .unwrap_or(0)
+                .min(u64::from(cfg.agent.episodes))
+        })
+        .sum()
+}
+
+/// The coordinator's claim on a run directory: `DIR/coordinator.lock` holds its pid while it
+/// runs and is removed when it ends. A lock whose process is gone (a killed coordinator) is taken
+/// over.
+#[derive(Debug)]
+pub struct RunLock {
+    path: PathBuf,
+}
+
+/// File name of [`RunLock`].
+pub const LOCK_FILE: &str = "coordinator.lock";
+
+impl RunLock {
+    /// Takes the lock of `dir`, or fails naming the live process that holds it.
+    pub fn acquire(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join(LOCK_FILE);
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&path)
+            {
+                Ok(mut f) => {
+                    writeln!(f, "{}", std::process::id())
+                        .with_context(|| format!("writing {}", path.display()))?;
+                    return Ok(Self { path });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let holder = std::fs::read_to_string(&path)
+                        .ok()
+                        .and_then(|t| t.trim().parse::<u32>().ok());
+                    if let Some(pid) = holder.filter(|&pid| process_alive(pid)) {
+                        bail!(
+                            "run directory {} is in use by another coordinator (pid {pid})",
+                            dir.display()
+                        );
+                    }
+                    tracing::warn!(path = %path.display(), ?holder, "taking over a stale lock");
+                    std::fs::remove_file(&path)
+                        .with_context(|| format!("removing the stale {}", path.display()))?;
+                }
+                Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
+            }
+        }
+        bail!("cannot take the lock {}", path.display())
+    }
+}
+
+impl Drop for RunLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Whether a process with this pid exists and is not a zombie.
+fn process_alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // Field 3 (after the parenthesised command name) is the state; Z is a zombie.
+        Ok(stat) => stat
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|state| state != "Z"),
+        Err(_) => false,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_lock_is_exclusive_while_held_and_taken_over_when_stale() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let lock = RunLock::acquire(tmp.path()).expect("first");
+        let err = RunLock::acquire(tmp.path()).expect_err("second");
+        assert!(err.to_string().contains("in use"), "{err}");
+        drop(lock);
+        assert!(!tmp.path().join(LOCK_FILE).exists());
+        // A lock left by a process that no longer exists.
+        std::fs::write(tmp.path().join(LOCK_FILE), "4294967\n").expect("write");
+        let _again = RunLock::acquire(tmp.path()).expect("stale lock taken over");
+    }
+
+    #[test]
+    fn this_process_is_alive_and_an_absent_one_is_not() {
+        assert!(process_alive(std::process::id()));
+        assert!(!process_alive(4_294_967));
+    }
+
+    #[test]
+    fn episodes_done_counts_record_lines_per_agent() {
+        let cfg = ExperimentConfig::from_toml_str(
+            "name = \"t\"\n[sweep]\nseeds = 2\n[agent]\nepisodes = 3\n",
+            "test",
+            &[],
+        )
+        .expect("config");
+        let tmp = tempfile::tempdir().expect("tempdir");
+        assert_eq!(episodes_done(tmp.path(), &cfg), 0);
+        let specs = cfg.agents();
+        let p0 = pepper_learner::store::PreferenceStore::records_path(tmp.path(), specs[0].id);
+        std::fs::create_dir_all(p0.parent().expect("parent")).expect("mkdir");
+        std::fs::write(&p0, "{}\n{}\n").expect("write");
+        assert_eq!(episodes_done(tmp.path(), &cfg), 2);
+    }
 }

@@ -107,13 +107,22 @@ impl RunData {
         })?;
         let specs = cfg.agents();
         check_no_foreign_files(run_dir, &specs)?;
+        // A run of the tabular stand-in model (run.json says so) has its own latent shape.
+        let latents = match pepper_shared::runtime::RunManifest::read(run_dir) {
+            Ok(m) if m.model == pepper_shared::runtime::ModelKind::Tabular => {
+                pepper_learner::process::pref_dims(m.model, &cfg)
+                    .ok()
+                    .map(|d| (d.latent_vars, d.latent_classes))
+            }
+            _ => None,
+        };
         let mut agents = Vec::with_capacity(specs.len());
         for spec in specs {
             let agent_cfg = cfg.for_agent(&spec).map_err(|source| ReportError::Config {
                 path: cfg_path.clone(),
                 source,
             })?;
-            agents.push(load_agent(run_dir, spec, agent_cfg)?);
+            agents.push(load_agent(run_dir, spec, agent_cfg, latents)?);
         }
 
         let mut groups: Vec<Group> = Vec::new();
@@ -306,6 +315,7 @@ fn load_agent(
     run_dir: &Path,
     spec: AgentSpec,
     cfg: ExperimentConfig,
+    latents: Option<(usize, usize)>,
 ) -> Result<AgentRun, ReportError> {
     let path = records_path(run_dir, spec.id);
     if !path.is_file() {
@@ -319,7 +329,11 @@ fn load_agent(
         path: path.clone(),
         source,
     })?;
-    let expect = Expected::new(&spec, &cfg);
+    let mut expect = Expected::new(&spec, &cfg);
+    if let Some((vars, classes)) = latents {
+        expect.latent_vars = vars;
+        expect.latent_classes = classes;
+    }
     let mut records: Vec<EpisodeRecord> = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let lineno = i + 1;
