@@ -256,7 +256,10 @@ pub fn run_actor(
                     beat.counters.messages_rejected += 1;
                     tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
                 }
-                Incoming::History(_) | Incoming::Heartbeat(_) | Incoming::Status(_) => {}
+                Incoming::History(_)
+                | Incoming::Collected(_)
+                | Incoming::Heartbeat(_)
+                | Incoming::Status(_) => {}
             }
             if model.is_some() && epoch.is_some() && !ready_sent {
                 endpoint.send(&Message::Status(Status {

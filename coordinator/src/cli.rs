@@ -55,6 +55,12 @@ pub enum Command {
     /// Run a config over supervised processes in a given directory (tests, debugging).
     #[command(name = "__processes", hide = true)]
     Processes(ProcessesArgs),
+    /// The learner of a distributed training run (spawned by `pepper train --actors N`).
+    #[command(name = "__train-learner", hide = true)]
+    TrainLearner(crate::train_dist::TrainRoleArgs),
+    /// An actor of a distributed training run (spawned by `pepper train --actors N`).
+    #[command(name = "__collector", hide = true)]
+    Collector(crate::train_dist::TrainRoleArgs),
     /// Send hostile messages to a running run (tests).
     #[command(name = "__rogue", hide = true)]
     Rogue(RogueArgs),
@@ -138,6 +144,10 @@ pub struct TrainCmdArgs {
     /// Retrain even when the snapshot of this config exists.
     #[arg(long)]
     pub force: bool,
+    /// Collect the training episodes on N actor processes and train in a learner process, over
+    /// iceoryx2 (the snapshot is the same as without).
+    #[arg(long, value_name = "N")]
+    pub actors: Option<u32>,
 }
 
 /// Arguments of `pepper config`.
@@ -181,8 +191,24 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 pepper_shared::config::Backend::Flex => "flex",
                 pepper_shared::config::Backend::Ndarray => "ndarray",
             };
-            crate::train_cmd::run_on(&inputs, args.force, &dev, backend).map(|_| ())
+            match args.actors {
+                Some(actors) => {
+                    let snapshot = crate::train_cmd::snapshot_path(&inputs);
+                    if snapshot.exists() && !args.force {
+                        // Reuse (and report on) the existing snapshot exactly as without --actors.
+                        crate::train_cmd::run_on(&inputs, false, &dev, backend).map(|_| ())
+                    } else {
+                        let path =
+                            crate::train_dist::run_distributed(&cfg, &inputs, actors, backend)?;
+                        println!("snapshot {}", path.display());
+                        Ok(())
+                    }
+                }
+                None => crate::train_cmd::run_on(&inputs, args.force, &dev, backend).map(|_| ()),
+            }
         }
+        Command::TrainLearner(args) => crate::train_dist::learner_main(&args),
+        Command::Collector(args) => crate::train_dist::collector_main(&args),
         Command::Run(args) => crate::run_cmd::run(&args).map(|_| ()),
         Command::Sweep(args) => crate::run_cmd::sweep(&args).map(|_| ()),
         Command::Report(args) => crate::report::run(&args),

@@ -4,6 +4,8 @@
 //! - [`cli`]: the clap command tree and dispatch (`pepper <command>`).
 //! - [`env_cmd`]: `pepper env` (render and replay environments).
 //! - [`train_cmd`]: `pepper train` (train or reuse a world-model snapshot, quality report).
+//! - [`train_dist`]: `pepper train --actors N` (actor processes collect, a learner process
+//!   trains and publishes snapshot versions, over iceoryx2).
 //! - [`model`]: the planning models of a run (trained snapshot or tabular stand-in).
 //! - [`run`]: run directories, assignments, the in-process runtime, the run summary.
 //! - [`run_cmd`]: `pepper run` (train or reuse the model, run every agent, summarise).
@@ -22,3 +24,4 @@ pub mod run_cmd;
 pub mod supervise;
 pub mod trace;
 pub mod train_cmd;
+pub mod train_dist;

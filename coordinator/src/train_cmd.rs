@@ -13,6 +13,7 @@ use std::time::Instant;
 use anyhow::Context;
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
+use pepper_learner::collect::Episode;
 use pepper_learner::quality::{self, QualityReport};
 use pepper_learner::train::{self, CurvePoint, Losses, Progress, TrainInputs};
 use pepper_shared::model::Snapshot;
@@ -159,6 +160,18 @@ fn fmt_losses(l: &Losses) -> String {
     )
 }
 
+/// Where a training run's data comes from, and who hears of its snapshots.
+#[derive(Default)]
+pub struct TrainHooks<'a> {
+    /// Episodes collected elsewhere (in index order) and the seconds that took; `None`: collect
+    /// them here.
+    pub data: Option<(Vec<Episode>, f64)>,
+    /// Sees the bytes of every snapshot: each checkpoint's (`last = false`, every
+    /// `train.log_every` updates) and the final one (`last = true`), with the update count.
+    #[allow(clippy::type_complexity)]
+    pub on_snapshot: Option<&'a mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
+}
+
 /// [`run`] on `device` (`backend` names it in the summary).
 pub fn run_on(
     inputs: &TrainInputs,
@@ -166,6 +179,21 @@ pub fn run_on(
     device: &Device,
     backend: &str,
 ) -> anyhow::Result<PathBuf> {
+    run_with(inputs, force, device, backend, TrainHooks::default())
+}
+
+/// [`run_on`] with data from elsewhere and a snapshot hook (distributed training).
+pub fn run_with(
+    inputs: &TrainInputs,
+    force: bool,
+    device: &Device,
+    backend: &str,
+    hooks: TrainHooks<'_>,
+) -> anyhow::Result<PathBuf> {
+    let TrainHooks {
+        data,
+        mut on_snapshot,
+    } = hooks;
     inputs.validate()?;
     let prefix = prefix(inputs);
     let snap_path = snapshot_path(inputs);
@@ -241,15 +269,24 @@ pub fn run_on(
             }
             Err(e) => ckpt_error = Some(e.into()),
         }
-        let written = Snapshot::encode(model, &inputs.model, dims)
-            .and_then(|bytes| Snapshot::write_file(&ckpt_path, &bytes));
-        if let Err(e) = written {
-            ckpt_error = Some(e.into());
+        match Snapshot::encode(model, &inputs.model, dims) {
+            Ok(bytes) => {
+                if let Err(e) = Snapshot::write_file(&ckpt_path, &bytes) {
+                    ckpt_error = Some(e.into());
+                }
+                if let Some(hook) = on_snapshot.as_mut()
+                    && let Err(e) = hook(step, &bytes, false)
+                {
+                    ckpt_error = Some(e);
+                }
+            }
+            Err(e) => ckpt_error = Some(e.into()),
         }
         stop || ckpt_error.is_some()
     };
-    let trained = train::train_world_model(
+    let trained = train::train_world_model_on(
         inputs,
+        data,
         device,
         &mut |p: &Progress| {
             bar.set_position(p.step);
@@ -277,6 +314,9 @@ pub fn run_on(
     let _ = std::fs::remove_file(&ckpt_path);
     let bytes = Snapshot::encode(&trained.model, &inputs.model, trained.dims)?;
     Snapshot::write_file(&snap_path, &bytes)?;
+    if let Some(hook) = on_snapshot.as_mut() {
+        hook(trained.steps, &bytes, true)?;
+    }
     println!(
         "trained {} updates in {:.0} s (collect {:.1} s); W5: {:.3} ELBO updates/s at batch {}x{}; snapshot {} ({} bytes)",
         trained.steps,

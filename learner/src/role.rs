@@ -197,6 +197,16 @@ pub fn run_learner(
                 counters.messages_rejected += 1;
                 tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
             }
+            Incoming::Collected(c) => {
+                // Training data has no place in a planning run.
+                outcome.rejected += 1;
+                counters.messages_rejected += 1;
+                tracing::error!(
+                    index = c.index,
+                    actor = c.actor,
+                    "collected episode rejected: this run trains no model"
+                );
+            }
             other => {
                 counters.messages_received += 1;
                 tracing::debug!(?other, "ignored message");

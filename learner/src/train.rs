@@ -527,15 +527,49 @@ pub fn train_world_model(
     on_progress: &mut dyn FnMut(&Progress),
     on_checkpoint: &mut dyn FnMut(u64, &Rssm) -> bool,
 ) -> Result<Trained, TrainError> {
+    train_world_model_on(inputs, None, device, on_progress, on_checkpoint)
+}
+
+/// Training episode `index` of `inputs` (episode `index` of agent 0 in the training
+/// environment): what [`train_world_model`] collects itself, and what an actor process collects
+/// for it in a distributed training run.
+pub fn training_episode(inputs: &TrainInputs, index: u64) -> Result<Episode, TrainError> {
+    let tc = &inputs.train;
+    let mut eps = collect::collect(
+        &inputs.train_env(),
+        inputs.seed,
+        0,
+        index,
+        1,
+        tc.episode_len,
+    )?;
+    eps.pop().ok_or(TrainError::NoData(tc.seq_len))
+}
+
+/// [`train_world_model`] on episodes collected elsewhere (`Some((episodes, seconds it took))`,
+/// in index order), or collected here (`None`).
+pub fn train_world_model_on(
+    inputs: &TrainInputs,
+    data: Option<(Vec<Episode>, f64)>,
+    device: &Device,
+    on_progress: &mut dyn FnMut(&Progress),
+    on_checkpoint: &mut dyn FnMut(u64, &Rssm) -> bool,
+) -> Result<Trained, TrainError> {
     inputs.validate()?;
     let tc = &inputs.train;
     let env = inputs.train_env();
     let dims = input_dims(&env)?;
     let t0 = Instant::now();
-    let episodes = collect::collect(&env, inputs.seed, 0, 0, tc.collect_episodes, tc.episode_len)?;
+    let (episodes, collected_s) = match data {
+        Some(d) => d,
+        None => (
+            collect::collect(&env, inputs.seed, 0, 0, tc.collect_episodes, tc.episode_len)?,
+            0.0,
+        ),
+    };
     let replay = Replay::new(episodes);
     let heldout = Replay::new(heldout_episodes(inputs)?);
-    let collect_s = t0.elapsed().as_secs_f64();
+    let collect_s = collected_s + t0.elapsed().as_secs_f64();
     tracing::info!(
         episodes = replay.episodes().len(),
         steps = replay.steps(),

@@ -320,6 +320,71 @@ pub struct EpisodeSummary {
     pub planning_ms: f64,
 }
 
+/// One random-policy episode collected by an actor for world-model training (`pepper train
+/// --actors N`), sent to the learner on the history channel. Observations are quantised to `u8`
+/// (`round(x * 255)`, exact for FrozenLake's binary planes), as the training replay stores them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CollectedEpisode {
+    /// Index of the episode in the collection (`0..train.collect_episodes`; checked like an
+    /// agent id: a training run's "agents" are its episodes).
+    pub index: u32,
+    /// Actor that collected it.
+    pub actor: u32,
+    /// Observation length O.
+    pub obs_len: u32,
+    /// Observations `[(len + 1) * O]`.
+    pub obs: Vec<u8>,
+    /// `actions[t]` is taken after observation `t`: `[len]`.
+    pub actions: Vec<u8>,
+    /// Reward category under the agent at observation `t`: `[len + 1]`.
+    pub categories: Vec<u8>,
+    /// Agent position at observation `t`: `[len + 1]`.
+    pub positions: Vec<[f32; 2]>,
+    /// The map changed at observation `t`: `[len + 1]`.
+    pub map_changed: Vec<bool>,
+}
+
+impl CollectedEpisode {
+    /// Checks ids, that every per-observation field has `len + 1` entries, that `obs` holds
+    /// `(len + 1) * O` values with `O >= 1`, and that positions are finite.
+    pub fn validate(&self, ids: &KnownIds) -> Result<(), ProtocolError> {
+        ids.check_agent(self.index)?;
+        ids.check_actor(self.actor)?;
+        if self.obs_len == 0 {
+            return Err(ProtocolError::Invalid {
+                field: "obs_len".into(),
+                reason: "0 (observations have at least one value)".into(),
+            });
+        }
+        let n = self.actions.len() as u64 + 1;
+        for (field, len) in [
+            ("categories", self.categories.len() as u64),
+            ("positions", self.positions.len() as u64),
+            ("map_changed", self.map_changed.len() as u64),
+            ("obs", self.obs.len() as u64 / u64::from(self.obs_len)),
+        ] {
+            if len != n {
+                return Err(ProtocolError::LengthMismatch {
+                    field: field.into(),
+                    expected: n,
+                    found: len,
+                });
+            }
+        }
+        if self.obs.len() as u64 != n * u64::from(self.obs_len) {
+            return Err(ProtocolError::LengthMismatch {
+                field: "obs".into(),
+                expected: n * u64::from(self.obs_len),
+                found: self.obs.len() as u64,
+            });
+        }
+        for (t, p) in self.positions.iter().enumerate() {
+            check_finite(&format!("positions[{t}]"), p)?;
+        }
+        Ok(())
+    }
+}
+
 /// One finished episode of one agent, sent by an actor to the learner.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeHistory {
@@ -534,6 +599,8 @@ pub enum Message {
     Preferences(Preferences),
     /// actor -> learner.
     History(EpisodeHistory),
+    /// actor -> learner (world-model training runs).
+    Collected(CollectedEpisode),
     /// coordinator -> actors (and the learner, which may ignore it).
     Assignment(Assignment),
     /// coordinator -> all.
@@ -550,6 +617,7 @@ impl Message {
         match self {
             Message::Preferences(p) => p.validate(ids),
             Message::History(h) => h.validate(ids),
+            Message::Collected(c) => c.validate(ids),
             Message::Assignment(a) => a.validate(ids),
             Message::Stop(_) => Ok(()),
             Message::Heartbeat(h) => ids.check_role(h.role),
@@ -561,7 +629,7 @@ impl Message {
     pub fn channel(&self) -> Channel {
         match self {
             Message::Preferences(_) => Channel::Prefs,
-            Message::History(_) => Channel::History,
+            Message::History(_) | Message::Collected(_) => Channel::History,
             Message::Assignment(_) | Message::Stop(_) => Channel::Control,
             Message::Heartbeat(_) | Message::Status(_) => Channel::Status,
         }
@@ -572,6 +640,7 @@ impl Message {
         match self {
             Message::Preferences(_) => "preferences",
             Message::History(_) => "history",
+            Message::Collected(_) => "collected",
             Message::Assignment(_) => "assignment",
             Message::Stop(_) => "stop",
             Message::Heartbeat(_) => "heartbeat",

@@ -705,7 +705,10 @@ impl Endpoint for Iceoryx2Endpoint {
             Message::Stop(_) => {
                 self.replay.insert((channel, STOP_KEY), frame);
             }
-            Message::History(_) | Message::Heartbeat(_) | Message::Status(_) => {}
+            Message::History(_)
+            | Message::Collected(_)
+            | Message::Heartbeat(_)
+            | Message::Status(_) => {}
         }
         Ok(())
     }

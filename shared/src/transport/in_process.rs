@@ -236,7 +236,10 @@ impl Endpoint for InProcessEndpoint {
                 st.assignments.insert(a.actor, Arc::clone(&frame));
             }
             Message::Stop(_) => st.stop = Some(Arc::clone(&frame)),
-            Message::History(_) | Message::Heartbeat(_) | Message::Status(_) => {}
+            Message::History(_)
+            | Message::Collected(_)
+            | Message::Heartbeat(_)
+            | Message::Status(_) => {}
         }
         st.broadcast(channel, |p| p.frame(channel, &frame));
         drop(st);

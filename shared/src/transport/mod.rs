@@ -35,8 +35,8 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use crate::protocol::{
-    Assignment, Channel, EpisodeHistory, Heartbeat, KnownIds, Message, ModelSnapshot, Preferences,
-    ProtocolError, Role, SnapshotHeader, Status, Stop, validate_run_id,
+    Assignment, Channel, CollectedEpisode, EpisodeHistory, Heartbeat, KnownIds, Message,
+    ModelSnapshot, Preferences, ProtocolError, Role, SnapshotHeader, Status, Stop, validate_run_id,
 };
 use crate::wire::{self, WireError};
 
@@ -227,6 +227,8 @@ pub enum Incoming {
     Preferences(Preferences),
     /// One agent's finished episode.
     History(EpisodeHistory),
+    /// A random-policy episode for world-model training.
+    Collected(CollectedEpisode),
     /// An actor's agents.
     Assignment(Assignment),
     /// Stop the run.
@@ -244,6 +246,7 @@ impl From<Message> for Incoming {
         match msg {
             Message::Preferences(p) => Incoming::Preferences(p),
             Message::History(h) => Incoming::History(h),
+            Message::Collected(c) => Incoming::Collected(c),
             Message::Assignment(a) => Incoming::Assignment(a),
             Message::Stop(s) => Incoming::Stop(s),
             Message::Heartbeat(h) => Incoming::Heartbeat(h),

@@ -11,8 +11,8 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use super::{
-    FONT, LegendEntry, Mark, Outcome, Plot, PlotFail, legend_height, legend_strip, level_colour,
-    padded, render, skipped, tick,
+    FONT, LegendEntry, Mark, Outcome, Plot, PlotFail, Ticks, legend_height, legend_strip,
+    level_colour, padded, render, skipped, tick,
 };
 use crate::report::load::{RunData, volatility_label};
 use crate::report::{ReportError, ReportOptions};
@@ -77,6 +77,14 @@ impl LinePlot {
     }
 }
 
+/// Tick positions of an episode axis `0..=x1`: whole episodes only, about ten of them, so a short
+/// run never shows a label twice.
+fn episode_ticks(x1: f64) -> Vec<f64> {
+    let last = x1.max(0.0).floor() as usize;
+    let step = last.div_ceil(10).max(1);
+    (0..=last).step_by(step).map(|e| e as f64).collect()
+}
+
 /// The y range of one panel: every interval, padded.
 fn y_range(panel: &LinePanel) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
@@ -108,7 +116,7 @@ impl Plot for LinePlot {
                 .margin(10)
                 .x_label_area_size(44)
                 .y_label_area_size(64)
-                .build_cartesian_2d(0f64..x1, y0..y1)?;
+                .build_cartesian_2d(Ticks::new(0f64, x1, episode_ticks(x1)), y0..y1)?;
             chart
                 .configure_mesh()
                 .x_desc("episode")
@@ -271,6 +279,16 @@ pub(crate) fn build_lml(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn episode_ticks_are_distinct_whole_episodes() {
+        assert_eq!(episode_ticks(1.0), vec![0.0, 1.0]);
+        assert_eq!(episode_ticks(5.0), vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+        let long = episode_ticks(49.0);
+        assert_eq!(long.first(), Some(&0.0));
+        assert!(long.len() <= 11 && long.len() >= 5, "{long:?}");
+        assert!(long.windows(2).all(|w| w[1] > w[0] && w[1].fract() == 0.0));
+    }
 
     fn summary(mean: f64, lo: f64, hi: f64) -> Summary {
         Summary {

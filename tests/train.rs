@@ -1,0 +1,161 @@
+//! `pepper train --actors N` end to end: actor processes collect the random-policy episodes, a
+//! learner process trains on them and publishes snapshot versions over iceoryx2; the saved
+//! snapshot is byte-identical to a single-process `pepper train` of the same config, and the run
+//! leaves no process and no shared memory behind.
+//!
+//! The binary must have been built (`cargo build --bins`).
+
+use std::path::Path;
+use std::process::Command;
+
+use pepper::testing::{leftovers, pepper_bin};
+
+/// A world model small enough to train in a second.
+const CONFIG: &str = r#"
+name = "train-e2e"
+seed = 5
+
+[env]
+kind = "frozen_lake"
+
+[env.frozen_lake]
+size = 4
+subgoals = 1
+
+[model]
+latent_vars = 4
+latent_classes = 4
+deter = 16
+hidden = 16
+embed = 16
+ensemble = 2
+ensemble_hidden = 16
+
+[train]
+batch = 4
+seq_len = 8
+steps = 30
+collect_episodes = 40
+episode_len = 12
+heldout_episodes = 2
+log_every = 10
+
+[train.eval]
+episodes = 2
+episode_len = 12
+open_loop = 3
+context = 3
+figures = false
+"#;
+
+fn train(dir: &Path, out: &str, extra: &[&str]) -> String {
+    let config = dir.join(format!("{out}.toml"));
+    let text = format!(
+        "{CONFIG}\n[runtime]\nruns_dir = \"{}\"\n",
+        dir.join("runs").display()
+    )
+    .replace(
+        "log_every = 10",
+        &format!("log_every = 10\nout_dir = \"{}\"", dir.join(out).display()),
+    );
+    std::fs::write(&config, text).expect("config");
+    let output = Command::new(pepper_bin())
+        .arg("train")
+        .arg(&config)
+        .args(extra)
+        .output()
+        .expect("pepper train");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    assert!(output.status.success(), "pepper train failed:\n{text}");
+    text
+}
+
+fn snapshot(dir: &Path) -> Vec<u8> {
+    let file = std::fs::read_dir(dir)
+        .expect("out dir")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| p.extension().is_some_and(|x| x == "snapshot"))
+        .expect("a snapshot file");
+    std::fs::read(file).expect("snapshot bytes")
+}
+
+#[test]
+fn distributed_training_saves_the_single_process_snapshot_and_broadcasts_every_version() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    train(tmp.path(), "single", &[]);
+    let out = train(tmp.path(), "dist", &["--actors", "3"]);
+    assert!(out.contains("collected by 3 actor processes"), "{out}");
+    assert_eq!(
+        snapshot(&tmp.path().join("single")),
+        snapshot(&tmp.path().join("dist")),
+        "the distributed run trained a different model:\n{out}"
+    );
+
+    let runs: Vec<_> = std::fs::read_dir(tmp.path().join("runs"))
+        .expect("runs")
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    let run = &runs[0];
+    let run_id = run.file_name().expect("name").to_string_lossy().to_string();
+    // 30 updates, a checkpoint every 10: versions 1-3, then the final snapshot as version 4.
+    let learner = std::fs::read_to_string(run.join("traces/learner.jsonl")).expect("trace");
+    assert_eq!(
+        learner.matches("snapshot published").count(),
+        4,
+        "{learner}"
+    );
+    assert!(learner.contains("every episode collected"), "{learner}");
+    let mut collected = 0;
+    for i in 0..3 {
+        let t = std::fs::read_to_string(run.join(format!("traces/actor-{i}.jsonl")))
+            .expect("actor trace");
+        assert!(
+            t.contains("\"message\":\"model snapshot received\",\"version\":4"),
+            "actor {i} did not receive the final snapshot:\n{t}"
+        );
+        collected += t.matches("\"name\":\"episode\"},\"spans\":[]").count();
+    }
+    assert_eq!(collected, 40, "every episode collected exactly once");
+    let left = leftovers(&run_id, run, &[]);
+    assert!(left.is_empty(), "{left:#?}");
+
+    // The same config again reuses the snapshot instead of training.
+    let again = train(tmp.path(), "dist", &["--actors", "3"]);
+    assert!(again.contains("reusing world model"), "{again}");
+}
+
+#[test]
+fn distributed_training_refuses_a_collection_it_cannot_address() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let config = tmp.path().join("big.toml");
+    let text = CONFIG.replace("collect_episodes = 40", "collect_episodes = 5000")
+        + &format!(
+            "\n[runtime]\nruns_dir = \"{}\"\n",
+            tmp.path().join("runs").display()
+        );
+    let text = text.replace(
+        "log_every = 10",
+        &format!(
+            "log_every = 10\nout_dir = \"{}\"",
+            tmp.path().join("m").display()
+        ),
+    );
+    std::fs::write(&config, text).expect("config");
+    let output = Command::new(pepper_bin())
+        .arg("train")
+        .arg(&config)
+        .args(["--actors", "2"])
+        .output()
+        .expect("pepper train");
+    assert!(!output.status.success());
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("train.collect_episodes = 5000"), "{err}");
+    assert_eq!(err.lines().count(), 1, "one line: {err}");
+}
