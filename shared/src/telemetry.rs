@@ -25,6 +25,24 @@ pub enum TelemetryError {
     },
 }
 
+/// Ends a last line left unterminated by a killed process (appending `\n`), so the first line
+/// this process writes is not glued to it and lost to readers of the JSON lines.
+fn end_partial_line(path: &Path, append: &File) -> std::io::Result<()> {
+    use std::io::{Read, Seek, SeekFrom, Write};
+    let mut read = File::open(path)?;
+    if read.metadata()?.len() == 0 {
+        return Ok(());
+    }
+    read.seek(SeekFrom::End(-1))?;
+    let mut last = [0u8; 1];
+    read.read_exact(&mut last)?;
+    if last[0] != b'\n' {
+        let mut w = append;
+        w.write_all(b"\n")?;
+    }
+    Ok(())
+}
+
 /// Installs the global subscriber: JSON lines to `trace_file` (if given) and warnings to stderr.
 ///
 /// Calling it twice in one process keeps the first subscriber (in-process runs start several roles
@@ -50,6 +68,10 @@ pub fn init(trace_file: Option<&Path>) -> Result<(), TelemetryError> {
                     path: path.display().to_string(),
                     source,
                 })?;
+            end_partial_line(path, &file).map_err(|source| TelemetryError::File {
+                path: path.display().to_string(),
+                source,
+            })?;
             Some(
                 fmt::layer()
                     .json()
@@ -70,4 +92,25 @@ pub fn init(trace_file: Option<&Path>) -> Result<(), TelemetryError> {
         .with(file_layer)
         .try_init();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_half_written_last_line_is_terminated_and_whole_lines_are_left_alone() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        for (before, after) in [
+            ("", ""),
+            ("{\"a\":1}\n", "{\"a\":1}\n"),
+            ("{\"a\":1}\n{\"b\":", "{\"a\":1}\n{\"b\":\n"),
+        ] {
+            let path = tmp.path().join("t.jsonl");
+            std::fs::write(&path, before).expect("write");
+            let f = OpenOptions::new().append(true).open(&path).expect("open");
+            end_partial_line(&path, &f).expect("end");
+            assert_eq!(std::fs::read_to_string(&path).expect("read"), after);
+        }
+    }
 }
