@@ -43,6 +43,8 @@ pub enum Command {
     Trace(crate::trace::TraceArgs),
     /// Print the resolved config (after `--set` overlays and validation).
     Config(ConfigArgs),
+    /// Run the benchmark workloads W1 to W5; print medians, spreads and targets.
+    Bench(crate::bench_cmd::BenchArgs),
     /// The learner process of a run (spawned by the coordinator).
     #[command(name = "__learner", hide = true)]
     Learner(pepper_learner::process::LearnerArgs),
@@ -182,6 +184,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(args) => crate::run_cmd::run(&args).map(|_| ()),
         Command::Report(args) => crate::report::run(&args),
         Command::Trace(args) => crate::trace::run(&args),
+        Command::Bench(args) => crate::bench_cmd::run(&args),
         Command::Config(args) => {
             let cfg = args.source.load()?;
             print!("{}", cfg.to_toml_string());

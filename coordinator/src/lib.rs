@@ -1,6 +1,7 @@
 //! The coordinator: the `pepper` command line, process supervision, sweeps, traces and reports.
 //!
 //! # Layout
+//! - [`bench_cmd`]: `pepper bench` (benchmark workloads W1 to W5).
 //! - [`cli`]: the clap command tree and dispatch (`pepper <command>`).
 //! - [`env_cmd`]: `pepper env` (render and replay environments).
 //! - [`train_cmd`]: `pepper train` (train or reuse a world-model snapshot, quality report).
@@ -12,6 +13,7 @@
 //! - [`trace`]: `pepper trace` (per-process table from the traces, Chrome trace-event export).
 //! - [`rogue`]: a hostile process for the end-to-end tests (forged and corrupt messages).
 
+pub mod bench_cmd;
 pub mod cli;
 pub mod env_cmd;
 pub mod model;

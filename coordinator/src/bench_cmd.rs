@@ -1,0 +1,1099 @@
+//! `pepper bench`: the fixed benchmark workloads W1 to W5 (DESIGN section 11).
+//!
+//! Every workload runs `--reps` times; each repetition yields a set of named samples, and each
+//! sample is reported as the median with the spread (min..max) over repetitions. Every figure
+//! that has a target is a ratio of two measurements taken in the same repetition (the planner
+//! against burn's forward and against sgemm at the same shapes, iceoryx2 against memcpy and
+//! against the in-process transport, 2 actors against 1), so machine load moves both sides.
+//!
+//! - W1 planner decision at FrozenLake paper scale ([`pepper_shared::infer::bench::bench_w1`]);
+//! - W2 environments: FrozenLake 16x16 steps/s at K = 1, TileWorld frames/s at 32x32;
+//! - W3 IPC ([`pepper_shared::transport::bench::bench_w3`]) on both transports, the snapshot at
+//!   the encoded size of the paper-scale FrozenLake model;
+//! - W4 end to end: one fixed small sweep ([`W4_CONFIG`], a seeded untrained model) on 1 and 2
+//!   actors, in-process ([`run_in_process`]) and over iceoryx2 ([`run_processes`]), plus peak
+//!   memory (`VmHWM`) per child process and the run's `/dev/shm` usage; and a memory probe of a
+//!   paper-scale FrozenLake run over iceoryx2 (one short episode);
+//! - W5 ELBO updates/s at batch 16 x 50 on the paper-scale FrozenLake model.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use pepper_shared::config::ExperimentConfig;
+use pepper_shared::env::{EnvConfig, EnvKind, Environment, FrozenLake, TileWorld};
+use pepper_shared::infer::bench::{W1Config, bench_w1, w1_model};
+use pepper_shared::infer::kernels::Threads;
+use pepper_shared::model::{Rssm, Snapshot};
+use pepper_shared::protocol::ModelSnapshot;
+use pepper_shared::rng::{Purpose, stream};
+use pepper_shared::runtime::{CONFIG_FILE, ModelKind, RunManifest};
+use pepper_shared::transport::bench::{W3Options, W3Transport, bench_w3};
+use rand::Rng;
+use serde::Serialize;
+
+use crate::model::{input_dims, load_planning_model, pref_dims};
+use crate::run::{InProcessOptions, RunStats, run_in_process};
+use crate::supervise::run_processes;
+
+/// Arguments of `pepper bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Workloads to run (repeatable; default: all).
+    #[arg(long = "workload", value_enum, ignore_case = true)]
+    pub workloads: Vec<Workload>,
+    /// Repetitions of each workload (the table shows the median and min..max over them).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Also write every sample, summary and target as JSON to this file.
+    #[arg(long, value_name = "FILE")]
+    pub json: Option<PathBuf>,
+    /// Smaller workloads (fewer decisions, round trips and episodes) for a fast check.
+    #[arg(long)]
+    pub quick: bool,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The workloads of DESIGN section 11.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, clap::ValueEnum)]
+pub enum Workload {
+    /// Planner decision, FrozenLake paper scale.
+    #[value(name = "W1")]
+    W1,
+    /// Environments.
+    #[value(name = "W2")]
+    W2,
+    /// IPC.
+    #[value(name = "W3")]
+    W3,
+    /// End to end.
+    #[value(name = "W4")]
+    W4,
+    /// Training.
+    #[value(name = "W5")]
+    W5,
+}
+
+impl Workload {
+    /// Every workload in order.
+    pub const ALL: [Workload; 5] = [
+        Workload::W1,
+        Workload::W2,
+        Workload::W3,
+        Workload::W4,
+        Workload::W5,
+    ];
+}
+
+/// One measured value of one repetition.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Sample {
+    /// Workload.
+    pub workload: Workload,
+    /// Metric name, unique within the workload.
+    pub metric: String,
+    /// Unit.
+    pub unit: String,
+    /// Repetition (0-based).
+    pub rep: usize,
+    /// Value.
+    pub value: f64,
+}
+
+/// A metric over every repetition.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// Workload.
+    pub workload: Workload,
+    /// Metric name.
+    pub metric: String,
+    /// Unit.
+    pub unit: String,
+    /// Median over repetitions.
+    pub median: f64,
+    /// Smallest value.
+    pub min: f64,
+    /// Largest value.
+    pub max: f64,
+    /// Number of repetitions.
+    pub n: usize,
+}
+
+/// A target of the benchmark issue and whether the median met it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TargetCheck {
+    /// What is compared.
+    pub name: String,
+    /// The metric it reads (median).
+    pub metric: String,
+    /// The measured median.
+    pub value: f64,
+    /// `>=` or `<=`.
+    pub op: String,
+    /// The bound.
+    pub bound: f64,
+    /// Whether the median meets the bound.
+    pub met: bool,
+}
+
+/// The machine and its load when the run started and ended.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MachineInfo {
+    /// CPU model name from `/proc/cpuinfo`.
+    pub cpu: String,
+    /// Cores this process may run on (affinity).
+    pub cores: usize,
+    /// `/proc/loadavg` at the start.
+    pub load_start: String,
+    /// `/proc/loadavg` at the end.
+    pub load_end: String,
+}
+
+/// Everything `pepper bench` measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct BenchReport {
+    /// The machine.
+    pub machine: MachineInfo,
+    /// Repetitions.
+    pub reps: usize,
+    /// Whether the quick sizes were used.
+    pub quick: bool,
+    /// Every sample.
+    pub samples: Vec<Sample>,
+    /// Median and spread per metric.
+    pub summaries: Vec<Summary>,
+    /// Targets.
+    pub targets: Vec<TargetCheck>,
+}
+
+/// Collects the samples of one repetition of one workload.
+struct Rep<'a> {
+    workload: Workload,
+    rep: usize,
+    out: &'a mut Vec<Sample>,
+}
+
+impl Rep<'_> {
+    fn push(&mut self, metric: impl Into<String>, unit: &str, value: f64) {
+        let metric = metric.into();
+        tracing::info!(workload = ?self.workload, rep = self.rep, metric = %metric, unit, value, "bench sample");
+        self.out.push(Sample {
+            workload: self.workload,
+            metric,
+            unit: unit.into(),
+            rep: self.rep,
+            value,
+        });
+    }
+}
+
+/// `pepper bench`: runs the workloads, prints the table and the targets, writes the JSON.
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    if args.reps == 0 || args.reps > 1000 {
+        anyhow::bail!("--reps {}: allowed 1 to 1000", args.reps);
+    }
+    let mut workloads = if args.workloads.is_empty() {
+        Workload::ALL.to_vec()
+    } else {
+        args.workloads.clone()
+    };
+    workloads.sort();
+    workloads.dedup();
+    let work = WorkDir::create()?;
+    let load_start = loadavg();
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new((workloads.len() * args.reps) as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:32} {pos}/{len}  {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut samples = Vec::new();
+    for &w in &workloads {
+        for rep in 0..args.reps {
+            bar.set_message(format!("{w:?} rep {}/{}", rep + 1, args.reps));
+            tracing::info!(workload = ?w, rep, "bench workload start");
+            let mut r = Rep {
+                workload: w,
+                rep,
+                out: &mut samples,
+            };
+            let ctx = Ctx {
+                quick: args.quick,
+                rep,
+                work: &work.path,
+                bar: &bar,
+            };
+            match w {
+                Workload::W1 => w1(&ctx, &mut r),
+                Workload::W2 => w2(&ctx, &mut r),
+                Workload::W3 => w3(&ctx, &mut r),
+                Workload::W4 => w4(&ctx, &mut r),
+                Workload::W5 => w5(&ctx, &mut r),
+            }
+            .with_context(|| format!("workload {w:?}"))?;
+            bar.inc(1);
+        }
+    }
+    bar.finish_and_clear();
+    let summaries = summarise(&samples);
+    let targets = targets(&summaries);
+    let report = BenchReport {
+        machine: MachineInfo {
+            cpu: cpu_model(),
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            load_start,
+            load_end: loadavg(),
+        },
+        reps: args.reps,
+        quick: args.quick,
+        samples,
+        summaries,
+        targets,
+    };
+    print!("{}", table(&report));
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report).context("encoding the report")?;
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+        println!("json: {}", path.display());
+    }
+    Ok(())
+}
+
+/// What a workload needs besides its samples.
+struct Ctx<'a> {
+    quick: bool,
+    rep: usize,
+    work: &'a Path,
+    bar: &'a ProgressBar,
+}
+
+/// A scratch directory of this run, removed at the end.
+struct WorkDir {
+    path: PathBuf,
+}
+
+impl WorkDir {
+    fn create() -> anyhow::Result<Self> {
+        let path = std::env::temp_dir().join(format!("pepper-bench-{}", std::process::id()));
+        if path.exists() {
+            std::fs::remove_dir_all(&path)
+                .with_context(|| format!("clearing {}", path.display()))?;
+        }
+        std::fs::create_dir_all(&path).with_context(|| format!("creating {}", path.display()))?;
+        Ok(Self { path })
+    }
+}
+
+impl Drop for WorkDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.path);
+    }
+}
+
+fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    let cfg = W1Config {
+        decisions: if ctx.quick { 2 } else { 5 },
+        burn_decisions: if ctx.quick { 1 } else { 2 },
+        threads: vec![Threads::One],
+        sgemm_reps: if ctx.quick { 5 } else { 20 },
+        ..W1Config::default()
+    };
+    let report = bench_w1(&cfg)?;
+    let sgemm = report
+        .sgemm
+        .first()
+        .context("W1 measured no sgemm rate")?
+        .clone();
+    r.push("sgemm at the step's shapes", "GFLOP/s", sgemm.step_gflops);
+    r.push("sgemm 1024^3", "GFLOP/s", sgemm.square_gflops);
+    for t in &report.timings {
+        let obj = t.objective.name();
+        r.push(
+            format!("{obj}: {} ms/decision", t.model),
+            "ms",
+            t.ms_per_decision,
+        );
+        r.push(
+            format!("{obj}: {} transitions/s", t.model),
+            "1/s",
+            t.transitions_per_s,
+        );
+        if t.model == "fast" {
+            r.push(
+                format!("{obj}: fast matmul rate"),
+                "GFLOP/s",
+                t.matmul_gflops,
+            );
+            r.push(
+                format!("{obj}: fast matmul rate / sgemm at its shapes"),
+                "%",
+                100.0 * t.matmul_gflops / sgemm.step_gflops,
+            );
+        }
+    }
+    for (obj, _, x) in report.speedups() {
+        r.push(format!("{}: fast / burn speed-up", obj.name()), "x", x);
+    }
+    Ok(())
+}
+
+fn w2(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    let lake_steps = if ctx.quick { 20_000 } else { 200_000 };
+    let cfg = EnvConfig {
+        volatility_every: 1,
+        ..EnvConfig::default()
+    };
+    let mut env = FrozenLake::new(&cfg, 1, 0)?;
+    env.reset(0);
+    let mut rng = stream(1, 0, ctx.rep as u64, Purpose::Misc);
+    let t = Instant::now();
+    for _ in 0..lake_steps {
+        let s = env.step(rng.random_range(0..4));
+        std::hint::black_box(s.category);
+    }
+    r.push(
+        "FrozenLake 16x16 K=1 steps/s",
+        "1/s",
+        lake_steps as f64 / t.elapsed().as_secs_f64(),
+    );
+    let frames = if ctx.quick { 2_000 } else { 20_000 };
+    let cfg = EnvConfig {
+        kind: EnvKind::TileWorld,
+        ..EnvConfig::default()
+    };
+    let mut env = TileWorld::new(&cfg, 1, 0)?;
+    env.reset(0);
+    let t = Instant::now();
+    for _ in 0..frames {
+        let s = env.step(rng.random_range(0..3));
+        std::hint::black_box(s.obs[0]);
+    }
+    r.push(
+        "TileWorld 32x32 frames/s (step + frame)",
+        "1/s",
+        frames as f64 / t.elapsed().as_secs_f64(),
+    );
+    Ok(())
+}
+
+/// Encoded size of the paper-scale FrozenLake model's snapshot.
+fn paper_snapshot_bytes() -> anyhow::Result<usize> {
+    let (rssm, cfg, input) = w1_model()?;
+    Ok(Snapshot::encode(&rssm, &cfg, input)?.len())
+}
+
+fn w3(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    let snapshot_bytes = if ctx.quick {
+        4 << 20
+    } else {
+        paper_snapshot_bytes()?
+    };
+    let mut snap = BTreeMap::new();
+    for (transport, name) in [
+        (W3Transport::InProcess, "in-process"),
+        (W3Transport::Iceoryx2, "iceoryx2"),
+    ] {
+        let run_id = format!("bench-w3-{}-{}-{name}", std::process::id(), ctx.rep);
+        let base = if ctx.quick {
+            W3Options::quick(transport, run_id)
+        } else {
+            W3Options::paper_scale(transport, run_id)
+        };
+        let opts = W3Options {
+            snapshot_bytes,
+            ..base
+        };
+        let rep = bench_w3(&opts)?;
+        r.push(format!("{name}: preferences p50"), "us", rep.prefs_p50_us);
+        r.push(format!("{name}: preferences p99"), "us", rep.prefs_p99_us);
+        r.push(format!("{name}: history p50"), "us", rep.history_p50_us);
+        r.push(format!("{name}: history p99"), "us", rep.history_p99_us);
+        r.push(
+            format!("{name}: snapshot publication"),
+            "MB/s",
+            rep.snapshot_mb_s,
+        );
+        r.push(
+            format!("{name}: memcpy of the snapshot"),
+            "MB/s",
+            rep.memcpy_mb_s,
+        );
+        r.push(
+            format!("{name}: snapshot publication / memcpy"),
+            "%",
+            100.0 * rep.snapshot_mb_s / rep.memcpy_mb_s,
+        );
+        snap.insert(name, rep.snapshot_mb_s);
+        if transport == W3Transport::Iceoryx2 {
+            r.push("checksum (CRC-32)", "MB/s", rep.checksum_mb_s);
+            r.push("snapshot size", "MB", rep.snapshot_bytes as f64 / 1e6);
+            r.push("preferences frame", "B", rep.prefs_frame_bytes as f64);
+            r.push("history frame", "B", rep.history_frame_bytes as f64);
+        }
+    }
+    Ok(())
+}
+
+/// The fixed small sweep of W4: FrozenLake 8x8, 2 conditions x 2 seeds, 4 episodes of 20 steps,
+/// a 16 x 16 latent model with 64 hidden units, 64 candidates over 8 steps. The world model is a
+/// seeded, untrained one ([`w4_snapshot`]): planning costs the same whatever the weights.
+pub const W4_CONFIG: &str = r#"
+name = "bench-w4"
+seed = 1
+[env]
+kind = "frozen_lake"
+volatility_every = 0
+[env.frozen_lake]
+size = 8
+frozen_prob = 0.8
+subgoals = 2
+[model]
+latent_vars = 16
+latent_classes = 16
+deter = 64
+hidden = 64
+embed = 64
+ensemble = 5
+ensemble_hidden = 64
+[agent]
+objective = "state"
+episodes = 4
+steps = 20
+[planner]
+candidates = 64
+horizon = 8
+[sweep]
+objectives = ["state"]
+volatility = [0, 1]
+seeds = 2
+[runtime]
+heartbeat_ms = 200
+"#;
+
+/// The paper-scale memory probe of W4: FrozenLake 16x16 with the default (paper) model and
+/// planner, one agent, one episode of 3 steps.
+pub const W4_PAPER_CONFIG: &str = r#"
+name = "bench-w4-paper"
+seed = 1
+[env]
+kind = "frozen_lake"
+volatility_every = 0
+[agent]
+objective = "state"
+episodes = 1
+steps = 3
+[sweep]
+objectives = ["state"]
+volatility = [0]
+seeds = 1
+[runtime]
+heartbeat_ms = 200
+"#;
+
+/// A seeded untrained world model of `cfg`'s shape, as snapshot bytes.
+pub fn w4_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<Vec<u8>> {
+    let input = input_dims(&cfg.env).map_err(anyhow::Error::msg)?;
+    let rssm = Rssm::with_seed(&cfg.model, input, &Device::flex(), cfg.seed)?;
+    Ok(Snapshot::encode(&rssm, &cfg.model, input)?)
+}
+
+/// Peak memory of the children of this process and shared memory of one run, sampled while it
+/// runs (read-only: `/proc/<pid>/status`, `/proc/<pid>/cmdline`, file sizes in `/dev/shm`).
+#[derive(Debug, Default, Clone)]
+struct MemoryWatch {
+    /// Largest VmHWM seen per (pid, role), bytes.
+    hwm: BTreeMap<(u32, String), u64>,
+    /// Largest total apparent size of the run's `/dev/shm` files, bytes.
+    shm_size: u64,
+    /// Largest total allocated size of the run's `/dev/shm` files, bytes.
+    shm_used: u64,
+}
+
+impl MemoryWatch {
+    fn poll(&mut self, shm_prefix: &str) {
+        let me = std::process::id();
+        if let Ok(entries) = std::fs::read_dir("/proc") {
+            for e in entries.filter_map(Result::ok) {
+                let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+                    continue;
+                };
+                let Ok(status) = std::fs::read_to_string(e.path().join("status")) else {
+                    continue;
+                };
+                let field = |name: &str| {
+                    status
+                        .lines()
+                        .find_map(|l| l.strip_prefix(name))
+                        .map(|v| v.trim().to_string())
+                };
+                if field("PPid:").and_then(|p| p.parse::<u32>().ok()) != Some(me) {
+                    continue;
+                }
+                let Some(kb) = field("VmHWM:")
+                    .and_then(|v| v.split_whitespace().next().map(str::to_string))
+                    .and_then(|v| v.parse::<u64>().ok())
+                else {
+                    continue;
+                };
+                let cmdline = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+                let args: Vec<String> = cmdline
+                    .split(|b| *b == 0)
+                    .map(|a| String::from_utf8_lossy(a).to_string())
+                    .collect();
+                let role = if args.iter().any(|a| a == "__learner") {
+                    "learner".to_string()
+                } else if let Some(i) = args.iter().position(|a| a == "__actor") {
+                    let id = args
+                        .iter()
+                        .skip(i)
+                        .skip_while(|a| *a != "--actor")
+                        .nth(1)
+                        .cloned()
+                        .unwrap_or_default();
+                    format!("actor {id}").trim().to_string()
+                } else {
+                    continue;
+                };
+                let v = self.hwm.entry((pid, role)).or_default();
+                *v = (*v).max(kb * 1024);
+            }
+        }
+        let (mut size, mut used) = (0u64, 0u64);
+        if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+            for e in entries.filter_map(Result::ok) {
+                if !e.file_name().to_string_lossy().contains(shm_prefix) {
+                    continue;
+                }
+                if let Ok(m) = e.metadata() {
+                    use std::os::unix::fs::MetadataExt;
+                    size += m.len();
+                    used += m.blocks() * 512;
+                }
+            }
+        }
+        self.shm_size = self.shm_size.max(size);
+        self.shm_used = self.shm_used.max(used);
+    }
+
+    /// Largest VmHWM among the actors and of the learner, bytes.
+    fn peaks(&self) -> (u64, u64) {
+        let actor = self
+            .hwm
+            .iter()
+            .filter(|((_, r), _)| r.starts_with("actor"))
+            .map(|(_, v)| *v)
+            .max()
+            .unwrap_or(0);
+        let learner = self
+            .hwm
+            .iter()
+            .filter(|((_, r), _)| r == "learner")
+            .map(|(_, v)| *v)
+            .max()
+            .unwrap_or(0);
+        (actor, learner)
+    }
+}
+
+/// Runs `cfg` over iceoryx2 child processes in a fresh directory under `work`, watching memory.
+fn run_iceoryx2(
+    cfg: &ExperimentConfig,
+    work: &Path,
+    name: &str,
+    snapshot: &Path,
+    actors: u32,
+) -> anyhow::Result<(RunStats, MemoryWatch)> {
+    let dir = work.join(name);
+    for sub in ["traces", "agents", "checkpoints"] {
+        std::fs::create_dir_all(dir.join(sub))
+            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
+    }
+    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
+        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    let run_id = format!("{name}-{}", std::process::id());
+    let manifest = RunManifest {
+        run_id: run_id.clone(),
+        actors,
+        snapshot: snapshot.to_path_buf(),
+        model: ModelKind::Snapshot,
+        hold: None,
+    };
+    let prefix = format!("pepper_{run_id}_");
+    let stop = AtomicBool::new(false);
+    let (stats, watch) = std::thread::scope(|s| {
+        let watcher = s.spawn(|| {
+            let mut w = MemoryWatch::default();
+            while !stop.load(Ordering::Relaxed) {
+                w.poll(&prefix);
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            w
+        });
+        let bar = ProgressBar::hidden();
+        let stats = run_processes(cfg, &dir, &manifest, actors, &bar);
+        stop.store(true, Ordering::Relaxed);
+        let watch = watcher.join().unwrap_or_default();
+        (stats, watch)
+    });
+    Ok((stats?, watch))
+}
+
+/// Runs `cfg` in-process in a fresh directory under `work`.
+fn run_threads(
+    cfg: &ExperimentConfig,
+    work: &Path,
+    name: &str,
+    snapshot: &ModelSnapshot,
+    actors: u32,
+) -> anyhow::Result<RunStats> {
+    let dir = work.join(name);
+    for sub in ["traces", "agents", "checkpoints"] {
+        std::fs::create_dir_all(dir.join(sub))
+            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
+    }
+    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
+        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    let dims = pref_dims(ModelKind::Snapshot, cfg).map_err(anyhow::Error::msg)?;
+    let factory = |s: &ModelSnapshot| load_planning_model(s, cfg);
+    let opts = InProcessOptions {
+        actors,
+        quiet: true,
+    };
+    run_in_process(cfg, &dir, name, snapshot.clone(), dims, &factory, opts)
+}
+
+fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    let overlays: Vec<String> = if ctx.quick {
+        vec!["agent.episodes=2".into()]
+    } else {
+        Vec::new()
+    };
+    let cfg = ExperimentConfig::from_toml_str(W4_CONFIG, "W4", &overlays)?;
+    let bytes = w4_snapshot(&cfg)?;
+    let snap_path = ctx.work.join(format!("w4-{}.snapshot", ctx.rep));
+    std::fs::write(&snap_path, &bytes)
+        .with_context(|| format!("writing {}", snap_path.display()))?;
+    let snapshot = ModelSnapshot::new(1, Arc::<[u8]>::from(bytes));
+    let rate = |s: &RunStats| s.agent_steps as f64 / s.wall.as_secs_f64().max(1e-9);
+    let mut rates = BTreeMap::new();
+    for actors in [1u32, 2] {
+        ctx.bar.set_message(format!(
+            "W4 rep {} in-process, {actors} actor(s)",
+            ctx.rep + 1
+        ));
+        let name = format!("w4-{}-threads-{actors}", ctx.rep);
+        let s = run_threads(&cfg, ctx.work, &name, &snapshot, actors)?;
+        r.push(
+            format!("in-process {actors} actor(s)"),
+            "agent-steps/s",
+            rate(&s),
+        );
+        rates.insert(("in-process", actors), rate(&s));
+        ctx.bar.set_message(format!(
+            "W4 rep {} iceoryx2, {actors} actor(s)",
+            ctx.rep + 1
+        ));
+        let name = format!("w4-{}-iox-{actors}", ctx.rep);
+        let (s, watch) = run_iceoryx2(&cfg, ctx.work, &name, &snap_path, actors)?;
+        r.push(
+            format!("iceoryx2 {actors} actor(s)"),
+            "agent-steps/s",
+            rate(&s),
+        );
+        rates.insert(("iceoryx2", actors), rate(&s));
+        let (actor_hwm, learner_hwm) = watch.peaks();
+        r.push(
+            format!("iceoryx2 {actors} actor(s): actor peak memory"),
+            "MiB",
+            actor_hwm as f64 / f64::from(1 << 20),
+        );
+        r.push(
+            format!("iceoryx2 {actors} actor(s): learner peak memory"),
+            "MiB",
+            learner_hwm as f64 / f64::from(1 << 20),
+        );
+        r.push(
+            format!("iceoryx2 {actors} actor(s): /dev/shm of the run"),
+            "MiB",
+            watch.shm_used as f64 / f64::from(1 << 20),
+        );
+    }
+    for t in ["in-process", "iceoryx2"] {
+        r.push(
+            format!("{t}: 2 actors / 1 actor"),
+            "x",
+            rates[&(t, 2)] / rates[&(t, 1)],
+        );
+    }
+    for a in [1u32, 2] {
+        r.push(
+            format!("iceoryx2 / in-process, {a} actor(s)"),
+            "%",
+            100.0 * rates[&("iceoryx2", a)] / rates[&("in-process", a)],
+        );
+    }
+    // Memory of a paper-scale run (FrozenLake 16x16, 50 x 64 latents, N = 256, H = 15).
+    ctx.bar
+        .set_message(format!("W4 rep {} paper-scale memory probe", ctx.rep + 1));
+    let paper = ExperimentConfig::from_toml_str(W4_PAPER_CONFIG, "W4 paper", &[])?;
+    let bytes = w4_snapshot(&paper)?;
+    let paper_path = ctx.work.join(format!("w4-paper-{}.snapshot", ctx.rep));
+    std::fs::write(&paper_path, &bytes)
+        .with_context(|| format!("writing {}", paper_path.display()))?;
+    let name = format!("w4-{}-paper", ctx.rep);
+    let (_, watch) = run_iceoryx2(&paper, ctx.work, &name, &paper_path, 1)?;
+    let (actor_hwm, learner_hwm) = watch.peaks();
+    r.push(
+        "paper scale: actor peak memory",
+        "MiB",
+        actor_hwm as f64 / f64::from(1 << 20),
+    );
+    r.push(
+        "paper scale: learner peak memory",
+        "MiB",
+        learner_hwm as f64 / f64::from(1 << 20),
+    );
+    r.push(
+        "paper scale: /dev/shm of the run",
+        "MiB",
+        watch.shm_used as f64 / f64::from(1 << 20),
+    );
+    r.push(
+        "paper scale: snapshot",
+        "MiB",
+        bytes.len() as f64 / f64::from(1 << 20),
+    );
+    Ok(())
+}
+
+fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    use pepper_learner::collect::{Replay, collect};
+    use pepper_learner::train::{Trainer, input_dims};
+    use pepper_shared::model::{ModelConfig, TrainConfig};
+    let env = EnvConfig {
+        volatility_every: 5,
+        random_start: Some(true),
+        ..EnvConfig::default()
+    };
+    let dims = input_dims(&env)?;
+    let replay = Replay::new(collect(&env, 0, 0, 0, 40, 100)?);
+    let train = TrainConfig::default();
+    let mut trainer = Trainer::new(
+        &ModelConfig::default(),
+        dims,
+        &train,
+        ctx.rep as u64,
+        &Device::flex(),
+    )?;
+    trainer.step(&replay)?;
+    let updates = if ctx.quick { 1 } else { 3 };
+    let t = Instant::now();
+    for _ in 0..updates {
+        std::hint::black_box(trainer.step(&replay)?);
+    }
+    let secs = t.elapsed().as_secs_f64();
+    r.push(
+        format!("ELBO updates/s, batch {}x{}", train.batch, train.seq_len),
+        "1/s",
+        f64::from(updates) / secs,
+    );
+    r.push("time per update", "ms", secs * 1e3 / f64::from(updates));
+    Ok(())
+}
+
+/// Median and min..max per (workload, metric), in first-seen order.
+pub fn summarise(samples: &[Sample]) -> Vec<Summary> {
+    let mut order: Vec<(Workload, String)> = Vec::new();
+    let mut values: BTreeMap<(Workload, String), (String, Vec<f64>)> = BTreeMap::new();
+    for s in samples {
+        let key = (s.workload, s.metric.clone());
+        let entry = values.entry(key.clone()).or_insert_with(|| {
+            order.push(key);
+            (s.unit.clone(), Vec::new())
+        });
+        entry.1.push(s.value);
+    }
+    order
+        .into_iter()
+        .filter_map(|key| {
+            let (unit, mut v) = values.remove(&key)?;
+            v.sort_by(f64::total_cmp);
+            Some(Summary {
+                workload: key.0,
+                metric: key.1,
+                unit,
+                median: median(&v),
+                min: *v.first()?,
+                max: *v.last()?,
+                n: v.len(),
+            })
+        })
+        .collect()
+}
+
+/// Median of sorted `v` (mean of the two middle values for an even count; NaN when empty).
+pub fn median(v: &[f64]) -> f64 {
+    match v.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => v[n / 2],
+        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
+    }
+}
+
+/// The targets of the benchmark issue, checked on the medians that were measured.
+pub fn targets(summaries: &[Summary]) -> Vec<TargetCheck> {
+    let find = |w: Workload, m: &str| {
+        summaries
+            .iter()
+            .find(|s| s.workload == w && s.metric == m)
+            .map(|s| s.median)
+    };
+    let mut out = Vec::new();
+    let mut check = |name: &str, w: Workload, metric: &str, op: &str, bound: f64| {
+        if let Some(value) = find(w, metric) {
+            let met = if op == ">=" {
+                value >= bound
+            } else {
+                value <= bound
+            };
+            out.push(TargetCheck {
+                name: name.into(),
+                metric: format!("{w:?} {metric}"),
+                value,
+                op: op.into(),
+                bound,
+                met,
+            });
+        }
+    };
+    for obj in ["efe", "reward", "state"] {
+        check(
+            &format!("W1 {obj}: planner vs burn's forward"),
+            Workload::W1,
+            &format!("{obj}: fast / burn speed-up"),
+            ">=",
+            3.0,
+        );
+        check(
+            &format!("W1 {obj}: planner matmul rate vs sgemm peak at its shapes"),
+            Workload::W1,
+            &format!("{obj}: fast matmul rate / sgemm at its shapes"),
+            ">=",
+            50.0,
+        );
+    }
+    check(
+        "W3 preference broadcast p99 over iceoryx2",
+        Workload::W3,
+        "iceoryx2: preferences p99",
+        "<=",
+        100.0,
+    );
+    check(
+        "W3 snapshot publication vs memcpy over iceoryx2",
+        Workload::W3,
+        "iceoryx2: snapshot publication / memcpy",
+        ">=",
+        50.0,
+    );
+    for t in ["in-process", "iceoryx2"] {
+        check(
+            &format!("W4 {t}: 2 actors vs 1"),
+            Workload::W4,
+            &format!("{t}: 2 actors / 1 actor"),
+            ">=",
+            1.8,
+        );
+    }
+    for a in [1, 2] {
+        check(
+            &format!("W4 iceoryx2 vs in-process, {a} actor(s)"),
+            Workload::W4,
+            &format!("iceoryx2 / in-process, {a} actor(s)"),
+            ">=",
+            95.0,
+        );
+    }
+    check(
+        "W4 paper-scale actor peak memory",
+        Workload::W4,
+        "paper scale: actor peak memory",
+        "<=",
+        1024.0,
+    );
+    check(
+        "W4 paper-scale /dev/shm of the run",
+        Workload::W4,
+        "paper scale: /dev/shm of the run",
+        "<=",
+        1024.0,
+    );
+    out
+}
+
+fn fmt_value(v: f64) -> String {
+    let a = v.abs();
+    if !v.is_finite() {
+        format!("{v}")
+    } else if a >= 1e6 {
+        format!("{:.3e}", v)
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else if a >= 10.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+/// The plain-text table: one line per metric (median, min..max, unit), then the targets.
+pub fn table(report: &BenchReport) -> String {
+    let mut s = format!(
+        "pepper bench: {} rep(s){}; {} ({} core(s)); load {} -> {}\n",
+        report.reps,
+        if report.quick { ", quick" } else { "" },
+        report.machine.cpu,
+        report.machine.cores,
+        report.machine.load_start,
+        report.machine.load_end
+    );
+    let width = report
+        .summaries
+        .iter()
+        .map(|x| x.metric.chars().count())
+        .max()
+        .unwrap_or(10)
+        .max(10);
+    s.push_str(&format!(
+        "{:<4} {:<width$} {:>12} {:>23}  unit\n",
+        "", "metric", "median", "min..max"
+    ));
+    for x in &report.summaries {
+        s.push_str(&format!(
+            "{:<4} {:<width$} {:>12} {:>23}  {}\n",
+            format!("{:?}", x.workload),
+            x.metric,
+            fmt_value(x.median),
+            format!("{}..{}", fmt_value(x.min), fmt_value(x.max)),
+            x.unit
+        ));
+    }
+    if !report.targets.is_empty() {
+        s.push_str("targets (medians):\n");
+        for t in &report.targets {
+            s.push_str(&format!(
+                "  [{}] {}: {} {} {}\n",
+                if t.met { "met" } else { "NOT met" },
+                t.name,
+                fmt_value(t.value),
+                t.op,
+                fmt_value(t.bound)
+            ));
+        }
+    }
+    s
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
+fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find_map(|l| l.strip_prefix("model name"))
+                .map(|v| v.trim_start_matches([' ', '\t', ':']).to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(metric: &str, rep: usize, value: f64) -> Sample {
+        Sample {
+            workload: Workload::W3,
+            metric: metric.into(),
+            unit: "us".into(),
+            rep,
+            value,
+        }
+    }
+
+    #[test]
+    fn median_of_odd_and_even_counts() {
+        assert_eq!(median(&[1.0, 2.0, 9.0]), 2.0);
+        assert_eq!(median(&[1.0, 2.0, 4.0, 9.0]), 3.0);
+        assert!(median(&[]).is_nan());
+    }
+
+    #[test]
+    fn summaries_keep_order_and_spread() {
+        let s = vec![
+            sample("b", 0, 5.0),
+            sample("a", 0, 1.0),
+            sample("b", 1, 3.0),
+            sample("a", 1, 2.0),
+            sample("b", 2, 4.0),
+        ];
+        let sum = summarise(&s);
+        assert_eq!(sum.len(), 2);
+        assert_eq!(sum[0].metric, "b");
+        assert_eq!(
+            (sum[0].median, sum[0].min, sum[0].max, sum[0].n),
+            (4.0, 3.0, 5.0, 3)
+        );
+        assert_eq!((sum[1].median, sum[1].n), (1.5, 2));
+    }
+
+    #[test]
+    fn targets_read_medians_and_bounds() {
+        let s = vec![
+            sample("iceoryx2: preferences p99", 0, 80.0),
+            sample("iceoryx2: snapshot publication / memcpy", 0, 20.0),
+        ];
+        let t = targets(&summarise(&s));
+        assert_eq!(t.len(), 2);
+        assert!(t[0].met && t[0].op == "<=");
+        assert!(!t[1].met && t[1].bound == 50.0);
+        let text = table(&BenchReport {
+            machine: MachineInfo {
+                cpu: "cpu".into(),
+                cores: 2,
+                load_start: "0".into(),
+                load_end: "0".into(),
+            },
+            reps: 1,
+            quick: true,
+            samples: s,
+            summaries: summarise(&[sample("x", 0, 1.0)]),
+            targets: t,
+        });
+        assert!(text.contains("[NOT met] W3 snapshot publication"));
+        assert!(text.contains("[met] W3 preference broadcast p99"));
+    }
+
+    #[test]
+    fn the_w4_configs_are_valid() {
+        let cfg = ExperimentConfig::from_toml_str(W4_CONFIG, "W4", &[]).unwrap();
+        assert_eq!(cfg.agents().len(), 4);
+        let paper = ExperimentConfig::from_toml_str(W4_PAPER_CONFIG, "W4 paper", &[]).unwrap();
+        assert_eq!(paper.agents().len(), 1);
+        assert_eq!(paper.planner.candidates, 256);
+    }
+}
