@@ -59,6 +59,10 @@ pub struct BenchArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Keep the W4 run directories (traces for `pepper trace`) in DIR, which must not exist;
+    /// default: a temporary directory removed at the end.
+    #[arg(long, value_name = "DIR")]
+    pub keep: Option<PathBuf>,
 }
 
 /// The workloads of DESIGN section 11.
@@ -206,7 +210,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     };
     workloads.sort();
     workloads.dedup();
-    let work = WorkDir::create()?;
+    let work = WorkDir::create(args.keep.as_deref())?;
     let load_start = loadavg();
     let bar = if args.quiet {
         ProgressBar::hidden()
@@ -277,26 +281,40 @@ struct Ctx<'a> {
     bar: &'a ProgressBar,
 }
 
-/// A scratch directory of this run, removed at the end.
+/// The scratch directory of this run: a temporary one removed at the end, or a kept one.
 struct WorkDir {
     path: PathBuf,
+    keep: bool,
 }
 
 impl WorkDir {
-    fn create() -> anyhow::Result<Self> {
-        let path = std::env::temp_dir().join(format!("pepper-bench-{}", std::process::id()));
-        if path.exists() {
+    fn create(keep: Option<&Path>) -> anyhow::Result<Self> {
+        let (path, kept) = match keep {
+            Some(p) => {
+                if p.exists() {
+                    anyhow::bail!("--keep {}: already exists", p.display());
+                }
+                (p.to_path_buf(), true)
+            }
+            None => (
+                std::env::temp_dir().join(format!("pepper-bench-{}", std::process::id())),
+                false,
+            ),
+        };
+        if !kept && path.exists() {
             std::fs::remove_dir_all(&path)
                 .with_context(|| format!("clearing {}", path.display()))?;
         }
         std::fs::create_dir_all(&path).with_context(|| format!("creating {}", path.display()))?;
-        Ok(Self { path })
+        Ok(Self { path, keep: kept })
     }
 }
 
 impl Drop for WorkDir {
     fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.path);
+        if !self.keep {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
     }
 }
 
@@ -335,9 +353,14 @@ fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
                 t.matmul_gflops,
             );
             r.push(
+                format!("{obj}: sgemm at the step's shapes, interleaved"),
+                "GFLOP/s",
+                t.sgemm_step_gflops,
+            );
+            r.push(
                 format!("{obj}: fast matmul rate / sgemm at its shapes"),
                 "%",
-                100.0 * t.matmul_gflops / sgemm.step_gflops,
+                100.0 * t.matmul_gflops / t.sgemm_step_gflops,
             );
         }
     }
@@ -424,6 +447,11 @@ fn w3(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
             rep.snapshot_mb_s,
         );
         r.push(
+            format!("{name}: first snapshot publication (cold)"),
+            "MB/s",
+            rep.snapshot_first_mb_s,
+        );
+        r.push(
             format!("{name}: memcpy of the snapshot"),
             "MB/s",
             rep.memcpy_mb_s,
@@ -436,6 +464,16 @@ fn w3(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
         snap.insert(name, rep.snapshot_mb_s);
         if transport == W3Transport::Iceoryx2 {
             r.push("checksum (CRC-32)", "MB/s", rep.checksum_mb_s);
+            r.push(
+                "preferences encode+decode (+validation)",
+                "us",
+                rep.prefs_codec_us,
+            );
+            r.push(
+                "history encode+decode (+validation)",
+                "us",
+                rep.history_codec_us,
+            );
             r.push("snapshot size", "MB", rep.snapshot_bytes as f64 / 1e6);
             r.push("preferences frame", "B", rep.prefs_frame_bytes as f64);
             r.push("history frame", "B", rep.history_frame_bytes as f64);
@@ -444,7 +482,7 @@ fn w3(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The fixed small sweep of W4: FrozenLake 8x8, 2 conditions x 2 seeds, 4 episodes of 20 steps,
+/// The fixed small sweep of W4: FrozenLake 8x8, 2 conditions x 2 seeds, 8 episodes of 20 steps,
 /// a 16 x 16 latent model with 64 hidden units, 64 candidates over 8 steps. The world model is a
 /// seeded, untrained one ([`w4_snapshot`]): planning costs the same whatever the weights.
 pub const W4_CONFIG: &str = r#"
@@ -467,7 +505,7 @@ ensemble = 5
 ensemble_hidden = 64
 [agent]
 objective = "state"
-episodes = 4
+episodes = 8
 steps = 20
 [planner]
 candidates = 64
@@ -513,6 +551,8 @@ pub fn w4_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<Vec<u8>> {
 struct MemoryWatch {
     /// Largest VmHWM seen per (pid, role), bytes.
     hwm: BTreeMap<(u32, String), u64>,
+    /// Largest thread count seen per (pid, role).
+    threads: BTreeMap<(u32, String), u64>,
     /// Largest total apparent size of the run's `/dev/shm` files, bytes.
     shm_size: u64,
     /// Largest total allocated size of the run's `/dev/shm` files, bytes.
@@ -520,14 +560,28 @@ struct MemoryWatch {
 }
 
 impl MemoryWatch {
-    fn poll(&mut self, shm_prefix: &str) {
+    /// Reads memory of the children and the run's shared memory. `discover`: scan all of
+    /// `/proc` for new children (costly); otherwise only the children seen before are read.
+    fn poll(&mut self, shm_prefix: &str, discover: bool) {
         let me = std::process::id();
-        if let Ok(entries) = std::fs::read_dir("/proc") {
-            for e in entries.filter_map(Result::ok) {
-                let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
-                    continue;
-                };
-                let Ok(status) = std::fs::read_to_string(e.path().join("status")) else {
+        let pids: Vec<u32> = if discover {
+            std::fs::read_dir("/proc")
+                .map(|entries| {
+                    entries
+                        .filter_map(Result::ok)
+                        .filter_map(|e| e.file_name().to_string_lossy().parse::<u32>().ok())
+                        .collect()
+                })
+                .unwrap_or_default()
+        } else {
+            let mut v: Vec<u32> = self.hwm.keys().map(|(pid, _)| *pid).collect();
+            v.dedup();
+            v
+        };
+        {
+            for pid in pids {
+                let dir = PathBuf::from(format!("/proc/{pid}"));
+                let Ok(status) = std::fs::read_to_string(dir.join("status")) else {
                     continue;
                 };
                 let field = |name: &str| {
@@ -545,7 +599,7 @@ impl MemoryWatch {
                 else {
                     continue;
                 };
-                let cmdline = std::fs::read(e.path().join("cmdline")).unwrap_or_default();
+                let cmdline = std::fs::read(dir.join("cmdline")).unwrap_or_default();
                 let args: Vec<String> = cmdline
                     .split(|b| *b == 0)
                     .map(|a| String::from_utf8_lossy(a).to_string())
@@ -564,6 +618,10 @@ impl MemoryWatch {
                 } else {
                     continue;
                 };
+                if let Some(n) = field("Threads:").and_then(|v| v.parse::<u64>().ok()) {
+                    let t = self.threads.entry((pid, role.clone())).or_default();
+                    *t = (*t).max(n);
+                }
                 let v = self.hwm.entry((pid, role)).or_default();
                 *v = (*v).max(kb * 1024);
             }
@@ -583,6 +641,16 @@ impl MemoryWatch {
         }
         self.shm_size = self.shm_size.max(size);
         self.shm_used = self.shm_used.max(used);
+    }
+
+    /// Largest thread count of any actor process.
+    fn actor_threads(&self) -> u64 {
+        self.threads
+            .iter()
+            .filter(|((_, r), _)| r.starts_with("actor"))
+            .map(|(_, v)| *v)
+            .max()
+            .unwrap_or(0)
     }
 
     /// Largest VmHWM among the actors and of the learner, bytes.
@@ -632,11 +700,16 @@ fn run_iceoryx2(
     let stop = AtomicBool::new(false);
     let (stats, watch) = std::thread::scope(|s| {
         let watcher = s.spawn(|| {
+            // Every 100 ms: the known children and /dev/shm; every second: all of /proc (new
+            // or restarted children), so the watch itself costs little CPU.
             let mut w = MemoryWatch::default();
+            let mut tick = 0u64;
             while !stop.load(Ordering::Relaxed) {
-                w.poll(&prefix);
-                std::thread::sleep(Duration::from_millis(50));
+                w.poll(&prefix, tick.is_multiple_of(10) || w.hwm.is_empty());
+                tick += 1;
+                std::thread::sleep(Duration::from_millis(100));
             }
+            w.poll(&prefix, false);
             w
         });
         let bar = ProgressBar::hidden();
@@ -726,6 +799,11 @@ fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
             format!("iceoryx2 {actors} actor(s): /dev/shm of the run"),
             "MiB",
             watch.shm_used as f64 / f64::from(1 << 20),
+        );
+        r.push(
+            format!("iceoryx2 {actors} actor(s): threads per actor process"),
+            "",
+            watch.actor_threads() as f64,
         );
     }
     for t in ["in-process", "iceoryx2"] {

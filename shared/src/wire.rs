@@ -199,8 +199,74 @@ pub fn open_snapshot(
     header: &SnapshotHeader,
     bytes: &[u8],
 ) -> Result<ModelSnapshot, ProtocolError> {
-    verify_snapshot(header, bytes)?;
-    Ok(ModelSnapshot::new(header.version, bytes))
+    open_snapshot_into(header, bytes, &mut None)
+}
+
+/// Copies received snapshot `bytes` (e.g. in shared memory) into private memory and verifies the
+/// private copy against `header`, so the checksum covers exactly the bytes the receiver goes on
+/// to use, whatever happens to the source afterwards.
+///
+/// `spare` is the buffer of a snapshot delivered before: when nobody else holds it any more
+/// (`Arc::get_mut`) and it has the same length, it is overwritten in place instead of allocating
+/// (a fresh allocation of tens of megabytes costs a page fault per 4 KiB page, several times the
+/// copy itself). On success `spare` holds the new snapshot's buffer, ready for the next one.
+///
+/// Cost: one copy plus one CRC pass over the cache-warm copy (`CHUNK` bytes at a time).
+pub fn open_snapshot_into(
+    header: &SnapshotHeader,
+    bytes: &[u8],
+    spare: &mut Option<std::sync::Arc<[u8]>>,
+) -> Result<ModelSnapshot, ProtocolError> {
+    /// Bytes copied and checksummed at a time (fits in L2, so the CRC reads the copy from cache).
+    const CHUNK: usize = 256 << 10;
+    if header.protocol != PROTOCOL_VERSION {
+        return Err(ProtocolError::Version {
+            found: header.protocol,
+            expected: PROTOCOL_VERSION,
+        });
+    }
+    if header.len != bytes.len() as u64 {
+        return Err(ProtocolError::LengthMismatch {
+            field: "snapshot".into(),
+            expected: header.len,
+            found: bytes.len() as u64,
+        });
+    }
+    let mut buf = match spare.take() {
+        Some(b)
+            if b.len() == bytes.len()
+                && std::sync::Arc::strong_count(&b) == 1
+                && std::sync::Arc::weak_count(&b) == 0 =>
+        {
+            b
+        }
+        _ => std::iter::repeat_n(0u8, bytes.len()).collect(),
+    };
+    let Some(dst) = std::sync::Arc::get_mut(&mut buf) else {
+        // Unreachable: `buf` was either checked unique above or just allocated.
+        return Err(ProtocolError::Invalid {
+            field: "snapshot".into(),
+            reason: "receive buffer is shared".into(),
+        });
+    };
+    let mut hasher = crc32fast::Hasher::new();
+    for (d, s) in dst.chunks_mut(CHUNK).zip(bytes.chunks(CHUNK)) {
+        d.copy_from_slice(s);
+        hasher.update(d);
+    }
+    let found = hasher.finalize();
+    if found != header.checksum {
+        *spare = Some(buf);
+        return Err(ProtocolError::Checksum {
+            expected: header.checksum,
+            found,
+        });
+    }
+    *spare = Some(std::sync::Arc::clone(&buf));
+    Ok(ModelSnapshot {
+        version: header.version,
+        bytes: buf,
+    })
 }
 
 #[cfg(test)]
@@ -355,6 +421,47 @@ mod tests {
             ),
             "{err:?}"
         );
+    }
+
+    #[test]
+    fn open_snapshot_into_recycles_an_unshared_buffer_only() {
+        let a = ModelSnapshot::new(1, vec![7u8; 1000]);
+        let b = ModelSnapshot::new(2, (0..1000).map(|i| i as u8).collect::<Vec<u8>>());
+        let mut spare = None;
+        let got = open_snapshot_into(&snapshot_header(&a), &a.bytes, &mut spare).unwrap();
+        assert_eq!(got, a);
+        let first = std::sync::Arc::as_ptr(&got.bytes);
+        // Still held by the receiver: a fresh buffer, the old bytes untouched.
+        let got_b = open_snapshot_into(&snapshot_header(&b), &b.bytes, &mut spare).unwrap();
+        assert_eq!(got_b, b);
+        assert_eq!(got, a);
+        assert_ne!(std::sync::Arc::as_ptr(&got_b.bytes), first);
+        // Dropped by the receiver: the next snapshot of that size reuses its buffer.
+        let second = std::sync::Arc::as_ptr(&got_b.bytes);
+        drop(got_b);
+        let got_a = open_snapshot_into(&snapshot_header(&a), &a.bytes, &mut spare).unwrap();
+        assert_eq!(got_a, ModelSnapshot::new(1, vec![7u8; 1000]));
+        assert_eq!(std::sync::Arc::as_ptr(&got_a.bytes), second);
+        // A corrupt snapshot is refused and does not disturb what was delivered.
+        let mut header = snapshot_header(&b);
+        header.checksum ^= 1;
+        assert!(matches!(
+            open_snapshot_into(&header, &b.bytes, &mut spare),
+            Err(ProtocolError::Checksum { .. })
+        ));
+        assert_eq!(got_a.bytes[0], 7);
+        // A snapshot longer than one copy chunk is copied and checked completely.
+        let big = ModelSnapshot::new(
+            3,
+            (0..700_000u32)
+                .map(|i| (i % 251) as u8)
+                .collect::<Vec<u8>>(),
+        );
+        let got = open_snapshot_into(&snapshot_header(&big), &big.bytes, &mut spare).unwrap();
+        assert_eq!(got, big);
+        let mut bad = big.bytes.to_vec();
+        bad[600_000] ^= 4;
+        assert!(open_snapshot_into(&snapshot_header(&big), &bad, &mut None).is_err());
     }
 
     #[test]

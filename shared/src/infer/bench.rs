@@ -91,6 +91,10 @@ pub struct W1Timing {
     /// outputs over the decision's wall time (for burn, the same flops: the work it saves nothing
     /// of, so its own one-hot products are not counted).
     pub matmul_gflops: f64,
+    /// sgemm rate at the shapes of one imagined step (every output), measured interleaved with
+    /// these decisions (one step's products after each decision), so that machine load moves
+    /// both; `matmul_gflops / sgemm_step_gflops` is the decision's share of the matmul peak.
+    pub sgemm_step_gflops: f64,
 }
 
 /// sgemm rate at one product shape `[m, k] x [k, n]`.
@@ -248,21 +252,64 @@ fn setup(model: &dyn Imagination) -> (Belief, PrefSample, PrefSample) {
     )
 }
 
-/// Mean decision time in milliseconds over `reps` decisions after one warm-up.
-fn time_decisions(
+/// Wall time of one decision, seconds.
+fn time_decision(
     planner: &Planner,
     model: &dyn Imagination,
     belief: &Belief,
     prefs: &PrefSample,
-    reps: usize,
+    rng: &mut rand_chacha::ChaCha8Rng,
 ) -> Result<f64, BenchError> {
-    let mut rng = stream(1, 0, 0, Purpose::Planner);
-    planner.plan(model, belief, prefs, &mut rng)?;
     let start = Instant::now();
-    for _ in 0..reps.max(1) {
-        std::hint::black_box(planner.plan(model, belief, prefs, &mut rng)?);
+    std::hint::black_box(planner.plan(model, belief, prefs, rng)?);
+    Ok(start.elapsed().as_secs_f64())
+}
+
+/// One product `[m, k] x [k, n] -> [m, n]` with its operands.
+struct Product {
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Vec<f32>,
+    b: Vec<f32>,
+    c: Vec<f32>,
+}
+
+/// Operands of one imagined step's products, allocated once.
+struct StepProducts {
+    ops: Vec<Product>,
+}
+
+impl StepProducts {
+    fn new(shapes: &[(usize, usize, usize)]) -> Self {
+        let ops = shapes
+            .iter()
+            .map(|&(m, n, k)| {
+                let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+                let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+                Product {
+                    m,
+                    n,
+                    k,
+                    a,
+                    b,
+                    c: vec![0.0f32; m * n],
+                }
+            })
+            .collect();
+        Self { ops }
     }
-    Ok(start.elapsed().as_secs_f64() * 1e3 / reps.max(1) as f64)
+
+    /// Runs every product once; returns the wall time, seconds.
+    fn run(&mut self, t: Threads) -> f64 {
+        let start = Instant::now();
+        for p in &mut self.ops {
+            let (m, n, k) = (p.m, p.n, p.k);
+            matmul(t, m, n, k, &mut p.c, n, false, &p.a, k, &p.b, n);
+            std::hint::black_box(&mut p.c);
+        }
+        start.elapsed().as_secs_f64()
+    }
 }
 
 /// sgemm GFLOP/s of `[m, k] x [k, n]` over `reps` products.
@@ -307,41 +354,82 @@ pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
         ..PlannerConfig::default()
     };
     let mut timings = Vec::new();
-    let timing = |model: &str, threads: String, objective, reps, ms: f64, flops: f64| W1Timing {
-        model: model.into(),
-        threads,
-        objective,
-        decisions: reps,
-        ms_per_decision: ms,
-        transitions_per_s: transitions / (ms / 1e3),
-        matmul_gflops: flops * cfg.horizon as f64 / (ms / 1e3) / 1e9,
-    };
+    let timing =
+        |model: &str, threads: String, objective, reps, ms: f64, flops: f64, sg: f64| W1Timing {
+            model: model.into(),
+            threads,
+            objective,
+            decisions: reps,
+            ms_per_decision: ms,
+            transitions_per_s: transitions / (ms / 1e3),
+            matmul_gflops: flops * cfg.horizon as f64 / (ms / 1e3) / 1e9,
+            sgemm_step_gflops: sg,
+        };
+    let mut products = StepProducts::new(&shapes);
+    // Decisions of the fast model, of burn and sgemm passes alternate, one of each per round, so
+    // that a change of machine load between them moves every side of the ratios alike.
     for &objective in &cfg.objectives {
         let planner = Planner::new(&pcfg, objective)?;
         let obj_flops = flops(&fast.step_matmul_shapes(cfg.candidates, planner.needs()));
         let prefs = prefs_for(objective);
-        for &t in &cfg.threads {
+        for (ti, &t) in cfg.threads.iter().enumerate() {
             let model = fast.clone().with_threads(t);
-            let ms = time_decisions(&planner, &model, &belief, &prefs, cfg.decisions)?;
+            let with_burn = ti == 0 && cfg.burn_decisions > 0;
+            let mut rng_fast = stream(1, 0, 0, Purpose::Planner);
+            let mut rng_burn = stream(1, 0, 0, Purpose::Planner);
+            // Warm-up: one of each.
+            time_decision(&planner, &model, &belief, &prefs, &mut rng_fast)?;
+            if with_burn {
+                time_decision(&planner, &burn, &belief, &prefs, &mut rng_burn)?;
+            }
+            products.run(t);
+            let rounds = cfg
+                .decisions
+                .max(if with_burn { cfg.burn_decisions } else { 0 });
+            let (mut fast_s, mut burn_s, mut sg_s, mut sg_n) = (0.0, 0.0, 0.0, 0usize);
+            let (mut burn_sg_s, mut burn_sg_n) = (0.0, 0usize);
+            for round in 0..rounds.max(1) {
+                let mut sg = || {
+                    let mut s = 0.0;
+                    for _ in 0..cfg.horizon.max(1) {
+                        s += products.run(t);
+                    }
+                    (s, cfg.horizon.max(1))
+                };
+                if round < cfg.decisions.max(1) {
+                    fast_s += time_decision(&planner, &model, &belief, &prefs, &mut rng_fast)?;
+                }
+                let (s, n) = sg();
+                sg_s += s;
+                sg_n += n;
+                if with_burn && round < cfg.burn_decisions {
+                    burn_s += time_decision(&planner, &burn, &belief, &prefs, &mut rng_burn)?;
+                    burn_sg_s += s;
+                    burn_sg_n += n;
+                }
+            }
+            let sg_rate = |secs: f64, n: usize| step_flops * n as f64 / secs.max(1e-12) / 1e9;
+            let fast_n = cfg.decisions.max(1);
             timings.push(timing(
                 "fast",
                 threads_name(t),
                 objective,
-                cfg.decisions,
-                ms,
+                fast_n,
+                fast_s * 1e3 / fast_n as f64,
                 obj_flops,
+                sg_rate(sg_s, sg_n),
             ));
-        }
-        if cfg.burn_decisions > 0 {
-            let ms = time_decisions(&planner, &burn, &belief, &prefs, cfg.burn_decisions)?;
-            timings.push(timing(
-                "burn",
-                "burn".into(),
-                objective,
-                cfg.burn_decisions,
-                ms,
-                obj_flops,
-            ));
+            if with_burn {
+                timings.push(timing(
+                    "burn",
+                    "burn".into(),
+                    objective,
+                    cfg.burn_decisions,
+                    burn_s * 1e3 / cfg.burn_decisions as f64,
+                    obj_flops,
+                    sg_rate(burn_sg_s, burn_sg_n),
+                ));
+            }
         }
     }
     let mut sgemm = Vec::new();

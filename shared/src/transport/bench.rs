@@ -112,10 +112,17 @@ pub struct W3Report {
     pub snapshot_bytes: usize,
     /// Snapshot publication, publish start to verified copy at the receiver (median round).
     pub snapshot_mb_s: f64,
+    /// The first publication alone: it also creates the publisher and touches every page of the
+    /// shared memory and of the receiver's buffer for the first time (what a run pays once).
+    pub snapshot_first_mb_s: f64,
     /// Plain memcpy of the same bytes into a preallocated buffer (median).
     pub memcpy_mb_s: f64,
     /// CRC-32 of the same bytes (median); publication computes it at both ends.
     pub checksum_mb_s: f64,
+    /// Encode + validate + decode + validate of one preferences frame, no transport (median).
+    pub prefs_codec_us: f64,
+    /// Encode + validate + decode + validate of one history frame, no transport (median).
+    pub history_codec_us: f64,
 }
 
 impl fmt::Display for W3Report {
@@ -123,7 +130,7 @@ impl fmt::Display for W3Report {
         write!(
             f,
             "W3 {:?}: prefs ({} B) p50 {:.1} us p99 {:.1} us; history ({} B) p50 {:.1} us p99 {:.1} us; \
-             snapshot {} B {:.0} MB/s (memcpy {:.0} MB/s, crc32 {:.0} MB/s)",
+             snapshot {} B {:.0} MB/s (first {:.0} MB/s; memcpy {:.0} MB/s, crc32 {:.0} MB/s)",
             self.transport,
             self.prefs_frame_bytes,
             self.prefs_p50_us,
@@ -133,6 +140,7 @@ impl fmt::Display for W3Report {
             self.history_p99_us,
             self.snapshot_bytes,
             self.snapshot_mb_s,
+            self.snapshot_first_mb_s,
             self.memcpy_mb_s,
             self.checksum_mb_s,
         )
@@ -353,13 +361,13 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
             .map(|(s, r)| micros(r.saturating_duration_since(*s)))
             .collect(),
     );
-    let snap_mb = sorted(
-        snap_send
-            .iter()
-            .zip(&snap_recv)
-            .map(|(s, r)| mb_s(opts.snapshot_bytes, r.saturating_duration_since(*s)))
-            .collect(),
-    );
+    let snap_rounds: Vec<f64> = snap_send
+        .iter()
+        .zip(&snap_recv)
+        .map(|(s, r)| mb_s(opts.snapshot_bytes, r.saturating_duration_since(*s)))
+        .collect();
+    let snapshot_first_mb_s = snap_rounds.first().copied().unwrap_or(f64::NAN);
+    let snap_mb = sorted(snap_rounds);
 
     let rounds = opts.snapshot_rounds.max(1);
     let mut dst = vec![0u8; snapshot_bytes.len()];
@@ -383,7 +391,30 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
             .collect(),
     );
 
+    let ids = crate::protocol::KnownIds::new(1, 1);
+    let codec = |msg: &Message| -> Result<f64, TransportError> {
+        let mut v = Vec::with_capacity(opts.round_trips.max(1));
+        for _ in 0..opts.round_trips.max(1) {
+            let t = Instant::now();
+            msg.validate(&ids).map_err(TransportError::Invalid)?;
+            let frame = wire::encode(black_box(msg)).map_err(TransportError::Wire)?;
+            let back = wire::decode(black_box(&frame)).map_err(TransportError::Wire)?;
+            back.validate(&ids).map_err(TransportError::Invalid)?;
+            black_box(back);
+            v.push(micros(t.elapsed()));
+        }
+        Ok(quantile(&sorted(v), 0.5))
+    };
+    let prefs_codec_us = codec(&Message::Preferences(bench_prefs(opts, 1)))?;
+    let history_codec_us = codec(&Message::History(bench_history(
+        opts,
+        1,
+        opts.history_steps,
+    )))?;
+
     Ok(W3Report {
+        prefs_codec_us,
+        history_codec_us,
         transport: opts.transport,
         round_trips: opts.round_trips,
         prefs_frame_bytes,
@@ -394,6 +425,7 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
         history_p99_us: quantile(&hist_lat, 0.99),
         snapshot_bytes: opts.snapshot_bytes,
         snapshot_mb_s: quantile(&snap_mb, 0.5),
+        snapshot_first_mb_s,
         memcpy_mb_s: quantile(&memcpy, 0.5),
         checksum_mb_s: quantile(&crc, 0.5),
     })

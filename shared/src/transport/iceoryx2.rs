@@ -321,6 +321,9 @@ pub struct Iceoryx2Endpoint {
     waitset: WaitSet<Svc>,
     /// Latest-value frames replayed to late joiners: (channel, agent or actor) -> frame.
     replay: BTreeMap<(Channel, u32), Vec<u8>>,
+    /// Buffer of the last snapshot delivered, reused for the next one of the same size once
+    /// nobody else holds it ([`wire::open_snapshot_into`]).
+    snapshot_spare: Option<std::sync::Arc<[u8]>>,
     inbox: Inbox,
     // Dropped last: the ports above belong to it.
     node: Node<Svc>,
@@ -499,6 +502,7 @@ impl Iceoryx2Endpoint {
             listeners,
             waitset,
             replay: BTreeMap::new(),
+            snapshot_spare: None,
             inbox: Inbox::new(role, settings.clone()),
             node,
         };
@@ -658,8 +662,12 @@ impl Iceoryx2Endpoint {
                 .receive()
                 .map_err(|e| TransportError::iox("receiving a snapshot", e))?
             {
-                self.inbox
-                    .accept_snapshot(wire::open_snapshot(sample.user_header(), sample.payload()));
+                let opened = wire::open_snapshot_into(
+                    sample.user_header(),
+                    sample.payload(),
+                    &mut self.snapshot_spare,
+                );
+                self.inbox.accept_snapshot(opened);
             }
         }
         Ok(())
