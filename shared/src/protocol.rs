@@ -108,9 +108,15 @@ fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ProtocolError
 
 /// Fails with [`ProtocolError::NonFinite`] naming `field` if any value is NaN or infinite.
 fn check_finite(field: &str, values: &[f32]) -> Result<(), ProtocolError> {
+    check_finite_named(values, || field.to_string())
+}
+
+/// [`check_finite`] with the field name built only on failure (validation runs on every
+/// received message, so the happy path must not format strings).
+fn check_finite_named(values: &[f32], field: impl FnOnce() -> String) -> Result<(), ProtocolError> {
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(non_finite(format!("{field}[{i}]"))),
+        Some(i) => Err(non_finite(format!("{}[{i}]", field()))),
     }
 }
 
@@ -274,6 +280,14 @@ impl Preferences {
                 found: self.concentrations.len() as u64,
             });
         }
+        // One pass in the common case: every value finite and > 0 (NaN fails `c > 0.0`).
+        if self
+            .concentrations
+            .iter()
+            .all(|&c| c > 0.0 && c != f32::INFINITY)
+        {
+            return Ok(());
+        }
         check_finite("concentrations", &self.concentrations)?;
         if let Some(i) = self.concentrations.iter().position(|&c| c <= 0.0) {
             return Err(invalid(
@@ -345,10 +359,10 @@ impl EpisodeHistory {
         let mut vars: Option<usize> = None;
         let mut probs_len: Option<usize> = None;
         for (t, step) in self.steps.iter().enumerate() {
-            check_finite(&format!("steps[{t}].position"), &step.position)?;
-            check_finite(&format!("steps[{t}].efe"), &step.efe)?;
+            check_finite_named(&step.position, || format!("steps[{t}].position"))?;
+            check_finite_named(&step.efe, || format!("steps[{t}].efe"))?;
             if let Some(shares) = &step.colour_shares {
-                check_finite(&format!("steps[{t}].colour_shares"), shares)?;
+                check_finite_named(shares, || format!("steps[{t}].colour_shares"))?;
             }
             let v = *vars.get_or_insert(step.prior_sample.len());
             for (name, len) in [
@@ -364,19 +378,19 @@ impl EpisodeHistory {
                 }
             }
             if let Some(probs) = &step.prior_probs {
-                let field = format!("steps[{t}].prior_probs");
-                check_finite(&field, probs)?;
+                let field = || format!("steps[{t}].prior_probs");
+                check_finite_named(probs, field)?;
                 let expected = *probs_len.get_or_insert(probs.len());
                 if probs.len() != expected {
                     return Err(ProtocolError::LengthMismatch {
-                        field,
+                        field: field(),
                         expected: expected as u64,
                         found: probs.len() as u64,
                     });
                 }
                 if v == 0 || probs.is_empty() || probs.len() % v != 0 {
                     return Err(invalid(
-                        field,
+                        field(),
                         format!("length {} is not V * K with V = {v}", probs.len()),
                     ));
                 }

@@ -11,6 +11,14 @@
 //! version is recognised as such rather than as garbage. A frame must be consumed exactly: trailing
 //! bytes are an error.
 //!
+//! The preference broadcast (the learner's hot message, `rows x cols` concentrations) has a
+//! hand-written codec that produces and accepts exactly the bincode bytes (see [`prefs_fast`]):
+//! varint `0` (variant `Preferences`), varint `agent`, varint `version`, the byte `kind`, varint
+//! `rows`, varint `cols`, varint length `n`, then `n` little-endian f32. Bincode's varint: a value
+//! below 251 is one byte; else byte 251, 252 or 253 followed by the value as u16, u32 or u64 little
+//! endian. A body the fast decoder does not recognise in canonical form goes to bincode, so both
+//! paths accept and refuse the same frames.
+//!
 //! Model snapshots are not bincode: their bytes travel as they are, framed by a fixed-size
 //! [`SnapshotHeader`] built by [`snapshot_header`] and checked by [`verify_snapshot`].
 
@@ -88,11 +96,19 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
 
 /// Encodes with an explicit protocol version in the envelope (tests use it to forge old frames).
 pub fn encode_with_version(msg: &Message, version: u32) -> Result<Vec<u8>, WireError> {
-    let mut frame = Vec::with_capacity(256);
+    let mut frame = match msg {
+        Message::Preferences(p) => Vec::with_capacity(HEADER_LEN + 32 + 4 * p.concentrations.len()),
+        _ => Vec::with_capacity(256),
+    };
     frame.extend_from_slice(&MAGIC);
     frame.extend_from_slice(&version.to_le_bytes());
-    bincode::serde::encode_into_std_write(msg, &mut frame, config())
-        .map_err(|e| WireError::Encode(e.to_string()))?;
+    match msg {
+        Message::Preferences(p) => prefs_fast::encode(p, &mut frame),
+        _ => {
+            bincode::serde::encode_into_std_write(msg, &mut frame, config())
+                .map_err(|e| WireError::Encode(e.to_string()))?;
+        }
+    }
     let body = frame.len() - HEADER_LEN;
     if body > MAX_BODY_BYTES {
         return Err(WireError::TooLarge {
@@ -134,6 +150,9 @@ pub fn decode(frame: &[u8]) -> Result<Message, WireError> {
             max: MAX_BODY_BYTES + HEADER_LEN,
         });
     }
+    if let Some(p) = prefs_fast::decode(body) {
+        return Ok(Message::Preferences(p));
+    }
     let (msg, used): (Message, usize) =
         bincode::serde::decode_from_slice(body, config()).map_err(|e| match e {
             bincode::error::DecodeError::UnexpectedEnd { .. } => {
@@ -151,6 +170,123 @@ pub fn decode(frame: &[u8]) -> Result<Message, WireError> {
         });
     }
     Ok(msg)
+}
+
+/// The hand-written codec of [`Message::Preferences`] bodies (bincode-identical bytes; see the
+/// module docs).
+pub mod prefs_fast {
+    use crate::protocol::Preferences;
+
+    /// Index of `Message::Preferences` among the variants of `Message`.
+    const VARIANT: u64 = 0;
+
+    /// Appends bincode's varint encoding of `v`.
+    fn put_varint(out: &mut Vec<u8>, v: u64) {
+        if v < 251 {
+            out.push(v as u8);
+        } else if let Ok(v) = u16::try_from(v) {
+            out.push(251);
+            out.extend_from_slice(&v.to_le_bytes());
+        } else if let Ok(v) = u32::try_from(v) {
+            out.push(252);
+            out.extend_from_slice(&v.to_le_bytes());
+        } else {
+            out.push(253);
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+
+    /// Appends the body of `Message::Preferences(p)`.
+    pub fn encode(p: &Preferences, out: &mut Vec<u8>) {
+        put_varint(out, VARIANT);
+        put_varint(out, u64::from(p.agent));
+        put_varint(out, u64::from(p.version));
+        out.push(p.kind);
+        put_varint(out, u64::from(p.rows));
+        put_varint(out, u64::from(p.cols));
+        put_varint(out, p.concentrations.len() as u64);
+        out.reserve(4 * p.concentrations.len());
+        for c in &p.concentrations {
+            out.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+
+    /// A cursor over a body.
+    struct Reader<'a> {
+        rest: &'a [u8],
+    }
+
+    impl<'a> Reader<'a> {
+        fn take(&mut self, n: usize) -> Option<&'a [u8]> {
+            if self.rest.len() < n {
+                return None;
+            }
+            let (head, tail) = self.rest.split_at(n);
+            self.rest = tail;
+            Some(head)
+        }
+
+        fn byte(&mut self) -> Option<u8> {
+            self.take(1).map(|b| b[0])
+        }
+
+        /// A varint in canonical form (the shortest encoding) that fits in `max`.
+        fn varint(&mut self, max: u64) -> Option<u64> {
+            let v = match self.byte()? {
+                b @ 0..=250 => u64::from(b),
+                251 => {
+                    let v = u64::from(u16::from_le_bytes(self.take(2)?.try_into().ok()?));
+                    (v >= 251).then_some(v)?
+                }
+                252 => {
+                    let v = u64::from(u32::from_le_bytes(self.take(4)?.try_into().ok()?));
+                    (v > u64::from(u16::MAX)).then_some(v)?
+                }
+                253 => {
+                    let v = u64::from_le_bytes(self.take(8)?.try_into().ok()?);
+                    (v > u64::from(u32::MAX)).then_some(v)?
+                }
+                _ => return None,
+            };
+            (v <= max).then_some(v)
+        }
+
+        fn u32(&mut self) -> Option<u32> {
+            u32::try_from(self.varint(u64::from(u32::MAX))?).ok()
+        }
+    }
+
+    /// Decodes a `Message::Preferences` body in canonical form that uses every byte; `None` for
+    /// anything else (another variant, a short or long body, a non-canonical varint), which the
+    /// caller hands to bincode.
+    pub fn decode(body: &[u8]) -> Option<Preferences> {
+        let mut r = Reader { rest: body };
+        if r.varint(u64::MAX)? != VARIANT {
+            return None;
+        }
+        let agent = r.u32()?;
+        let version = r.u32()?;
+        let kind = r.byte()?;
+        let rows = r.u32()?;
+        let cols = r.u32()?;
+        let n = usize::try_from(r.varint(u64::MAX)?).ok()?;
+        if r.rest.len() != n.checked_mul(4)? {
+            return None;
+        }
+        let concentrations = r
+            .rest
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        Some(Preferences {
+            agent,
+            version,
+            kind,
+            rows,
+            cols,
+            concentrations,
+        })
+    }
 }
 
 /// CRC-32 (IEEE) of snapshot bytes.
@@ -421,6 +557,64 @@ mod tests {
             ),
             "{err:?}"
         );
+    }
+
+    fn bincode_body(msg: &Message) -> Vec<u8> {
+        bincode::serde::encode_to_vec(msg, config()).unwrap()
+    }
+
+    #[test]
+    fn fast_prefs_codec_matches_bincode() {
+        let edges = [0u32, 1, 250, 251, 252, 65_535, 65_536, u32::MAX];
+        for (i, &x) in edges.iter().enumerate() {
+            let y = edges[(i + 3) % edges.len()];
+            for len in [0usize, 1, 250, 251, 3200] {
+                let p = Preferences {
+                    agent: x,
+                    version: y,
+                    kind: (i % 3) as u8,
+                    rows: y,
+                    cols: x,
+                    concentrations: (0..len).map(|j| j as f32 * 0.5 - 3.0).collect(),
+                };
+                let msg = Message::Preferences(p.clone());
+                let mut fast = Vec::new();
+                prefs_fast::encode(&p, &mut fast);
+                let slow = bincode_body(&msg);
+                assert_eq!(fast, slow, "agent {x} version {y} len {len}");
+                assert_eq!(prefs_fast::decode(&slow), Some(p));
+                let frame = encode(&msg).unwrap();
+                assert_eq!(&frame[HEADER_LEN..], &slow[..]);
+                assert_eq!(decode(&frame).unwrap(), msg);
+            }
+        }
+    }
+
+    #[test]
+    fn fast_prefs_decoder_leaves_odd_bodies_to_bincode() {
+        let msg = samples().remove(0);
+        let body = bincode_body(&msg);
+        // Truncated or padded: not recognised (bincode reports the error).
+        assert_eq!(prefs_fast::decode(&body[..body.len() - 1]), None);
+        let mut long = body.clone();
+        long.push(0);
+        assert_eq!(prefs_fast::decode(&long), None);
+        // Another variant.
+        assert_eq!(prefs_fast::decode(&bincode_body(&samples()[2])), None);
+        // A non-canonical varint for `agent` (2 encoded as 251, 2, 0): bincode decides.
+        let mut odd = vec![body[0], 251, 2, 0];
+        odd.extend_from_slice(&body[2..]);
+        assert_eq!(prefs_fast::decode(&odd), None);
+        let mut frame = MAGIC.to_vec();
+        frame.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+        frame.extend_from_slice(&odd);
+        let via_bincode: Result<Message, _> = bincode::serde::decode_from_slice(&odd, config())
+            .map(|(m, _)| m)
+            .map_err(|e| e.to_string());
+        match via_bincode {
+            Ok(m) => assert_eq!(decode(&frame).unwrap(), m),
+            Err(_) => assert!(decode(&frame).is_err()),
+        }
     }
 
     #[test]
