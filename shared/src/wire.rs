@@ -347,7 +347,9 @@ pub fn open_snapshot(
 /// (a fresh allocation of tens of megabytes costs a page fault per 4 KiB page, several times the
 /// copy itself). On success `spare` holds the new snapshot's buffer, ready for the next one.
 ///
-/// Cost: one copy plus one CRC pass over the cache-warm copy (`CHUNK` bytes at a time).
+/// Cost: one copy plus one CRC pass over the copy; into a recycled buffer `CHUNK` bytes at a
+/// time, so the CRC reads each chunk from cache; a fresh buffer is allocated together with the
+/// copy (one pass) and checked afterwards.
 pub fn open_snapshot_into(
     header: &SnapshotHeader,
     bytes: &[u8],
@@ -368,29 +370,29 @@ pub fn open_snapshot_into(
             found: bytes.len() as u64,
         });
     }
-    let mut buf = match spare.take() {
-        Some(b)
-            if b.len() == bytes.len()
-                && std::sync::Arc::strong_count(&b) == 1
-                && std::sync::Arc::weak_count(&b) == 0 =>
-        {
-            b
+    let recycled = spare.take().filter(|b| {
+        b.len() == bytes.len()
+            && std::sync::Arc::strong_count(b) == 1
+            && std::sync::Arc::weak_count(b) == 0
+    });
+    let (buf, found) = match recycled {
+        Some(mut buf) => {
+            let mut hasher = crc32fast::Hasher::new();
+            if let Some(dst) = std::sync::Arc::get_mut(&mut buf) {
+                for (d, s) in dst.chunks_mut(CHUNK).zip(bytes.chunks(CHUNK)) {
+                    d.copy_from_slice(s);
+                    hasher.update(d);
+                }
+            }
+            (buf, hasher.finalize())
         }
-        _ => std::iter::repeat_n(0u8, bytes.len()).collect(),
+        None => {
+            // A fresh buffer: allocate and copy in one go, then check the copy.
+            let buf: std::sync::Arc<[u8]> = std::sync::Arc::from(bytes);
+            let found = checksum(&buf);
+            (buf, found)
+        }
     };
-    let Some(dst) = std::sync::Arc::get_mut(&mut buf) else {
-        // Unreachable: `buf` was either checked unique above or just allocated.
-        return Err(ProtocolError::Invalid {
-            field: "snapshot".into(),
-            reason: "receive buffer is shared".into(),
-        });
-    };
-    let mut hasher = crc32fast::Hasher::new();
-    for (d, s) in dst.chunks_mut(CHUNK).zip(bytes.chunks(CHUNK)) {
-        d.copy_from_slice(s);
-        hasher.update(d);
-    }
-    let found = hasher.finalize();
     if found != header.checksum {
         *spare = Some(buf);
         return Err(ProtocolError::Checksum {
