@@ -741,6 +741,7 @@ fn run_threads(
     let opts = InProcessOptions {
         actors,
         quiet: true,
+        done: 0,
     };
     run_in_process(cfg, &dir, name, snapshot.clone(), dims, &factory, opts)
 }
