@@ -181,6 +181,7 @@ pub fn run_on(
         );
         if !quality_path.exists() {
             let report = quality::report(&model, inputs, &prefix, device)?;
+            print_report(&report);
             write_quality(&quality_path, inputs, &snap_path, None, report)?;
         }
         return Ok(snap_path);
@@ -314,10 +315,11 @@ pub fn run_on(
 fn print_report(r: &QualityReport) {
     for s in [&r.static_map, &r.volatile] {
         println!(
-            "{:>8}: posterior reward {:.4}, 1-step prior {:.4}, {}-step open loop {:.4}, position {}, image ll {:.2}, pixel acc {:.4}",
+            "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}), {}-step open loop {:.4}, position {}, image ll {:.2}, pixel acc {:.4}",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
+            s.prior_1step_mode_reward_acc,
             s.open_loop_reward_acc.len(),
             s.open_loop_final_reward_acc,
             s.position_acc

@@ -3,7 +3,8 @@
 //! For a set of equally long episodes the model filters every observation with the real
 //! actions (`h_t = gru(img_in(s_{t-1}, a_{t-1}), h_{t-1})`, `s_t ~ q(s | h_t, o_t)`) and reports:
 //! - posterior reward accuracy: `argmax q(r | h_t, s_t) == r_t`, `s_t` the posterior sample;
-//! - 1-step prior reward accuracy: the same with `s_t ~ p(s | h_t)` (h_t has not seen o_t);
+//! - 1-step prior reward accuracy: the same with `s_t ~ p(s | h_t)` (h_t has not seen o_t), and
+//!   with the prior's mode per variable;
 //! - open-loop accuracy after k = 1..=H imagined steps from a filtered state at t0, with the
 //!   real actions and prior samples, `argmax q(r | h, s) == r_{t0+k}`;
 //! - image log-likelihood `sum_o ln Bernoulli(o | dec(h_t, s_t))` per step and per-value accuracy
@@ -72,8 +73,10 @@ pub struct SettingQuality {
     pub steps_per_episode: usize,
     /// Reward-category accuracy from the posterior.
     pub posterior_reward_acc: f64,
-    /// Reward-category accuracy of 1-step prior predictions.
+    /// Reward-category accuracy of 1-step prior predictions (`s_t ~ p(s | h_t)` sampled).
     pub prior_1step_reward_acc: f64,
+    /// The same with the prior's mode (`argmax_k p(s_v = k | h_t)` per variable) for `s_t`.
+    pub prior_1step_mode_reward_acc: f64,
     /// Open-loop reward accuracy after k = 1..=H imagined steps (index k-1).
     pub open_loop_reward_acc: Vec<f64>,
     /// Open-loop reward accuracy after H steps (the last of `open_loop_reward_acc`).
@@ -152,6 +155,16 @@ fn actions_tensor(actions: &[usize], a: usize, dev: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(data, [actions.len(), a]), dev)
 }
 
+/// The mode of each variable of `logits` [N, V, K] as flat one-hot rows [N, V*K].
+fn mode_flat(logits: Tensor<3>) -> Tensor<2> {
+    let [n, v, k] = logits.dims();
+    let idx: Vec<u16> = tensor_values(logits.clone())
+        .chunks_exact(k)
+        .map(|l| argmax(l) as u16)
+        .collect();
+    one_hot(&idx, n, v, k, &logits.device()).reshape([n, v * k])
+}
+
 /// A categorical sample of `logits` [N, V, K] as flat one-hot rows [N, V*K].
 fn sample_flat(logits: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<2> {
     let [n, v, k] = logits.dims();
@@ -164,6 +177,7 @@ fn sample_flat(logits: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<2> {
 struct Tally {
     post_reward: (usize, usize),
     prior_reward: (usize, usize),
+    prior_mode_reward: (usize, usize),
     image_ll: f64,
     pixel: (usize, usize),
     position: (usize, usize),
@@ -232,7 +246,9 @@ fn filter(
         .map(|x| *x as f64)
         .sum::<f64>();
         s = sample_flat(post, rng);
+        let s_mode = mode_flat(prior.clone());
         let s_prior = sample_flat(prior, rng);
+        let (_, mode_r) = rows(model.reward_logits(h.clone(), s_mode));
         let (c, post_r) = rows(model.reward_logits(h.clone(), s.clone()));
         let (_, prior_r) = rows(model.reward_logits(h.clone(), s_prior));
         let logits = model.decode_logits(h.clone(), s.clone());
@@ -246,6 +262,8 @@ fn filter(
             if t > 0 {
                 tally.prior_reward.0 += (argmax(&prior_r[i * c..(i + 1) * c]) == cat) as usize;
                 tally.prior_reward.1 += 1;
+                tally.prior_mode_reward.0 += (argmax(&mode_r[i * c..(i + 1) * c]) == cat) as usize;
+                tally.prior_mode_reward.1 += 1;
             }
             let r = &recon[i * o..(i + 1) * o];
             let x = &obs[i * o..(i + 1) * o];
@@ -385,6 +403,7 @@ pub fn evaluate_setting(
         steps_per_episode: len + 1,
         posterior_reward_acc: ratio(tally.post_reward),
         prior_1step_reward_acc: ratio(tally.prior_reward),
+        prior_1step_mode_reward_acc: ratio(tally.prior_mode_reward),
         open_loop_final_reward_acc: open.last().copied().unwrap_or(0.0),
         open_loop_reward_acc: open,
         image_log_lik: tally.image_ll / tally.steps.max(1) as f64,
@@ -757,6 +776,30 @@ mod tests {
         assert_eq!(predicted_cell(&recon, shape), Some(7));
         assert_eq!(predicted_cell(&recon[..40], shape), None);
         assert_eq!(cell_index([3.0, 1.0], 4), 7);
+    }
+
+    #[test]
+    fn true_frozen_lake_observations_give_the_true_cell() {
+        let cfg = pepper_shared::env::EnvConfig {
+            volatility_every: 3,
+            ..Default::default()
+        };
+        let eps = collect::collect(&cfg, 4, 0, 0, 2, 30).unwrap();
+        let shape = [5, 16, 16];
+        for e in &eps {
+            for t in 0..=e.len() {
+                let mut obs = Vec::new();
+                e.obs_into(t, &mut obs);
+                assert_eq!(
+                    predicted_cell(&obs, shape),
+                    Some(cell_index(e.positions[t], 16))
+                );
+                // The category is the tile plane set at that cell.
+                let cell = cell_index(e.positions[t], 16);
+                let cat = (0..4).find(|p| obs[p * 256 + cell] == 1.0).unwrap();
+                assert_eq!(cat, e.categories[t] as usize);
+            }
+        }
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! image = mean_{t,b} sum_o ln Bernoulli(o | dec(h_t, s_t))
 //! rew   = mean_{t,b} ln Cat(r_t | rew(h_t, s_t))
 //! kl    = a max(mean KL(sg(q)||p), free) + (1-a) max(mean KL(q||sg(p)), free),  p = p(.|h_t)
-//! loss  = -image - rew + kl_scale * kl
+//! loss  = -image - reward_scale * rew + kl_scale * kl
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -138,7 +138,7 @@ pub enum TrainError {
 /// Loss terms of one minibatch (means per step; `image` and `reward` are log-likelihoods).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Losses {
-    /// The world-model loss `-image - reward + kl_scale * kl_loss`.
+    /// The world-model loss `-image - reward_scale * reward + kl_scale * kl_loss`.
     pub total: f32,
     /// Image log-likelihood per step (sum over O).
     pub image: f32,
@@ -233,7 +233,8 @@ fn elbo(
     let image = bernoulli_log_lik(model.decode_sparse(hs.clone(), &lat), obs).mean();
     let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats).mean();
     let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);
-    let total = image.clone().neg() - reward.clone() + kl_loss.clone() * cfg.kl_scale;
+    let total =
+        image.clone().neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
 
     // Ensemble: from sg(h_t, s_t) and a_t predict sg(e_{t+1}), t = 0..T-2.
     let n = (t - 1) * b;

@@ -166,6 +166,9 @@ pub struct TrainConfig {
     pub kl_balance: f64,
     /// Scale of the KL term in the ELBO loss.
     pub kl_scale: f64,
+    /// Scale of the reward-category log-likelihood in the loss (DreamerV2's reward loss
+    /// scale; 1 is the plain ELBO).
+    pub reward_scale: f64,
     /// Free nats: each balanced KL term is `max(mean KL, free_nats)`.
     pub free_nats: f64,
     /// Random-policy episodes collected for training.
@@ -199,6 +202,7 @@ impl Default for TrainConfig {
             grad_clip: 100.0,
             kl_balance: 0.8,
             kl_scale: 1.0,
+            reward_scale: 1.0,
             free_nats: 1.0,
             collect_episodes: 1000,
             episode_len: 100,
@@ -230,6 +234,7 @@ impl TrainConfig {
         float_in("train.grad_clip", self.grad_clip, 1e-6, 1e9)?;
         float_in("train.kl_balance", self.kl_balance, 0.0, 1.0)?;
         float_in("train.kl_scale", self.kl_scale, 0.0, 1e6)?;
+        float_in("train.reward_scale", self.reward_scale, 0.0, 1e6)?;
         float_in("train.free_nats", self.free_nats, 0.0, 1e6)?;
         in_range(
             "train.collect_episodes",
