@@ -3,6 +3,7 @@
 //! # Layout
 //! - [`config`]: the experiment configuration (TOML, serde, `--set` overlays, validation).
 //! - [`rng`]: deterministic random streams derived from (run seed, agent, episode, purpose).
+//! - [`telemetry`]: tracing setup (JSON-lines trace file per process).
 //! - [`env`]: FrozenLake and TileWorld environments and their renderers.
 //! - [`model`]: the RSSM world model in burn, its losses and snapshot bytes.
 //! - [`infer`]: fast batched inference over a snapshot's weights for the planner.
@@ -12,6 +13,7 @@
 //! - [`protocol`]: message types and service names shared by all processes.
 //! - [`wire`]: the one module that encodes and decodes messages (bincode 2).
 //! - [`transport`]: message transport over iceoryx2 or in-process crossbeam channels.
+//! - [`runtime`]: what role processes share at start: run manifest, model kind, cancellation.
 
 pub mod config;
 pub mod efe;
@@ -22,5 +24,7 @@ pub mod model;
 pub mod prefs;
 pub mod protocol;
 pub mod rng;
+pub mod runtime;
+pub mod telemetry;
 pub mod transport;
 pub mod wire;

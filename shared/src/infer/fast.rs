@@ -1,0 +1,953 @@
+//! Fast batched inference over a snapshot's frozen weights.
+//!
+//! [`FastModel`] holds the RSSM's weights as plain `f32` matrices and advances all `N` rollouts of
+//! a decision through each imagined step as one batch: dense products go through `gemm` into
+//! buffers kept in the rollouts' [`Scratch`](super::Scratch) (no allocation per step), and every
+//! product of a one-hot input (latent state or action) with a weight matrix is a row gather
+//! (`s_flat @ W = sum_v W[v*K + s_v]`). Element-wise maths runs vectorised ([`super::simd`]).
+//!
+//! Layers that read the same input are fused into one wider matrix:
+//! - before the step, from `(s, a)`: `img_in | ens_1[0] | ... | ens_1[M-1]` (gathered rows), and
+//!   the ensemble's first layers' `h` rows as one `[Hd, M*He]` product;
+//! - after the step, from `h'`: `prior1 | dec1 | reward1 | post1` as one product, and from `s'`:
+//!   the latent rows of `dec1 | reward1` (gathered).
+//!
+//! Both encoder/decoder kinds are supported: the MLP (FrozenLake) and the conv (TileWorld) one,
+//! whose convolutions run as im2col / col2im products ([`super::conv`]) on channels-last
+//! activations (the conv decoder's first layer and the encoder's output layer are permuted once,
+//! when packing, from burn's channels-first flattening).
+
+use rand_chacha::ChaCha8Rng;
+
+use super::conv::{Conv, ConvT, Geom, Layout};
+use super::kernels::{Threads, fill_rows, gather_rows_add, matmul, sample_categorical};
+use super::simd::{
+    elu, elu_rows, gather_add, gru_gates, layer_norm_rows, sigmoid, softmax_groups_inplace,
+};
+pub use super::weights::{
+    ConvWeights, DecoderWeights, DenseWeights, EncoderWeights, FastError, MemberWeights,
+    RssmWeights,
+};
+use super::{Belief, Dims, Imagination, ImaginedStep, Needs, Observed, Rollouts, Scratch};
+use crate::model::ModelConfig;
+use crate::model::rssm::Rssm;
+
+/// A dense layer packed for the hot loop: weight `[d_in, d_out]` and a bias (zeros if none).
+#[derive(Debug, Clone)]
+struct Layer {
+    w: Vec<f32>,
+    b: Vec<f32>,
+    d_in: usize,
+    d_out: usize,
+}
+
+impl Layer {
+    fn from(d: &DenseWeights) -> Self {
+        Self {
+            w: d.w.clone(),
+            b: d.bias(),
+            d_in: d.d_in,
+            d_out: d.d_out,
+        }
+    }
+
+    /// `dst = x @ W + b`: `x: [n, d_in]` (row stride `x_rs`) -> `dst: [n, d_out]` (row stride
+    /// `dst_rs`).
+    #[inline]
+    fn forward(
+        &self,
+        t: Threads,
+        n: usize,
+        x: &[f32],
+        x_rs: usize,
+        dst: &mut [f32],
+        dst_rs: usize,
+    ) {
+        fill_rows(dst, dst_rs, n, &self.b);
+        matmul(
+            t, n, self.d_out, self.d_in, dst, dst_rs, true, x, x_rs, &self.w, self.d_out,
+        );
+    }
+}
+
+/// The packed observation encoder.
+#[derive(Debug, Clone)]
+enum Encoder {
+    /// `emb = ELU(ELU(o l1) l2)`.
+    Mlp { l1: Layer, l2: Layer },
+    /// Three convolutions (ELU), HWC flatten, `out` (ELU; rows permuted to HWC order).
+    Conv { convs: Box<[Conv; 3]>, out: Layer },
+}
+
+/// The packed observation decoder after its first layer (which is fused into the heads).
+#[derive(Debug, Clone)]
+enum Decoder {
+    /// `logits = ELU(ELU(x1) l2) l3`.
+    Mlp { l2: Layer, l3: Layer },
+    /// `x1` (no activation; columns permuted to HWC) -> two transposed convolutions (ELU) -> the
+    /// last one (CHW logits).
+    Conv { deconvs: Box<[ConvT; 3]> },
+}
+
+/// Column offsets of the fused after-step heads `prior1 | dec1 | reward1 | post1`.
+#[derive(Debug, Clone, Copy)]
+struct Heads {
+    /// Start of `dec1` (= Hh).
+    dec: usize,
+    /// Width of `dec1` (Hh for the MLP decoder, `64 (R/8)^2` for the conv decoder).
+    dec_w: usize,
+    /// Start of `reward1`.
+    reward: usize,
+    /// Start of `post1`.
+    post: usize,
+    /// Total width.
+    width: usize,
+}
+
+/// The RSSM's frozen weights as plain matrices, implementing [`Imagination`] with batched `gemm`
+/// products and row gathers.
+#[derive(Debug, Clone)]
+pub struct FastModel {
+    dims: Dims,
+    /// Hh.
+    hid: usize,
+    /// He.
+    ens_hid: usize,
+    threads: Threads,
+    /// `[S + A, Hh + M*He]`: latent then action rows of `img_in | ens_1[m]...`.
+    pre_w: Vec<f32>,
+    /// `[Hh + M*He]` biases of `img_in | ens_1[m]...`.
+    pre_b: Vec<f32>,
+    /// `[Hd, M*He]`: the `h` rows of every member's first layer.
+    ens1_h: Vec<f32>,
+    /// `[Hh + Hd, 3Hd]` GRU projection over `cat(x, h)`.
+    gru_w: Vec<f32>,
+    ln_gamma: Vec<f32>,
+    ln_beta: Option<Vec<f32>>,
+    ln_eps: f32,
+    heads: Heads,
+    /// `[Hd, width]`: the `h` rows of `prior1 | dec1 | reward1 | post1`.
+    heads_w: Vec<f32>,
+    /// `[width]` their biases.
+    heads_b: Vec<f32>,
+    /// `[S, dec_w + Hh]`: the latent rows of `dec1 | reward1`.
+    heads_s: Vec<f32>,
+    /// `[E, Hh]`: the embedding rows of `post1`.
+    post1_e: Vec<f32>,
+    prior2: Layer,
+    post2: Layer,
+    reward2: Layer,
+    encoder: Encoder,
+    decoder: Decoder,
+    ens2: Vec<Layer>,
+    ens3: Vec<Layer>,
+}
+
+/// Working buffers of [`FastModel`] for `n` rollouts (kept in [`Scratch`]).
+#[derive(Debug, Clone, Default)]
+pub struct FastScratch {
+    n: usize,
+    /// `[N, Hh + M*He]` pre-step activations (`img_in` and the members' first layers).
+    pre: Vec<f32>,
+    /// `[N, Hh + Hd]` GRU input `cat(x, h)`.
+    xh: Vec<f32>,
+    /// `[N, 3Hd]` GRU gate pre-activations.
+    parts: Vec<f32>,
+    /// `[N, width]` first layers of prior, decoder, reward and posterior.
+    heads: Vec<f32>,
+    /// `[N, Hh]` second decoder layer, then first encoder layer (MLP).
+    tmp: Vec<f32>,
+    /// `[N, E]` embedding of the imagined observation.
+    emb: Vec<f32>,
+    /// `[N, M*He]` members' second layers.
+    ens2: Vec<f32>,
+    /// Conv activations (two ping-pong images per rollout) and the patch/column matrix.
+    img_a: Vec<f32>,
+    img_b: Vec<f32>,
+    cols: Vec<f32>,
+}
+
+fn shape_err(layer: &str, expected: usize, got: usize) -> FastError {
+    FastError::Shape {
+        layer: layer.to_string(),
+        expected,
+        got,
+    }
+}
+
+/// Output side of a convolution: `(h + 2p - k) / s + 1`.
+fn conv_out(h: usize, k: usize, s: usize, p: usize) -> Option<usize> {
+    (h + 2 * p).checked_sub(k).map(|x| x / s.max(1) + 1)
+}
+
+/// Output side of a transposed convolution: `(h - 1) s - 2p + k + p_out`.
+fn deconv_out(h: usize, k: usize, s: usize, p: usize, p_out: usize) -> Option<usize> {
+    ((h.max(1) - 1) * s + k + p_out).checked_sub(2 * p)
+}
+
+/// The geometry of a convolution with burn weight `[c_out, c_in, kh, kw]` on `[c, h, w]` input.
+fn conv_geom(
+    name: &str,
+    cw: &ConvWeights,
+    c: usize,
+    h: usize,
+    w: usize,
+) -> Result<Geom, FastError> {
+    let [c_out, c_in, kh, kw] = cw.shape;
+    if c_in != c {
+        return Err(shape_err(&format!("{name} input channels"), c, c_in));
+    }
+    let bad = || FastError::Unsupported(format!("{name}: kernel larger than its padded input"));
+    Ok(Geom {
+        c_in,
+        c_out,
+        h_in: h,
+        w_in: w,
+        h_out: conv_out(h, kh, cw.stride[0], cw.padding[0]).ok_or_else(bad)?,
+        w_out: conv_out(w, kw, cw.stride[1], cw.padding[1]).ok_or_else(bad)?,
+        kh,
+        kw,
+        stride: cw.stride,
+        pad: cw.padding,
+    })
+}
+
+/// The geometry of a transposed convolution with burn weight `[c_in, c_out, kh, kw]`.
+fn deconv_geom(
+    name: &str,
+    cw: &ConvWeights,
+    c: usize,
+    h: usize,
+    w: usize,
+) -> Result<Geom, FastError> {
+    let [c_in, c_out, kh, kw] = cw.shape;
+    if c_in != c {
+        return Err(shape_err(&format!("{name} input channels"), c, c_in));
+    }
+    let bad = || FastError::Unsupported(format!("{name}: padding larger than its output"));
+    Ok(Geom {
+        c_in,
+        c_out,
+        h_in: h,
+        w_in: w,
+        h_out: deconv_out(h, kh, cw.stride[0], cw.padding[0], cw.padding_out[0]).ok_or_else(bad)?,
+        w_out: deconv_out(w, kw, cw.stride[1], cw.padding[1], cw.padding_out[1]).ok_or_else(bad)?,
+        kh,
+        kw,
+        stride: cw.stride,
+        pad: cw.padding,
+    })
+}
+
+fn pack_conv(name: &str, cw: &ConvWeights, g: Geom) -> Result<Conv, FastError> {
+    Conv::new(g, &cw.weight, cw.bias.as_deref()).ok_or_else(|| {
+        shape_err(
+            &format!("{name}.weight"),
+            g.c_out * g.c_in * g.kh * g.kw,
+            cw.weight.len(),
+        )
+    })
+}
+
+fn pack_deconv(name: &str, cw: &ConvWeights, g: Geom) -> Result<ConvT, FastError> {
+    ConvT::new(g, &cw.weight, cw.bias.as_deref()).ok_or_else(|| {
+        shape_err(
+            &format!("{name}.weight"),
+            g.c_out * g.c_in * g.kh * g.kw,
+            cw.weight.len(),
+        )
+    })
+}
+
+/// `perm[j_hwc] = j_chw` for a `[c, h, w]` image flattened channels-first vs channels-last.
+fn chw_to_hwc(c: usize, h: usize, w: usize) -> Vec<usize> {
+    let mut perm = vec![0; c * h * w];
+    for ch in 0..c {
+        for p in 0..h * w {
+            perm[p * c + ch] = ch * h * w + p;
+        }
+    }
+    perm
+}
+
+impl FastModel {
+    /// Packs `w` for `dims`, checking every shape.
+    pub fn new(w: &RssmWeights, dims: Dims) -> Result<Self, FastError> {
+        let (v, k, hd, o, a, c, m, e) = (
+            dims.latent_vars,
+            dims.latent_classes,
+            dims.deter,
+            dims.obs_len,
+            dims.num_actions,
+            dims.reward_cats,
+            dims.ensemble,
+            dims.embed,
+        );
+        let s = v * k;
+        let hid = w.prior1.d_out;
+        let ens_hid = w.ensemble.first().map_or(0, |mw| mw.l1.d_out);
+        let [oc, oh, ow] = w.obs_shape;
+        if oc * oh * ow != o {
+            return Err(shape_err("obs_shape", o, oc * oh * ow));
+        }
+        w.img_in.check("img_in", s + a, hid)?;
+        w.gru.check("gru.lin", hid + hd, 3 * hd)?;
+        if w.gru_norm_gamma.len() != 3 * hd {
+            return Err(shape_err("gru.norm.gamma", 3 * hd, w.gru_norm_gamma.len()));
+        }
+        if let Some(b) = &w.gru_norm_beta
+            && b.len() != 3 * hd
+        {
+            return Err(shape_err("gru.norm.beta", 3 * hd, b.len()));
+        }
+        w.prior1.check("prior1", hd, hid)?;
+        w.prior2.check("prior2", hid, s)?;
+        w.post1.check("post1", hd + e, hid)?;
+        w.post2.check("post2", hid, s)?;
+        w.reward1.check("reward1", hd + s, hid)?;
+        w.reward2.check("reward2", hid, c)?;
+        if w.ensemble.len() != m {
+            return Err(shape_err("ensemble", m, w.ensemble.len()));
+        }
+        for (i, mw) in w.ensemble.iter().enumerate() {
+            mw.l1
+                .check(&format!("ensemble.{i}.l1"), hd + s + a, ens_hid)?;
+            mw.l2.check(&format!("ensemble.{i}.l2"), ens_hid, ens_hid)?;
+            mw.out.check(&format!("ensemble.{i}.out"), ens_hid, e)?;
+        }
+
+        let encoder = match &w.encoder {
+            EncoderWeights::Mlp { l1, l2 } => {
+                l1.check("enc_mlp.l1", o, hid)?;
+                l2.check("enc_mlp.l2", hid, e)?;
+                Encoder::Mlp {
+                    l1: Layer::from(l1),
+                    l2: Layer::from(l2),
+                }
+            }
+            EncoderWeights::Conv { convs, out } => {
+                let g1 = conv_geom("enc_conv.c1", &convs[0], oc, oh, ow)?;
+                let g2 = conv_geom("enc_conv.c2", &convs[1], g1.c_out, g1.h_out, g1.w_out)?;
+                let g3 = conv_geom("enc_conv.c3", &convs[2], g2.c_out, g2.h_out, g2.w_out)?;
+                out.check("enc_conv.out", g3.out_len(), e)?;
+                // Rows of `out` from channels-first to channels-last flattening.
+                let perm = chw_to_hwc(g3.c_out, g3.h_out, g3.w_out);
+                let mut packed = Layer::from(out);
+                for (j, &src) in perm.iter().enumerate() {
+                    packed.w[j * e..(j + 1) * e].copy_from_slice(out.rows(src, src + 1));
+                }
+                Encoder::Conv {
+                    convs: Box::new([
+                        pack_conv("enc_conv.c1", &convs[0], g1)?,
+                        pack_conv("enc_conv.c2", &convs[1], g2)?,
+                        pack_conv("enc_conv.c3", &convs[2], g3)?,
+                    ]),
+                    out: packed,
+                }
+            }
+        };
+
+        // The decoder's first layer (fused into the heads), with its columns permuted for conv.
+        let (dec1, dec_perm, decoder) = match &w.decoder {
+            DecoderWeights::Mlp { l1, l2, out } => {
+                l1.check("dec_mlp.l1", hd + s, hid)?;
+                l2.check("dec_mlp.l2", hid, hid)?;
+                out.check("dec_mlp.out", hid, o)?;
+                let perm: Vec<usize> = (0..hid).collect();
+                (
+                    l1,
+                    perm,
+                    Decoder::Mlp {
+                        l2: Layer::from(l2),
+                        l3: Layer::from(out),
+                    },
+                )
+            }
+            DecoderWeights::Conv { lin, deconvs } => {
+                let c0 = deconvs[0].shape[0];
+                let side = ((lin.d_out / c0.max(1)) as f64).sqrt().round() as usize;
+                lin.check("dec_conv.lin", hd + s, c0 * side * side)?;
+                let g1 = deconv_geom("dec_conv.d1", &deconvs[0], c0, side, side)?;
+                let g2 = deconv_geom("dec_conv.d2", &deconvs[1], g1.c_out, g1.h_out, g1.w_out)?;
+                let g3 = deconv_geom("dec_conv.d3", &deconvs[2], g2.c_out, g2.h_out, g2.w_out)?;
+                if [g3.c_out, g3.h_out, g3.w_out] != w.obs_shape {
+                    return Err(FastError::Mismatch {
+                        model: format!("decoder output {:?}", [g3.c_out, g3.h_out, g3.w_out]),
+                        expected: format!("observation {:?}", w.obs_shape),
+                    });
+                }
+                let decoder = Decoder::Conv {
+                    deconvs: Box::new([
+                        pack_deconv("dec_conv.d1", &deconvs[0], g1)?,
+                        pack_deconv("dec_conv.d2", &deconvs[1], g2)?,
+                        pack_deconv("dec_conv.d3", &deconvs[2], g3)?,
+                    ]),
+                };
+                (lin, chw_to_hwc(c0, side, side), decoder)
+            }
+        };
+        let dec_w = dec1.d_out;
+        let heads = Heads {
+            dec: hid,
+            dec_w,
+            reward: hid + dec_w,
+            post: 2 * hid + dec_w,
+            width: 3 * hid + dec_w,
+        };
+
+        // Pre-step block: columns img_in | ens_1[0] | ... over rows (latent rows, action rows).
+        let wpre = hid + m * ens_hid;
+        let mut pre_w = vec![0.0; (s + a) * wpre];
+        for r in 0..s + a {
+            let row = &mut pre_w[r * wpre..(r + 1) * wpre];
+            row[..hid].copy_from_slice(w.img_in.rows(r, r + 1));
+            for (j, mw) in w.ensemble.iter().enumerate() {
+                let col = hid + j * ens_hid;
+                row[col..col + ens_hid].copy_from_slice(mw.l1.rows(hd + r, hd + r + 1));
+            }
+        }
+        let mut pre_b = w.img_in.bias();
+        let mut ens1_h = vec![0.0; hd * m * ens_hid];
+        for (j, mw) in w.ensemble.iter().enumerate() {
+            pre_b.extend(mw.l1.bias());
+            for r in 0..hd {
+                let dst = r * m * ens_hid + j * ens_hid;
+                ens1_h[dst..dst + ens_hid].copy_from_slice(mw.l1.rows(r, r + 1));
+            }
+        }
+
+        // After-step heads: h rows of prior1 | dec1 | reward1 | post1, latent rows of
+        // dec1 | reward1.
+        let wh = heads.width;
+        let permuted = |row: &[f32], dst: &mut [f32]| {
+            for (d, &src) in dst.iter_mut().zip(&dec_perm) {
+                *d = row[src];
+            }
+        };
+        let mut heads_w = vec![0.0; hd * wh];
+        for r in 0..hd {
+            let row = &mut heads_w[r * wh..(r + 1) * wh];
+            row[..hid].copy_from_slice(w.prior1.rows(r, r + 1));
+            permuted(dec1.rows(r, r + 1), &mut row[heads.dec..heads.reward]);
+            row[heads.reward..heads.post].copy_from_slice(w.reward1.rows(r, r + 1));
+            row[heads.post..].copy_from_slice(w.post1.rows(r, r + 1));
+        }
+        let mut heads_b = w.prior1.bias();
+        let mut db = vec![0.0; dec_w];
+        permuted(&dec1.bias(), &mut db);
+        heads_b.extend(db);
+        heads_b.extend(w.reward1.bias());
+        heads_b.extend(w.post1.bias());
+        let ws = dec_w + hid;
+        let mut heads_s = vec![0.0; s * ws];
+        for r in 0..s {
+            let row = &mut heads_s[r * ws..(r + 1) * ws];
+            permuted(dec1.rows(hd + r, hd + r + 1), &mut row[..dec_w]);
+            row[dec_w..].copy_from_slice(w.reward1.rows(hd + r, hd + r + 1));
+        }
+
+        Ok(Self {
+            dims,
+            hid,
+            ens_hid,
+            threads: Threads::One,
+            pre_w,
+            pre_b,
+            ens1_h,
+            gru_w: w.gru.w.clone(),
+            ln_gamma: w.gru_norm_gamma.clone(),
+            ln_beta: w.gru_norm_beta.clone(),
+            ln_eps: w.gru_norm_eps,
+            heads,
+            heads_w,
+            heads_b,
+            heads_s,
+            post1_e: w.post1.rows(hd, hd + e).to_vec(),
+            prior2: Layer::from(&w.prior2),
+            post2: Layer::from(&w.post2),
+            reward2: Layer::from(&w.reward2),
+            encoder,
+            decoder,
+            ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
+            ens3: w.ensemble.iter().map(|mw| Layer::from(&mw.out)).collect(),
+        })
+    }
+
+    /// The fast model of a burn [`Rssm`], checking that the model was built for `cfg` and that
+    /// its sizes are `dims`.
+    pub fn from_rssm(m: &Rssm, cfg: &ModelConfig, dims: Dims) -> Result<Self, FastError> {
+        let shape = m.shape();
+        let built = (
+            shape.latent_vars,
+            shape.latent_classes,
+            shape.deter,
+            shape.hidden,
+            shape.embed,
+            shape.ensemble,
+            shape.ensemble_hidden,
+        );
+        let want = (
+            cfg.latent_vars,
+            cfg.latent_classes,
+            cfg.deter,
+            cfg.hidden,
+            cfg.embed,
+            cfg.ensemble,
+            cfg.ensemble_hidden,
+        );
+        if built != want {
+            return Err(FastError::Mismatch {
+                model: format!("{shape:?}"),
+                expected: format!("{cfg:?}"),
+            });
+        }
+        if Dims::of(&shape) != dims {
+            return Err(FastError::Mismatch {
+                model: format!("{:?}", Dims::of(&shape)),
+                expected: format!("{dims:?}"),
+            });
+        }
+        Self::new(&RssmWeights::from_rssm(m)?, dims)
+    }
+
+    /// The same model with `gemm` using `threads`.
+    pub fn with_threads(mut self, threads: Threads) -> Self {
+        self.threads = threads;
+        self
+    }
+
+    /// How `gemm` uses threads.
+    pub fn threads(&self) -> Threads {
+        self.threads
+    }
+
+    /// Hidden size `Hh` and ensemble hidden size `He`.
+    pub fn hidden_sizes(&self) -> (usize, usize) {
+        (self.hid, self.ens_hid)
+    }
+
+    /// The `(m, n, k)` shapes of the matrix products of one imagined step for `n` rollouts when
+    /// the outputs `needs` are wanted (gathers not included; each product costs `2 m n k` flops).
+    pub fn step_matmul_shapes(&self, n: usize, needs: Needs) -> Vec<(usize, usize, usize)> {
+        let d = &self.dims;
+        let (hid, he, hd) = (self.hid, self.ens_hid, d.deter);
+        let mut v = vec![
+            (n, d.ensemble * he, hd),  // ensemble first layers, h rows
+            (n, 3 * hd, hid + hd),     // GRU
+            (n, self.heads.width, hd), // heads
+            (n, d.stoch(), hid),       // prior logits
+        ];
+        if needs.observation || needs.posterior {
+            match &self.decoder {
+                Decoder::Mlp { .. } => {
+                    v.push((n, hid, hid));
+                    v.push((n, d.obs_len, hid));
+                }
+                Decoder::Conv { deconvs } => {
+                    for ct in deconvs.iter() {
+                        let g = ct.g;
+                        v.push((n * g.h_in * g.w_in, g.kh * g.kw * g.c_out, g.c_in));
+                    }
+                }
+            }
+        }
+        if needs.reward {
+            v.push((n, d.reward_cats, hid));
+        }
+        if needs.posterior {
+            match &self.encoder {
+                Encoder::Mlp { .. } => {
+                    v.push((n, hid, d.obs_len));
+                    v.push((n, d.embed, hid));
+                }
+                Encoder::Conv { convs, out } => {
+                    for cv in convs.iter() {
+                        let g = cv.g;
+                        v.push((n * g.h_out * g.w_out, g.c_out, g.kh * g.kw * g.c_in));
+                    }
+                    v.push((n, d.embed, out.d_in));
+                }
+            }
+            v.push((n, hid, d.embed)); // post1, embedding rows
+            v.push((n, d.stoch(), hid)); // posterior logits
+        }
+        for _ in 0..d.ensemble {
+            v.push((n, he, he));
+            v.push((n, d.embed, he));
+        }
+        v
+    }
+
+    /// Values per rollout of the conv ping-pong buffers and of the patch/column matrix.
+    fn conv_sizes(&self) -> (usize, usize) {
+        let (mut img, mut cols) = (0, 0);
+        if let Encoder::Conv { convs, .. } = &self.encoder {
+            for cv in convs.iter() {
+                img = img.max(cv.g.out_len());
+                cols = cols.max(cv.cols_len(1));
+            }
+        }
+        if let Decoder::Conv { deconvs } = &self.decoder {
+            img = img.max(self.heads.dec_w);
+            for ct in deconvs.iter() {
+                img = img.max(ct.g.out_len());
+                cols = cols.max(ct.cols_len(1));
+            }
+        }
+        (img, cols)
+    }
+
+    fn scratch<'a>(&self, sc: &'a mut Scratch, n: usize) -> &'a mut FastScratch {
+        let f = sc.fast.get_or_insert_with(Default::default);
+        let wpre = self.hid + self.dims.ensemble * self.ens_hid;
+        if f.n != n || f.pre.len() != n * wpre || f.heads.len() != n * self.heads.width {
+            let d = &self.dims;
+            let (img, cols) = self.conv_sizes();
+            f.n = n;
+            f.pre = vec![0.0; n * wpre];
+            f.xh = vec![0.0; n * (self.hid + d.deter)];
+            f.parts = vec![0.0; n * 3 * d.deter];
+            f.heads = vec![0.0; n * self.heads.width];
+            f.tmp = vec![0.0; n * self.hid];
+            f.emb = vec![0.0; n * d.embed];
+            f.ens2 = vec![0.0; n * d.ensemble * self.ens_hid];
+            f.img_a = vec![0.0; n * img];
+            f.img_b = vec![0.0; n * img];
+            f.cols = vec![0.0; n * cols];
+        }
+        f
+    }
+
+    /// The pre-step block for `n` rollouts: `pre = ELU(b + gather(s) + row(a) [+ h @ ens1_h])`,
+    /// `[n, Hh + M*He]`. `s: [n*V]` and `actions: [n]` (missing actions add nothing), or `None`
+    /// for zero vectors.
+    fn pre_step(
+        &self,
+        f: &mut FastScratch,
+        n: usize,
+        h: &[f32],
+        s: Option<&[u16]>,
+        actions: Option<&[usize]>,
+        ensemble: bool,
+    ) {
+        let d = &self.dims;
+        let (hid, hd, sdim) = (self.hid, d.deter, d.stoch());
+        let wpre = hid + d.ensemble * self.ens_hid;
+        let cols = if ensemble { wpre } else { hid };
+        fill_rows(&mut f.pre, wpre, n, &self.pre_b[..cols]);
+        if let Some(s) = s {
+            let (v, k) = (d.latent_vars, d.latent_classes);
+            gather_add(&mut f.pre, wpre, &s[..n * v], v, k, &self.pre_w, wpre, cols);
+        }
+        if let Some(a) = actions {
+            let a = &a[..n.min(a.len())];
+            gather_rows_add(
+                &mut f.pre,
+                wpre,
+                a,
+                d.num_actions,
+                &self.pre_w[sdim * wpre..],
+                wpre,
+                cols,
+            );
+        }
+        if ensemble && d.ensemble > 0 {
+            let mh = d.ensemble * self.ens_hid;
+            matmul(
+                self.threads,
+                n,
+                mh,
+                hd,
+                &mut f.pre[hid..],
+                wpre,
+                true,
+                h,
+                hd,
+                &self.ens1_h,
+                mh,
+            );
+        }
+        elu_rows(&mut f.pre, wpre, n, cols);
+    }
+
+    /// The GRU cell on `x = pre[:, :Hh]`, in place on `h: [n, Hd]`:
+    /// `parts = LN(cat(x, h) W)`, split `reset | cand | update`;
+    /// `reset = sigmoid(reset)`, `cand = tanh(reset * cand)`, `update = sigmoid(update - 1)`,
+    /// `h' = update * cand + (1 - update) * h`.
+    fn gru(&self, f: &mut FastScratch, n: usize, h: &mut [f32]) {
+        let (hid, hd) = (self.hid, self.dims.deter);
+        let wpre = hid + self.dims.ensemble * self.ens_hid;
+        let wx = hid + hd;
+        for i in 0..n {
+            let row = &mut f.xh[i * wx..(i + 1) * wx];
+            row[..hid].copy_from_slice(&f.pre[i * wpre..i * wpre + hid]);
+            row[hid..].copy_from_slice(&h[i * hd..(i + 1) * hd]);
+        }
+        matmul(
+            self.threads,
+            n,
+            3 * hd,
+            wx,
+            &mut f.parts,
+            3 * hd,
+            false,
+            &f.xh,
+            wx,
+            &self.gru_w,
+            3 * hd,
+        );
+        layer_norm_rows(
+            &mut f.parts,
+            3 * hd,
+            n,
+            &self.ln_gamma,
+            self.ln_beta.as_deref(),
+            self.ln_eps,
+        );
+        gru_gates(&f.parts[..n * 3 * hd], &mut h[..n * hd], hd);
+    }
+
+    /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, width]`; then the prior:
+    /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b)`, `[n, V*K]`.
+    fn heads_and_prior(&self, f: &mut FastScratch, n: usize, h: &[f32], prior: &mut [f32]) {
+        let (hid, hd) = (self.hid, self.dims.deter);
+        let wh = self.heads.width;
+        fill_rows(&mut f.heads, wh, n, &self.heads_b);
+        matmul(
+            self.threads,
+            n,
+            wh,
+            hd,
+            &mut f.heads,
+            wh,
+            true,
+            h,
+            hd,
+            &self.heads_w,
+            wh,
+        );
+        elu_rows(&mut f.heads, wh, n, hid);
+        self.prior2
+            .forward(self.threads, n, &f.heads, wh, prior, self.dims.stoch());
+        softmax_groups_inplace(
+            &mut prior[..n * self.dims.stoch()],
+            self.dims.latent_classes,
+        );
+    }
+
+    /// Decoder after its first layer (`heads[:, dec..]`, activated for the MLP decoder) ->
+    /// Bernoulli means `obs: [n, O]` (CHW).
+    fn decode(&self, f: &mut FastScratch, n: usize, obs: &mut [f32]) {
+        let (t, hid, o) = (self.threads, self.hid, self.dims.obs_len);
+        let (wh, h) = (self.heads.width, self.heads);
+        match &self.decoder {
+            Decoder::Mlp { l2, l3 } => {
+                l2.forward(t, n, &f.heads[h.dec..], wh, &mut f.tmp, hid);
+                elu(&mut f.tmp[..n * hid]);
+                l3.forward(t, n, &f.tmp, hid, obs, o);
+            }
+            Decoder::Conv { deconvs } => {
+                let [d1, d2, d3] = &**deconvs;
+                for i in 0..n {
+                    let src = &f.heads[i * wh + h.dec..i * wh + h.dec + h.dec_w];
+                    f.img_a[i * h.dec_w..(i + 1) * h.dec_w].copy_from_slice(src);
+                }
+                d1.forward(t, n, &f.img_a, &mut f.cols, Layout::Hwc, &mut f.img_b);
+                elu(&mut f.img_b[..n * d1.g.out_len()]);
+                d2.forward(t, n, &f.img_b, &mut f.cols, Layout::Hwc, &mut f.img_a);
+                elu(&mut f.img_a[..n * d2.g.out_len()]);
+                d3.forward(t, n, &f.img_a, &mut f.cols, Layout::Chw, obs);
+            }
+        }
+        sigmoid(&mut obs[..n * o]);
+    }
+
+    /// Encoder and posterior from `obs: [n, O]` (CHW):
+    /// `emb = enc(obs)`, `post_probs = softmax_K(ELU(heads[:, post..] + emb @ post1_e) @ post2 + b)`,
+    /// `[n, V*K]`.
+    fn posterior(&self, f: &mut FastScratch, n: usize, obs: &[f32], post: &mut [f32]) {
+        let d = &self.dims;
+        let (t, hid) = (self.threads, self.hid);
+        match &self.encoder {
+            Encoder::Mlp { l1, l2 } => {
+                l1.forward(t, n, obs, d.obs_len, &mut f.tmp, hid);
+                elu(&mut f.tmp[..n * hid]);
+                l2.forward(t, n, &f.tmp, hid, &mut f.emb, d.embed);
+            }
+            Encoder::Conv { convs, out } => {
+                let [c1, c2, c3] = &**convs;
+                c1.forward(t, n, obs, Layout::Chw, &mut f.cols, &mut f.img_a);
+                elu(&mut f.img_a[..n * c1.g.out_len()]);
+                c2.forward(t, n, &f.img_a, Layout::Hwc, &mut f.cols, &mut f.img_b);
+                elu(&mut f.img_b[..n * c2.g.out_len()]);
+                c3.forward(t, n, &f.img_b, Layout::Hwc, &mut f.cols, &mut f.img_a);
+                elu(&mut f.img_a[..n * c3.g.out_len()]);
+                out.forward(t, n, &f.img_a, out.d_in, &mut f.emb, d.embed);
+            }
+        }
+        elu(&mut f.emb[..n * d.embed]);
+        let wh = self.heads.width;
+        let heads = &mut f.heads[self.heads.post..];
+        matmul(
+            t,
+            n,
+            hid,
+            d.embed,
+            heads,
+            wh,
+            true,
+            &f.emb,
+            d.embed,
+            &self.post1_e,
+            hid,
+        );
+        elu_rows(heads, wh, n, hid);
+        self.post2.forward(t, n, heads, wh, post, d.stoch());
+        softmax_groups_inplace(&mut post[..n * d.stoch()], d.latent_classes);
+    }
+}
+
+impl Imagination for FastModel {
+    fn dims(&self) -> Dims {
+        self.dims
+    }
+
+    fn observe(
+        &self,
+        belief: &mut Belief,
+        prev_action: Option<usize>,
+        obs: &[f32],
+        rng: &mut ChaCha8Rng,
+    ) -> Observed {
+        let d = self.dims;
+        let mut sc = Scratch::default();
+        let f = self.scratch(&mut sc, 1);
+        belief.h.resize(d.deter, 0.0);
+        belief.s.resize(d.latent_vars, 0);
+        let mut o = obs.to_vec();
+        o.resize(d.obs_len, 0.0);
+        match prev_action {
+            Some(a) => self.pre_step(f, 1, &belief.h, Some(&belief.s), Some(&[a]), false),
+            None => self.pre_step(f, 1, &belief.h, None, None, false),
+        }
+        self.gru(f, 1, &mut belief.h);
+        let mut prior_probs = vec![0.0; d.stoch()];
+        self.heads_and_prior(f, 1, &belief.h, &mut prior_probs);
+        let mut prior_sample = vec![0; d.latent_vars];
+        sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
+        let mut post_probs = vec![0.0; d.stoch()];
+        self.posterior(f, 1, &o, &mut post_probs);
+        let mut post_sample = vec![0; d.latent_vars];
+        sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
+        belief.s.copy_from_slice(&post_sample);
+        Observed {
+            prior_probs,
+            post_probs,
+            prior_sample,
+            post_sample,
+        }
+    }
+
+    fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
+        let mut r = Rollouts::copies(belief, n);
+        self.scratch(&mut r.scratch, n);
+        r
+    }
+
+    /// Per step, for `N` rollouts: the pre-step block from `(h, s, a)`, the ensemble from it,
+    /// the GRU to `h'`, the heads from `h'`, the prior and its sample `s'`, decoder and reward
+    /// heads from `(h', s')`, the re-encoded decoder mean and the posterior (outputs not in
+    /// `out.needs` are skipped). A rollout without an action (`actions` shorter than `N`) steps
+    /// with the zero action vector.
+    fn step(
+        &self,
+        r: &mut Rollouts,
+        actions: &[usize],
+        rng: &mut ChaCha8Rng,
+        out: &mut ImaginedStep,
+    ) {
+        let d = self.dims;
+        let n = r.n;
+        let (hid, he, hd, v) = (self.hid, self.ens_hid, d.deter, d.latent_vars);
+        out.resize(&d, n);
+        r.h.resize(n * hd, 0.0);
+        r.s.resize(n * v, 0);
+        let mut scratch = std::mem::take(&mut r.scratch);
+        let f = self.scratch(&mut scratch, n);
+        let t = self.threads;
+
+        // Ensemble members from (h, s, a): l1 (fused in pre), l2, out.
+        self.pre_step(f, n, &r.h, Some(&r.s), Some(actions), true);
+        let wpre = hid + d.ensemble * he;
+        let mh = d.ensemble * he;
+        for (m, (l2, l3)) in self.ens2.iter().zip(&self.ens3).enumerate() {
+            l2.forward(
+                t,
+                n,
+                &f.pre[hid + m * he..],
+                wpre,
+                &mut f.ens2[m * he..],
+                mh,
+            );
+            elu_rows(&mut f.ens2[m * he..], mh, n, he);
+            let dst = &mut out.ensemble_pred[m * n * d.embed..];
+            l3.forward(t, n, &f.ens2[m * he..], mh, dst, d.embed);
+        }
+
+        // h' and the prior; s' ~ p(s'|h').
+        self.gru(f, n, &mut r.h);
+        self.heads_and_prior(f, n, &r.h, &mut out.prior_probs);
+        sample_categorical(
+            &out.prior_probs[..n * d.stoch()],
+            d.latent_classes,
+            rng,
+            &mut out.sample[..n * v],
+        );
+        r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
+
+        // Decoder and reward first layers: add the latent rows of dec1 | reward1.
+        let needs = out.needs;
+        let decode = needs.observation || needs.posterior;
+        let h = self.heads;
+        let wh = h.width;
+        let c0 = if decode { h.dec } else { h.reward };
+        let c1 = if needs.reward { h.post } else { h.reward };
+        if c1 > c0 {
+            let ws = h.dec_w + hid;
+            let heads_s = &self.heads_s[c0 - h.dec..];
+            gather_add(
+                &mut f.heads[c0..],
+                wh,
+                &r.s[..n * v],
+                v,
+                d.latent_classes,
+                heads_s,
+                ws,
+                c1 - c0,
+            );
+        }
+        if decode && matches!(self.decoder, Decoder::Mlp { .. }) {
+            elu_rows(&mut f.heads[h.dec..], wh, n, h.dec_w);
+        }
+        if needs.reward {
+            elu_rows(&mut f.heads[h.reward..], wh, n, hid);
+            self.reward2.forward(
+                t,
+                n,
+                &f.heads[h.reward..],
+                wh,
+                &mut out.reward_probs,
+                d.reward_cats,
+            );
+            softmax_groups_inplace(&mut out.reward_probs[..n * d.reward_cats], d.reward_cats);
+        }
+        if decode {
+            self.decode(f, n, &mut out.obs_probs);
+        }
+        // Posterior from re-encoding the decoder mean.
+        if needs.posterior {
+            self.posterior(f, n, &out.obs_probs[..n * d.obs_len], &mut out.post_probs);
+        }
+        r.scratch = scratch;
+    }
+}
