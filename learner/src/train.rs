@@ -340,7 +340,15 @@ impl Trainer {
         cfg.validate().map_err(ModelError::Config)?;
         let device = device.clone().autodiff();
         let init_seed = rng::stream_seed(seed, 0, 2, Purpose::Train);
-        let model = Rssm::with_seed(model_cfg, dims, &device, init_seed)?;
+        let mut model = Rssm::with_seed(model_cfg, dims, &device, init_seed)?;
+        if cfg.post_init_gain != 1.0 {
+            // W_post2 <- gain * W_post2 (a new leaf; the parameter id is kept).
+            let id = model.post2.weight.id;
+            let w = model.post2.weight.val().detach();
+            let mut scaled = Param::from_tensor(w.mul_scalar(cfg.post_init_gain).detach());
+            scaled.id = id;
+            model.post2.weight = scaled;
+        }
         let mut ens = Ids::default();
         model.ensemble.visit(&mut ens);
         let mut all = Ids::default();
@@ -766,5 +774,71 @@ mod tests {
         assert!((n1 - before).abs() < 1e-3 * before);
         let n2 = clip_global_norm(&m, &mut grads, 1e9);
         assert!((n2 - 1.0).abs() < 1e-3, "norm after clipping: {n2}");
+    }
+
+    #[test]
+    fn the_image_loss_alone_reaches_the_encoder_through_the_latent_samples() {
+        // Only the reconstruction term: the encoder is reached solely through the
+        // straight-through posterior samples (it feeds nothing else of the image loss).
+        let cfg = TrainConfig {
+            kl_scale: 0.0,
+            reward_scale: 0.0,
+            ..tiny_train()
+        };
+        let dev = Device::flex().autodiff();
+        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let batch = replay
+            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
+        let g = l.model.backward();
+        let norm = |w: &Param<Tensor<2>>| {
+            pepper_shared::model::loss::tensor_values(w.val().grad(&g).unwrap())
+                .iter()
+                .map(|x| x * x)
+                .sum::<f32>()
+                .sqrt()
+        };
+        let enc = m.enc_mlp.as_ref().unwrap();
+        for (name, w) in [
+            ("enc.l1", &enc.l1.weight),
+            ("enc.l2", &enc.l2.weight),
+            ("post1", &m.post1.weight),
+            ("post2", &m.post2.weight),
+        ] {
+            assert!(norm(w) > 1e-4, "{name}: no gradient from the image loss");
+        }
+        // The prior is not part of the image loss.
+        assert!(m.prior2.weight.val().grad(&g).is_none_or(|t| {
+            pepper_shared::model::loss::tensor_values(t)
+                .iter()
+                .all(|x| *x == 0.0)
+        }));
+    }
+
+    #[test]
+    fn the_posterior_init_gain_scales_only_the_posterior_logits() {
+        let dev = Device::flex();
+        let plain = Trainer::new(&tiny_model(), corridor_dims(), &tiny_train(), 7, &dev).unwrap();
+        let cfg = TrainConfig {
+            post_init_gain: 20.0,
+            ..tiny_train()
+        };
+        let gained = Trainer::new(&tiny_model(), corridor_dims(), &cfg, 7, &dev).unwrap();
+        let vals = |t: Tensor<2>| pepper_shared::model::loss::tensor_values(t);
+        let (a, b) = (plain.model(), gained.model());
+        for (x, y) in vals(a.post2.weight.val())
+            .iter()
+            .zip(vals(b.post2.weight.val()))
+        {
+            assert!((20.0 * x - y).abs() < 1e-5 * (1.0 + y.abs()));
+        }
+        assert_eq!(vals(a.prior2.weight.val()), vals(b.prior2.weight.val()));
+        assert_eq!(a.post2.weight.id, b.post2.weight.id);
+        // The gained model still trains.
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let mut gained = gained;
+        assert!(gained.step(&replay).unwrap().total.is_finite());
     }
 }

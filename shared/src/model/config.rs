@@ -169,6 +169,11 @@ pub struct TrainConfig {
     /// Scale of the reward-category log-likelihood in the loss (DreamerV2's reward loss
     /// scale; 1 is the plain ELBO).
     pub reward_scale: f64,
+    /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
+    /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
+    /// of the observation instead of near-uniform noise, so the decoder can use them from the
+    /// first update (1 = plain Glorot).
+    pub post_init_gain: f64,
     /// Free nats: each balanced KL term is `max(mean KL, free_nats)`.
     pub free_nats: f64,
     /// Random-policy episodes collected for training.
@@ -203,6 +208,7 @@ impl Default for TrainConfig {
             kl_balance: 0.8,
             kl_scale: 1.0,
             reward_scale: 1.0,
+            post_init_gain: 1.0,
             free_nats: 1.0,
             collect_episodes: 1000,
             episode_len: 100,
@@ -235,6 +241,7 @@ impl TrainConfig {
         float_in("train.kl_balance", self.kl_balance, 0.0, 1.0)?;
         float_in("train.kl_scale", self.kl_scale, 0.0, 1e6)?;
         float_in("train.reward_scale", self.reward_scale, 0.0, 1e6)?;
+        float_in("train.post_init_gain", self.post_init_gain, 1e-6, 1e6)?;
         float_in("train.free_nats", self.free_nats, 0.0, 1e6)?;
         in_range(
             "train.collect_episodes",
