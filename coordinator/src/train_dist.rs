@@ -7,7 +7,8 @@
 //! coordinator: <runtime.runs_dir>/<name>-train-<time>-<pid>/ (config.toml, run.json, traces/)
 //!   spawn  pepper __train-learner --run-dir DIR          output: the terminal (progress bar)
 //!   spawn  pepper __collector --run-dir DIR --index i    output: traces/actor-i.stderr
-//!   rounds: Assignment { actor i, agents = the next <= 16/N missing episode indices, epoch }
+//!   once the learner reports Ready (its subscriber exists), rounds:
+//!           Assignment { actor i, agents = the next <= 16/N missing episode indices, epoch }
 //!           until the learner's status reports every index 0..train.collect_episodes
 //!           (a round that stalls for ROUND_TIMEOUT is assigned again: lost or rejected
 //!           episodes are collected again, duplicates are acknowledged and dropped)
@@ -263,6 +264,8 @@ fn drive(
     let mut last_progress = Instant::now();
     let started = Instant::now();
     let mut collected_reported = false;
+    // Episodes sent before the learner subscribes would be lost: no round before it is ready.
+    let mut learner_ready = false;
     loop {
         if cancel.is_cancelled() {
             bail!("interrupted");
@@ -278,7 +281,7 @@ fn drive(
         // A new round once the last one is in (or has stalled).
         let round_done = round.iter().all(|e| have.contains(e));
         let stalled = last_progress.elapsed() >= ROUND_TIMEOUT;
-        if (round_done || stalled) && (have.len() as u32) < total {
+        if learner_ready && (round_done || stalled) && (have.len() as u32) < total {
             if stalled && !round_done {
                 tracing::warn!(
                     epoch,
@@ -310,6 +313,13 @@ fn drive(
         let Some(msg) = msg else { continue };
         match msg {
             Incoming::Status(s) if s.role == Role::Learner => match s.event {
+                StatusEvent::Ready => {
+                    if !learner_ready {
+                        tracing::info!("learner ready; collection starts");
+                    }
+                    learner_ready = true;
+                    last_progress = Instant::now();
+                }
                 StatusEvent::EpisodeDone { agent, .. } => {
                     if have.insert(agent) {
                         last_progress = Instant::now();
@@ -478,6 +488,8 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
     let (_cfg, inputs, mut endpoint, cancel) = open_role(dir, role)?;
     let device = crate::train_cmd::device_for(&args.backend)?;
     tracing::info!(pid = std::process::id(), "training learner started");
+    // Its subscriber exists now: the coordinator starts the collection rounds.
+    endpoint.send(&status(role, StatusEvent::Ready, Counters::default()))?;
     let total = inputs.train.collect_episodes;
     let obs_len = train::input_dims(&inputs.env)?.obs_len();
     let mut slots: Vec<Option<Episode>> = vec![None; total];
