@@ -260,6 +260,7 @@ pub fn run_in_process(
                     &LearnerOptions {
                         heartbeat,
                         restarts: 0,
+                        republish_idle: pepper_learner::role::REPUBLISH_IDLE,
                     },
                 )
             })?;

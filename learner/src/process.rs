@@ -224,6 +224,7 @@ pub fn run_process(args: &LearnerArgs) -> anyhow::Result<LearnerOutcome> {
     let opts = LearnerOptions {
         heartbeat,
         restarts: args.restarts,
+        republish_idle: crate::role::REPUBLISH_IDLE,
     };
     let outcome = match manifest.hold {
         Some(hold) => {

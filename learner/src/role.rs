@@ -55,7 +55,14 @@ pub struct LearnerOptions {
     pub heartbeat: Duration,
     /// Restarts of this role so far (reported in counters).
     pub restarts: u32,
+    /// With work left and no history for this long, the snapshot is published again, so an
+    /// actor that joined after a forged or corrupt snapshot displaced the real one in the model
+    /// channel's history still gets its model ([`REPUBLISH_IDLE`] by default).
+    pub republish_idle: Duration,
 }
+
+/// Default [`LearnerOptions::republish_idle`].
+pub const REPUBLISH_IDLE: Duration = Duration::from_secs(30);
 
 /// Runs the learner until a Stop arrives. `run_dir` holds the checkpoints and records (restored
 /// from, if present); `snapshot` is the frozen world model published to the actors.
@@ -100,7 +107,18 @@ pub fn run_learner(
     );
     let mut finished_sent = false;
     let mut next_beat = Instant::now();
+    let mut last_history = Instant::now();
     loop {
+        if !outcome.all_done && last_history.elapsed() >= opts.republish_idle {
+            // Actors ignore a version they hold; one that has no model yet takes it.
+            endpoint.publish_snapshot(snapshot)?;
+            tracing::info!(
+                idle_s = last_history.elapsed().as_secs_f64(),
+                version = snapshot.version,
+                "no history for a while: snapshot published again"
+            );
+            last_history = Instant::now();
+        }
         if Instant::now() >= next_beat {
             seq += 1;
             endpoint.send(&Message::Heartbeat(Heartbeat {
@@ -132,6 +150,7 @@ pub fn run_learner(
         let Some(incoming) = incoming else { continue };
         match incoming {
             Incoming::History(h) => {
+                last_history = Instant::now();
                 let result = {
                     let _span = tracing::info_span!("update", agent = h.agent, episode = h.episode)
                         .entered();
@@ -214,4 +233,59 @@ pub fn run_learner(
         }
     }
     Ok(outcome)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pepper_shared::protocol::{Stop, StopReason};
+    use pepper_shared::transport::TransportSettings;
+    use pepper_shared::transport::in_process::InProcessTransport;
+
+    #[test]
+    fn an_idle_learner_publishes_its_snapshot_again_for_actors_without_a_model() {
+        let cfg = ExperimentConfig::from_toml_str(
+            "name = \"t\"\n[agent]\nepisodes = 2\nsteps = 3\n",
+            "test",
+            &[],
+        )
+        .expect("config");
+        let dims = PrefDims {
+            reward_cats: 4,
+            latent_vars: 1,
+            latent_classes: 16,
+        };
+        let transport = InProcessTransport::new(TransportSettings::new("t", 1, 1)).expect("t");
+        let mut learner_ep = transport.open(Role::Learner).expect("learner");
+        let mut actor = transport.open(Role::Actor(0)).expect("actor");
+        let mut coordinator = transport.open(Role::Coordinator).expect("coordinator");
+        let snapshot = ModelSnapshot::new(1, vec![7u8; 64]);
+        let opts = LearnerOptions {
+            heartbeat: Duration::from_millis(20),
+            restarts: 0,
+            republish_idle: Duration::from_millis(100),
+        };
+        std::thread::scope(|scope| {
+            let learner =
+                scope.spawn(|| run_learner(&cfg, dims, None, &snapshot, &mut learner_ep, &opts));
+            // No history ever arrives: the snapshot keeps coming, every republish_idle.
+            let mut snapshots = 0;
+            let until = Instant::now() + Duration::from_secs(20);
+            while snapshots < 3 && Instant::now() < until {
+                if let Ok(Some(Incoming::Snapshot(s))) = actor.recv(Duration::from_millis(50)) {
+                    assert_eq!(s.version, 1);
+                    assert_eq!(&s.bytes[..], &[7u8; 64][..]);
+                    snapshots += 1;
+                }
+            }
+            coordinator
+                .send(&Message::Stop(Stop {
+                    reason: StopReason::Finished,
+                }))
+                .expect("stop");
+            let outcome = learner.join().expect("learner thread").expect("learner");
+            assert_eq!(outcome.applied, 0);
+            assert!(snapshots >= 3, "{snapshots} snapshots");
+        });
+    }
 }
