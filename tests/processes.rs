@@ -368,6 +368,13 @@ fn an_interrupted_sweep_resumes_from_the_checkpoints_with_identical_results_besi
         "{}",
         run.context()
     );
+    assert!(
+        run.output_text().contains(&format!(
+            "{HOLD} of {TOTAL} episodes are saved; continue with: pepper sweep --resume"
+        )),
+        "{}",
+        run.context()
+    );
     assert_eq!(run.applied() as u64, HOLD);
     assert!(run.leftovers().is_empty(), "{:#?}", run.leftovers());
 

@@ -184,7 +184,16 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         if done > 0 {
             println!("{done} of {total} episodes done; continuing from the learner's checkpoints");
         }
-        let stats = execute(&cfg, &dir, &manifest, args.in_process, args.quiet, done)?;
+        let stats = execute(&cfg, &dir, &manifest, args.in_process, args.quiet, done).inspect_err(
+            |_| {
+                // What is applied is checkpointed: say how to go on.
+                eprintln!(
+                    "{} of {total} episodes are saved; continue with: pepper sweep --resume {}",
+                    episodes_done(&dir, &cfg),
+                    dir.display()
+                );
+            },
+        )?;
         println!(
             "{} episodes, {} agent-steps in {:.1} s ({:.1} agent-steps/s)",
             stats.episodes.saturating_sub(done),
