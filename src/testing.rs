@@ -9,18 +9,16 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use pepper_actor::model::planning_model;
+use pepper_actor::model::{LakeTabular, planning_model};
 use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_coordinator::supervise::RuntimeReport;
 use pepper_learner::process::pref_dims;
 use pepper_learner::store::EpisodeRecord;
 use pepper_shared::config::ExperimentConfig;
-use pepper_shared::infer::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::{HOLD_RELEASE_FILE, ModelKind};
 use pepper_shared::transport::TransportSettings;
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
-use rand_chacha::ChaCha8Rng;
 
 /// The 4x4 map of the tiny config.
 pub const MAP: [&str; 4] = ["SFFF", "FHFH", "FFFU", "HFFG"];
@@ -67,55 +65,10 @@ seeds = 2
 
 /// The tabular planning model of [`MAP`] (the runtime's [`ModelKind::Tabular`] model of the
 /// tiny config), reading the agent plane of FrozenLake observations.
-#[derive(Debug, Clone)]
-pub struct LakeTabular {
-    inner: pepper_actor::model::LakeTabular,
-}
-
-impl LakeTabular {
-    /// The tabular model of [`MAP`].
-    pub fn new() -> Self {
-        match pepper_actor::model::LakeTabular::from_map(&MAP) {
-            Ok(inner) => Self { inner },
-            Err(e) => panic!("the tiny map is valid: {e}"),
-        }
-    }
-}
-
-impl Default for LakeTabular {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Imagination for LakeTabular {
-    fn dims(&self) -> Dims {
-        self.inner.dims()
-    }
-
-    /// `obs`: `[5 * 16]` FrozenLake planes; the agent plane is passed on.
-    fn observe(
-        &self,
-        belief: &mut Belief,
-        prev_action: Option<usize>,
-        obs: &[f32],
-        rng: &mut ChaCha8Rng,
-    ) -> Observed {
-        self.inner.observe(belief, prev_action, obs, rng)
-    }
-
-    fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
-        self.inner.begin(belief, n)
-    }
-
-    fn step(
-        &self,
-        r: &mut Rollouts,
-        actions: &[usize],
-        rng: &mut ChaCha8Rng,
-        out: &mut ImaginedStep,
-    ) {
-        self.inner.step(r, actions, rng, out)
+pub fn lake_tabular() -> LakeTabular {
+    match LakeTabular::from_map(&MAP) {
+        Ok(m) => m,
+        Err(e) => panic!("the tiny map is valid: {e}"),
     }
 }
 

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use pepper::testing::{LakeTabular, tiny_config};
+use pepper::testing::{lake_tabular, tiny_config};
 use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_learner::store::{EpisodeRecord, PrefDims};
 use pepper_shared::infer::Imagination;
@@ -21,7 +21,7 @@ fn run(actors: u32) -> (tempfile::TempDir, BTreeMap<u32, Vec<EpisodeRecord>>) {
         latent_classes: 16,
     };
     let factory = |_: &ModelSnapshot| -> Result<Box<dyn Imagination>, String> {
-        Ok(Box::new(LakeTabular::new()))
+        Ok(Box::new(lake_tabular()))
     };
     let stats = run_in_process(
         &cfg,

@@ -38,17 +38,9 @@ impl LakeTabular {
 
     /// The tabular model of the config's fixed FrozenLake map (`env.frozen_lake.map`).
     pub fn from_config(cfg: &ExperimentConfig) -> Result<Self, String> {
-        if cfg.env.kind != EnvKind::FrozenLake {
-            return Err("the tabular model needs env.kind = \"frozen_lake\"".into());
-        }
-        let map = cfg
-            .env
-            .frozen_lake
-            .map
-            .as_ref()
-            .ok_or("the tabular model needs a fixed map (env.frozen_lake.map)")?;
-        let rows: Vec<&str> = map.iter().map(String::as_str).collect();
-        Self::from_map(&rows).map_err(|e| e.to_string())
+        Ok(Self {
+            inner: TabularModel::from_env(&cfg.env)?,
+        })
     }
 
     /// The wrapped tabular model.

@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Parser;
 use pepper_shared::config::ExperimentConfig;
-use pepper_shared::env::{EnvKind, env_spec};
+use pepper_shared::env::env_spec;
 use pepper_shared::infer::Imagination;
 use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::{EpisodeHistory, Message, ModelSnapshot, Role};
@@ -66,19 +66,7 @@ pub fn pref_dims(kind: ModelKind, cfg: &ExperimentConfig) -> Result<PrefDims, St
             })
         }
         ModelKind::Tabular => {
-            if cfg.env.kind != EnvKind::FrozenLake {
-                return Err("the tabular model needs env.kind = \"frozen_lake\"".into());
-            }
-            let map = cfg
-                .env
-                .frozen_lake
-                .map
-                .as_ref()
-                .ok_or("the tabular model needs a fixed map (env.frozen_lake.map)")?;
-            let rows: Vec<&str> = map.iter().map(String::as_str).collect();
-            let d = TabularModel::from_map(&rows)
-                .map_err(|e| e.to_string())?
-                .dims();
+            let d = TabularModel::from_env(&cfg.env)?.dims();
             Ok(PrefDims {
                 reward_cats: d.reward_cats,
                 latent_vars: d.latent_vars,

@@ -51,6 +51,21 @@ pub struct TabularModel {
 }
 
 impl TabularModel {
+    /// The model of an environment config's fixed FrozenLake map (`env.frozen_lake.map`); the
+    /// error says which setting is missing.
+    pub fn from_env(env: &crate::env::EnvConfig) -> Result<Self, String> {
+        if env.kind != crate::env::EnvKind::FrozenLake {
+            return Err("the tabular model needs env.kind = \"frozen_lake\"".into());
+        }
+        let map = env
+            .frozen_lake
+            .map
+            .as_ref()
+            .ok_or("the tabular model needs a fixed map (env.frozen_lake.map)")?;
+        let rows: Vec<&str> = map.iter().map(String::as_str).collect();
+        Self::from_map(&rows).map_err(|e| e.to_string())
+    }
+
     /// A model of a FrozenLake-style map (rows of `S F H U G`: start and frozen are category 0,
     /// hole 1, sub-goal `U` 2, goal 3), 4 reward categories, no ensemble disagreement, 5 members
     /// with 4-dimensional predictions.
