@@ -170,10 +170,8 @@ pub fn run_distributed(
         }
     };
     let mut endpoint = transport.open(Role::Coordinator)?;
-    let program = std::env::var_os("PEPPER_BIN")
-        .map(PathBuf::from)
-        .map_or_else(std::env::current_exe, Ok)
-        .context("locating the pepper binary")?;
+    let opts = crate::supervise::SuperviseOptions::current_exe()?;
+    let program = opts.program;
     let mut children: Vec<(Role, Child)> = Vec::new();
     let result = (|| -> anyhow::Result<()> {
         children.push((
@@ -196,7 +194,7 @@ pub fn run_distributed(
     if let Err(e) = endpoint.send(&Message::Stop(Stop { reason })) {
         tracing::warn!(error = %e, "cannot send stop");
     }
-    let reaped = reap(&mut children, Duration::from_secs(10));
+    let reaped = reap(&mut children, opts.stop_timeout);
     drop(endpoint);
     transport.cleanup_stale()?;
     if !transport.remove_run_residue()? {
