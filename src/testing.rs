@@ -9,12 +9,13 @@ use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use pepper_actor::model::{LakeTabular, planning_model};
+use pepper_actor::model::planning_model;
 use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_coordinator::supervise::RuntimeReport;
 use pepper_learner::process::pref_dims;
 use pepper_learner::store::EpisodeRecord;
 use pepper_shared::config::ExperimentConfig;
+use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::{HOLD_RELEASE_FILE, ModelKind};
 use pepper_shared::transport::TransportSettings;
@@ -63,12 +64,12 @@ seeds = 2
     }
 }
 
-/// The tabular planning model of [`MAP`] (the runtime's [`ModelKind::Tabular`] model of the
-/// tiny config), reading the agent plane of FrozenLake observations.
-pub fn lake_tabular() -> LakeTabular {
-    match LakeTabular::from_map(&MAP) {
+/// The tabular planning model of the tiny config (the runtime's [`ModelKind::Tabular`] model:
+/// it reads the agent's cell and the tiles of [`MAP`] from FrozenLake observations).
+pub fn lake_tabular() -> TabularModel {
+    match TabularModel::from_env(&tiny_config().env) {
         Ok(m) => m,
-        Err(e) => panic!("the tiny map is valid: {e}"),
+        Err(e) => panic!("the tiny lake is valid: {e}"),
     }
 }
 

@@ -3,101 +3,18 @@
 //!
 //! - [`ModelKind::Snapshot`]: [`load_planning_model`] turns the trained world model's snapshot
 //!   into the fast batched inference.
-//! - [`ModelKind::Tabular`]: [`LakeTabular`], the tabular grid model of the run's fixed FrozenLake
-//!   map, wired to FrozenLake observations; needs no training (tests, debugging).
+//! - [`ModelKind::Tabular`]: [`TabularModel::from_env`], a perfect model of FrozenLake that reads
+//!   the agent's cell and the current map from each observation; needs no training (tests, and
+//!   runs that separate preference learning from world-model learning).
 
 use burn::tensor::Device;
 use pepper_shared::config::{Backend, ExperimentConfig};
-use pepper_shared::env::{EnvConfig, EnvKind, make_env};
 use pepper_shared::infer::fast::FastModel;
-use pepper_shared::infer::tabular::{TabularError, TabularModel};
-use pepper_shared::infer::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
-use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, Snapshot};
+use pepper_shared::infer::tabular::TabularModel;
+use pepper_shared::infer::{Dims, Imagination};
+use pepper_shared::model::{InputDims, ModelConfig, Snapshot, input_dims};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::ModelKind;
-use rand_chacha::ChaCha8Rng;
-
-/// FrozenLake observation plane holding the agent (planes: frozen, hole, sub-goal, goal, agent).
-const AGENT_PLANE: usize = 4;
-
-/// [`TabularModel`] of a FrozenLake map that reads the agent plane of FrozenLake observations.
-///
-/// Latent state = the agent's cell (`V = 1`, `K = W*H`), reward categories = tile categories.
-#[derive(Debug, Clone)]
-pub struct LakeTabular {
-    inner: TabularModel,
-}
-
-impl LakeTabular {
-    /// The tabular model of `rows` (`S F H U G` letters).
-    pub fn from_map(rows: &[&str]) -> Result<Self, TabularError> {
-        Ok(Self {
-            inner: TabularModel::from_map(rows)?,
-        })
-    }
-
-    /// The tabular model of the config's fixed FrozenLake map (`env.frozen_lake.map`).
-    pub fn from_config(cfg: &ExperimentConfig) -> Result<Self, String> {
-        Ok(Self {
-            inner: TabularModel::from_env(&cfg.env)?,
-        })
-    }
-
-    /// The wrapped tabular model.
-    pub fn inner(&self) -> &TabularModel {
-        &self.inner
-    }
-}
-
-impl Imagination for LakeTabular {
-    fn dims(&self) -> Dims {
-        self.inner.dims()
-    }
-
-    /// `obs`: `[5 * W*H]` FrozenLake planes; the agent plane (plane 4) is passed on.
-    fn observe(
-        &self,
-        belief: &mut Belief,
-        prev_action: Option<usize>,
-        obs: &[f32],
-        rng: &mut ChaCha8Rng,
-    ) -> Observed {
-        let cells = self.inner.cells();
-        let plane = obs
-            .get(AGENT_PLANE * cells..(AGENT_PLANE + 1) * cells)
-            .unwrap_or(obs);
-        self.inner.observe(belief, prev_action, plane, rng)
-    }
-
-    fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
-        self.inner.begin(belief, n)
-    }
-
-    fn step(
-        &self,
-        r: &mut Rollouts,
-        actions: &[usize],
-        rng: &mut ChaCha8Rng,
-        out: &mut ImaginedStep,
-    ) {
-        self.inner.step(r, actions, rng, out)
-    }
-}
-
-/// The world model's input sizes for an environment: observation shape, actions, categories and
-/// the encoder kind (MLP for FrozenLake's binary map, convolutional for TileWorld's RGB view).
-pub fn input_dims(env: &EnvConfig) -> Result<InputDims, String> {
-    let e = make_env(env, 0, 0).map_err(|e| e.to_string())?;
-    Ok(InputDims {
-        obs_shape: e.obs_shape(),
-        num_actions: e.num_actions(),
-        reward_cats: e.num_categories(),
-        encoder: match env.kind {
-            EnvKind::FrozenLake => EncoderKind::Mlp,
-            EnvKind::TileWorld => EncoderKind::Conv,
-        },
-    })
-}
 
 /// The planner's view of a model's sizes.
 pub fn planning_dims(model: &ModelConfig, input: &InputDims) -> Dims {
@@ -135,7 +52,7 @@ pub fn load_planning_model(
     snapshot: &ModelSnapshot,
     cfg: &ExperimentConfig,
 ) -> Result<Box<dyn Imagination>, String> {
-    let input = input_dims(&cfg.env)?;
+    let input = input_dims(&cfg.env, &cfg.model).map_err(|e| e.to_string())?;
     let dev = device(cfg.runtime.backend)?;
     let rssm =
         Snapshot::decode(&snapshot.bytes, &cfg.model, input, &dev).map_err(|e| e.to_string())?;
@@ -153,13 +70,14 @@ pub fn planning_model(
 ) -> Result<Box<dyn Imagination>, String> {
     match kind {
         ModelKind::Snapshot => load_planning_model(snapshot, cfg),
-        ModelKind::Tabular => Ok(Box::new(LakeTabular::from_config(cfg)?)),
+        ModelKind::Tabular => Ok(Box::new(TabularModel::from_env(&cfg.env)?)),
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use pepper_shared::infer::Belief;
 
     fn cfg(map: Option<&str>) -> ExperimentConfig {
         let map = map.map_or(String::new(), |m| format!("map = [{m}]"));
@@ -170,28 +88,46 @@ mod tests {
     }
 
     #[test]
-    fn tabular_model_follows_the_config_map() {
-        let c = cfg(Some("\"SFFF\", \"FHFH\", \"FFFH\", \"HFFG\""));
-        let m = planning_model(ModelKind::Tabular, &ModelSnapshot::new(1, vec![1u8]), &c).unwrap();
-        let d = m.dims();
-        assert_eq!((d.latent_vars, d.latent_classes, d.reward_cats), (1, 16, 4));
-        assert!(LakeTabular::from_config(&cfg(None)).is_err());
+    fn the_tabular_model_is_sized_by_the_lake_with_or_without_a_fixed_map() {
+        for c in [
+            cfg(Some("\"SFFF\", \"FHFH\", \"FFFH\", \"HFFG\"")),
+            cfg(None),
+        ] {
+            let m =
+                planning_model(ModelKind::Tabular, &ModelSnapshot::new(1, vec![1u8]), &c).unwrap();
+            let d = m.dims();
+            assert_eq!((d.latent_vars, d.latent_classes, d.reward_cats), (1, 16, 4));
+            assert_eq!((d.deter, d.obs_len), (16, 80));
+        }
     }
 
     #[test]
-    fn observe_reads_the_agent_plane() {
-        let m = LakeTabular::from_map(&["SF", "FG"]).unwrap();
-        // Planes of 4 cells each; the agent stands on cell 3.
-        let mut obs = vec![0f32; 5 * 4];
-        obs[4 * 4 + 3] = 1.0;
-        obs[0] = 1.0; // the frozen plane must be ignored
-        let mut belief = Belief {
-            h: vec![],
-            s: vec![0],
-        };
+    fn the_tabular_model_reads_the_agent_and_the_tiles_of_real_observations() {
+        // A volatile random 4x4 lake: after every step the belief holds the agent's cell and
+        // the category of every tile of the map on display, also across map changes.
+        let mut c = cfg(None);
+        c.env.volatility_every = 2;
+        let m = planning_model(ModelKind::Tabular, &ModelSnapshot::new(1, vec![1u8]), &c).unwrap();
+        let mut env = pepper_shared::env::make_env(&c.env, 3, 0).unwrap();
+        let mut belief = Belief::initial(&m.dims());
         let mut rng = pepper_shared::rng::stream(1, 0, 0, pepper_shared::rng::Purpose::Latent);
-        let o = m.observe(&mut belief, None, &obs, &mut rng);
-        assert_eq!(o.post_sample, vec![3]);
+        let mut step = env.reset(0);
+        let mut prev = None;
+        let mut changes = 0;
+        for t in 0..12 {
+            m.observe(&mut belief, prev, &step.obs, &mut rng);
+            let cell = step.position[1] as usize * 4 + step.position[0] as usize;
+            assert_eq!(belief.s, vec![cell as u16], "step {t}");
+            assert_eq!(belief.h[cell] as usize, step.category, "step {t}");
+            for (i, &cat) in belief.h.iter().enumerate() {
+                assert_eq!(step.obs[cat as usize * 16 + i], 1.0, "step {t} cell {i}");
+            }
+            let a = t % 4;
+            prev = Some(a);
+            step = env.step(a);
+            changes += usize::from(step.map_changed);
+        }
+        assert!(changes >= 4, "the lake changed {changes} times");
     }
 
     #[test]

@@ -37,9 +37,10 @@ use pepper_shared::transport::bench::{W3Options, W3Transport, bench_w3};
 use rand::Rng;
 use serde::Serialize;
 
-use crate::model::{input_dims, load_planning_model, pref_dims};
+use crate::model::{load_planning_model, pref_dims};
 use crate::run::{InProcessOptions, RunStats, run_in_process};
 use crate::supervise::run_processes;
+use pepper_shared::model::input_dims;
 
 /// Arguments of `pepper bench`.
 #[derive(Debug, Clone, clap::Args)]
@@ -540,7 +541,7 @@ heartbeat_ms = 200
 
 /// A seeded untrained world model of `cfg`'s shape, as snapshot bytes.
 pub fn w4_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<Vec<u8>> {
-    let input = input_dims(&cfg.env).map_err(anyhow::Error::msg)?;
+    let input = input_dims(&cfg.env, &cfg.model)?;
     let rssm = Rssm::with_seed(&cfg.model, input, &Device::flex(), cfg.seed)?;
     Ok(Snapshot::encode(&rssm, &cfg.model, input)?)
 }
@@ -857,14 +858,14 @@ fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
 
 fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     use pepper_learner::collect::{Replay, collect};
-    use pepper_learner::train::{Trainer, input_dims};
+    use pepper_learner::train::Trainer;
     use pepper_shared::model::{ModelConfig, TrainConfig};
     let env = EnvConfig {
         volatility_every: 5,
         random_start: Some(true),
         ..EnvConfig::default()
     };
-    let dims = input_dims(&env)?;
+    let dims = input_dims(&env, &ModelConfig::default())?;
     let replay = Replay::new(collect(&env, 0, 0, 0, 40, 100)?);
     let train = TrainConfig::default();
     let mut trainer = Trainer::new(

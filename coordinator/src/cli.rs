@@ -83,7 +83,7 @@ pub struct ProcessesArgs {
     /// Actor processes; default: the config's, else one per core.
     #[arg(long)]
     pub actors: Option<u32>,
-    /// Planning model: `tabular` (FrozenLake fixed map, no training) or `snapshot`.
+    /// Planning model: `tabular` (perfect FrozenLake model, no training) or `snapshot`.
     #[arg(long, default_value = "tabular", value_parser = parse_model_kind)]
     pub model: ModelKind,
     /// World-model snapshot file (model `snapshot`); `tabular` writes a marker file.

@@ -6,11 +6,10 @@
 //! re-exported here under the names the coordinator's commands use:
 //!
 //! - [`load_planning_model`]: the trained world model's snapshot -> fast batched inference;
-//! - [`LakeTabular`]: the tabular stand-in of [`ModelKind::Tabular`];
+//! - [`TabularModel`]: the perfect FrozenLake model of [`ModelKind::Tabular`];
 //! - [`planning_model`]: the model of a run's [`ModelKind`].
 
-pub use pepper_actor::model::{
-    LakeTabular, device, input_dims, load_planning_model, planning_dims, planning_model,
-};
+pub use pepper_actor::model::{device, load_planning_model, planning_dims, planning_model};
 pub use pepper_learner::process::pref_dims;
+pub use pepper_shared::infer::tabular::TabularModel;
 pub use pepper_shared::runtime::ModelKind;

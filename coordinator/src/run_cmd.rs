@@ -76,9 +76,10 @@ pub struct SweepArgs {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
-    /// Planning model: `snapshot` (the config's world model) or `tabular` (FrozenLake with a
-    /// fixed map, no training; tests and debugging).
-    #[arg(long, hide = true, default_value = "snapshot", value_parser = crate::cli::parse_model_kind)]
+    /// Planning model: `snapshot` (the config's trained world model) or `tabular` (a perfect
+    /// FrozenLake model that reads the agent's cell and the map from each observation; no
+    /// training, it separates preference learning from world-model learning).
+    #[arg(long, default_value = "snapshot", value_parser = crate::cli::parse_model_kind)]
     pub model: ModelKind,
     /// Run id (default: `<name>-<UTC time>-<pid>`); names the directory under `runtime.runs_dir`.
     #[arg(long, hide = true, conflicts_with = "resume")]

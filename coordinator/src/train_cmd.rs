@@ -198,7 +198,7 @@ pub fn run_with(
     let prefix = prefix(inputs);
     let snap_path = snapshot_path(inputs);
     let quality_path = quality::with_suffix(&prefix, ".quality.json");
-    let dims = train::input_dims(&inputs.env)?;
+    let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
 
     if snap_path.exists() && !force {
         let model = Snapshot::read_file(&snap_path, &inputs.model, dims, device)

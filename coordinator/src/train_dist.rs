@@ -489,7 +489,7 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
     // Its subscriber exists now: the coordinator starts the collection rounds.
     endpoint.send(&status(role, StatusEvent::Ready, Counters::default()))?;
     let total = inputs.train.collect_episodes;
-    let obs_len = train::input_dims(&inputs.env)?.obs_len();
+    let obs_len = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?.obs_len();
     let mut slots: Vec<Option<Episode>> = vec![None; total];
     let mut have = 0usize;
     let mut counters = Counters::default();

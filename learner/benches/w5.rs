@@ -4,8 +4,9 @@
 use burn::tensor::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
 use pepper_learner::collect::{Replay, collect};
-use pepper_learner::train::{Trainer, input_dims};
+use pepper_learner::train::Trainer;
 use pepper_shared::env::EnvConfig;
+use pepper_shared::model::input_dims;
 use pepper_shared::model::{ModelConfig, TrainConfig};
 
 fn w5(c: &mut Criterion) {
@@ -14,7 +15,7 @@ fn w5(c: &mut Criterion) {
         random_start: Some(true),
         ..EnvConfig::default()
     };
-    let dims = input_dims(&env).expect("the default FrozenLake builds");
+    let dims = input_dims(&env, &ModelConfig::default()).expect("the default FrozenLake builds");
     let replay = Replay::new(collect(&env, 0, 0, 0, 40, 100).expect("collection"));
     let train = TrainConfig::default();
     let mut trainer = Trainer::new(&ModelConfig::default(), dims, &train, 0, &Device::flex())

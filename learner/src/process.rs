@@ -53,7 +53,7 @@ pub struct LearnerCli {
     pub args: LearnerArgs,
 }
 
-/// The preference sizes of a run: reward categories from the environment (or the tabular map),
+/// The preference sizes of a run: reward categories from the environment (or the tabular model),
 /// latent variables and classes from the model config (tabular: one variable, one class per cell).
 pub fn pref_dims(kind: ModelKind, cfg: &ExperimentConfig) -> Result<PrefDims, String> {
     match kind {
@@ -293,7 +293,14 @@ mod tests {
                 latent_classes: c.model.latent_classes
             }
         );
-        assert!(pref_dims(ModelKind::Tabular, &cfg(false)).is_err());
+        // Without a fixed map the lake's size decides; TileWorld has no tabular model.
+        assert_eq!(
+            pref_dims(ModelKind::Tabular, &cfg(false)).unwrap(),
+            pref_dims(ModelKind::Tabular, &c).unwrap()
+        );
+        let mut tw = cfg(false);
+        tw.env.kind = pepper_shared::env::EnvKind::TileWorld;
+        assert!(pref_dims(ModelKind::Tabular, &tw).is_err());
     }
 
     fn history(agent: u32, episode: u32) -> EpisodeHistory {

@@ -749,6 +749,7 @@ mod tests {
             embed: 16,
             ensemble: 2,
             ensemble_hidden: 16,
+            encoder: None,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],

@@ -22,12 +22,12 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
-use pepper_shared::env::{EnvConfig, EnvError, EnvKind, make_env};
+use pepper_shared::env::{EnvConfig, EnvError};
 use pepper_shared::model::loss::{
     balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices,
 };
 use pepper_shared::model::rssm::OneHotLatent;
-use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, ModelError, Rssm, TrainConfig};
+use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
 use pepper_shared::rng::{self, Purpose};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -97,20 +97,6 @@ impl TrainInputs {
         env.random_start = Some(false);
         env
     }
-}
-
-/// The input sizes of the model for the environment `cfg`.
-pub fn input_dims(cfg: &EnvConfig) -> Result<InputDims, EnvError> {
-    let env = make_env(cfg, 0, 0)?;
-    Ok(InputDims {
-        obs_shape: env.obs_shape(),
-        num_actions: env.num_actions(),
-        reward_cats: env.num_categories(),
-        encoder: match cfg.kind {
-            EnvKind::FrozenLake => EncoderKind::Mlp,
-            EnvKind::TileWorld => EncoderKind::Conv,
-        },
-    })
 }
 
 /// Why training failed.
@@ -567,7 +553,7 @@ pub fn train_world_model_on(
     inputs.validate()?;
     let tc = &inputs.train;
     let env = inputs.train_env();
-    let dims = input_dims(&env)?;
+    let dims = input_dims(&env, &inputs.model)?;
     let t0 = Instant::now();
     let (episodes, collected_s) = match data {
         Some(d) => d,
@@ -693,6 +679,7 @@ fn scaled(l: &Losses, f: f32) -> Losses {
 mod tests {
     use super::*;
     use crate::collect::tests::corridor_episodes;
+    use pepper_shared::model::EncoderKind;
     use rand::SeedableRng;
 
     fn tiny_model() -> ModelConfig {
@@ -704,6 +691,7 @@ mod tests {
             embed: 16,
             ensemble: 2,
             ensemble_hidden: 16,
+            encoder: None,
         }
     }
 

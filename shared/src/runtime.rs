@@ -71,9 +71,10 @@ pub enum ModelKind {
     /// The trained world model: the snapshot holds its weights.
     #[default]
     Snapshot,
-    /// A tabular stand-in for FrozenLake with a fixed map (`env.frozen_lake.map`): latent state =
-    /// the agent's cell, no training needed; the snapshot bytes are only a marker. For tests and
-    /// debugging of the runtime.
+    /// A perfect model of FrozenLake ([`crate::infer::tabular::TabularModel::from_env`]): latent
+    /// state = the agent's cell, tiles read from each observation, no training needed; the
+    /// snapshot bytes are only a marker. For tests, and for runs that separate preference
+    /// learning from world-model learning.
     Tabular,
 }
 

@@ -244,11 +244,12 @@ mod tests {
     }
 
     fn compare(cfg: ModelConfig, obs_shape: [usize; 3], n: usize, steps: usize) {
-        let encoder = if obs_shape[0] == 3 {
+        // RGB images take the conv encoder unless the config names one (as `input_dims` does).
+        let encoder = cfg.encoder.unwrap_or(if obs_shape[0] == 3 {
             EncoderKind::Conv
         } else {
             EncoderKind::Mlp
-        };
+        });
         let input = InputDims {
             obs_shape,
             num_actions: 4,
@@ -373,6 +374,7 @@ mod tests {
             embed: 5,
             ensemble: 3,
             ensemble_hidden: 4,
+            encoder: None,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -453,13 +455,14 @@ mod tests {
             embed: 5,
             ensemble: 3,
             ensemble_hidden: 4,
+            encoder: None,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
 
-    #[test]
-    fn fast_equals_burn_conv() {
-        let cfg = ModelConfig {
+    /// A small model for the conv encoder tests.
+    fn small_conv(encoder: Option<EncoderKind>) -> ModelConfig {
+        ModelConfig {
             latent_vars: 4,
             latent_classes: 6,
             deter: 9,
@@ -467,8 +470,19 @@ mod tests {
             embed: 5,
             ensemble: 2,
             ensemble_hidden: 4,
-        };
-        compare(cfg, [3, 16, 16], 5, 3);
+            encoder,
+        }
+    }
+
+    #[test]
+    fn fast_equals_burn_conv() {
+        compare(small_conv(None), [3, 16, 16], 5, 3);
+    }
+
+    #[test]
+    fn fast_equals_burn_conv_on_frozen_lake_planes() {
+        // `model.encoder = "conv"` on FrozenLake's five 16x16 planes.
+        compare(small_conv(Some(EncoderKind::Conv)), [5, 16, 16], 5, 3);
     }
 
     #[test]

@@ -8,6 +8,15 @@
 //! ambiguity), the reward category is the cell's tile category, and the ensemble's members
 //! disagree about the next cell with the variance configured for it (the parameter information
 //! gain of entering that cell).
+//!
+//! Two ways to know the tiles:
+//! - [`TabularModel::from_map`]: a fixed map; observations are the one-hot agent plane `[K]`.
+//! - [`TabularModel::lake`] (and [`TabularModel::from_env`]): a perfect model of FrozenLake that
+//!   reads the agent's cell *and* the current map from each observation (the five planes
+//!   `[5 * K]`: frozen, hole, sub-goal, goal, agent). The tile category of every cell is carried
+//!   in the deterministic state (`Hd = K`, `h[cell] = category`), so imagined steps score the map
+//!   the agent last saw, also after a map change (a volatile lake); imagination assumes the map
+//!   stays as seen. Imagined observations are the tile planes of that map plus the agent plane.
 
 use rand_chacha::ChaCha8Rng;
 
@@ -48,22 +57,47 @@ pub struct TabularModel {
     start: usize,
     members: usize,
     embed: usize,
+    /// Read the tiles from each observation's planes (carried in `h`) instead of the fixed map.
+    read_tiles: bool,
 }
 
+/// FrozenLake observation planes: frozen (and start), hole, sub-goal, goal, agent.
+const LAKE_PLANES: usize = 5;
+/// Index of the agent plane.
+const AGENT_PLANE: usize = 4;
+
 impl TabularModel {
-    /// The model of an environment config's fixed FrozenLake map (`env.frozen_lake.map`); the
-    /// error says which setting is missing.
+    /// The perfect model ([`TabularModel::lake`]) of an environment config's FrozenLake: its
+    /// side from the fixed map's rows and columns (`env.frozen_lake.map`) or from
+    /// `env.frozen_lake.size`; the error says why another environment has none.
     pub fn from_env(env: &crate::env::EnvConfig) -> Result<Self, String> {
         if env.kind != crate::env::EnvKind::FrozenLake {
-            return Err("the tabular model needs env.kind = \"frozen_lake\"".into());
+            return Err(format!(
+                "the tabular model needs env.kind = \"frozen_lake\", got {:?}",
+                env.kind.to_string()
+            ));
         }
-        let map = env
-            .frozen_lake
-            .map
-            .as_ref()
-            .ok_or("the tabular model needs a fixed map (env.frozen_lake.map)")?;
-        let rows: Vec<&str> = map.iter().map(String::as_str).collect();
-        Self::from_map(&rows).map_err(|e| e.to_string())
+        let (width, height) = match &env.frozen_lake.map {
+            Some(rows) => (rows.first().map_or(0, |r| r.chars().count()), rows.len()),
+            None => (env.frozen_lake.size, env.frozen_lake.size),
+        };
+        Self::lake(width, height).map_err(|e| e.to_string())
+    }
+
+    /// A perfect model of a `width x height` FrozenLake whose observations are the five planes
+    /// `[5 * K]`: the agent's cell and every tile are read from each observation (see the module
+    /// documentation), 4 reward categories, no ensemble disagreement, 5 members.
+    pub fn lake(width: usize, height: usize) -> Result<Self, TabularError> {
+        if width == 0 || height == 0 || width * height > usize::from(u16::MAX) {
+            return Err(TabularError::Map(format!(
+                "a {width}x{height} lake needs 1..=65535 cells"
+            )));
+        }
+        let row = "F".repeat(width);
+        let rows: Vec<&str> = (0..height).map(|_| row.as_str()).collect();
+        let mut m = Self::from_map(&rows)?;
+        m.read_tiles = true;
+        Ok(m)
     }
 
     /// A model of a FrozenLake-style map (rows of `S F H U G`: start and frozen are category 0,
@@ -108,6 +142,7 @@ impl TabularModel {
             start,
             members: 5,
             embed: 4,
+            read_tiles: false,
         })
     }
 
@@ -158,24 +193,69 @@ impl TabularModel {
         r * self.width + c
     }
 
-    /// The observation of the agent in `cell`: the one-hot agent plane `[K]`.
+    /// The observation of the agent in `cell`: the one-hot agent plane `[K]` for a fixed map;
+    /// for [`TabularModel::lake`] the five planes `[5 * K]` of the model's own tiles (all frozen
+    /// unless built otherwise) with the agent in `cell`.
     pub fn observation(&self, cell: usize) -> Vec<f32> {
-        let mut o = vec![0.0; self.cells()];
-        if let Some(x) = o.get_mut(cell) {
-            *x = 1.0;
+        let k = self.cells();
+        if !self.read_tiles {
+            let mut o = vec![0.0; k];
+            if let Some(x) = o.get_mut(cell) {
+                *x = 1.0;
+            }
+            return o;
+        }
+        let mut o = vec![0.0; LAKE_PLANES * k];
+        for (c, &cat) in self.categories.iter().enumerate() {
+            o[cat * k + c] = 1.0;
+        }
+        if cell < k {
+            o[AGENT_PLANE * k + cell] = 1.0;
         }
         o
     }
 
+    /// The agent plane of an observation (`[K]`).
+    fn agent_plane<'a>(&self, obs: &'a [f32]) -> &'a [f32] {
+        let k = self.cells();
+        if self.read_tiles {
+            obs.get(AGENT_PLANE * k..(AGENT_PLANE + 1) * k)
+                .unwrap_or(obs)
+        } else {
+            obs
+        }
+    }
+
     /// The cell an observation shows (argmax of the agent plane).
     fn cell_of(&self, obs: &[f32]) -> usize {
+        let plane = self.agent_plane(obs);
         let mut best = 0;
-        for (i, &x) in obs.iter().enumerate().take(self.cells()) {
-            if x > obs[best] {
+        for (i, &x) in plane.iter().enumerate().take(self.cells()) {
+            if x > plane[best] {
                 best = i;
             }
         }
         best
+    }
+
+    /// `h` of an observation: the tile category of every cell, `h[c] = p` for the first tile
+    /// plane `p` (frozen 0, hole 1, sub-goal 2, goal 3) set at `c`, else 0.
+    fn tiles_of(&self, obs: &[f32], h: &mut Vec<f32>) {
+        let k = self.cells();
+        h.clear();
+        h.extend((0..k).map(|c| {
+            (0..self.num_categories)
+                .find(|&p| obs.get(p * k + c).is_some_and(|&x| x > 0.5))
+                .unwrap_or(0) as f32
+        }));
+    }
+
+    /// The category of `cell` in rollout state `h` (`[K]` when reading tiles, else the map's).
+    fn category_in(&self, h: &[f32], cell: usize) -> usize {
+        match h.get(cell) {
+            Some(&c) if self.read_tiles => (c.max(0.0) as usize).min(self.num_categories - 1),
+            _ => self.category(cell),
+        }
     }
 
     /// Member `m`'s prediction value for entering `cell`: `(m - (M-1)/2) * sqrt(12 d / (M^2 - 1))`,
@@ -195,8 +275,12 @@ impl Imagination for TabularModel {
         Dims {
             latent_vars: 1,
             latent_classes: self.cells(),
-            deter: 0,
-            obs_len: self.cells(),
+            deter: if self.read_tiles { self.cells() } else { 0 },
+            obs_len: if self.read_tiles {
+                LAKE_PLANES * self.cells()
+            } else {
+                self.cells()
+            },
             num_actions: 4,
             reward_cats: self.num_categories,
             ensemble: self.members,
@@ -205,7 +289,8 @@ impl Imagination for TabularModel {
     }
 
     /// The prior is one-hot on the transition of the belief's cell (uniform on the first step),
-    /// the posterior one-hot on the observed cell; both are sampled (one uniform each).
+    /// the posterior one-hot on the observed cell; both are sampled (one uniform each). Reading
+    /// tiles, the new belief's `h` is the observed map's categories.
     fn observe(
         &self,
         belief: &mut Belief,
@@ -229,7 +314,11 @@ impl Imagination for TabularModel {
         sample_categorical(&prior_probs, k, rng, &mut prior_sample);
         let mut post_sample = vec![0u16];
         sample_categorical(&post_probs, k, rng, &mut post_sample);
-        belief.h.clear();
+        if self.read_tiles {
+            self.tiles_of(obs, &mut belief.h);
+        } else {
+            belief.h.clear();
+        }
         belief.s = post_sample.clone();
         Observed {
             prior_probs,
@@ -240,8 +329,15 @@ impl Imagination for TabularModel {
     }
 
     fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
+        let h = if self.read_tiles && belief.h.len() == self.cells() {
+            belief.h.clone()
+        } else if self.read_tiles {
+            self.categories.iter().map(|&c| c as f32).collect()
+        } else {
+            Vec::new()
+        };
         let b = Belief {
-            h: Vec::new(),
+            h,
             s: vec![belief.s.first().copied().unwrap_or(0)],
         };
         Rollouts::copies(&b, n)
@@ -256,17 +352,29 @@ impl Imagination for TabularModel {
     ) {
         let d = self.dims();
         let (n, k, e) = (r.n, self.cells(), self.embed);
+        let (hd, o) = (d.deter, d.obs_len);
         out.resize(&d, n);
         r.s.resize(n, 0);
+        r.h.resize(n * hd, 0.0);
         out.prior_probs.fill(0.0);
         out.obs_probs.fill(0.0);
         out.reward_probs.fill(0.0);
         for i in 0..n {
+            let h = &r.h[i * hd..(i + 1) * hd];
             let from = usize::from(r.s[i]).min(k - 1);
             let to = self.next_cell(from, actions.get(i).copied().unwrap_or(usize::MAX));
             out.prior_probs[i * k + to] = 1.0;
-            out.obs_probs[i * k + to] = 1.0;
-            out.reward_probs[i * d.reward_cats + self.category(to)] = 1.0;
+            let obs = &mut out.obs_probs[i * o..(i + 1) * o];
+            if self.read_tiles {
+                // The tile planes of the map in h, then the agent plane.
+                for c in 0..k {
+                    obs[self.category_in(h, c) * k + c] = 1.0;
+                }
+                obs[AGENT_PLANE * k + to] = 1.0;
+            } else {
+                obs[to] = 1.0;
+            }
+            out.reward_probs[i * d.reward_cats + self.category_in(h, to)] = 1.0;
             for m in 0..self.members {
                 let at = (m * n + i) * e;
                 out.ensemble_pred[at..at + e].fill(self.member_value(m, to));
@@ -329,5 +437,74 @@ mod tests {
         assert!((parameter_info_gain(&out.ensemble_pred, 5, 2, 0) - 2.0).abs() < 1e-5);
         assert_eq!(parameter_info_gain(&out.ensemble_pred, 5, 2, 1), 0.0);
         assert_eq!(out.post_probs, out.prior_probs);
+    }
+
+    /// Five planes of a 2x2 lake with the given tile categories and the agent on `agent`.
+    fn planes(cats: [usize; 4], agent: usize) -> Vec<f32> {
+        let mut o = vec![0f32; 5 * 4];
+        for (c, &cat) in cats.iter().enumerate() {
+            o[cat * 4 + c] = 1.0;
+        }
+        o[4 * 4 + agent] = 1.0;
+        o
+    }
+
+    #[test]
+    fn a_lake_model_reads_the_agent_and_the_current_map_from_each_observation() {
+        let m = TabularModel::lake(2, 2).unwrap();
+        let d = m.dims();
+        assert_eq!((d.latent_classes, d.deter, d.obs_len), (4, 4, 20));
+        let mut rng = stream(0, 0, 0, Purpose::Misc);
+        let mut b = Belief::initial(&d);
+        // Map 1: a hole right of the start; the agent on cell 0.
+        let o = m.observe(&mut b, None, &planes([0, 1, 0, 3], 0), &mut rng);
+        assert_eq!(o.post_sample, vec![0]);
+        assert_eq!(b.h, vec![0.0, 1.0, 0.0, 3.0]);
+        let mut r = m.begin(&b, 2);
+        let mut out = ImaginedStep::new(&d, 2);
+        m.step(&mut r, &[2, 1], &mut rng, &mut out);
+        assert_eq!(r.s, vec![1, 2]);
+        assert_eq!(
+            &out.reward_probs[..4],
+            &[0.0, 1.0, 0.0, 0.0],
+            "RIGHT enters the hole"
+        );
+        assert_eq!(&out.reward_probs[4..], &[1.0, 0.0, 0.0, 0.0]);
+        // The imagined observation: the tile planes of the map seen plus the agent plane.
+        let mut want = planes([0, 1, 0, 3], 1);
+        assert_eq!(&out.obs_probs[..20], &want[..]);
+        // Map 2 (a volatile lake changed): the sub-goal is now where the hole was.
+        m.observe(&mut b, Some(1), &planes([0, 2, 1, 3], 2), &mut rng);
+        assert_eq!(b.s, vec![2]);
+        let mut r = m.begin(&b, 1);
+        let mut out = ImaginedStep::new(&d, 1);
+        m.step(&mut r, &[3], &mut rng, &mut out);
+        assert_eq!(r.s, vec![0]);
+        m.step(&mut r, &[2], &mut rng, &mut out);
+        assert_eq!(
+            &out.reward_probs[..],
+            &[0.0, 0.0, 1.0, 0.0],
+            "now a sub-goal"
+        );
+        want = planes([0, 2, 1, 3], 1);
+        assert_eq!(&out.obs_probs[..], &want[..]);
+        assert_eq!(m.observation(3), planes([0, 0, 0, 0], 3));
+    }
+
+    #[test]
+    fn from_env_sizes_the_lake_from_the_map_or_the_size() {
+        let mut env = crate::env::EnvConfig::default();
+        env.frozen_lake.size = 6;
+        env.frozen_lake.map = None;
+        assert_eq!(TabularModel::from_env(&env).unwrap().cells(), 36);
+        env.frozen_lake.map = Some(vec!["SFF".into(), "FHG".into()]);
+        let m = TabularModel::from_env(&env).unwrap();
+        assert_eq!((m.cells(), m.dims().obs_len), (6, 30));
+        env.kind = crate::env::EnvKind::TileWorld;
+        assert!(
+            TabularModel::from_env(&env)
+                .unwrap_err()
+                .contains("frozen_lake")
+        );
     }
 }

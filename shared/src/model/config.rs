@@ -10,8 +10,8 @@ use crate::config::ConfigError;
 
 /// Architecture sizes of the RSSM (TOML section `[model]`).
 ///
-/// The encoder kind and the input sizes follow the environment (see
-/// [`InputDims`](super::InputDims)); only the learnt sizes live here.
+/// The input sizes follow the environment (see [`InputDims`](super::InputDims)); the
+/// encoder/decoder kind follows it too unless `encoder` names one.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
@@ -29,6 +29,11 @@ pub struct ModelConfig {
     pub ensemble: usize,
     /// He: hidden width of each ensemble member.
     pub ensemble_hidden: usize,
+    /// Observation encoder and decoder: `"mlp"` or `"conv"`; absent, the environment's default
+    /// (MLP for FrozenLake's binary planes, conv for TileWorld's RGB view). Left out of the
+    /// serialised form when absent, so the names of snapshots trained before it existed hold.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<super::EncoderKind>,
 }
 
 impl Default for ModelConfig {
@@ -41,6 +46,7 @@ impl Default for ModelConfig {
             embed: 200,
             ensemble: 5,
             ensemble_hidden: 200,
+            encoder: None,
         }
     }
 }

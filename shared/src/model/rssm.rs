@@ -756,6 +756,7 @@ mod tests {
             embed: 5,
             ensemble: 2,
             ensemble_hidden: 7,
+            encoder: None,
         }
     }
 
