@@ -270,9 +270,11 @@ impl Planner {
         );
         let mut rollouts = model.begin(belief, n);
         let mut out = ImaginedStep::new(&dims, n);
+        // H[p(o|h,s)] = 0 for a model whose observations are deterministic: no decoding needed.
+        let amb_is_zero = model.observations_are_deterministic();
         out.needs = Needs {
             posterior: want_sig,
-            observation: want_amb,
+            observation: want_amb && !amb_is_zero,
             reward: want_rew,
         };
         let mut g_sum = vec![0.0f32; n];
@@ -298,7 +300,7 @@ impl Planner {
                 if want_rew {
                     t.reward_utility = reward_utility(&out.reward_probs[i * c..(i + 1) * c], ln_c);
                 }
-                if want_amb {
+                if want_amb && !amb_is_zero {
                     t.ambiguity = ambiguity(&out.obs_probs[i * o..(i + 1) * o]);
                 }
                 if want_risk {
@@ -380,6 +382,7 @@ fn checked(l: &[f32], expected: usize) -> Result<&[f32], PlanError> {
 mod tests {
     use super::*;
     use crate::infer::tabular::TabularModel;
+    use crate::infer::{Dims, Rollouts};
     use crate::rng::{Purpose, stream};
 
     fn planner(objective: Objective, candidates: usize) -> Planner {
@@ -578,6 +581,62 @@ mod tests {
         );
         assert!(d.term_means.reward_utility.is_some() && d.term_means.ambiguity.is_none());
         assert_eq!(d.term_means.state_info_gain, Some(0.0));
+    }
+
+    /// The tabular model, but claiming a stochastic decoder: the planner decodes and computes
+    /// the ambiguity of every imagined observation.
+    struct Decoding(TabularModel);
+
+    impl Imagination for Decoding {
+        fn dims(&self) -> Dims {
+            self.0.dims()
+        }
+        fn observe(
+            &self,
+            belief: &mut Belief,
+            prev_action: Option<usize>,
+            obs: &[f32],
+            rng: &mut ChaCha8Rng,
+        ) -> crate::infer::Observed {
+            self.0.observe(belief, prev_action, obs, rng)
+        }
+        fn begin(&self, belief: &Belief, n: usize) -> Rollouts {
+            self.0.begin(belief, n)
+        }
+        fn step(
+            &self,
+            r: &mut Rollouts,
+            actions: &[usize],
+            rng: &mut ChaCha8Rng,
+            out: &mut ImaginedStep,
+        ) {
+            self.0.step(r, actions, rng, out)
+        }
+    }
+
+    #[test]
+    fn deterministic_observations_score_zero_ambiguity_without_decoding() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let mut d = vec![0.5 / 80.0; model.cells()];
+        d[2 * 9 + 4] = 0.5;
+        let prefs = PrefSample::state_from_probs(&d);
+        let p = planner(Objective::State, 64);
+        let belief = Belief {
+            h: vec![],
+            s: vec![model.start() as u16],
+        };
+        let plan = |m: &dyn Imagination| {
+            p.plan(m, &belief, &prefs, &mut stream(0, 0, 0, Purpose::Planner))
+                .unwrap()
+        };
+        let fast = plan(&model);
+        let decoded = plan(&Decoding(model.clone()));
+        assert_eq!(fast.term_means.ambiguity, Some(0.0));
+        // One-hot pixels: the decoded ambiguity is only the clamp's floor, the same for every
+        // candidate, so the choice does not change.
+        let floor = decoded.term_means.ambiguity.unwrap();
+        assert!(floor > 0.0 && floor < 0.05, "{floor}");
+        assert_eq!(fast.best_plan, decoded.best_plan);
     }
 
     #[test]

@@ -247,6 +247,13 @@ pub trait Imagination: Send + Sync {
         rng: &mut ChaCha8Rng,
         out: &mut ImaginedStep,
     );
+
+    /// Whether `p(o | h, s)` puts all its mass on one observation, so that the ambiguity
+    /// `H[p(o | h, s)]` of every imagined state is exactly 0 and `obs_probs` need not be
+    /// computed for it. A learnt decoder says `false` (the default).
+    fn observations_are_deterministic(&self) -> bool {
+        false
+    }
 }
 
 #[cfg(test)]

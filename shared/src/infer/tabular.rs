@@ -357,22 +357,26 @@ impl Imagination for TabularModel {
         r.s.resize(n, 0);
         r.h.resize(n * hd, 0.0);
         out.prior_probs.fill(0.0);
-        out.obs_probs.fill(0.0);
+        if out.needs.observation {
+            out.obs_probs.fill(0.0);
+        }
         out.reward_probs.fill(0.0);
         for i in 0..n {
             let h = &r.h[i * hd..(i + 1) * hd];
             let from = usize::from(r.s[i]).min(k - 1);
             let to = self.next_cell(from, actions.get(i).copied().unwrap_or(usize::MAX));
             out.prior_probs[i * k + to] = 1.0;
-            let obs = &mut out.obs_probs[i * o..(i + 1) * o];
-            if self.read_tiles {
-                // The tile planes of the map in h, then the agent plane.
-                for c in 0..k {
-                    obs[self.category_in(h, c) * k + c] = 1.0;
+            if out.needs.observation {
+                let obs = &mut out.obs_probs[i * o..(i + 1) * o];
+                if self.read_tiles {
+                    // The tile planes of the map in h, then the agent plane.
+                    for c in 0..k {
+                        obs[self.category_in(h, c) * k + c] = 1.0;
+                    }
+                    obs[AGENT_PLANE * k + to] = 1.0;
+                } else {
+                    obs[to] = 1.0;
                 }
-                obs[AGENT_PLANE * k + to] = 1.0;
-            } else {
-                obs[to] = 1.0;
             }
             out.reward_probs[i * d.reward_cats + self.category_in(h, to)] = 1.0;
             for m in 0..self.members {
@@ -383,6 +387,11 @@ impl Imagination for TabularModel {
         sample_categorical(&out.prior_probs, k, rng, &mut out.sample);
         out.post_probs.copy_from_slice(&out.prior_probs);
         r.s.copy_from_slice(&out.sample);
+    }
+
+    /// The imagined observation is the one-hot agent plane (and the known tiles): no ambiguity.
+    fn observations_are_deterministic(&self) -> bool {
+        true
     }
 }
 
