@@ -8,7 +8,8 @@
 //! coordinate(): assignments, progress; after every receive:
 //!     heartbeat/status -> latest counters of that process (rejections, episodes)
 //!     child exited (try_wait reaps it) or silent past runtime.deadline_ms (SIGKILL, reap):
-//!         cleanup_stale; respawn with --restarts n+1; an actor also gets its Assignment again
+//!         cleanup_stale; respawn with --restarts n+1 after a back-off of
+//!         restart_backoff * 2^n (at most MAX_BACKOFF); an actor also gets its Assignment again
 //!         with a higher epoch (the learner restores from its checkpoints and republishes the
 //!         snapshot and every agent's preferences); more than max_restarts -> fail
 //!     SIGINT/SIGTERM/SIGHUP -> stop with "interrupted"
@@ -47,6 +48,10 @@ use crate::run::{RunStats, agents_of, coordinate};
 
 /// Restarts allowed per role (the learner, each actor) before the run fails.
 pub const MAX_RESTARTS: u32 = 5;
+/// Wait before a role's first restart; it doubles with every further restart of that role.
+pub const RESTART_BACKOFF: Duration = Duration::from_millis(250);
+/// Longest wait before a restart.
+pub const MAX_BACKOFF: Duration = Duration::from_secs(8);
 /// Largest gap between two supervisor wake-ups counted as silence of the children.
 pub const MAX_TICK: Duration = Duration::from_millis(500);
 
@@ -63,6 +68,9 @@ pub struct SuperviseOptions {
     pub program: PathBuf,
     /// Restarts allowed per role.
     pub max_restarts: u32,
+    /// Wait before a role's first restart (doubled for every later one, at most
+    /// [`MAX_BACKOFF`]), so that a role failing at start-up does not use up its restarts at once.
+    pub restart_backoff: Duration,
     /// How long children get to exit after Stop before they are killed.
     pub stop_timeout: Duration,
 }
@@ -73,6 +81,7 @@ impl SuperviseOptions {
         Ok(Self {
             program: std::env::current_exe().context("locating the pepper executable")?,
             max_restarts: MAX_RESTARTS,
+            restart_backoff: RESTART_BACKOFF,
             stop_timeout: Duration::from_secs(10),
         })
     }
@@ -189,6 +198,13 @@ struct Slot {
     lives: Vec<Life>,
     exits: Vec<String>,
     silent_for: Duration,
+    /// When the ended process is started again (none while one runs).
+    respawn_at: Option<Instant>,
+}
+
+/// The wait before restart number `n + 1` of a role: `base * 2^n`, at most [`MAX_BACKOFF`].
+pub fn backoff(base: Duration, n: u32) -> Duration {
+    base.saturating_mul(1u32 << n.min(16)).min(MAX_BACKOFF)
 }
 
 impl Slot {
@@ -383,6 +399,10 @@ impl Supervisor<'_> {
         self.last_tick = now;
         for idx in 0..self.slots.len() {
             let slot = &mut self.slots[idx];
+            if slot.respawn_at.is_some_and(|at| at <= now) {
+                self.respawn(idx, endpoint)?;
+                continue;
+            }
             let Some(child) = slot.child.as_mut() else {
                 continue;
             };
@@ -407,7 +427,7 @@ impl Supervisor<'_> {
                 }
                 None => continue,
             };
-            self.restart(idx, how, endpoint)?;
+            self.restart(idx, how)?;
         }
         if self.dirty {
             self.write_report(RunState::Running, None)?;
@@ -415,13 +435,9 @@ impl Supervisor<'_> {
         Ok(())
     }
 
-    /// Slot `idx`'s process has ended (and was reaped): clean its resources and start another.
-    fn restart(
-        &mut self,
-        idx: usize,
-        how: String,
-        endpoint: &mut dyn Endpoint,
-    ) -> anyhow::Result<()> {
+    /// Slot `idx`'s process has ended (and was reaped): clean its resources and schedule another
+    /// after the back-off.
+    fn restart(&mut self, idx: usize, how: String) -> anyhow::Result<()> {
         let slot = &mut self.slots[idx];
         let role = slot.role;
         let pid = slot.pid().unwrap_or(0);
@@ -448,6 +464,16 @@ impl Supervisor<'_> {
             ),
             Err(e) => tracing::warn!(error = %e, "cannot clean stale nodes"),
         }
+        let wait = backoff(self.opts.restart_backoff, self.slots[idx].restarts);
+        tracing::info!(%role, wait_ms = wait.as_millis() as u64, "restarting after a back-off");
+        self.slots[idx].respawn_at = Some(Instant::now() + wait);
+        Ok(())
+    }
+
+    /// Starts slot `idx`'s process again (its back-off has passed); an actor gets its agents.
+    fn respawn(&mut self, idx: usize, endpoint: &mut dyn Endpoint) -> anyhow::Result<()> {
+        let role = self.slots[idx].role;
+        self.slots[idx].respawn_at = None;
         self.slots[idx].restarts += 1;
         self.spawn(idx)?;
         if let Role::Actor(actor) = role {
@@ -597,6 +623,7 @@ pub fn run_processes_with(
         lives: Vec::new(),
         exits: Vec::new(),
         silent_for: Duration::ZERO,
+        respawn_at: None,
     }];
     slots.extend((0..actors).map(|i| Slot {
         role: Role::Actor(i),
@@ -605,6 +632,7 @@ pub fn run_processes_with(
         lives: Vec::new(),
         exits: Vec::new(),
         silent_for: Duration::ZERO,
+        respawn_at: None,
     }));
     let mut sup = Supervisor {
         cfg,
@@ -702,6 +730,7 @@ mod tests {
             lives: vec![life(10, 4, 1), life(11, 3, 2)],
             exits: vec!["signal 9".into()],
             silent_for: Duration::ZERO,
+            respawn_at: None,
         };
         let r = slot.report();
         assert_eq!((r.episodes, r.rejected, r.restarts), (7, 3, 1));
@@ -760,5 +789,67 @@ mod tests {
         std::fs::write(&p, "one\nerror: two\n\n").unwrap();
         assert_eq!(last_line(&p).as_deref(), Some("error: two"));
         assert_eq!(last_line(&dir.path().join("missing")), None);
+    }
+
+    #[test]
+    fn restarts_back_off_exponentially_up_to_a_cap() {
+        let base = Duration::from_millis(250);
+        let waits: Vec<u128> = (0..7).map(|n| backoff(base, n).as_millis()).collect();
+        assert_eq!(waits, vec![250, 500, 1000, 2000, 4000, 8000, 8000]);
+        assert_eq!(backoff(base, u32::MAX), MAX_BACKOFF);
+        assert_eq!(backoff(Duration::ZERO, 3), Duration::ZERO);
+    }
+
+    #[test]
+    fn a_role_failing_at_start_up_backs_off_between_restarts_then_the_run_fails() {
+        // Children that exit at once (`false`): every role is restarted after 100 ms, then
+        // 200 ms, and the run gives up on the third exit of a role, not within a millisecond.
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = ExperimentConfig::from_toml_str(
+            "name = \"b\"\n[env]\nkind = \"frozen_lake\"\n[env.frozen_lake]\nsize = 4\n",
+            "test",
+            &[],
+        )
+        .unwrap();
+        let manifest = RunManifest {
+            run_id: format!("backoff-{}", std::process::id()),
+            actors: 1,
+            snapshot: PathBuf::from("model.snapshot"),
+            model: ModelKind::Tabular,
+            hold: None,
+        };
+        std::fs::write(dir.path().join("model.snapshot"), b"tabular\n").unwrap();
+        let opts = SuperviseOptions {
+            program: PathBuf::from("false"),
+            max_restarts: 2,
+            restart_backoff: Duration::from_millis(100),
+            stop_timeout: Duration::from_secs(2),
+        };
+        let t0 = Instant::now();
+        let err = run_processes_with(
+            &cfg,
+            dir.path(),
+            &manifest,
+            1,
+            &ProgressBar::hidden(),
+            &opts,
+        )
+        .unwrap_err();
+        let waited = t0.elapsed();
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains("ended 3 times") && msg.contains("giving up after 2 restarts"),
+            "{msg}"
+        );
+        assert!(waited >= Duration::from_millis(300), "{waited:?}");
+        let report = RuntimeReport::read(dir.path()).unwrap();
+        assert_eq!(report.state, RunState::Failed);
+        assert!(
+            report
+                .roles
+                .values()
+                .any(|r| r.restarts == 2 && r.exits.len() == 3),
+            "{report:?}"
+        );
     }
 }
