@@ -114,6 +114,43 @@ pub fn ensure_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<PathBuf> {
     }
 }
 
+/// What to tell a user whose world model misses the quality targets of its report
+/// (`<name>.quality.json` next to `<name>.snapshot`, written by `pepper train`); `None` when it
+/// meets them or there is no readable report (a snapshot from elsewhere).
+pub fn quality_warning(snapshot: &Path) -> Option<String> {
+    let stem = snapshot.to_str()?.strip_suffix(".snapshot")?;
+    let text = std::fs::read_to_string(format!("{stem}.quality.json")).ok()?;
+    let report: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let q = report.get("quality")?;
+    if q.pointer("/targets/all")?.as_bool()? {
+        return None;
+    }
+    let acc = |key: &str| {
+        q.pointer(&format!("/static_map/{key}"))
+            .and_then(|v| v.as_f64())
+    };
+    let mut parts = vec![
+        format!(
+            "posterior reward accuracy {:.2} (target 0.98)",
+            acc("posterior_reward_acc")?
+        ),
+        format!(
+            "1-step prior {:.2} (target 0.95)",
+            acc("prior_1step_reward_acc")?
+        ),
+    ];
+    if let Some(p) = acc("position_acc") {
+        parts.push(format!("agent position {p:.2} (target 0.95)"));
+    }
+    let name = snapshot.file_stem()?.to_string_lossy();
+    Some(format!(
+        "world model {name} misses its quality targets on held-out static maps: {}; the \
+         agents' preferences over its latent states may say little about where they are \
+         (FrozenLake: --model tabular plans with a perfect model)",
+        parts.join(", ")
+    ))
+}
+
 /// Reads a snapshot file into a message (version 1: the model is frozen for the whole run).
 pub fn read_snapshot(path: &Path) -> anyhow::Result<ModelSnapshot> {
     let bytes =
@@ -235,6 +272,10 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
             load_planning_model(&snapshot, &cfg).map_err(|e| {
                 anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
             })?;
+            if let Some(warning) = quality_warning(&path) {
+                tracing::warn!(snapshot = %path.display(), "{warning}");
+                eprintln!("warning: {warning}");
+            }
             Some(
                 std::path::absolute(&path)
                     .with_context(|| format!("resolving {}", path.display()))?,
@@ -429,6 +470,36 @@ fn process_alive(pid: u32) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_model_below_its_quality_targets_is_named_in_a_warning() {
+        let dir = tempfile::tempdir().unwrap();
+        let snap = dir.path().join("frozen-lake-00000000.snapshot");
+        let report = |all: bool, position: &str| {
+            format!(
+                "{{\"quality\": {{\"targets\": {{\"all\": {all}}}, \"static_map\": \
+                 {{\"posterior_reward_acc\": 0.803, \"prior_1step_reward_acc\": 0.799, \
+                 \"position_acc\": {position}}}}}}}"
+            )
+        };
+        let quality = dir.path().join("frozen-lake-00000000.quality.json");
+        assert_eq!(quality_warning(&snap), None, "no report, no warning");
+        std::fs::write(&quality, report(false, "0.004")).unwrap();
+        let w = quality_warning(&snap).unwrap();
+        assert!(w.contains("frozen-lake-00000000"), "{w}");
+        assert!(
+            w.contains("posterior reward accuracy 0.80 (target 0.98)"),
+            "{w}"
+        );
+        assert!(w.contains("agent position 0.00 (target 0.95)"), "{w}");
+        // TileWorld reports have no position.
+        std::fs::write(&quality, report(false, "null")).unwrap();
+        assert!(!quality_warning(&snap).unwrap().contains("position"));
+        std::fs::write(&quality, report(true, "0.99")).unwrap();
+        assert_eq!(quality_warning(&snap), None);
+        std::fs::write(&quality, "{ not json").unwrap();
+        assert_eq!(quality_warning(&snap), None);
+    }
 
     #[test]
     fn a_lock_is_exclusive_while_held_and_taken_over_when_stale() {
