@@ -119,6 +119,49 @@ pub enum TrainError {
         /// The loss value.
         loss: f32,
     },
+    /// The gradients were not finite for too many updates in a row (each was skipped).
+    #[error(
+        "training diverged at step {step}: {in_a_row} updates in a row had non-finite gradients \
+         (try a lower train.lr or train.grad_clip)"
+    )]
+    NonFiniteGradients {
+        /// Update index.
+        step: u64,
+        /// Consecutive skipped updates.
+        in_a_row: u32,
+    },
+}
+
+/// Updates in a row whose gradients may be non-finite (and are skipped) before training stops.
+pub const MAX_NON_FINITE_IN_A_ROW: u32 = 10;
+
+/// Keeps a non-finite gradient out of the parameters: Adam would turn one infinite element into
+/// NaN weights for good, and clipping cannot scale an infinite norm. An update whose model or
+/// ensemble gradient norm is not finite is skipped (the step counter still advances, so the
+/// minibatch sequence is unchanged); [`MAX_NON_FINITE_IN_A_ROW`] skips in a row stop training.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct GradGuard {
+    /// Updates skipped so far.
+    pub skipped: u64,
+    /// Of them, the current run of consecutive ones.
+    pub in_a_row: u32,
+}
+
+impl GradGuard {
+    /// Records the gradient norms of one update; `Ok(true)`: apply it, `Ok(false)`: skip it,
+    /// `Err(n)`: `n` non-finite updates in a row, stop.
+    pub fn admit(&mut self, norms: &[f32]) -> Result<bool, u32> {
+        if norms.iter().all(|n| n.is_finite()) {
+            self.in_a_row = 0;
+            return Ok(true);
+        }
+        self.skipped += 1;
+        self.in_a_row += 1;
+        if self.in_a_row >= MAX_NON_FINITE_IN_A_ROW {
+            return Err(self.in_a_row);
+        }
+        Ok(false)
+    }
 }
 
 /// Loss terms of one minibatch (means per step; `image` and `reward` are log-likelihoods).
@@ -312,6 +355,7 @@ pub struct Trainer {
     noise_rng: ChaCha8Rng,
     device: Device,
     step: u64,
+    guard: GradGuard,
 }
 
 impl Trainer {
@@ -352,6 +396,7 @@ impl Trainer {
             noise_rng: rng::stream(seed, 0, 1, Purpose::Train),
             device,
             step: 0,
+            guard: GradGuard::default(),
         })
     }
 
@@ -412,9 +457,30 @@ impl Trainer {
         let mut g_model = GradientsParams::from_params(&mut grads, &model, &self.model_ids);
         let mut g_ens = GradientsParams::from_params(&mut grads, &model, &self.ens_ids);
         losses.grad_norm = clip_global_norm(&model, &mut g_model, self.cfg.grad_clip);
-        clip_global_norm(&model, &mut g_ens, self.cfg.grad_clip);
-        let model = self.opt_model.step(self.cfg.lr, model, g_model);
-        let model = self.opt_ens.step(self.cfg.ensemble_lr, model, g_ens);
+        let ens_norm = clip_global_norm(&model, &mut g_ens, self.cfg.grad_clip);
+        let apply = match self.guard.admit(&[losses.grad_norm, ens_norm]) {
+            Ok(apply) => apply,
+            Err(in_a_row) => {
+                self.model = Some(model);
+                return Err(TrainError::NonFiniteGradients {
+                    step: self.step,
+                    in_a_row,
+                });
+            }
+        };
+        let model = if apply {
+            let model = self.opt_model.step(self.cfg.lr, model, g_model);
+            self.opt_ens.step(self.cfg.ensemble_lr, model, g_ens)
+        } else {
+            tracing::warn!(
+                step = self.step,
+                grad_norm = losses.grad_norm,
+                ensemble_grad_norm = ens_norm,
+                skipped = self.guard.skipped,
+                "non-finite gradient: update skipped"
+            );
+            model
+        };
         self.model = Some(model);
         self.step += 1;
         Ok(losses)
@@ -781,6 +847,28 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(sa, sb);
         assert_ne!(a, c);
+    }
+
+    #[test]
+    fn non_finite_gradients_are_skipped_until_too_many_in_a_row() {
+        let mut g = GradGuard::default();
+        assert_eq!(g.admit(&[3.0, 1.0]), Ok(true));
+        assert_eq!(g.admit(&[f32::INFINITY, 1.0]), Ok(false));
+        assert_eq!(g.admit(&[1.0, f32::NAN]), Ok(false));
+        assert_eq!(
+            g.admit(&[2.0, 2.0]),
+            Ok(true),
+            "a finite update ends the run"
+        );
+        assert_eq!((g.skipped, g.in_a_row), (2, 0));
+        for _ in 1..MAX_NON_FINITE_IN_A_ROW {
+            assert_eq!(g.admit(&[f32::NAN, 0.0]), Ok(false));
+        }
+        assert_eq!(
+            g.admit(&[f32::NAN, 0.0]),
+            Err(MAX_NON_FINITE_IN_A_ROW),
+            "the tenth in a row stops"
+        );
     }
 
     #[test]
