@@ -112,12 +112,17 @@ pub enum TrainError {
     #[error("no episode has {0} steps for a training window")]
     NoData(usize),
     /// A loss became NaN or infinite.
-    #[error("training diverged at step {step}: loss {loss}")]
+    #[error(
+        "training diverged at step {step}: loss {loss} (image {}, reward {}, kl {}, ensemble {})",
+        terms.image, terms.reward, terms.kl, terms.ensemble
+    )]
     Diverged {
         /// Update index.
         step: u64,
         /// The loss value.
         loss: f32,
+        /// Every term of that minibatch, to tell which one overflowed.
+        terms: Box<Losses>,
     },
     /// The gradients were not finite for too many updates in a row (each was skipped).
     #[error(
@@ -451,6 +456,7 @@ impl Trainer {
             return Err(TrainError::Diverged {
                 step: self.step,
                 loss,
+                terms: Box::new(losses),
             });
         }
         let mut grads = (l.model + l.ensemble).backward();
