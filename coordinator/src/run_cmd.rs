@@ -20,7 +20,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::train_cmd::QualityFile;
 use anyhow::{Context, bail};
+use pepper_learner::quality;
 use pepper_learner::train::TrainInputs;
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::EnvKind;
@@ -115,38 +117,42 @@ pub fn ensure_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<PathBuf> {
 }
 
 /// What to tell a user whose world model misses the quality targets of its report
-/// (`<name>.quality.json` next to `<name>.snapshot`, written by `pepper train`); `None` when it
-/// meets them or there is no readable report (a snapshot from elsewhere).
+/// (`<name>.quality.json` next to `<name>.snapshot`, a [`QualityFile`] written by `pepper
+/// train`); `None` when it meets them or there is no readable report (a snapshot from
+/// elsewhere).
 pub fn quality_warning(snapshot: &Path) -> Option<String> {
     let stem = snapshot.to_str()?.strip_suffix(".snapshot")?;
-    let text = std::fs::read_to_string(format!("{stem}.quality.json")).ok()?;
-    let report: serde_json::Value = serde_json::from_str(&text).ok()?;
-    let q = report.get("quality")?;
-    if q.pointer("/targets/all")?.as_bool()? {
+    let path = quality::with_suffix(Path::new(stem), ".quality.json");
+    let file: QualityFile = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    let q = &file.quality;
+    if q.targets.all {
         return None;
     }
-    let acc = |key: &str| {
-        q.pointer(&format!("/static_map/{key}"))
-            .and_then(|v| v.as_f64())
-    };
+    let s = &q.static_map;
     let mut parts = vec![
         format!(
-            "posterior reward accuracy {:.2} (target 0.98)",
-            acc("posterior_reward_acc")?
+            "posterior reward accuracy {:.2} (target {})",
+            s.posterior_reward_acc,
+            quality::TARGET_POSTERIOR_REWARD
         ),
         format!(
-            "1-step prior {:.2} (target 0.95)",
-            acc("prior_1step_reward_acc")?
+            "1-step prior {:.2} (target {})",
+            s.prior_1step_reward_acc,
+            quality::TARGET_PRIOR_REWARD
         ),
     ];
-    if let Some(p) = acc("position_acc") {
-        parts.push(format!("agent position {p:.2} (target 0.95)"));
+    if let Some(p) = s.position_acc {
+        parts.push(format!(
+            "agent position {p:.2} (target {})",
+            quality::TARGET_POSITION
+        ));
     }
-    let name = snapshot.file_stem()?.to_string_lossy();
     Some(format!(
-        "world model {name} misses its quality targets on held-out static maps: {}; the \
+        "world model {}-{} misses its quality targets on held-out static maps: {}; the \
          agents' preferences over its latent states may say little about where they are \
          (FrozenLake: --model tabular plans with a perfect model)",
+        file.name,
+        file.hash8,
         parts.join(", ")
     ))
 }
@@ -473,32 +479,76 @@ mod tests {
 
     #[test]
     fn a_model_below_its_quality_targets_is_named_in_a_warning() {
+        use pepper_learner::quality::{QualityReport, SettingQuality, Targets};
         let dir = tempfile::tempdir().unwrap();
-        let snap = dir.path().join("frozen-lake-00000000.snapshot");
-        let report = |all: bool, position: &str| {
-            format!(
-                "{{\"quality\": {{\"targets\": {{\"all\": {all}}}, \"static_map\": \
-                 {{\"posterior_reward_acc\": 0.803, \"prior_1step_reward_acc\": 0.799, \
-                 \"position_acc\": {position}}}}}}}"
-            )
+        let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/train-tiny.toml");
+        let inputs = crate::train_cmd::load_inputs(&tiny).unwrap();
+        let prefix = dir
+            .path()
+            .join(format!("{}-{}", inputs.name, inputs.hash8()));
+        let snap = quality::with_suffix(&prefix, ".snapshot");
+        let quality_path = quality::with_suffix(&prefix, ".quality.json");
+        let setting = |position: Option<f64>| SettingQuality {
+            setting: "static".into(),
+            volatility_every: 0,
+            episodes: 4,
+            steps_per_episode: 10,
+            posterior_reward_acc: 0.803,
+            prior_1step_reward_acc: 0.799,
+            prior_1step_mode_reward_acc: 0.799,
+            open_loop_reward_acc: vec![0.8],
+            open_loop_final_reward_acc: 0.8,
+            image_log_lik: -280.0,
+            pixel_acc: 0.9,
+            position_acc: position,
+            open_loop_position_acc: None,
+            kl: 1.0,
+            rollouts: 4,
         };
-        let quality = dir.path().join("frozen-lake-00000000.quality.json");
+        let write = |all: bool, position: Option<f64>| {
+            let targets = Targets {
+                posterior_reward: all,
+                prior_1step_reward: all,
+                position: all,
+                all,
+            };
+            let file = QualityFile {
+                name: inputs.name.clone(),
+                hash8: inputs.hash8(),
+                snapshot: snap.clone(),
+                training: None,
+                quality: QualityReport {
+                    static_map: setting(position),
+                    volatile: setting(position),
+                    targets,
+                    figures: vec![],
+                },
+                inputs: inputs.clone(),
+            };
+            std::fs::write(&quality_path, serde_json::to_string(&file).unwrap()).unwrap();
+        };
         assert_eq!(quality_warning(&snap), None, "no report, no warning");
-        std::fs::write(&quality, report(false, "0.004")).unwrap();
+        write(false, Some(0.004));
         let w = quality_warning(&snap).unwrap();
-        assert!(w.contains("frozen-lake-00000000"), "{w}");
+        let name = format!("{}-{}", inputs.name, inputs.hash8());
+        assert!(w.contains(&format!("world model {name} misses")), "{w}");
         assert!(
             w.contains("posterior reward accuracy 0.80 (target 0.98)"),
             "{w}"
         );
+        assert!(w.contains("1-step prior 0.80 (target 0.95)"), "{w}");
         assert!(w.contains("agent position 0.00 (target 0.95)"), "{w}");
         // TileWorld reports have no position.
-        std::fs::write(&quality, report(false, "null")).unwrap();
+        write(false, None);
         assert!(!quality_warning(&snap).unwrap().contains("position"));
-        std::fs::write(&quality, report(true, "0.99")).unwrap();
+        write(true, Some(0.99));
         assert_eq!(quality_warning(&snap), None);
-        std::fs::write(&quality, "{ not json").unwrap();
-        assert_eq!(quality_warning(&snap), None);
+        std::fs::write(&quality_path, "{ not json").unwrap();
+        assert_eq!(
+            quality_warning(&snap),
+            None,
+            "an unreadable report is no warning"
+        );
     }
 
     #[test]
