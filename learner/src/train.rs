@@ -6,6 +6,8 @@
 //! h_t   = gru(img_in(s_{t-1}, a_{t-1}), h_{t-1})      h_0 = 0, s_{-1} = 0, a_{-1} = 0
 //! s_t   = onehot(k ~ q(.|h_t, e_t)) + q - sg(q)        straight-through sample (Gumbel-max)
 //! image = mean_{t,b} sum_o ln Bernoulli(o | dec(h_t, s_t))
+//!         (fitted as sum_o w_o ln Bernoulli(..), w = agent_plane_scale on FrozenLake's agent
+//!          plane and 1 elsewhere, when `train.agent_plane_scale` is set)
 //! rew   = mean_{t,b} ln Cat(r_t | rew(h_t, s_t))
 //! kl    = a max(mean KL(sg(q)||p), free) + (1-a) max(mean KL(q||sg(p)), free),  p = p(.|h_t)
 //! loss  = -image - reward_scale * rew + kl_scale * kl
@@ -22,9 +24,10 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
+use pepper_shared::config::ConfigError;
 use pepper_shared::env::{EnvConfig, EnvError};
 use pepper_shared::model::loss::{
-    balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices,
+    balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices, weighted_bernoulli_log_lik,
 };
 use pepper_shared::model::rssm::OneHotLatent;
 use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
@@ -64,6 +67,16 @@ impl TrainInputs {
         self.env.validate().map_err(EnvError::from)?;
         self.model.validate().map_err(ModelError::Config)?;
         self.train.validate().map_err(ModelError::Config)?;
+        if let Some(w) = self.train.agent_plane_scale
+            && self.env.kind != pepper_shared::env::EnvKind::FrozenLake
+        {
+            return Err(ModelError::Config(ConfigError::new(
+                "train.agent_plane_scale",
+                w,
+                "only with env.kind = \"frozen_lake\" (its observation's agent plane)",
+            ))
+            .into());
+        }
         Ok(())
     }
 
@@ -264,11 +277,27 @@ fn elbo(
     let lat = OneHotLatent::new(&classes, t * b, v, k, Some(Tensor::cat(probs, 0)), dev);
     let prior = model.prior_logits(hs.clone());
 
-    let image = bernoulli_log_lik(model.decode_sparse(hs.clone(), &lat), obs).mean();
+    let logits = model.decode_sparse(hs.clone(), &lat);
+    // The fitted image term: with `agent_plane_scale` w (FrozenLake), the last of the five
+    // planes (the agent's cell) counts w times: sum_o w_o ln Bernoulli(o | dec); `image`
+    // stays the plain log-likelihood for the reports.
+    let (image, fit) = match cfg.agent_plane_scale {
+        Some(w) => {
+            let plane = o / pepper_shared::env::frozen_lake::NUM_PLANES;
+            let mut weights = vec![1f32; o];
+            weights[o - plane..].fill(w as f32);
+            let weights = Tensor::<1>::from_data(TensorData::new(weights, [o]), dev);
+            let fit = weighted_bernoulli_log_lik(logits.clone(), obs.clone(), weights).mean();
+            (bernoulli_log_lik(logits, obs).mean(), fit)
+        }
+        None => {
+            let image = bernoulli_log_lik(logits, obs).mean();
+            (image.clone(), image)
+        }
+    };
     let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats).mean();
     let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);
-    let total =
-        image.clone().neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
+    let total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
 
     // Ensemble: from sg(h_t, s_t) and a_t predict sg(e_{t+1}), t = 0..T-2.
     let n = (t - 1) * b;
@@ -788,6 +817,38 @@ mod tests {
     }
 
     #[test]
+    fn the_agent_plane_scale_is_frozen_lake_only_and_unset_keeps_snapshot_names() {
+        let mut inputs = TrainInputs {
+            name: "frozen-lake".into(),
+            seed: 3,
+            env: EnvConfig::default(),
+            model: tiny_model(),
+            train: tiny_train(),
+        };
+        assert_eq!(inputs.env.kind, pepper_shared::env::EnvKind::FrozenLake);
+        let unset = inputs.hash8();
+        let text = serde_json::to_string(&inputs.train).unwrap();
+        assert!(!text.contains("agent_plane_scale"), "{text}");
+        inputs.train.agent_plane_scale = Some(30.0);
+        inputs.validate().unwrap();
+        assert_ne!(
+            inputs.hash8(),
+            unset,
+            "a scale changes the weights, so the name"
+        );
+        inputs.train.agent_plane_scale = Some(-1.0);
+        let e = inputs.validate().unwrap_err().to_string();
+        assert!(e.contains("train.agent_plane_scale"), "{e}");
+        inputs.train.agent_plane_scale = Some(30.0);
+        inputs.env.kind = pepper_shared::env::EnvKind::TileWorld;
+        let e = inputs.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("train.agent_plane_scale") && e.contains("frozen_lake"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn the_loss_of_a_tiny_model_falls_on_a_tiny_data_set() {
         let replay = Replay::new(corridor_episodes(16, 16));
         let dev = Device::flex();
@@ -931,6 +992,37 @@ mod tests {
                 .iter()
                 .all(|x| *x == 0.0)
         }));
+    }
+
+    #[test]
+    fn the_agent_plane_scale_weights_only_the_last_plane_of_the_fitted_image_term() {
+        // Corridor observations: 12 values, so the "agent plane" is the last 12 / 5 = 2.
+        let dev = Device::flex();
+        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let batch = replay
+            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        let run = |scale: Option<f64>| {
+            let cfg = TrainConfig {
+                agent_plane_scale: scale,
+                ..tiny_train()
+            };
+            let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
+            (scalar(l.model), scalar(l.image))
+        };
+        let (plain, image) = run(None);
+        let (one, image1) = run(Some(1.0));
+        assert!((plain - one).abs() < 1e-4 * plain.abs(), "{plain} vs {one}");
+        assert_eq!(image, image1);
+        // The reported image term stays the plain log-likelihood; the loss moves by
+        // (w - 1) * (the last plane's log-likelihood), which is negative.
+        let (zero, image0) = run(Some(0.0));
+        let (three, image3) = run(Some(3.0));
+        assert_eq!((image0, image3), (image, image));
+        assert!(zero < plain && plain < three, "{zero} {plain} {three}");
+        let (d0, d3) = (plain - zero, three - plain);
+        assert!((d3 - 2.0 * d0).abs() < 1e-3 * d3, "{d0} {d3}");
     }
 
     #[test]

@@ -175,6 +175,11 @@ pub struct TrainConfig {
     /// Scale of the reward-category log-likelihood in the loss (DreamerV2's reward loss
     /// scale; 1 is the plain ELBO).
     pub reward_scale: f64,
+    /// FrozenLake only: weight of the agent plane's log-likelihood in the image term (the
+    /// last of the five observation planes, one pixel of `5 x size^2`). `None` (absent from
+    /// the serialised config, so snapshot names hold) is 1, the plain ELBO.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent_plane_scale: Option<f64>,
     /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
     /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
     /// of the observation instead of near-uniform noise, so the decoder can use them from the
@@ -214,6 +219,7 @@ impl Default for TrainConfig {
             kl_balance: 0.8,
             kl_scale: 1.0,
             reward_scale: 1.0,
+            agent_plane_scale: None,
             post_init_gain: 1.0,
             free_nats: 1.0,
             collect_episodes: 1000,
@@ -247,6 +253,9 @@ impl TrainConfig {
         float_in("train.kl_balance", self.kl_balance, 0.0, 1.0)?;
         float_in("train.kl_scale", self.kl_scale, 0.0, 1e6)?;
         float_in("train.reward_scale", self.reward_scale, 0.0, 1e6)?;
+        if let Some(w) = self.agent_plane_scale {
+            float_in("train.agent_plane_scale", w, 0.0, 1e6)?;
+        }
         float_in("train.post_init_gain", self.post_init_gain, 1e-6, 1e6)?;
         float_in("train.free_nats", self.free_nats, 0.0, 1e6)?;
         in_range(
