@@ -147,10 +147,15 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
             quality::TARGET_POSITION
         ));
     }
+    let hint = if file.inputs.env.kind == EnvKind::FrozenLake {
+        " (--model tabular plans with a perfect model)"
+    } else {
+        ""
+    };
     Some(format!(
         "world model {}-{} misses its quality targets on held-out static maps: {}; the \
-         agents' preferences over its latent states may say little about where they are \
-         (FrozenLake: --model tabular plans with a perfect model)",
+         agents' preferences over its latent states may say little about where they \
+         are{hint}",
         file.name,
         file.hash8,
         parts.join(", ")
@@ -482,7 +487,7 @@ mod tests {
         use pepper_learner::quality::{QualityReport, SettingQuality, Targets};
         let dir = tempfile::tempdir().unwrap();
         let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/train-tiny.toml");
-        let inputs = crate::train_cmd::load_inputs(&tiny).unwrap();
+        let mut inputs = crate::train_cmd::load_inputs(&tiny).unwrap();
         let prefix = dir
             .path()
             .join(format!("{}-{}", inputs.name, inputs.hash8()));
@@ -505,7 +510,7 @@ mod tests {
             kl: 1.0,
             rollouts: 4,
         };
-        let write = |all: bool, position: Option<f64>| {
+        let write = |inputs: &TrainInputs, all: bool, position: Option<f64>| {
             let targets = Targets {
                 posterior_reward: all,
                 prior_1step_reward: all,
@@ -528,7 +533,7 @@ mod tests {
             std::fs::write(&quality_path, serde_json::to_string(&file).unwrap()).unwrap();
         };
         assert_eq!(quality_warning(&snap), None, "no report, no warning");
-        write(false, Some(0.004));
+        write(&inputs, false, Some(0.004));
         let w = quality_warning(&snap).unwrap();
         let name = format!("{}-{}", inputs.name, inputs.hash8());
         assert!(w.contains(&format!("world model {name} misses")), "{w}");
@@ -538,10 +543,14 @@ mod tests {
         );
         assert!(w.contains("1-step prior 0.80 (target 0.95)"), "{w}");
         assert!(w.contains("agent position 0.00 (target 0.95)"), "{w}");
-        // TileWorld reports have no position.
-        write(false, None);
-        assert!(!quality_warning(&snap).unwrap().contains("position"));
-        write(true, Some(0.99));
+        assert!(w.contains("--model tabular"), "{w}");
+        // TileWorld reports have no position, and TileWorld has no perfect model.
+        inputs.env.kind = EnvKind::TileWorld;
+        write(&inputs, false, None);
+        let w = quality_warning(&snap).unwrap();
+        assert!(!w.contains("position") && !w.contains("tabular"), "{w}");
+        inputs.env.kind = EnvKind::FrozenLake;
+        write(&inputs, true, Some(0.99));
         assert_eq!(quality_warning(&snap), None);
         std::fs::write(&quality_path, "{ not json").unwrap();
         assert_eq!(
