@@ -517,20 +517,13 @@ mod tests {
                 position: all,
                 all,
             };
-            let file = QualityFile {
-                name: inputs.name.clone(),
-                hash8: inputs.hash8(),
-                snapshot: snap.clone(),
-                training: None,
-                quality: QualityReport {
-                    static_map: setting(position),
-                    volatile: setting(position),
-                    targets,
-                    figures: vec![],
-                },
-                inputs: inputs.clone(),
+            let report = QualityReport {
+                static_map: setting(position),
+                volatile: setting(position),
+                targets,
+                figures: vec![],
             };
-            std::fs::write(&quality_path, serde_json::to_string(&file).unwrap()).unwrap();
+            crate::train_cmd::write_quality(&quality_path, inputs, &snap, None, report).unwrap();
         };
         assert_eq!(quality_warning(&snap), None, "no report, no warning");
         write(&inputs, false, Some(0.004));

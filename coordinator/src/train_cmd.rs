@@ -371,7 +371,8 @@ fn print_report(r: &QualityReport) {
     println!("targets met: {}", r.targets.all);
 }
 
-fn write_quality(
+/// Writes the quality file of `inputs` (atomically) to `path`.
+pub(crate) fn write_quality(
     path: &Path,
     inputs: &TrainInputs,
     snapshot: &Path,

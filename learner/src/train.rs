@@ -27,7 +27,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use pepper_shared::config::ConfigError;
 use pepper_shared::env::{EnvConfig, EnvError};
 use pepper_shared::model::loss::{
-    balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices, weighted_bernoulli_log_lik,
+    balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices,
 };
 use pepper_shared::model::rssm::OneHotLatent;
 use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
@@ -278,22 +278,21 @@ fn elbo(
     let prior = model.prior_logits(hs.clone());
 
     let logits = model.decode_sparse(hs.clone(), &lat);
+    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
     // The fitted image term: with `agent_plane_scale` w (FrozenLake), the last of the five
-    // planes (the agent's cell) counts w times: sum_o w_o ln Bernoulli(o | dec); `image`
-    // stays the plain log-likelihood for the reports.
-    let (image, fit) = match cfg.agent_plane_scale {
+    // planes (the agent's cell) counts w times:
+    //   fit = image + (w - 1) mean sum_{o in agent plane} ln Bernoulli(o | dec);
+    // `image` stays the plain log-likelihood for the reports.
+    let fit = match cfg.agent_plane_scale {
         Some(w) => {
             let plane = o / pepper_shared::env::frozen_lake::NUM_PLANES;
-            let mut weights = vec![1f32; o];
-            weights[o - plane..].fill(w as f32);
-            let weights = Tensor::<1>::from_data(TensorData::new(weights, [o]), dev);
-            let fit = weighted_bernoulli_log_lik(logits.clone(), obs.clone(), weights).mean();
-            (bernoulli_log_lik(logits, obs).mean(), fit)
+            let agent = bernoulli_log_lik(
+                logits.narrow(1, o - plane, plane),
+                obs.narrow(1, o - plane, plane),
+            );
+            image.clone() + agent.mean() * (w - 1.0)
         }
-        None => {
-            let image = bernoulli_log_lik(logits, obs).mean();
-            (image.clone(), image)
-        }
+        None => image.clone(),
     };
     let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats).mean();
     let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);

@@ -128,21 +128,6 @@ pub fn bernoulli_log_lik(logits: Tensor<2>, targets: Tensor<2>) -> Tensor<1> {
         .reshape([n])
 }
 
-/// Bernoulli log-likelihood with a weight per value:
-/// `sum_o w_o [t_o l_o - softplus(l_o)]` (all weights 1: [`bernoulli_log_lik`]).
-///
-/// logits, targets: [N, O], weights: [O] -> [N].
-pub fn weighted_bernoulli_log_lik(
-    logits: Tensor<2>,
-    targets: Tensor<2>,
-    weights: Tensor<1>,
-) -> Tensor<1> {
-    let [n, _] = logits.dims();
-    ((targets * logits.clone() - softplus(logits, 1.0)) * weights.unsqueeze::<2>())
-        .sum_dim(1)
-        .reshape([n])
-}
-
 /// Categorical log-likelihood of one-hot targets: `ln p(c | l) = sum_c t_c log_softmax(l)_c`.
 ///
 /// logits, onehot targets: [N, C] -> [N].
@@ -203,42 +188,6 @@ mod tests {
                 .iter()
                 .all(|x| x.abs() < 1e-5)
         );
-    }
-
-    #[test]
-    fn weights_scale_each_values_bernoulli_term() {
-        let dev = Device::flex();
-        let t2 = |v: Vec<f32>| Tensor::<2>::from_data(TensorData::new(v, [2, 3]), &dev);
-        let w1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [3]), &dev);
-        let l = t2(vec![0.5, -2.0, 1.0, 3.0, 0.0, -1.0]);
-        let t = t2(vec![1.0, 0.0, 0.0, 0.0, 1.0, 1.0]);
-        let plain = tensor_values(bernoulli_log_lik(l.clone(), t.clone()));
-        let ones = tensor_values(weighted_bernoulli_log_lik(
-            l.clone(),
-            t.clone(),
-            w1(vec![1.0; 3]),
-        ));
-        assert_eq!(plain, ones);
-        // ln Bernoulli(t | l) = t l - softplus(l), by hand per value.
-        let term = |l: f64, t: f64| t * l - (1.0 + l.exp()).ln();
-        let w = [0.0, 1.0, 4.0];
-        let got = tensor_values(weighted_bernoulli_log_lik(
-            l,
-            t,
-            w1(w.map(|x| x as f32).to_vec()),
-        ));
-        let rows = [
-            [(0.5, 1.0), (-2.0, 0.0), (1.0, 0.0)],
-            [(3.0, 0.0), (0.0, 1.0), (-1.0, 1.0)],
-        ];
-        for (r, row) in rows.iter().enumerate() {
-            let want: f64 = row.iter().zip(w).map(|(&(l, t), w)| w * term(l, t)).sum();
-            assert!(
-                (got[r] as f64 - want).abs() < 1e-5,
-                "row {r}: {} vs {want}",
-                got[r]
-            );
-        }
     }
 
     #[test]
