@@ -19,7 +19,7 @@
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::{elu, sigmoid, tanh};
+use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::Rng;
 use rand::SeedableRng;
@@ -27,6 +27,25 @@ use rand_chacha::ChaCha8Rng;
 
 use super::ModelError;
 use super::config::ModelConfig;
+
+/// ELU (`alpha` > 0) with a finite gradient for every finite input:
+/// `elu(x) = x` for `x > 0`, `alpha (e^x - 1)` otherwise.
+///
+/// burn 0.22.1's `activation::elu` evaluates `e^x` on every element and then picks `x` where
+/// `x > 0`; above `x ~ 88.7` that `e^x` is `inf` in f32, and the unused branch's backward gives
+/// `0 * inf = NaN`, which makes the whole gradient non-finite once one pre-activation of a
+/// batch is that large. Here the exponential only sees `min(x, 0)`. The values equal burn's
+/// bit for bit (`min(x, 0) = x` wherever the exponential is used).
+pub fn elu<const D: usize>(x: Tensor<D>, alpha: f64) -> Tensor<D> {
+    let neg = x.clone().lower_equal_scalar(0.0);
+    let exp_branch = x
+        .clone()
+        .clamp_max(0.0)
+        .exp()
+        .sub_scalar(1.0)
+        .mul_scalar(alpha);
+    x.mask_where(neg, exp_branch)
+}
 
 /// Epsilon of the GRU cell's layer norm (DreamerV2 / Keras default).
 pub const GRU_NORM_EPS: f64 = 1e-3;
@@ -881,6 +900,30 @@ mod tests {
             let u = sig(y[16 + k] - 1.0);
             let want = u * c + (1.0 - u) * hv[k];
             assert!((got[k] - want).abs() < 1e-5, "{k}: {} vs {want}", got[k]);
+        }
+    }
+
+    #[test]
+    fn elu_equals_burns_values_and_keeps_large_inputs_finite_in_the_backward_pass() {
+        let dev = Device::flex().autodiff();
+        let xs = vec![-90.0f32, -3.0, -0.5, 0.0, 0.25, 2.0, 89.0, 120.0, 1e30];
+        let n = xs.len();
+        let x = Tensor::<1>::from_data(TensorData::new(xs.clone(), [n]), &dev).require_grad();
+        let ours = elu(x.clone(), 1.0);
+        assert_eq!(
+            vec_of(ours.clone()),
+            vec_of(burn::tensor::activation::elu(x.clone(), 1.0)),
+            "values bit-identical to burn's elu"
+        );
+        let grads = ours.sum().backward();
+        let g = vec_of(x.grad(&grads).unwrap());
+        for (xi, gi) in xs.iter().zip(&g) {
+            let want = if *xi > 0.0 { 1.0 } else { xi.exp() };
+            assert!(gi.is_finite(), "gradient at {xi} is {gi}");
+            assert!(
+                (gi - want).abs() < 1e-6,
+                "gradient at {xi}: {gi}, want {want}"
+            );
         }
     }
 
