@@ -161,3 +161,79 @@ fn distributed_training_refuses_a_collection_it_cannot_address() {
     assert!(err.contains("train.collect_episodes = 5000"), "{err}");
     assert_eq!(err.lines().count(), 1, "one line: {err}");
 }
+
+/// Writes the e2e config with `steps` updates into `dir/<out>.toml`, its models in `dir/<out>`.
+fn config_with_steps(dir: &Path, out: &str, steps: u64) -> std::path::PathBuf {
+    let config = dir.join(format!("{out}.toml"));
+    let text = CONFIG
+        .replace("steps = 30", &format!("steps = {steps}"))
+        .replace(
+            "log_every = 10",
+            &format!("log_every = 10\nout_dir = \"{}\"", dir.join(out).display()),
+        );
+    std::fs::write(&config, text).expect("config");
+    config
+}
+
+#[test]
+fn a_training_killed_mid_run_resumes_to_the_uninterrupted_snapshot() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let steps = 1500;
+    let whole = config_with_steps(tmp.path(), "whole", steps);
+    let status = Command::new(pepper_bin())
+        .arg("train")
+        .arg(&whole)
+        .output()
+        .expect("pepper train");
+    assert!(status.status.success(), "{status:?}");
+
+    // The same config in another directory, killed (SIGKILL) once a few checkpoints exist.
+    let cut = config_with_steps(tmp.path(), "cut", steps);
+    let out = tmp.path().join("cut");
+    let mut child = Command::new(pepper_bin())
+        .arg("train")
+        .arg(&cut)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("pepper train");
+    let partial = |step: u64| {
+        std::fs::read_dir(&out).ok().is_some_and(|d| {
+            d.filter_map(Result::ok).any(|e| {
+                e.path().to_string_lossy().ends_with(".partial.json")
+                    && std::fs::read_to_string(e.path())
+                        .is_ok_and(|t| t.contains(&format!("\"step\":{step}")))
+            })
+        })
+    };
+    let deadline = std::time::Instant::now() + pepper::testing::PROCESS_WAIT;
+    while !partial(30) && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().expect("kill -9");
+    child.wait().expect("reaped");
+    assert!(partial(30) || partial(40), "no checkpoint was written");
+    let finished = std::fs::read_dir(&out)
+        .expect("out dir")
+        .filter_map(Result::ok)
+        .any(|e| {
+            e.path().extension().is_some_and(|x| x == "snapshot")
+                && !e.path().to_string_lossy().contains(".partial.")
+        });
+    assert!(!finished, "the training finished before it was killed");
+
+    let resumed = Command::new(pepper_bin())
+        .arg("train")
+        .arg(&cut)
+        .arg("--resume")
+        .output()
+        .expect("pepper train --resume");
+    let text = String::from_utf8_lossy(&resumed.stdout);
+    assert!(resumed.status.success(), "{resumed:?}");
+    assert!(text.contains("resuming from update"), "{text}");
+    assert_eq!(
+        snapshot(&tmp.path().join("whole")),
+        snapshot(&out),
+        "the resumed training saved another model:\n{text}"
+    );
+}

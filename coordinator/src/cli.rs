@@ -146,6 +146,11 @@ pub struct TrainCmdArgs {
     /// Retrain even when the snapshot of this config exists.
     #[arg(long)]
     pub force: bool,
+    /// Continue a stopped training of this config from its last checkpoint (the `.partial.*`
+    /// files written every `train.log_every` updates); the final snapshot is the same as an
+    /// uninterrupted run's. Without a checkpoint, training starts from the beginning.
+    #[arg(long, conflicts_with = "actors")]
+    pub resume: bool,
     /// Collect the training episodes on N actor processes and train in a learner process, over
     /// iceoryx2 (the snapshot is the same as without).
     #[arg(long, value_name = "N")]
@@ -206,7 +211,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                         Ok(())
                     }
                 }
-                None => crate::train_cmd::run_on(&inputs, args.force, &dev, backend).map(|_| ()),
+                None => crate::train_cmd::run_with(
+                    &inputs,
+                    args.force,
+                    &dev,
+                    backend,
+                    crate::train_cmd::TrainHooks {
+                        resume: args.resume,
+                        ..Default::default()
+                    },
+                )
+                .map(|_| ()),
             }
         }
         Command::TrainLearner(args) => crate::train_dist::learner_main(&args),

@@ -509,6 +509,7 @@ mod tests {
             open_loop_position_acc: None,
             kl: 1.0,
             rollouts: 4,
+            ..SettingQuality::default()
         };
         let write = |inputs: &TrainInputs, all: bool, position: Option<f64>| {
             let targets = Targets {

@@ -5,7 +5,12 @@
 //! changes the trained weights ([`TrainInputs::hash8`]):
 //! - `<prefix>.snapshot`: the checked snapshot bytes (written atomically);
 //! - `<prefix>.quality.json`: training summary, loss curve and the quality report;
-//! - `<prefix>.recon.png`, `<prefix>.rollout.png`: the figures.
+//! - `<prefix>.recon.png`, `<prefix>.rollout.png`: the figures;
+//! - while training, every `train.log_every` updates: `<prefix>.partial.snapshot` (the weights),
+//!   `<prefix>.partial.adam` (both optimisers' states) and `<prefix>.partial.json` (update
+//!   count, stream positions, loss curve, probes and the sha256 of the other two files, written
+//!   last), from which `pepper train --resume` continues to the same final bytes as an
+//!   uninterrupted run. They are removed when training ends.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -29,6 +34,10 @@ pub struct TrainArgs {
     /// Retrain even when the snapshot of this config exists.
     #[arg(long)]
     pub force: bool,
+    /// Continue a stopped training of this config from its last checkpoint (the
+    /// `.partial.*` files next to the snapshot); without one, train from the start.
+    #[arg(long)]
+    pub resume: bool,
     /// burn backend: `flex` (default) or `ndarray` (needs the `ndarray` cargo feature).
     #[arg(long, default_value = "flex")]
     pub backend: String,
@@ -139,12 +148,127 @@ pub fn snapshot_path(inputs: &TrainInputs) -> PathBuf {
 /// `pepper train` from parsed arguments.
 pub fn run_args(args: &TrainArgs) -> anyhow::Result<PathBuf> {
     let inputs = load_inputs(&args.config)?;
-    run_on(
+    run_with(
         &inputs,
         args.force,
         &device_for(&args.backend)?,
         &args.backend,
+        TrainHooks {
+            resume: args.resume,
+            ..TrainHooks::default()
+        },
     )
+}
+
+/// What `<prefix>.partial.json` holds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct PartialFile {
+    /// The config hash in the file names.
+    hash8: String,
+    /// sha256 of `.partial.snapshot` and of `.partial.adam` as written at this checkpoint.
+    snapshot_sha256: String,
+    adam_sha256: String,
+    /// Length of the world-model optimiser's bytes at the start of `.partial.adam`.
+    adam_model_len: usize,
+    /// Streams, counters and curve.
+    state: train::ResumeState,
+    /// Static-map probes so far.
+    probes: Vec<(u64, quality::SettingQuality)>,
+}
+
+/// The three files of a checkpoint.
+struct PartialPaths {
+    snapshot: PathBuf,
+    adam: PathBuf,
+    json: PathBuf,
+}
+
+impl PartialPaths {
+    fn of(prefix: &Path) -> Self {
+        Self {
+            snapshot: quality::with_suffix(prefix, ".partial.snapshot"),
+            adam: quality::with_suffix(prefix, ".partial.adam"),
+            json: quality::with_suffix(prefix, ".partial.json"),
+        }
+    }
+
+    /// Writes a checkpoint: the weights and optimiser files first, the JSON (with their
+    /// hashes) last, each atomically, so a crash in between leaves a checkpoint whose hashes
+    /// do not match, which [`PartialPaths::load`] refuses.
+    fn write(
+        &self,
+        hash8: &str,
+        snapshot: &[u8],
+        (adam_model, adam_ens): (Vec<u8>, Vec<u8>),
+        state: train::ResumeState,
+        probes: &[(u64, quality::SettingQuality)],
+    ) -> anyhow::Result<()> {
+        let adam_model_len = adam_model.len();
+        let mut adam = adam_model;
+        adam.extend_from_slice(&adam_ens);
+        Snapshot::write_file(&self.snapshot, snapshot)?;
+        write_atomic(&self.adam, &adam)
+            .with_context(|| format!("writing {}", self.adam.display()))?;
+        let file = PartialFile {
+            hash8: hash8.to_string(),
+            snapshot_sha256: pepper_shared::model::snapshot::sha256_hex(snapshot),
+            adam_sha256: pepper_shared::model::snapshot::sha256_hex(&adam),
+            adam_model_len,
+            state,
+            probes: probes.to_vec(),
+        };
+        let text = serde_json::to_string(&file).context("encoding the checkpoint")?;
+        write_atomic(&self.json, text.as_bytes())
+            .with_context(|| format!("writing {}", self.json.display()))
+    }
+
+    /// The checkpoint, `Ok(None)` when there is none, an error when it is unusable.
+    fn load(
+        &self,
+        hash8: &str,
+    ) -> anyhow::Result<Option<(train::Resume, Vec<(u64, quality::SettingQuality)>)>> {
+        if !self.json.exists() {
+            return Ok(None);
+        }
+        let bad = |what: &str| {
+            anyhow::anyhow!(
+                "checkpoint {} is unusable ({what}); remove the .partial.* files or train                  without --resume",
+                self.json.display()
+            )
+        };
+        let text = std::fs::read_to_string(&self.json)
+            .with_context(|| format!("reading {}", self.json.display()))?;
+        let file: PartialFile =
+            serde_json::from_str(&text).map_err(|e| bad(&format!("not a checkpoint: {e}")))?;
+        if file.hash8 != hash8 {
+            return Err(bad("written for another config"));
+        }
+        let snapshot = std::fs::read(&self.snapshot).map_err(|e| bad(&e.to_string()))?;
+        let adam = std::fs::read(&self.adam).map_err(|e| bad(&e.to_string()))?;
+        let sha = pepper_shared::model::snapshot::sha256_hex;
+        if sha(&snapshot) != file.snapshot_sha256 || sha(&adam) != file.adam_sha256 {
+            return Err(bad("its files are from different checkpoints"));
+        }
+        if file.adam_model_len > adam.len() {
+            return Err(bad("optimiser state truncated"));
+        }
+        let (opt_model, opt_ens) = adam.split_at(file.adam_model_len);
+        Ok(Some((
+            train::Resume {
+                snapshot,
+                opt_model: opt_model.to_vec(),
+                opt_ens: opt_ens.to_vec(),
+                state: file.state,
+            },
+            file.probes,
+        )))
+    }
+
+    fn remove(&self) {
+        for p in [&self.json, &self.adam, &self.snapshot] {
+            let _ = std::fs::remove_file(p);
+        }
+    }
 }
 
 /// Trains the world model of `inputs` on Flex unless its snapshot exists (or `force`); returns
@@ -170,6 +294,8 @@ pub struct TrainHooks<'a> {
     /// `train.log_every` updates) and the final one (`last = true`), with the update count.
     #[allow(clippy::type_complexity)]
     pub on_snapshot: Option<&'a mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
+    /// Continue from the config's checkpoint files when they exist.
+    pub resume: bool,
 }
 
 /// [`run`] on `device` (`backend` names it in the summary).
@@ -193,6 +319,7 @@ pub fn run_with(
     let TrainHooks {
         data,
         mut on_snapshot,
+        resume,
     } = hooks;
     inputs.validate()?;
     let prefix = prefix(inputs);
@@ -216,6 +343,21 @@ pub fn run_with(
     }
 
     let tc = &inputs.train;
+    let partial = PartialPaths::of(&prefix);
+    let resumed = if resume {
+        partial.load(&inputs.hash8())?
+    } else {
+        if partial.json.exists() {
+            println!(
+                "a stopped training of this config exists ({}); starting again (--resume continues it)",
+                partial.json.display()
+            );
+        }
+        None
+    };
+    if let Some((r, _)) = &resumed {
+        println!("resuming from update {} of {}", r.state.step, tc.steps);
+    }
     println!(
         "training world model {} ({} updates of {}x{}, data: {} episodes x {} steps, map change every {})",
         snap_path.display(),
@@ -227,6 +369,9 @@ pub fn run_with(
         tc.volatility_every
     );
     let bar = ProgressBar::new(tc.steps);
+    if let Some((r, _)) = &resumed {
+        bar.set_position(r.state.step);
+    }
     bar.set_style(
         ProgressStyle::with_template(
             "{elapsed_precise} [{bar:30}] {pos}/{len} ({per_sec}, eta {eta}) {msg}",
@@ -238,10 +383,14 @@ pub fn run_with(
     // Checkpoints: the latest snapshot (so a stopped run keeps its model) and the static-map
     // quality numbers on a few held-out episodes.
     let probe_eps = quality::eval_episodes(inputs)?.0;
-    let ckpt_path = quality::with_suffix(&prefix, ".partial.snapshot");
-    let mut probes: Vec<(u64, quality::SettingQuality)> = Vec::new();
+    let (resume_from, mut probes) = match resumed {
+        Some((r, p)) => (Some(r), p),
+        None => (None, Vec::new()),
+    };
+    let hash8 = inputs.hash8();
     let mut ckpt_error: Option<anyhow::Error> = None;
-    let mut on_checkpoint = |step: u64, model: &pepper_shared::model::Rssm| {
+    let mut on_checkpoint = |ck: &train::Checkpoint<'_>| {
+        let (step, model) = (ck.step, ck.model);
         let spec = quality::SettingSpec {
             name: "static",
             volatility_every: 0,
@@ -249,6 +398,7 @@ pub fn run_with(
             context: tc.eval.context,
             horizon: tc.eval.open_loop,
             seed: inputs.seed,
+            probe: false,
         };
         let mut stop = false;
         match quality::evaluate_setting(model, &probe_eps, spec, device) {
@@ -272,8 +422,15 @@ pub fn run_with(
         }
         match Snapshot::encode(model, &inputs.model, dims) {
             Ok(bytes) => {
-                if let Err(e) = Snapshot::write_file(&ckpt_path, &bytes) {
-                    ckpt_error = Some(e.into());
+                let written = ck
+                    .trainer
+                    .optimiser_bytes()
+                    .map_err(anyhow::Error::from)
+                    .and_then(|adam| {
+                        partial.write(&hash8, &bytes, adam, ck.state.clone(), &probes)
+                    });
+                if let Err(e) = written {
+                    ckpt_error = Some(e);
                 }
                 if let Some(hook) = on_snapshot.as_mut()
                     && let Err(e) = hook(step, &bytes, false)
@@ -288,6 +445,7 @@ pub fn run_with(
     let trained = train::train_world_model_on(
         inputs,
         data,
+        resume_from.as_ref(),
         device,
         &mut |p: &Progress| {
             bar.set_position(p.step);
@@ -312,7 +470,7 @@ pub fn run_with(
     if let Some(e) = ckpt_error {
         return Err(e.context("writing a training checkpoint"));
     }
-    let _ = std::fs::remove_file(&ckpt_path);
+    partial.remove();
     let bytes = Snapshot::encode(&trained.model, &inputs.model, trained.dims)?;
     Snapshot::write_file(&snap_path, &bytes)?;
     if let Some(hook) = on_snapshot.as_mut() {
@@ -444,6 +602,92 @@ mod tests {
         same.train.eval.episodes = 3;
         same.train.out_dir = "elsewhere".into();
         assert_eq!(same.hash8(), inputs.hash8());
+    }
+
+    #[test]
+    fn a_training_stopped_at_a_checkpoint_resumes_to_the_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut inputs = tiny(dir.path());
+        inputs.train.steps = 30;
+        inputs.train.eval.figures = false;
+        let path = run(&inputs, false).unwrap();
+        let want = std::fs::read(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        let partial = PartialPaths::of(&prefix(&inputs));
+
+        // A crash right after the checkpoint at update 20 (its files are written first).
+        let mut crash = |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
+            if step >= 20 {
+                anyhow::bail!("simulated crash")
+            }
+            Ok(())
+        };
+        let hooks = TrainHooks {
+            on_snapshot: Some(&mut crash),
+            ..TrainHooks::default()
+        };
+        assert!(run_with(&inputs, false, &Device::flex(), "flex", hooks).is_err());
+        assert!(partial.json.exists() && !path.exists());
+        let (r, probes) = partial.load(&inputs.hash8()).unwrap().unwrap();
+        assert_eq!(
+            (r.state.step, r.state.curve.len(), probes.len()),
+            (20, 2, 2)
+        );
+
+        let resume = TrainHooks {
+            resume: true,
+            ..TrainHooks::default()
+        };
+        run_with(&inputs, false, &Device::flex(), "flex", resume).unwrap();
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            want,
+            "resumed != uninterrupted"
+        );
+        assert!(!partial.json.exists() && !partial.adam.exists() && !partial.snapshot.exists());
+        let qpath = quality::with_suffix(&prefix(&inputs), ".quality.json");
+        let report: QualityFile =
+            serde_json::from_str(&std::fs::read_to_string(&qpath).unwrap()).unwrap();
+        let training = report.training.unwrap();
+        assert_eq!((training.steps, training.curve.len()), (30, 3));
+        assert_eq!(training.probes.len(), 3);
+
+        // --resume without a checkpoint trains from the start, to the same bytes.
+        std::fs::remove_file(&path).unwrap();
+        let resume = TrainHooks {
+            resume: true,
+            ..TrainHooks::default()
+        };
+        run_with(&inputs, false, &Device::flex(), "flex", resume).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), want);
+
+        // A checkpoint whose files do not belong together is refused, and left as it is.
+        std::fs::remove_file(&path).unwrap();
+        let mut crash = |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
+            if step >= 10 {
+                anyhow::bail!("simulated crash")
+            }
+            Ok(())
+        };
+        let hooks = TrainHooks {
+            on_snapshot: Some(&mut crash),
+            ..TrainHooks::default()
+        };
+        assert!(run_with(&inputs, false, &Device::flex(), "flex", hooks).is_err());
+        std::fs::write(&partial.adam, b"not the optimiser state").unwrap();
+        let resume = TrainHooks {
+            resume: true,
+            ..TrainHooks::default()
+        };
+        let err = format!(
+            "{:#}",
+            run_with(&inputs, false, &Device::flex(), "flex", resume).unwrap_err()
+        );
+        assert!(
+            err.contains("unusable") && err.contains("different checkpoints"),
+            "{err}"
+        );
+        assert!(partial.json.exists() && !path.exists());
     }
 
     #[test]

@@ -573,6 +573,7 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
         crate::train_cmd::TrainHooks {
             data: Some((episodes, collect_s)),
             on_snapshot: Some(&mut publish),
+            resume: false,
         },
     )?;
     tracing::info!(snapshot = %path.display(), "training finished");

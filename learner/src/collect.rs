@@ -124,6 +124,44 @@ pub fn collect_spread(
     Ok(out)
 }
 
+/// Per-plane statistics of every stored observation, for the encoder's standardisation:
+/// `shift_c = mean_c`, `scale_c = 1 / sd_c` over all values of plane `c` (`planes` planes of
+/// `O / planes` values each). A plane whose values barely vary (`sd < 1e-3`) keeps scale 1.
+pub fn plane_stats(episodes: &[Episode], planes: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut sum = vec![0f64; planes];
+    let mut sq = vec![0f64; planes];
+    let mut count = 0f64;
+    for ep in episodes {
+        let per = ep.obs_len / planes.max(1);
+        if per == 0 {
+            continue;
+        }
+        for obs in ep.obs.chunks_exact(ep.obs_len) {
+            for (c, plane) in obs.chunks_exact(per).take(planes).enumerate() {
+                for &v in plane {
+                    let x = f64::from(v) / f64::from(OBS_SCALE);
+                    sum[c] += x;
+                    sq[c] += x * x;
+                }
+            }
+            count += per as f64;
+        }
+    }
+    let mut shift = vec![0f32; planes];
+    let mut scale = vec![1f32; planes];
+    if count > 0.0 {
+        for c in 0..planes {
+            let mean = sum[c] / count;
+            let var = (sq[c] / count - mean * mean).max(0.0);
+            shift[c] = mean as f32;
+            if var.sqrt() >= 1e-3 {
+                scale[c] = (1.0 / var.sqrt()) as f32;
+            }
+        }
+    }
+    (shift, scale)
+}
+
 /// A minibatch of `B` windows of `T` steps, time-major (row `t*B + b`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Batch {
@@ -266,6 +304,34 @@ pub(crate) mod tests {
                 collect_episode(&mut env, e, len, &mut rng)
             })
             .collect()
+    }
+
+    #[test]
+    fn plane_stats_are_the_mean_and_inverse_sd_of_each_plane() {
+        // Two planes of 4 values; plane 0 always [1, 0, 0, 0] (mean 1/4, sd sqrt(3)/4), plane 1
+        // constant 0.5 (sd 0: scale stays 1).
+        let obs: Vec<u8> = [255u8, 0, 0, 0, 128, 128, 128, 128].repeat(3);
+        let ep = Episode {
+            obs_len: 8,
+            obs,
+            actions: vec![0, 0],
+            categories: vec![0; 3],
+            positions: vec![[0.0; 2]; 3],
+            map_changed: vec![false; 3],
+        };
+        let (shift, scale) = plane_stats(&[ep.clone(), ep], 2);
+        assert!((shift[0] - 0.25).abs() < 1e-6, "{shift:?}");
+        assert!((scale[0] - 4.0 / 3f32.sqrt()).abs() < 1e-4, "{scale:?}");
+        assert!((shift[1] - 128.0 / 255.0).abs() < 1e-6);
+        assert_eq!(scale[1], 1.0);
+        // The standardised agent-like plane has unit variance.
+        let z: Vec<f32> = [1.0f32, 0.0, 0.0, 0.0]
+            .iter()
+            .map(|x| (x - shift[0]) * scale[0])
+            .collect();
+        let var = z.iter().map(|v| v * v).sum::<f32>() / 4.0;
+        assert!((var - 1.0).abs() < 1e-4, "{var}");
+        assert_eq!(plane_stats(&[], 2), (vec![0.0; 2], vec![1.0; 2]));
     }
 
     #[test]

@@ -61,7 +61,7 @@ pub enum QualityError {
 }
 
 /// Quality numbers of one setting.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct SettingQuality {
     /// `static` or `volatile`.
     pub setting: String,
@@ -93,6 +93,33 @@ pub struct SettingQuality {
     pub kl: f64,
     /// Open-loop roll-outs evaluated.
     pub rollouts: usize,
+    /// Share of the most frequent reward category among the evaluated observations: the
+    /// accuracy of always naming it (the baseline of every reward accuracy).
+    #[serde(default)]
+    pub reward_base_rate: f64,
+    /// Posterior reward-category confusion counts, `[true category][predicted category]`.
+    #[serde(default)]
+    pub reward_confusion: Vec<Vec<usize>>,
+    /// Share of 1-step prior predictions made across a map change (the next map cannot be
+    /// predicted there, so `1 - share` bounds what the map part of a prediction can reach).
+    #[serde(default)]
+    pub map_change_share: f64,
+    /// FrozenLake: share of the most frequent true agent cell (the start cell in static
+    /// episodes): the position accuracy of always naming that cell.
+    #[serde(default)]
+    pub position_baseline: Option<f64>,
+    /// FrozenLake: held-out accuracy of a linear probe (softmax regression) of the agent's cell
+    /// from `(h_t, s_t)`, fitted on the first half of the episodes and tested on the second
+    /// (chance `1 / cells`).
+    #[serde(default)]
+    pub position_probe_acc: Option<f64>,
+    /// FrozenLake: per-value accuracy of the tile planes (all planes but the agent's) of the
+    /// posterior reconstruction.
+    #[serde(default)]
+    pub tile_plane_acc: Option<f64>,
+    /// FrozenLake: the tile-plane accuracy of naming each plane's most frequent value.
+    #[serde(default)]
+    pub tile_plane_base_rate: Option<f64>,
 }
 
 /// Pass/fail against the FrozenLake paper targets (static-map episodes).
@@ -129,6 +156,19 @@ struct Filtered {
     s: Vec<Tensor<2>>,
     /// Posterior reconstruction probabilities per step: [B, O].
     recon: Vec<Vec<f32>>,
+}
+
+/// The index of the maximum of `v`, ties broken uniformly at random (a reconstruction whose
+/// agent plane is flat must not score the first cell, which is the static start).
+fn argmax_fair(v: &[f32], rng: &mut ChaCha8Rng) -> usize {
+    use rand::Rng;
+    let best = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let ties: Vec<usize> = (0..v.len()).filter(|&i| v[i] == best).collect();
+    match ties.len() {
+        0 => 0,
+        1 => ties[0],
+        n => ties[rng.random_range(0..n)],
+    }
 }
 
 fn argmax(v: &[f32]) -> usize {
@@ -183,6 +223,24 @@ struct Tally {
     position: (usize, usize),
     kl: f64,
     steps: usize,
+    /// `[true][predicted]` posterior reward categories.
+    confusion: Vec<Vec<usize>>,
+    /// 1-step predictions across a map change.
+    map_changes: usize,
+    /// Visits per true agent cell.
+    cells: Vec<usize>,
+    /// Tile-plane values right, and per plane the count of values above 0.5 and all values.
+    tiles: (usize, usize),
+    tile_ones: Vec<(usize, usize)>,
+}
+
+impl Tally {
+    /// The share of the most frequent entry of `counts`.
+    fn top_share(counts: &[usize]) -> f64 {
+        let n: usize = counts.iter().sum();
+        let top = counts.iter().copied().max().unwrap_or(0);
+        if n == 0 { 0.0 } else { top as f64 / n as f64 }
+    }
 }
 
 fn ratio((hit, n): (usize, usize)) -> f64 {
@@ -194,13 +252,13 @@ fn cell_index(pos: [f32; 2], width: usize) -> usize {
     pos[1].round().max(0.0) as usize * width + pos[0].round().max(0.0) as usize
 }
 
-/// Agent cell predicted from reconstruction probabilities of one observation (`None` without
-/// an agent plane).
-fn predicted_cell(recon: &[f32], obs_shape: [usize; 3]) -> Option<usize> {
+/// Agent cell predicted from reconstruction probabilities of one observation: the argmax of
+/// the agent plane, ties broken at random (`None` without an agent plane).
+fn predicted_cell(recon: &[f32], obs_shape: [usize; 3], rng: &mut ChaCha8Rng) -> Option<usize> {
     let plane = obs_shape[1] * obs_shape[2];
     recon
         .get(AGENT_PLANE * plane..(AGENT_PLANE + 1) * plane)
-        .map(argmax)
+        .map(|p| argmax_fair(p, rng))
 }
 
 /// Filters `eps` (equal lengths) through `model`; tallies posterior and 1-step prior numbers.
@@ -255,11 +313,19 @@ fn filter(
         let ll = pepper_shared::model::loss::bernoulli_log_lik(logits.clone(), obs_t);
         tally.image_ll += tensor_values(ll).iter().map(|x| *x as f64).sum::<f64>();
         let recon = tensor_values(sigmoid(logits));
+        if tally.confusion.len() != c {
+            tally.confusion = vec![vec![0; c]; c];
+        }
         for (i, e) in eps.iter().enumerate() {
             let cat = e.categories[t] as usize;
-            tally.post_reward.0 += (argmax(&post_r[i * c..(i + 1) * c]) == cat) as usize;
+            let post_cat = argmax(&post_r[i * c..(i + 1) * c]);
+            tally.post_reward.0 += (post_cat == cat) as usize;
             tally.post_reward.1 += 1;
+            if let Some(row) = tally.confusion.get_mut(cat) {
+                row[post_cat] += 1;
+            }
             if t > 0 {
+                tally.map_changes += e.map_changed[t] as usize;
                 tally.prior_reward.0 += (argmax(&prior_r[i * c..(i + 1) * c]) == cat) as usize;
                 tally.prior_reward.1 += 1;
                 tally.prior_mode_reward.0 += (argmax(&mode_r[i * c..(i + 1) * c]) == cat) as usize;
@@ -274,9 +340,34 @@ fn filter(
                 .count();
             tally.pixel.1 += o;
             if frozen_lake {
-                let want = cell_index(e.positions[t], sh.input.obs_shape[2]);
-                tally.position.0 += (predicted_cell(r, sh.input.obs_shape) == Some(want)) as usize;
+                let [_, hh, ww] = sh.input.obs_shape;
+                let want = cell_index(e.positions[t], ww);
+                let got = predicted_cell(r, sh.input.obs_shape, rng);
+                tally.position.0 += (got == Some(want)) as usize;
                 tally.position.1 += 1;
+                if tally.cells.len() != hh * ww {
+                    tally.cells = vec![0; hh * ww];
+                }
+                if let Some(n) = tally.cells.get_mut(want) {
+                    *n += 1;
+                }
+                // Tile planes: every plane before the agent's.
+                let plane = hh * ww;
+                let tiles = AGENT_PLANE * plane;
+                if tally.tile_ones.len() != AGENT_PLANE {
+                    tally.tile_ones = vec![(0, 0); AGENT_PLANE];
+                }
+                for (p, ones) in tally.tile_ones.iter_mut().enumerate() {
+                    let xs = &x[p * plane..(p + 1) * plane];
+                    ones.0 += xs.iter().filter(|v| **v > 0.5).count();
+                    ones.1 += plane;
+                }
+                tally.tiles.0 += r[..tiles]
+                    .iter()
+                    .zip(&x[..tiles])
+                    .filter(|(p, v)| (**p > 0.5) == (**v > 0.5))
+                    .count();
+                tally.tiles.1 += tiles;
             }
         }
         tally.steps += b;
@@ -316,7 +407,7 @@ fn open_loop(
             reward_hits +=
                 (argmax(&r[i * c..(i + 1) * c]) == e.categories[t0 + k] as usize) as usize;
             let want = cell_index(e.positions[t0 + k], sh.input.obs_shape[2]);
-            pos_hits += (predicted_cell(&recon[i * o..(i + 1) * o], sh.input.obs_shape)
+            pos_hits += (predicted_cell(&recon[i * o..(i + 1) * o], sh.input.obs_shape, rng)
                 == Some(want)) as usize;
         }
         out.push((reward_hits, pos_hits, recon));
@@ -339,6 +430,9 @@ pub struct SettingSpec<'a> {
     pub horizon: usize,
     /// Run seed (latent-sample streams).
     pub seed: u64,
+    /// FrozenLake: also fit the linear position probe (seconds at the paper dims; the final
+    /// report does, the probes during training do not).
+    pub probe: bool,
 }
 
 /// Evaluates one setting on `eps` (equal lengths, at least `context + horizon` actions).
@@ -355,6 +449,7 @@ pub fn evaluate_setting(
         context,
         horizon,
         seed,
+        probe,
     } = spec;
     let Some(first) = eps.first() else {
         return Err(QualityError::Episodes("no episode".into()));
@@ -396,6 +491,17 @@ pub fn evaluate_setting(
             .collect::<Vec<_>>()
     };
     let open = per(&reward_hits);
+    let cats: Vec<usize> = tally.confusion.iter().map(|r| r.iter().sum()).collect();
+    let tile_base = (tally.tile_ones.iter())
+        .map(|(ones, n)| (*ones).max(n - ones))
+        .sum::<usize>() as f64
+        / tally.tiles.1.max(1) as f64;
+    let probe = if frozen_lake && probe {
+        let [_, hh, ww] = model.shape().input.obs_shape;
+        Some(position_probe(&filtered, eps, hh * ww, ww, dev))
+    } else {
+        None
+    };
     Ok(SettingQuality {
         setting: setting.to_string(),
         volatility_every,
@@ -412,7 +518,84 @@ pub fn evaluate_setting(
         open_loop_position_acc: frozen_lake.then(|| per(&pos_hits)),
         kl: tally.kl / tally.steps.max(1) as f64,
         rollouts,
+        reward_base_rate: Tally::top_share(&cats),
+        reward_confusion: tally.confusion.clone(),
+        map_change_share: tally.map_changes as f64 / tally.prior_reward.1.max(1) as f64,
+        position_baseline: frozen_lake.then(|| Tally::top_share(&tally.cells)),
+        position_probe_acc: probe,
+        tile_plane_acc: frozen_lake.then(|| ratio(tally.tiles)),
+        tile_plane_base_rate: frozen_lake.then_some(tile_base),
     })
+}
+
+/// Steps of full-batch Adam for the linear position probe.
+const PROBE_STEPS: usize = 300;
+
+/// Held-out accuracy of a softmax regression of the agent's cell from `cat(h_t, s_t)`: fitted
+/// (zero initial weights, Adam 1e-2, [`PROBE_STEPS`] full-batch steps, cross-entropy) on the
+/// filtered states of the first half of `eps`, scored on the second half. Deterministic.
+fn position_probe(
+    filtered: &Filtered,
+    eps: &[Episode],
+    cells: usize,
+    width: usize,
+    dev: &Device,
+) -> f64 {
+    use burn::module::Module;
+    use burn::nn::{Initializer, LinearConfig};
+    use burn::optim::{AdamConfig, GradientsParams};
+    let b = eps.len();
+    let split = b / 2;
+    if split == 0 || split == b {
+        return 0.0;
+    }
+    let ad = dev.clone().autodiff();
+    // Rows per half: every step of each episode of that half; features cat(h, s) [rows, F].
+    let half = |lo: usize, hi: usize| {
+        let mut xs = Vec::new();
+        let mut ys = Vec::new();
+        for (t, (h, s)) in filtered.h.iter().zip(&filtered.s).enumerate() {
+            let f = Tensor::cat(vec![h.clone(), s.clone()], 1).narrow(0, lo, hi - lo);
+            xs.push(f);
+            ys.extend(
+                eps[lo..hi]
+                    .iter()
+                    .map(|e| cell_index(e.positions[t], width)),
+            );
+        }
+        (Tensor::cat(xs, 0), ys)
+    };
+    let (x_fit, y_fit) = half(0, split);
+    let (x_test, y_test) = half(split, b);
+    let [_, feat] = x_fit.dims();
+    let mut probe = LinearConfig::new(feat, cells)
+        .with_initializer(Initializer::Zeros)
+        .init(&ad);
+    let mut opt = AdamConfig::new().init();
+    let x = Tensor::<2>::from_data(x_fit.into_data(), &ad);
+    let targets = {
+        let mut v = vec![0f32; y_fit.len() * cells];
+        for (r, &c) in y_fit.iter().enumerate() {
+            v[r * cells + c.min(cells - 1)] = 1.0;
+        }
+        Tensor::<2>::from_data(TensorData::new(v, [y_fit.len(), cells]), &ad)
+    };
+    for _ in 0..PROBE_STEPS {
+        let logits = probe.forward(x.clone());
+        let loss = pepper_shared::model::loss::categorical_log_lik(logits, targets.clone())
+            .mean()
+            .neg();
+        let grads = GradientsParams::from_grads(loss.backward(), &probe);
+        probe = opt.step(1e-2, probe, grads);
+    }
+    let probe = probe.valid();
+    let (c, logits) = rows(probe.forward(x_test));
+    let hits = y_test
+        .iter()
+        .enumerate()
+        .filter(|(r, want)| argmax(&logits[r * c..(r + 1) * c]) == **want)
+        .count();
+    hits as f64 / y_test.len().max(1) as f64
 }
 
 /// The static-map and volatile held-out episodes of the report.
@@ -426,11 +609,10 @@ pub fn eval_episodes(inputs: &TrainInputs) -> Result<(Vec<Episode>, Vec<Episode>
         ev.episodes,
         len,
     )?;
-    let volatile = collect::collect(
+    let volatile = collect::collect_spread(
         &inputs.train_env(),
         inputs.seed,
         EVAL_VOLATILE_AGENT,
-        0,
         ev.episodes,
         len,
     )?;
@@ -455,6 +637,7 @@ pub fn report(
         context: ev.context,
         horizon: ev.open_loop,
         seed: inputs.seed,
+        probe: true,
     };
     let static_map = evaluate_setting(model, &statics, spec, dev)?;
     let spec = SettingSpec {
@@ -737,6 +920,7 @@ mod tests {
             context: 2,
             horizon: 4,
             seed: 3,
+            probe: true,
         }
     }
 
@@ -750,6 +934,8 @@ mod tests {
             ensemble: 2,
             ensemble_hidden: 16,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -774,9 +960,31 @@ mod tests {
         let mut recon = vec![0.1f32; 5 * 12];
         recon[AGENT_PLANE * 12 + 7] = 0.9; // row 1, col 3
         recon[7] = 0.95; // a frozen tile there does not count
-        assert_eq!(predicted_cell(&recon, shape), Some(7));
-        assert_eq!(predicted_cell(&recon[..40], shape), None);
+        let mut rng = rng::stream(0, 0, 0, Purpose::Latent);
+        assert_eq!(predicted_cell(&recon, shape, &mut rng), Some(7));
+        assert_eq!(predicted_cell(&recon[..40], shape, &mut rng), None);
         assert_eq!(cell_index([3.0, 1.0], 4), 7);
+    }
+
+    #[test]
+    fn a_flat_agent_plane_names_a_random_cell_not_the_first() {
+        // Every cell tied: the start cell (0) must not win every time.
+        let shape = [5, 4, 4];
+        let recon = vec![1.0f32; 5 * 16];
+        let mut rng = rng::stream(0, 0, 0, Purpose::Latent);
+        let picks: Vec<usize> = (0..200)
+            .map(|_| predicted_cell(&recon, shape, &mut rng).unwrap())
+            .collect();
+        let zeros = picks.iter().filter(|c| **c == 0).count();
+        assert!(
+            (3..=30).contains(&zeros),
+            "cell 0 named {zeros} times of 200"
+        );
+        assert!(picks.iter().all(|c| *c < 16));
+        // A unique maximum is always named.
+        let mut one = recon.clone();
+        one[AGENT_PLANE * 16 + 9] = 1.5;
+        assert!((0..20).all(|_| predicted_cell(&one, shape, &mut rng) == Some(9)));
     }
 
     #[test]
@@ -792,7 +1000,7 @@ mod tests {
                 let mut obs = Vec::new();
                 e.obs_into(t, &mut obs);
                 assert_eq!(
-                    predicted_cell(&obs, shape),
+                    predicted_cell(&obs, shape, &mut rng::stream(0, 0, 0, Purpose::Latent)),
                     Some(cell_index(e.positions[t], 16))
                 );
                 // The category is the tile plane set at that cell.

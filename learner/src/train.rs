@@ -10,7 +10,9 @@
 //!          plane and 1 elsewhere, when `train.agent_plane_scale` is set)
 //! rew   = mean_{t,b} ln Cat(r_t | rew(h_t, s_t))
 //! kl    = a max(mean KL(sg(q)||p), free) + (1-a) max(mean KL(q||sg(p)), free),  p = p(.|h_t)
-//! loss  = -image - reward_scale * rew + kl_scale * kl
+//! prew  = mean_{t,b} ln Cat(r_t | rew(h_t, s'_t)),  s'_t ~ p(.|h_t) straight-through
+//!         (only with `train.prior_reward_scale` w; 0 otherwise)
+//! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -137,6 +139,9 @@ pub enum TrainError {
         /// Every term of that minibatch, to tell which one overflowed.
         terms: Box<Losses>,
     },
+    /// A checkpoint to resume from is unusable.
+    #[error("cannot resume training: {0}")]
+    Resume(String),
     /// The gradients were not finite for too many updates in a row (each was skipped).
     #[error(
         "training diverged at step {step}: {in_a_row} updates in a row had non-finite gradients \
@@ -294,9 +299,20 @@ fn elbo(
         }
         None => image.clone(),
     };
-    let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats).mean();
+    let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats.clone()).mean();
+    // Auxiliary 1-step prior reward term: s'_t ~ p(s | h_t) straight-through,
+    //   prior_reward = mean ln Cat(r_t | rew(h_t, s'_t)).
+    let prior_fit = cfg.prior_reward_scale.map(|w| {
+        let idx = sample_indices(&prior, noise);
+        let p = softmax(prior.clone(), 2).reshape([t * b, s_len]);
+        let prior_lat = OneHotLatent::new(&idx, t * b, v, k, Some(p), dev);
+        categorical_log_lik(model.reward_sparse(hs.clone(), &prior_lat), cats).mean() * w
+    });
     let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);
-    let total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
+    let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
+    if let Some(pf) = prior_fit {
+        total = total - pf;
+    }
 
     // Ensemble: from sg(h_t, s_t) and a_t predict sg(e_{t+1}), t = 0..T-2.
     let n = (t - 1) * b;
@@ -440,6 +456,14 @@ impl Trainer {
             .unwrap_or_else(|| unreachable!("model present between steps"))
     }
 
+    /// Sets the encoder's per-plane standardisation (see [`Rssm::set_input_norm`]); no effect on
+    /// a model without `model.standardise`.
+    pub fn set_input_norm(&mut self, shift: &[f32], scale: &[f32]) {
+        if let Some(m) = self.model.as_mut() {
+            m.set_input_norm(shift, scale);
+        }
+    }
+
     /// Updates done so far.
     pub fn steps_done(&self) -> u64 {
         self.step
@@ -448,6 +472,56 @@ impl Trainer {
     /// A copy of the model without autodiff, for inference and snapshots.
     pub fn model(&self) -> Rssm {
         self.model_ref().valid()
+    }
+
+    /// The optimisers' states (world model, ensemble) as burn record bytes.
+    pub fn optimiser_bytes(&self) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
+        let bytes = |o: &ModuleOptimizer| {
+            o.into_bytes()
+                .map(|b| b.to_vec())
+                .map_err(|e| TrainError::Resume(format!("optimiser state: {e}")))
+        };
+        Ok((bytes(&self.opt_model)?, bytes(&self.opt_ens)?))
+    }
+
+    /// Word positions of the minibatch and Gumbel-noise streams and the gradient guard.
+    fn stream_state(&self) -> (u128, u128, GradGuard) {
+        (
+            self.batch_rng.get_word_pos(),
+            self.noise_rng.get_word_pos(),
+            self.guard,
+        )
+    }
+
+    /// Puts the trainer where a checkpoint left it: weights from `snapshot` (bytes of
+    /// [`pepper_shared::model::Snapshot`]), optimiser states, stream positions and update count.
+    /// The trainer must have been built with the same configuration and seed.
+    pub fn restore(
+        &mut self,
+        model_cfg: &ModelConfig,
+        snapshot: &[u8],
+        optimisers: (&[u8], &[u8]),
+        state: &ResumeState,
+    ) -> Result<(), TrainError> {
+        let dims = self.model_ref().shape().input;
+        let model = pepper_shared::model::Snapshot::decode(snapshot, model_cfg, dims, &self.device)
+            .map_err(|e| TrainError::Resume(format!("partial snapshot: {e}")))?;
+        let load = |o: ModuleOptimizer, b: &[u8]| {
+            o.from_bytes(burn::tensor::Bytes::from_bytes_vec(b.to_vec()))
+                .map_err(|e| TrainError::Resume(format!("optimiser state: {e}")))
+        };
+        let adam = AdamConfig::new().with_epsilon(self.cfg.adam_eps as f32);
+        self.opt_model = load(adam.init(), optimisers.0)?;
+        self.opt_ens = load(adam.init(), optimisers.1)?;
+        self.batch_rng.set_word_pos(state.batch_rng_word()?);
+        self.noise_rng.set_word_pos(state.noise_rng_word()?);
+        self.guard = GradGuard {
+            skipped: state.guard_skipped,
+            in_a_row: state.guard_in_a_row,
+        };
+        self.step = state.step;
+        self.model = Some(model);
+        Ok(())
     }
 
     /// One update on a minibatch sampled from `replay`.
@@ -580,6 +654,71 @@ pub struct CurvePoint {
     pub heldout: Losses,
 }
 
+/// Everything of a training run at a checkpoint besides the weights and the optimiser
+/// states, so that a stopped run resumes to the same bytes (stored as JSON beside the partial
+/// snapshot; 128-bit stream positions as decimal strings).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ResumeState {
+    /// Updates done.
+    pub step: u64,
+    /// Word position of the minibatch stream.
+    pub batch_rng: String,
+    /// Word position of the Gumbel-noise stream.
+    pub noise_rng: String,
+    /// Word position of the held-out minibatch stream.
+    pub heldout_rng: String,
+    /// Updates skipped for non-finite gradients, in all and in the current run.
+    pub guard_skipped: u64,
+    /// Of them, in a row at the checkpoint.
+    pub guard_in_a_row: u32,
+    /// The loss curve so far.
+    pub curve: Vec<CurvePoint>,
+    /// Seconds spent in updates so far.
+    pub update_s: f64,
+    /// Seconds of training so far.
+    pub elapsed_s: f64,
+}
+
+impl ResumeState {
+    fn word(field: &str, v: &str) -> Result<u128, TrainError> {
+        v.parse()
+            .map_err(|_| TrainError::Resume(format!("{field} is not a stream position: {v:?}")))
+    }
+
+    fn batch_rng_word(&self) -> Result<u128, TrainError> {
+        Self::word("batch_rng", &self.batch_rng)
+    }
+
+    fn noise_rng_word(&self) -> Result<u128, TrainError> {
+        Self::word("noise_rng", &self.noise_rng)
+    }
+}
+
+/// What `on_checkpoint` sees every `train.log_every` updates and after the last.
+pub struct Checkpoint<'a> {
+    /// Updates done.
+    pub step: u64,
+    /// The model (without autodiff).
+    pub model: &'a Rssm,
+    /// The trainer (optimiser states: [`Trainer::optimiser_bytes`]).
+    pub trainer: &'a Trainer,
+    /// The rest of the state a resumed run needs.
+    pub state: ResumeState,
+}
+
+/// A checkpoint to continue from: the partial snapshot's bytes, the optimiser states and the
+/// [`ResumeState`] written at the same checkpoint.
+pub struct Resume {
+    /// Snapshot bytes of the weights.
+    pub snapshot: Vec<u8>,
+    /// World-model optimiser state bytes.
+    pub opt_model: Vec<u8>,
+    /// Ensemble optimiser state bytes.
+    pub opt_ens: Vec<u8>,
+    /// Streams, counters and curve.
+    pub state: ResumeState,
+}
+
 /// The result of [`train_world_model`].
 pub struct Trained {
     /// The trained model (no autodiff).
@@ -601,12 +740,12 @@ pub struct Trained {
 }
 
 /// The held-out episodes (never trained on) of `inputs`, from the training environment.
+/// Each from its own agent index (so its own base map), as the training episodes.
 pub fn heldout_episodes(inputs: &TrainInputs) -> Result<Vec<Episode>, TrainError> {
-    Ok(collect::collect(
+    Ok(collect::collect_spread(
         &inputs.train_env(),
         inputs.seed,
         HELDOUT_AGENT,
-        0,
         inputs.train.heldout_episodes,
         inputs.train.episode_len,
     )?)
@@ -620,20 +759,24 @@ pub fn train_world_model(
     inputs: &TrainInputs,
     device: &Device,
     on_progress: &mut dyn FnMut(&Progress),
-    on_checkpoint: &mut dyn FnMut(u64, &Rssm) -> bool,
+    on_checkpoint: &mut dyn FnMut(&Checkpoint<'_>) -> bool,
 ) -> Result<Trained, TrainError> {
-    train_world_model_on(inputs, None, device, on_progress, on_checkpoint)
+    train_world_model_on(inputs, None, None, device, on_progress, on_checkpoint)
 }
 
-/// Training episode `index` of `inputs` (episode `index` of agent 0 in the training
+/// Training episode `index` of `inputs` (episode `index` of agent `index` in the training
 /// environment): what [`train_world_model`] collects itself, and what an actor process collects
 /// for it in a distributed training run.
+///
+/// Each episode is played by its own agent index (`index`), so each starts on its own base map:
+/// with one agent for all of them, every episode would begin on the same map (and a static
+/// training environment would show one map only).
 pub fn training_episode(inputs: &TrainInputs, index: u64) -> Result<Episode, TrainError> {
     let tc = &inputs.train;
     let mut eps = collect::collect(
         &inputs.train_env(),
         inputs.seed,
-        0,
+        index,
         index,
         1,
         tc.episode_len,
@@ -642,13 +785,15 @@ pub fn training_episode(inputs: &TrainInputs, index: u64) -> Result<Episode, Tra
 }
 
 /// [`train_world_model`] on episodes collected elsewhere (`Some((episodes, seconds it took))`,
-/// in index order), or collected here (`None`).
+/// in index order), or collected here (`None`), from the start or from a checkpoint
+/// (`resume`; the data are collected again, a pure function of the seed).
 pub fn train_world_model_on(
     inputs: &TrainInputs,
     data: Option<(Vec<Episode>, f64)>,
+    resume: Option<&Resume>,
     device: &Device,
     on_progress: &mut dyn FnMut(&Progress),
-    on_checkpoint: &mut dyn FnMut(u64, &Rssm) -> bool,
+    on_checkpoint: &mut dyn FnMut(&Checkpoint<'_>) -> bool,
 ) -> Result<Trained, TrainError> {
     inputs.validate()?;
     let tc = &inputs.train;
@@ -658,7 +803,9 @@ pub fn train_world_model_on(
     let (episodes, collected_s) = match data {
         Some(d) => d,
         None => (
-            collect::collect(&env, inputs.seed, 0, 0, tc.collect_episodes, tc.episode_len)?,
+            (0..tc.collect_episodes as u64)
+                .map(|i| training_episode(inputs, i))
+                .collect::<Result<Vec<_>, _>>()?,
             0.0,
         ),
     };
@@ -673,15 +820,40 @@ pub fn train_world_model_on(
     );
 
     let mut trainer = Trainer::new(&inputs.model, dims, tc, inputs.seed, device)?;
+    if inputs.model.standardise {
+        let (shift, scale) = collect::plane_stats(replay.episodes(), dims.obs_shape[0]);
+        tracing::info!(
+            ?shift,
+            ?scale,
+            "input standardisation from the training data"
+        );
+        trainer.set_input_norm(&shift, &scale);
+    }
     let mut heldout_rng = rng::stream(inputs.seed, HELDOUT_AGENT, 0, Purpose::Train);
     let mut curve = Vec::new();
     let mut acc = Losses::default();
     let mut acc_n = 0u32;
     let mut update_s = 0f64;
+    let mut elapsed0 = 0f64;
+    let mut first = 1;
+    if let Some(r) = resume {
+        trainer.restore(
+            &inputs.model,
+            &r.snapshot,
+            (&r.opt_model, &r.opt_ens),
+            &r.state,
+        )?;
+        heldout_rng.set_word_pos(ResumeState::word("heldout_rng", &r.state.heldout_rng)?);
+        curve = r.state.curve.clone();
+        update_s = r.state.update_s;
+        elapsed0 = r.state.elapsed_s;
+        first = r.state.step + 1;
+        tracing::info!(step = r.state.step, "resumed from a checkpoint");
+    }
     let start = Instant::now();
     let mut stop = false;
-    let mut done = 0;
-    for step in 1..=tc.steps {
+    let mut done = first - 1;
+    for step in first..=tc.steps {
         let u0 = Instant::now();
         let losses = trainer.step(&replay)?;
         update_s += u0.elapsed().as_secs_f64();
@@ -695,7 +867,7 @@ pub fn train_world_model_on(
             let mut noise = rng::stream(inputs.seed, HELDOUT_AGENT, step, Purpose::Train);
             let h = trainer.evaluate(&batch, &mut noise);
             let train = scaled(&acc, 1.0 / acc_n as f32);
-            let elapsed_s = start.elapsed().as_secs_f64();
+            let elapsed_s = elapsed0 + start.elapsed().as_secs_f64();
             tracing::info!(
                 step,
                 elapsed_s,
@@ -716,7 +888,25 @@ pub fn train_world_model_on(
                 train,
                 heldout: h,
             });
-            stop = on_checkpoint(step, &trainer.model());
+            let (batch_w, noise_w, guard) = trainer.stream_state();
+            let state = ResumeState {
+                step,
+                batch_rng: batch_w.to_string(),
+                noise_rng: noise_w.to_string(),
+                heldout_rng: heldout_rng.get_word_pos().to_string(),
+                guard_skipped: guard.skipped,
+                guard_in_a_row: guard.in_a_row,
+                curve: curve.clone(),
+                update_s,
+                elapsed_s,
+            };
+            let model = trainer.model();
+            stop = on_checkpoint(&Checkpoint {
+                step,
+                model: &model,
+                trainer: &trainer,
+                state,
+            });
             acc = Losses::default();
             acc_n = 0;
             Some(h)
@@ -728,7 +918,7 @@ pub fn train_world_model_on(
             total: tc.steps,
             losses,
             heldout: heldout_losses,
-            elapsed_s: start.elapsed().as_secs_f64(),
+            elapsed_s: elapsed0 + start.elapsed().as_secs_f64(),
         });
         done = step;
         if stop {
@@ -736,7 +926,7 @@ pub fn train_world_model_on(
             break;
         }
     }
-    let train_s = start.elapsed().as_secs_f64();
+    let train_s = elapsed0 + start.elapsed().as_secs_f64();
     Ok(Trained {
         model: trainer.model(),
         dims,
@@ -792,6 +982,8 @@ mod tests {
             ensemble: 2,
             ensemble_hidden: 16,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         }
     }
 

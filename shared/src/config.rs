@@ -309,6 +309,8 @@ impl ExperimentConfig {
         }
         self.env.validate()?;
         self.model.validate()?;
+        self.model
+            .validate_for(crate::model::encoder_kind(self.env.kind, &self.model))?;
         self.train.validate()?;
         self.planner.validate()?;
         self.agent.prefs.validate()?;

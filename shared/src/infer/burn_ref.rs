@@ -211,11 +211,16 @@ mod tests {
     fn models(cfg: &ModelConfig, input: InputDims, seed: u64) -> (FastModel, BurnModel) {
         let dev = Device::flex();
         let rssm = Rssm::with_seed(cfg, input, &dev, seed).unwrap();
-        let rssm = rssm.map(&mut Perturb(
+        let mut rssm = rssm.map(&mut Perturb(
             stream(seed, 0, 0, Purpose::Misc),
             0.05,
             dev.clone(),
         ));
+        // A standardisation far from the identity (FrozenLake-like: the agent plane x16).
+        let c = input.obs_shape[0];
+        let shift: Vec<f32> = (0..c).map(|i| 0.1 * i as f32).collect();
+        let scale: Vec<f32> = (0..c).map(|i| 1.0 + 3.0 * i as f32).collect();
+        rssm.set_input_norm(&shift, &scale);
         let dims = Dims::of(&rssm.shape());
         let fast = FastModel::from_rssm(&rssm, cfg, dims).unwrap();
         (fast, BurnModel::new(rssm, dev))
@@ -375,6 +380,8 @@ mod tests {
             ensemble: 3,
             ensemble_hidden: 4,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -456,6 +463,8 @@ mod tests {
             ensemble: 3,
             ensemble_hidden: 4,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -471,7 +480,38 @@ mod tests {
             ensemble: 2,
             ensemble_hidden: 4,
             encoder,
+            standardise: false,
+            local_channels: None,
         }
+    }
+
+    #[test]
+    fn fast_equals_burn_with_standardised_input_and_local_front_end() {
+        let cfg = ModelConfig {
+            standardise: true,
+            local_channels: Some([6, 4]),
+            ..small_conv(Some(EncoderKind::Mlp))
+        };
+        compare(cfg.clone(), [5, 4, 4], 7, 3);
+        // Standardisation alone, and the front-end alone.
+        compare(
+            ModelConfig {
+                local_channels: None,
+                ..cfg.clone()
+            },
+            [5, 3, 3],
+            5,
+            2,
+        );
+        compare(
+            ModelConfig {
+                standardise: false,
+                ..cfg
+            },
+            [5, 3, 3],
+            5,
+            2,
+        );
     }
 
     #[test]

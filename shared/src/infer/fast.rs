@@ -73,8 +73,14 @@ impl Layer {
 /// The packed observation encoder.
 #[derive(Debug, Clone)]
 enum Encoder {
-    /// `emb = ELU(ELU(o l1) l2)`.
-    Mlp { l1: Layer, l2: Layer },
+    /// `x' = (o - shift) * scale` per plane (if `norm`), `f = max_cells ELU(c2(ELU(c1(x'))))`
+    /// (if `local`), `emb = ELU(ELU(cat(x', f) l1) l2)`.
+    Mlp {
+        l1: Layer,
+        l2: Layer,
+        norm: Option<(Vec<f32>, Vec<f32>)>,
+        local: Option<Box<[Conv; 2]>>,
+    },
     /// Three convolutions (ELU), HWC flatten, `out` (ELU; rows permuted to HWC order).
     Conv { convs: Box<[Conv; 3]>, out: Layer },
 }
@@ -165,6 +171,10 @@ pub struct FastScratch {
     img_a: Vec<f32>,
     img_b: Vec<f32>,
     cols: Vec<f32>,
+    /// `[N, O]` standardised observation and `[N, O + c2]` dense-encoder input (MLP encoder
+    /// with standardisation or local front-end).
+    norm_obs: Vec<f32>,
+    enc_in: Vec<f32>,
 }
 
 fn shape_err(layer: &str, expected: usize, got: usize) -> FastError {
@@ -317,12 +327,37 @@ impl FastModel {
         }
 
         let encoder = match &w.encoder {
-            EncoderWeights::Mlp { l1, l2 } => {
-                l1.check("enc_mlp.l1", o, hid)?;
+            EncoderWeights::Mlp {
+                l1,
+                l2,
+                norm,
+                local,
+            } => {
+                if let Some((shift, scale)) = norm
+                    && (shift.len() != oc || scale.len() != oc)
+                {
+                    return Err(shape_err("enc_mlp.norm", oc, shift.len().min(scale.len())));
+                }
+                let local = match local {
+                    Some(lc) => {
+                        let g1 = conv_geom("enc_mlp.local.c1", &lc[0], oc, oh, ow)?;
+                        let g2 =
+                            conv_geom("enc_mlp.local.c2", &lc[1], g1.c_out, g1.h_out, g1.w_out)?;
+                        Some(Box::new([
+                            pack_conv("enc_mlp.local.c1", &lc[0], g1)?,
+                            pack_conv("enc_mlp.local.c2", &lc[1], g2)?,
+                        ]))
+                    }
+                    None => None,
+                };
+                let feats = local.as_ref().map_or(0, |lc| lc[1].g.c_out);
+                l1.check("enc_mlp.l1", o + feats, hid)?;
                 l2.check("enc_mlp.l2", hid, e)?;
                 Encoder::Mlp {
                     l1: Layer::from(l1),
                     l2: Layer::from(l2),
+                    norm: norm.clone(),
+                    local,
                 }
             }
             EncoderWeights::Conv { convs, out } => {
@@ -556,8 +591,12 @@ impl FastModel {
         }
         if needs.posterior {
             match &self.encoder {
-                Encoder::Mlp { .. } => {
-                    v.push((n, hid, d.obs_len));
+                Encoder::Mlp { l1, local, .. } => {
+                    for cv in local.iter().flat_map(|lc| lc.iter()) {
+                        let g = cv.g;
+                        v.push((n * g.h_out * g.w_out, g.c_out, g.kh * g.kw * g.c_in));
+                    }
+                    v.push((n, hid, l1.d_in));
                     v.push((n, d.embed, hid));
                 }
                 Encoder::Conv { convs, out } => {
@@ -581,11 +620,16 @@ impl FastModel {
     /// Values per rollout of the conv ping-pong buffers and of the patch/column matrix.
     fn conv_sizes(&self) -> (usize, usize) {
         let (mut img, mut cols) = (0, 0);
-        if let Encoder::Conv { convs, .. } = &self.encoder {
-            for cv in convs.iter() {
-                img = img.max(cv.g.out_len());
-                cols = cols.max(cv.cols_len(1));
-            }
+        let enc_convs: &[Conv] = match &self.encoder {
+            Encoder::Conv { convs, .. } => &convs[..],
+            Encoder::Mlp {
+                local: Some(lc), ..
+            } => &lc[..],
+            Encoder::Mlp { local: None, .. } => &[],
+        };
+        for cv in enc_convs {
+            img = img.max(cv.g.out_len());
+            cols = cols.max(cv.cols_len(1));
         }
         if let Decoder::Conv { deconvs } = &self.decoder {
             img = img.max(self.heads.dec_w);
@@ -614,6 +658,14 @@ impl FastModel {
             f.img_a = vec![0.0; n * img];
             f.img_b = vec![0.0; n * img];
             f.cols = vec![0.0; n * cols];
+            if let Encoder::Mlp {
+                l1, norm, local, ..
+            } = &self.encoder
+                && (norm.is_some() || local.is_some())
+            {
+                f.norm_obs = vec![0.0; n * d.obs_len];
+                f.enc_in = vec![0.0; n * l1.d_in];
+            }
         }
         f
     }
@@ -769,8 +821,59 @@ impl FastModel {
         let d = &self.dims;
         let (t, hid) = (self.threads, self.hid);
         match &self.encoder {
-            Encoder::Mlp { l1, l2 } => {
+            Encoder::Mlp {
+                l1,
+                l2,
+                norm: None,
+                local: None,
+            } => {
                 l1.forward(t, n, obs, d.obs_len, &mut f.tmp, hid);
+                elu(&mut f.tmp[..n * hid]);
+                l2.forward(t, n, &f.tmp, hid, &mut f.emb, d.embed);
+            }
+            Encoder::Mlp {
+                l1,
+                l2,
+                norm,
+                local,
+            } => {
+                let (o, w) = (d.obs_len, l1.d_in);
+                let x = &mut f.norm_obs[..n * o];
+                x.copy_from_slice(&obs[..n * o]);
+                if let Some((shift, scale)) = norm {
+                    // x'_{c,i} = (x_{c,i} - shift_c) * scale_c, P = O / C values per plane.
+                    let per = o / shift.len();
+                    for row in x.chunks_exact_mut(o) {
+                        for (c, plane) in row.chunks_exact_mut(per).enumerate() {
+                            let (m, k) = (shift[c], scale[c]);
+                            plane.iter_mut().for_each(|v| *v = (*v - m) * k);
+                        }
+                    }
+                }
+                for (dst, src) in f.enc_in.chunks_exact_mut(w).zip(x.chunks_exact(o)).take(n) {
+                    dst[..o].copy_from_slice(src);
+                }
+                if let Some(lc) = local {
+                    // f_j = max over cells of ELU(c2(ELU(c1(x'))))_j; activations are HWC.
+                    let [c1, c2] = &**lc;
+                    c1.forward(t, n, &f.norm_obs, Layout::Chw, &mut f.cols, &mut f.img_a);
+                    elu(&mut f.img_a[..n * c1.g.out_len()]);
+                    c2.forward(t, n, &f.img_a, Layout::Hwc, &mut f.cols, &mut f.img_b);
+                    let g = c2.g;
+                    let (cells, ch) = (g.h_out * g.w_out, g.c_out);
+                    elu(&mut f.img_b[..n * cells * ch]);
+                    for (img, dst) in f.enc_in.chunks_exact_mut(w).take(n).enumerate() {
+                        let feats = &mut dst[o..o + ch];
+                        feats.fill(f32::NEG_INFINITY);
+                        let act = &f.img_b[img * cells * ch..(img + 1) * cells * ch];
+                        for cell in act.chunks_exact(ch) {
+                            for (m, v) in feats.iter_mut().zip(cell) {
+                                *m = m.max(*v);
+                            }
+                        }
+                    }
+                }
+                l1.forward(t, n, &f.enc_in, w, &mut f.tmp, hid);
                 elu(&mut f.tmp[..n * hid]);
                 l2.forward(t, n, &f.tmp, hid, &mut f.emb, d.embed);
             }

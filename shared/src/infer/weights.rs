@@ -133,12 +133,18 @@ pub struct ConvWeights {
 /// The observation encoder's weights.
 #[derive(Debug, Clone, PartialEq)]
 pub enum EncoderWeights {
-    /// `l1 [O, Hh]` ELU, `l2 [Hh, E]` ELU.
+    /// Optional per-plane standardisation `x' = (x - shift) * scale`, optional local front-end
+    /// `f = max_cells elu(c2(elu(c1(x'))))` (`c1` 3x3 padding 1, `c2` 1x1), then
+    /// `l1 [O + c2, Hh]` ELU over `cat(x', f)`, `l2 [Hh, E]` ELU.
     Mlp {
         /// First layer.
         l1: DenseWeights,
         /// Second layer: the embedding.
         l2: DenseWeights,
+        /// `([C] shift, [C] scale)` of the standardisation, if any.
+        norm: Option<(Vec<f32>, Vec<f32>)>,
+        /// The local front-end's two convolutions, if any.
+        local: Option<Box<[ConvWeights; 2]>>,
     },
     /// Three `Conv2d` ELU over the `[3, R, R]` image, flatten (CHW order), `out [64 (R/8)^2, E]`
     /// ELU.
@@ -234,6 +240,8 @@ impl RssmWeights {
         let encoder = EncoderWeights::Mlp {
             l1: d(o, hidden, true),
             l2: d(hidden, e, true),
+            norm: None,
+            local: None,
         };
         let img_in = d(s + a, hidden, true);
         let gru = d(hidden + hd, 3 * hd, false);
@@ -295,6 +303,20 @@ impl RssmWeights {
             (Some(enc), None) => EncoderWeights::Mlp {
                 l1: read_linear("enc_mlp.l1", &enc.l1)?,
                 l2: read_linear("enc_mlp.l2", &enc.l2)?,
+                norm: match &enc.norm {
+                    Some(n) => Some((
+                        read_vec("enc_mlp.norm.shift", &n.shift)?,
+                        read_vec("enc_mlp.norm.scale", &n.scale)?,
+                    )),
+                    None => None,
+                },
+                local: match &enc.local {
+                    Some(l) => Some(Box::new([
+                        read_conv("enc_mlp.local.c1", &l.c1)?,
+                        read_conv("enc_mlp.local.c2", &l.c2)?,
+                    ])),
+                    None => None,
+                },
             },
             (None, Some(enc)) => EncoderWeights::Conv {
                 convs: Box::new([

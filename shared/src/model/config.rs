@@ -34,6 +34,19 @@ pub struct ModelConfig {
     /// serialised form when absent, so the names of snapshots trained before it existed hold.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub encoder: Option<super::EncoderKind>,
+    /// MLP encoder only: standardise each observation plane before the encoder,
+    /// `x'_c = (x_c - mean_c) / sd_c`, with the mean and standard deviation of plane `c` over the
+    /// training data (stored in the snapshot, not trained). FrozenLake's agent plane (one cell
+    /// in `size^2`) is scaled up about `size` times, so its gradient is no longer drowned by the
+    /// tile planes. Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub standardise: bool,
+    /// MLP encoder only: channels `[c1, c2]` of a weight-shared local front-end over the
+    /// (standardised) planes, `max_cells elu(conv1x1(elu(conv3x3(x))))`: `c2` position-invariant
+    /// detectors (such as "the agent stands on a hole") concatenated to the flat input of the
+    /// dense encoder. Absent: no front-end (left out of the serialised form).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_channels: Option<[usize; 2]>,
 }
 
 impl Default for ModelConfig {
@@ -47,6 +60,8 @@ impl Default for ModelConfig {
             ensemble: 5,
             ensemble_hidden: 200,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         }
     }
 }
@@ -92,6 +107,33 @@ impl ModelConfig {
         // The parameter information gain is a variance over members: it needs two.
         in_range("model.ensemble", self.ensemble, 2, 64)?;
         in_range("model.ensemble_hidden", self.ensemble_hidden, 1, 65536)?;
+        if let Some([c1, c2]) = self.local_channels {
+            in_range("model.local_channels[0]", c1, 1, 4096)?;
+            in_range("model.local_channels[1]", c2, 1, 4096)?;
+        }
+        Ok(())
+    }
+
+    /// Checks the fields that only one encoder kind has: the standardisation and the local
+    /// front-end belong to the MLP encoder.
+    pub fn validate_for(&self, encoder: super::EncoderKind) -> Result<(), ConfigError> {
+        if encoder == super::EncoderKind::Mlp {
+            return Ok(());
+        }
+        if self.standardise {
+            return Err(ConfigError::new(
+                "model.standardise",
+                true,
+                "false with the conv encoder (it standardises the MLP encoder's input)",
+            ));
+        }
+        if let Some([c1, c2]) = self.local_channels {
+            return Err(ConfigError::new(
+                "model.local_channels",
+                format!("[{c1}, {c2}]"),
+                "absent with the conv encoder (it is a front-end of the MLP encoder)",
+            ));
+        }
         Ok(())
     }
 
@@ -180,6 +222,13 @@ pub struct TrainConfig {
     /// the serialised config, so snapshot names hold) is 1, the plain ELBO.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agent_plane_scale: Option<f64>,
+    /// Weight of an auxiliary reward term on 1-step prior samples,
+    /// `prior_reward_scale * mean_{t,b} ln Cat(r_t | rew(h_t, s'_t))` with `s'_t ~ p(s | h_t)`
+    /// (straight-through): it trains the dynamics to carry what the next tile is, which the
+    /// ELBO reaches only through the KL term. `None` (absent from the serialised config, so
+    /// snapshot names hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_reward_scale: Option<f64>,
     /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
     /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
     /// of the observation instead of near-uniform noise, so the decoder can use them from the
@@ -220,6 +269,7 @@ impl Default for TrainConfig {
             kl_scale: 1.0,
             reward_scale: 1.0,
             agent_plane_scale: None,
+            prior_reward_scale: None,
             post_init_gain: 1.0,
             free_nats: 1.0,
             collect_episodes: 1000,
@@ -255,6 +305,9 @@ impl TrainConfig {
         float_in("train.reward_scale", self.reward_scale, 0.0, 1e6)?;
         if let Some(w) = self.agent_plane_scale {
             float_in("train.agent_plane_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.prior_reward_scale {
+            float_in("train.prior_reward_scale", w, 0.0, 1e6)?;
         }
         float_in("train.post_init_gain", self.post_init_gain, 1e-6, 1e6)?;
         float_in("train.free_nats", self.free_nats, 0.0, 1e6)?;

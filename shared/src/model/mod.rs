@@ -26,10 +26,16 @@ pub fn input_dims(env: &EnvConfig, model: &ModelConfig) -> Result<InputDims, Env
         obs_shape: e.obs_shape(),
         num_actions: e.num_actions(),
         reward_cats: e.num_categories(),
-        encoder: model.encoder.unwrap_or(match env.kind {
-            EnvKind::FrozenLake => EncoderKind::Mlp,
-            EnvKind::TileWorld => EncoderKind::Conv,
-        }),
+        encoder: encoder_kind(env.kind, model),
+    })
+}
+
+/// The encoder kind of `model` for an environment: `model.encoder`, or by default MLP for
+/// FrozenLake's binary planes and conv for TileWorld's RGB view.
+pub fn encoder_kind(env: EnvKind, model: &ModelConfig) -> EncoderKind {
+    model.encoder.unwrap_or(match env {
+        EnvKind::FrozenLake => EncoderKind::Mlp,
+        EnvKind::TileWorld => EncoderKind::Conv,
     })
 }
 

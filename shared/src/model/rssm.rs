@@ -161,18 +161,84 @@ impl RssmShape {
     }
 }
 
-/// MLP observation encoder: `elu(l2(elu(l1(x))))`, `[B, O] -> [B, E]`.
+/// Per-plane standardisation of an observation, `x'_{c,i} = (x_{c,i} - shift_c) * scale_c`
+/// (`scale_c = 1 / sd_c`). Its two vectors are set from the training data and never trained
+/// (the forward pass reads them without gradient), but travel in the snapshot.
+#[derive(Module, Debug)]
+pub struct InputNorm {
+    /// `[C]` per-plane mean.
+    pub shift: Param<Tensor<1>>,
+    /// `[C]` per-plane inverse standard deviation.
+    pub scale: Param<Tensor<1>>,
+}
+
+impl InputNorm {
+    /// x: [B, C*P] (CHW flattened, `P` values per plane) -> standardised [B, C*P].
+    pub fn forward(&self, x: Tensor<2>, planes: usize) -> Tensor<2> {
+        let [b, o] = x.dims();
+        let per = o / planes;
+        let shift = self.shift.val().detach().reshape([1, planes, 1]);
+        let scale = self.scale.val().detach().reshape([1, planes, 1]);
+        ((x.reshape([b, planes, per]) - shift) * scale).reshape([b, o])
+    }
+}
+
+/// Weight-shared local front-end of the MLP encoder: `c2` position-invariant detectors,
+/// `f = max_{y,x} elu(c2(elu(c1(x))))[:, :, y, x]`.
+#[derive(Module, Debug)]
+pub struct LocalFeatures {
+    /// Conv2d(C -> c1, k3, s1, p1).
+    pub c1: Conv2d,
+    /// Conv2d(c1 -> c2, k1).
+    pub c2: Conv2d,
+}
+
+impl LocalFeatures {
+    /// x: [B, C, H, W] -> [B, c2] (the maximum of each detector over all cells).
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
+        let x = elu(self.c1.forward(x), 1.0);
+        let x = elu(self.c2.forward(x), 1.0);
+        let [b, c, h, w] = x.dims();
+        x.reshape([b, c, h * w]).max_dim(2).reshape([b, c])
+    }
+}
+
+/// MLP observation encoder: `elu(l2(elu(l1(cat(norm(x), local(norm(x)))))))`, `[B, O] -> [B, E]`;
+/// `norm` and `local` are optional (identity and nothing when absent).
 #[derive(Module, Debug)]
 pub struct MlpEncoder {
-    /// Linear(O, Hh).
+    /// Linear(O + c2, Hh) (c2 = 0 without the local front-end).
     pub l1: Linear,
     /// Linear(Hh, E).
     pub l2: Linear,
+    /// Per-plane standardisation (`model.standardise`).
+    pub norm: Option<InputNorm>,
+    /// Local front-end (`model.local_channels`).
+    pub local: Option<LocalFeatures>,
 }
 
 impl MlpEncoder {
+    /// The dense encoder's input: x: [B, O] (CHW of `obs_shape`) -> [B, O + c2], the
+    /// standardised planes followed by the local detectors.
+    pub fn input(&self, x: Tensor<2>, obs_shape: [usize; 3]) -> Tensor<2> {
+        let [c, h, w] = obs_shape;
+        let x = match &self.norm {
+            Some(n) => n.forward(x, c),
+            None => x,
+        };
+        match &self.local {
+            Some(l) => {
+                let [b, _] = x.dims();
+                let f = l.forward(x.clone().reshape([b, c, h, w]));
+                Tensor::cat(vec![x, f], 1)
+            }
+            None => x,
+        }
+    }
+
     /// x: [B, O] -> [B, E].
-    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+    pub fn forward(&self, x: Tensor<2>, obs_shape: [usize; 3]) -> Tensor<2> {
+        let x = self.input(x, obs_shape);
         elu(self.l2.forward(elu(self.l1.forward(x), 1.0)), 1.0)
     }
 }
@@ -381,6 +447,8 @@ impl Rssm {
         seed: u64,
     ) -> Result<Self, ModelError> {
         cfg.validate().map_err(ModelError::Config)?;
+        cfg.validate_for(input.encoder)
+            .map_err(ModelError::Config)?;
         input.validate()?;
         let shape = RssmShape::new(cfg, input);
         let (s, hd, hh, e) = (shape.stoch(), shape.deter, shape.hidden, shape.embed);
@@ -390,8 +458,18 @@ impl Rssm {
         let (enc_mlp, enc_conv, dec_mlp, dec_conv) = match input.encoder {
             EncoderKind::Mlp => (
                 Some(MlpEncoder {
-                    l1: linear(o, hh, dev),
+                    l1: linear(o + cfg.local_channels.map_or(0, |c| c[1]), hh, dev),
                     l2: linear(hh, e, dev),
+                    norm: cfg.standardise.then(|| InputNorm {
+                        shift: Param::from_tensor(Tensor::zeros([ch], dev)),
+                        scale: Param::from_tensor(Tensor::ones([ch], dev)),
+                    }),
+                    local: cfg.local_channels.map(|[c1, c2]| LocalFeatures {
+                        c1: Conv2dConfig::new([ch, c1], [3, 3])
+                            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                            .init(dev),
+                        c2: Conv2dConfig::new([c1, c2], [1, 1]).init(dev),
+                    }),
                 }),
                 None,
                 Some(MlpDecoder {
@@ -449,7 +527,46 @@ impl Rssm {
             shape,
         };
         let mut init = DeterministicInit::new(seed, dev.clone());
-        Ok(model.map(&mut init))
+        let mut model = model.map(&mut init);
+        // The initialiser zeroes every vector; the standardisation starts as the identity.
+        model.set_input_norm(&vec![0.0; ch], &vec![1.0; ch]);
+        Ok(model)
+    }
+
+    /// Sets the per-plane standardisation `x' = (x - shift) * scale` (`[C]` each), keeping the
+    /// parameter ids (so snapshot bytes stay a function of the values). No effect on a model
+    /// without `model.standardise`; vectors of another length are ignored.
+    pub fn set_input_norm(&mut self, shift: &[f32], scale: &[f32]) {
+        let c = self.shape.input.obs_shape[0];
+        let Some(norm) = self.enc_mlp.as_mut().and_then(|e| e.norm.as_mut()) else {
+            return;
+        };
+        if shift.len() != c || scale.len() != c {
+            return;
+        }
+        let set = |p: &mut Param<Tensor<1>>, v: &[f32]| {
+            let dev = p.val().device();
+            let mut fresh = Param::from_tensor(Tensor::<1>::from_data(
+                TensorData::new(v.to_vec(), [v.len()]),
+                &dev,
+            ));
+            fresh.id = p.id;
+            *p = fresh;
+        };
+        set(&mut norm.shift, shift);
+        set(&mut norm.scale, scale);
+    }
+
+    /// The per-plane standardisation `(shift, scale)`, `None` without `model.standardise`.
+    pub fn input_norm(&self) -> Option<(Vec<f32>, Vec<f32>)> {
+        let norm = self.enc_mlp.as_ref()?.norm.as_ref()?;
+        let vals = |p: &Param<Tensor<1>>| {
+            p.val()
+                .into_data()
+                .try_into_vec_as::<f32>()
+                .unwrap_or_default()
+        };
+        Some((vals(&norm.shift), vals(&norm.scale)))
     }
 
     /// The sizes of this model.
@@ -464,7 +581,7 @@ impl Rssm {
             let [b, _] = obs.dims();
             enc.forward(obs.reshape([b, c, h, w]))
         } else if let Some(enc) = &self.enc_mlp {
-            enc.forward(obs)
+            enc.forward(obs, self.shape.input.obs_shape)
         } else {
             unreachable!("a model is built with exactly one encoder")
         }
@@ -776,6 +893,8 @@ mod tests {
             ensemble: 2,
             ensemble_hidden: 7,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         }
     }
 

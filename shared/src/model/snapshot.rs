@@ -112,13 +112,21 @@ pub struct SnapshotHeader {
 pub struct Snapshot;
 
 /// The canonical text hashed into a snapshot: every field of the model configuration and the
-/// input sizes, in a fixed order.
+/// input sizes, in a fixed order. The input transform (`standardise`, `local_channels`) is
+/// appended only when set, so the hashes of models without it are unchanged.
 pub fn canonical_config(cfg: &ModelConfig, dims: &InputDims) -> String {
     let enc = match dims.encoder {
         EncoderKind::Mlp => "mlp",
         EncoderKind::Conv => "conv",
     };
-    format!(
+    let mut extra = String::new();
+    if cfg.standardise {
+        extra.push_str(";standardise=1");
+    }
+    if let Some([c1, c2]) = cfg.local_channels {
+        extra.push_str(&format!(";local={c1}x{c2}"));
+    }
+    let base = format!(
         "pepper-rssm/1;latent_vars={};latent_classes={};deter={};hidden={};embed={};ensemble={};\
          ensemble_hidden={};obs_shape={}x{}x{};num_actions={};reward_cats={};encoder={enc}",
         cfg.latent_vars,
@@ -133,7 +141,8 @@ pub fn canonical_config(cfg: &ModelConfig, dims: &InputDims) -> String {
         dims.obs_shape[2],
         dims.num_actions,
         dims.reward_cats,
-    )
+    );
+    base + &extra
 }
 
 /// sha256 of [`canonical_config`].
@@ -338,6 +347,8 @@ mod tests {
             ensemble: 2,
             ensemble_hidden: 7,
             encoder: None,
+            standardise: false,
+            local_channels: None,
         }
     }
 
