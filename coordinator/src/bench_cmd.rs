@@ -328,6 +328,32 @@ fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
         ..W1Config::default()
     };
     let report = bench_w1(&cfg)?;
+    // The shipped 16x16 model's sizes, right after the paper's: its decision time over the
+    // paper dims' (target <= 1/4).
+    let chosen = bench_w1(&W1Config {
+        model: pepper_shared::infer::bench::chosen_frozen_lake_model(),
+        burn_decisions: 0,
+        ..cfg.clone()
+    })?;
+    for t in chosen.timings.iter().filter(|t| t.model == "fast") {
+        let obj = t.objective.name();
+        r.push(
+            format!("{obj}: fast ms/decision at the chosen dims"),
+            "ms",
+            t.ms_per_decision,
+        );
+        if let Some(p) = report
+            .timings
+            .iter()
+            .find(|p| p.model == "fast" && p.objective == t.objective)
+        {
+            r.push(
+                format!("{obj}: chosen dims / paper dims decision time"),
+                "%",
+                100.0 * t.ms_per_decision / p.ms_per_decision,
+            );
+        }
+    }
     let sgemm = report
         .sgemm
         .first()
@@ -1104,6 +1130,21 @@ fn cpu_model() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_chosen_w1_dims_are_those_of_the_shipped_16x16_configs() {
+        for name in ["frozenlake-long-term.toml", "frozenlake-short-term.toml"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../configs")
+                .join(name);
+            let inputs = crate::train_cmd::load_inputs(&path).unwrap();
+            assert_eq!(
+                inputs.model,
+                pepper_shared::infer::bench::chosen_frozen_lake_model(),
+                "{name}"
+            );
+        }
+    }
 
     fn sample(metric: &str, rep: usize, value: f64) -> Sample {
         Sample {

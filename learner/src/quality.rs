@@ -1047,6 +1047,99 @@ mod tests {
         assert_eq!(again, after, "the report is deterministic");
     }
 
+    /// The 4x4 lake of the recipe test, with or without the input standardisation, the local
+    /// front-end and the agent-plane weight.
+    fn lake_4x4(recipe: bool) -> TrainInputs {
+        let mut env = pepper_shared::env::EnvConfig::default();
+        env.frozen_lake.size = 4;
+        env.frozen_lake.subgoals = 1;
+        TrainInputs {
+            name: "t4".into(),
+            seed: 3,
+            env,
+            model: ModelConfig {
+                latent_vars: 8,
+                latent_classes: 8,
+                deter: 32,
+                hidden: 32,
+                embed: 32,
+                ensemble: 2,
+                ensemble_hidden: 32,
+                encoder: None,
+                standardise: recipe,
+                local_channels: recipe.then_some([16, 8]),
+            },
+            train: TrainConfig {
+                batch: 8,
+                seq_len: 16,
+                steps: 600,
+                lr: 2e-3,
+                ensemble_lr: 2e-3,
+                kl_scale: 0.1,
+                reward_scale: 10.0,
+                agent_plane_scale: recipe.then_some(10.0),
+                collect_episodes: 100,
+                episode_len: 20,
+                volatility_every: 5,
+                heldout_episodes: 4,
+                log_every: 600,
+                eval: pepper_shared::model::EvalConfig {
+                    episodes: 10,
+                    episode_len: 20,
+                    open_loop: 5,
+                    context: 5,
+                    figures: false,
+                },
+                ..TrainConfig::default()
+            },
+        }
+    }
+
+    #[test]
+    fn the_recipe_localises_the_agent_on_a_4x4_lake_and_the_plain_elbo_does_not() {
+        let dev = Device::flex();
+        let quality = |recipe: bool| {
+            let inputs = lake_4x4(recipe);
+            let trained =
+                crate::train::train_world_model(&inputs, &dev, &mut |_| {}, &mut |_| false)
+                    .unwrap();
+            let (statics, volatile) = eval_episodes(&inputs).unwrap();
+            let spec = SettingSpec {
+                name: "static",
+                volatility_every: 0,
+                frozen_lake: true,
+                context: 5,
+                horizon: 5,
+                seed: inputs.seed,
+                probe: true,
+            };
+            let s = evaluate_setting(&trained.model, &statics, spec, &dev).unwrap();
+            let spec = SettingSpec {
+                name: "volatile",
+                volatility_every: 5,
+                ..spec
+            };
+            (
+                s,
+                evaluate_setting(&trained.model, &volatile, spec, &dev).unwrap(),
+            )
+        };
+        let (s, v) = quality(true);
+        for q in [&s, &v] {
+            let pos = q.position_acc.unwrap();
+            assert!(pos >= 0.9, "{}: position {pos}", q.setting);
+            assert!(pos > 2.0 * q.position_baseline.unwrap(), "{q:?}");
+            assert!(q.posterior_reward_acc >= 0.95, "{q:?}");
+            assert!(q.posterior_reward_acc > q.reward_base_rate, "{q:?}");
+            assert!(q.position_probe_acc.unwrap() > 0.5, "{q:?}");
+        }
+        // Without the input transform and the agent-plane weight the same budget does not
+        // localise the agent.
+        let (s, _) = quality(false);
+        assert!(s.position_acc.unwrap() < 0.6, "{s:?}");
+        assert!(s.posterior_reward_acc < 0.95, "{s:?}");
+    }
+
     #[test]
     fn figures_are_pngs_of_two_rows() {
         let (m, d, _) = tiny();

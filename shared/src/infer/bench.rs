@@ -39,6 +39,9 @@ pub struct W1Config {
     pub objectives: Vec<Objective>,
     /// Repetitions of each product when measuring sgemm.
     pub sgemm_reps: usize,
+    /// The model's sizes (FrozenLake 16x16 observations): the paper's by default, or
+    /// [`chosen_frozen_lake_model`].
+    pub model: ModelConfig,
 }
 
 impl Default for W1Config {
@@ -51,6 +54,7 @@ impl Default for W1Config {
             threads: vec![Threads::One, Threads::Rayon(2)],
             objectives: vec![Objective::Efe, Objective::Reward, Objective::State],
             sgemm_reps: 20,
+            model: ModelConfig::default(),
         }
     }
 }
@@ -212,7 +216,30 @@ fn threads_name(t: Threads) -> String {
 
 /// The paper-scale FrozenLake model of W1 (seeded initial weights).
 pub fn w1_model() -> Result<(Rssm, ModelConfig, InputDims), BenchError> {
-    let cfg = ModelConfig::default();
+    w1_model_of(&ModelConfig::default())
+}
+
+/// The world model of the shipped 16x16 FrozenLake configs (`configs/frozenlake-long-term.toml`,
+/// `[model]`; a test keeps the two equal): smaller than the paper's, chosen for learnability
+/// on a CPU and for planning cost.
+pub fn chosen_frozen_lake_model() -> ModelConfig {
+    ModelConfig {
+        latent_vars: 16,
+        latent_classes: 16,
+        deter: 128,
+        hidden: 128,
+        embed: 128,
+        ensemble: 5,
+        ensemble_hidden: 128,
+        encoder: None,
+        standardise: true,
+        local_channels: Some([32, 16]),
+    }
+}
+
+/// A W1 model of the sizes `cfg` on FrozenLake's 16x16 planes (seeded initial weights).
+pub fn w1_model_of(cfg: &ModelConfig) -> Result<(Rssm, ModelConfig, InputDims), BenchError> {
+    let cfg = cfg.clone();
     let input = InputDims {
         obs_shape: [5, 16, 16],
         num_actions: 4,
@@ -329,7 +356,7 @@ fn sgemm_rate(t: Threads, m: usize, n: usize, k: usize, reps: usize) -> (f64, f6
 
 /// Runs W1 and returns the report (takes tens of seconds at the default settings).
 pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
-    let (rssm, mcfg, _) = w1_model()?;
+    let (rssm, mcfg, _) = w1_model_of(&cfg.model)?;
     let dims = Dims::of(&rssm.shape());
     let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?;
     let flops = |shapes: &[(usize, usize, usize)]| -> f64 {
@@ -508,6 +535,7 @@ mod tests {
             threads: vec![Threads::One],
             objectives: vec![Objective::State],
             sgemm_reps: 1,
+            model: ModelConfig::default(),
         };
         let r = bench_w1(&cfg).unwrap();
         assert_eq!(r.timings.len(), 2);
@@ -515,5 +543,13 @@ mod tests {
         assert_eq!(r.sgemm[0].shapes.len(), 11 + 2 * 5);
         assert!(r.step_flops > 0.0);
         assert!(r.table().contains("state"));
+        // The chosen dims: the local front-end adds its two convolutions to the re-encoding.
+        let chosen = bench_w1(&W1Config {
+            model: chosen_frozen_lake_model(),
+            ..cfg
+        })
+        .unwrap();
+        assert_eq!(chosen.sgemm[0].shapes.len(), 11 + 2 + 2 * 5);
+        assert!(chosen.step_flops < r.step_flops);
     }
 }
