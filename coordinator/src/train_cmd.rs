@@ -511,19 +511,26 @@ pub fn run_with(
 }
 
 fn print_report(r: &QualityReport) {
+    let opt = |v: Option<f64>| v.map_or("n/a".to_string(), |p| format!("{p:.4}"));
     for s in [&r.static_map, &r.volatile] {
         println!(
-            "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}), {}-step open loop {:.4}, position {}, image ll {:.2}, pixel acc {:.4}",
+            "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}), {}-step open loop {:.4} \
+             (reward base rate {:.4}), position {} (most frequent cell {}, linear probe {}), \
+             image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {})",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
             s.prior_1step_mode_reward_acc,
             s.open_loop_reward_acc.len(),
             s.open_loop_final_reward_acc,
-            s.position_acc
-                .map_or("n/a".to_string(), |p| format!("{p:.4}")),
+            s.reward_base_rate,
+            opt(s.position_acc),
+            opt(s.position_baseline),
+            opt(s.position_probe_acc),
             s.image_log_lik,
             s.pixel_acc,
+            opt(s.tile_plane_acc),
+            opt(s.tile_plane_base_rate),
         );
     }
     println!("targets met: {}", r.targets.all);

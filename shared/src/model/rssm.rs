@@ -195,11 +195,51 @@ pub struct LocalFeatures {
 
 impl LocalFeatures {
     /// x: [B, C, H, W] -> [B, c2] (the maximum of each detector over all cells).
+    ///
+    /// The convolutions are computed as matrix products over patches (the same values as
+    /// `Conv2d::forward`, many times faster in training on the CPU backends):
+    /// ```text
+    /// P    = patches of pad(x, 1): [B*H*W, 9C], column (ky*3 + kx)*C + ci
+    /// a1   = elu(P W1 + b1)        W1 = c1.weight [c1, C, 3, 3] as [(ky, kx, ci), c1]
+    /// a2   = elu(a1 W2 + b2)       W2 = c2.weight [c2, c1, 1, 1] as [c1, c2]
+    /// f    = max over the H*W cells of a2: [B, c2]
+    /// ```
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
-        let x = elu(self.c1.forward(x), 1.0);
-        let x = elu(self.c2.forward(x), 1.0);
         let [b, c, h, w] = x.dims();
-        x.reshape([b, c, h * w]).max_dim(2).reshape([b, c])
+        let xp = x.pad((1, 1, 1, 1), burn::tensor::ops::PadMode::Constant(0.0));
+        let mut shifted = Vec::with_capacity(9);
+        for ky in 0..3 {
+            for kx in 0..3 {
+                shifted.push(xp.clone().narrow(2, ky, h).narrow(3, kx, w));
+            }
+        }
+        // [B, 9C, H, W] -> [B*H*W, 9C].
+        let patches = Tensor::cat(shifted, 1)
+            .reshape([b, 9 * c, h * w])
+            .swap_dims(1, 2)
+            .reshape([b * h * w, 9 * c]);
+        let [c1, _, _, _] = self.c1.weight.dims();
+        let w1 = self
+            .c1
+            .weight
+            .val()
+            .permute([2, 3, 1, 0])
+            .reshape([9 * c, c1]);
+        let mut a1 = patches.matmul(w1);
+        if let Some(b1) = &self.c1.bias {
+            a1 = a1 + b1.val().unsqueeze_dim::<2>(0);
+        }
+        let a1 = elu(a1, 1.0);
+        let [c2, _, _, _] = self.c2.weight.dims();
+        let w2 = self.c2.weight.val().reshape([c2, c1]).transpose();
+        let mut a2 = a1.matmul(w2);
+        if let Some(b2) = &self.c2.bias {
+            a2 = a2 + b2.val().unsqueeze_dim::<2>(0);
+        }
+        elu(a2, 1.0)
+            .reshape([b, h * w, c2])
+            .max_dim(1)
+            .reshape([b, c2])
     }
 }
 
@@ -982,6 +1022,39 @@ mod tests {
             Rssm::new(&tiny_cfg(), bad, &dev),
             Err(ModelError::Dims(_))
         ));
+    }
+
+    #[test]
+    fn the_local_front_end_equals_burns_convolutions() {
+        let dev = Device::flex();
+        let cfg = ModelConfig {
+            standardise: true,
+            local_channels: Some([6, 4]),
+            ..tiny_cfg()
+        };
+        let dims = InputDims {
+            obs_shape: [5, 3, 4],
+            ..mlp_dims()
+        };
+        let m = Rssm::with_seed(&cfg, dims, &dev, 2).unwrap();
+        let local = m.enc_mlp.as_ref().unwrap().local.as_ref().unwrap();
+        let x = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..2 * 60)
+                    .map(|i| ((i * 7) % 11) as f32 * 0.3 - 1.2)
+                    .collect(),
+                [2, 5, 3, 4],
+            ),
+            &dev,
+        );
+        let got = vec_of(local.forward(x.clone()));
+        let a = elu(local.c1.forward(x), 1.0);
+        let a = elu(local.c2.forward(a), 1.0);
+        let want = vec_of(a.reshape([2, 4, 12]).max_dim(2).reshape([2, 4]));
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
     }
 
     #[test]
