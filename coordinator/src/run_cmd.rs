@@ -152,10 +152,17 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
     } else {
         ""
     };
+    // What the missed targets mean for planning: the posterior (filtering) or the prior
+    // (the imagined roll-outs the planner scores).
+    let meaning = if !q.targets.position || !q.targets.posterior_reward {
+        "the agents' preferences over its latent states may say little about where they are"
+    } else {
+        "it filters observations well but its imagined roll-outs, which the planner scores, \
+         are unreliable"
+    };
     Some(format!(
-        "world model {}-{} misses its quality targets on held-out static maps: {}; the \
-         agents' preferences over its latent states may say little about where they \
-         are{hint}",
+        "world model {}-{} misses its quality targets on held-out static maps: {}; \
+         {meaning}{hint}",
         file.name,
         file.hash8,
         parts.join(", ")

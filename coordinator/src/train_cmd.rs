@@ -160,6 +160,9 @@ pub fn run_args(args: &TrainArgs) -> anyhow::Result<PathBuf> {
     )
 }
 
+/// Static-map probes taken at checkpoints: `(update, quality)`.
+type Probes = Vec<(u64, quality::SettingQuality)>;
+
 /// What `<prefix>.partial.json` holds.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct PartialFile {
@@ -223,10 +226,7 @@ impl PartialPaths {
     }
 
     /// The checkpoint, `Ok(None)` when there is none, an error when it is unusable.
-    fn load(
-        &self,
-        hash8: &str,
-    ) -> anyhow::Result<Option<(train::Resume, Vec<(u64, quality::SettingQuality)>)>> {
+    fn load(&self, hash8: &str) -> anyhow::Result<Option<(train::Resume, Probes)>> {
         if !self.json.exists() {
             return Ok(None);
         }
