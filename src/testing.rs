@@ -560,7 +560,7 @@ impl Drop for ProcessRun {
                 .iter()
                 .all(|l| !l.starts_with("process"))
         });
-        let agents = self.cfg.agents().len() as u32;
+        let agents = self.cfg.agent_id_bound() as u32;
         if gone
             && let Ok(t) = Iceoryx2Transport::new(TransportSettings::new(
                 self.run_id.clone(),
@@ -620,4 +620,155 @@ pub fn leftovers(run_id: &str, dir: &Path, pids: &[u32]) -> Vec<String> {
         }
     }
     found
+}
+
+/// The fields of an episode record that say how the episode was executed, not what happened in
+/// it: which actor process ran it and the planner's wall time. They differ between any two runs
+/// of one sweep; every other byte of a record must not.
+pub const EXECUTION_FIELDS: [&str; 2] = ["actor", "planning_ms"];
+
+/// A record line (`agents/agent-<id>.jsonl`, as the learner writes it) without the
+/// [`EXECUTION_FIELDS`], every other byte unchanged. Panics on a line without them.
+pub fn without_execution_fields(line: &str) -> String {
+    let mut s = line.to_string();
+    for field in EXECUTION_FIELDS {
+        let key = format!("\"{field}\":");
+        // Top-level keys: string values hold quotes only escaped, so the first match is the key.
+        let Some(start) = s.find(&key) else {
+            panic!("record without {key}: {line}");
+        };
+        let value = start + key.len();
+        let Some(len) = s[value..].find([',', '}']) else {
+            panic!("record with an unterminated {key}: {line}");
+        };
+        let end = value + len;
+        if s[end..].starts_with(',') {
+            s.replace_range(start..=end, "");
+        } else if s[..start].ends_with(',') {
+            s.replace_range(start - 1..end, "");
+        } else {
+            s.replace_range(start..end, "");
+        }
+    }
+    s
+}
+
+/// Splits one CSV line into its fields (RFC 4180 quotes kept as written).
+fn csv_fields(line: &str) -> Vec<&str> {
+    let mut out = Vec::new();
+    let (mut start, mut quoted) = (0, false);
+    for (i, c) in line.char_indices() {
+        match c {
+            '"' => quoted = !quoted,
+            ',' if !quoted => {
+                out.push(&line[start..i]);
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    out.push(&line[start..]);
+    out
+}
+
+/// A CSV text without the named columns (found in its header line), every other byte unchanged.
+pub fn csv_without_columns(text: &str, columns: &[&str]) -> String {
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else {
+        return String::new();
+    };
+    let names = csv_fields(header);
+    let drop: Vec<usize> = columns
+        .iter()
+        .map(|c| match names.iter().position(|n| n == c) {
+            Some(i) => i,
+            None => panic!("CSV without column {c}: {header}"),
+        })
+        .collect();
+    let mut out = String::new();
+    for line in std::iter::once(header).chain(lines) {
+        let kept: Vec<&str> = csv_fields(line)
+            .into_iter()
+            .enumerate()
+            .filter(|(i, _)| !drop.contains(i))
+            .map(|(_, f)| f)
+            .collect();
+        out.push_str(&kept.join(","));
+        out.push('\n');
+    }
+    out
+}
+
+/// Compares two run directories of one sweep byte for byte: the same `agents/*.jsonl` files
+/// with the same lines up to [`EXECUTION_FIELDS`], `report/episodes.csv` likewise up to its
+/// `actor` and `planning_ms` columns, and `report/conditions.csv` exactly. Returns the first
+/// difference.
+pub fn compare_runs(a: &Path, b: &Path) -> Result<(), String> {
+    let names = |dir: &Path| -> Result<Vec<String>, String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir.join("agents"))
+            .map_err(|e| format!("{}: {e}", dir.join("agents").display()))?
+            .filter_map(Result::ok)
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        Ok(v)
+    };
+    let read = |p: PathBuf| std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()));
+    let (na, nb) = (names(a)?, names(b)?);
+    if na != nb {
+        return Err(format!("agent files differ: {na:?} vs {nb:?}"));
+    }
+    if na.is_empty() {
+        return Err(format!("{}: no agent records", a.display()));
+    }
+    for name in &na {
+        let (ta, tb) = (read(a.join("agents").join(name))?, read(b.join("agents").join(name))?);
+        let (la, lb): (Vec<&str>, Vec<&str>) = (ta.lines().collect(), tb.lines().collect());
+        if la.len() != lb.len() || ta.ends_with('\n') != tb.ends_with('\n') {
+            return Err(format!("{name}: {} vs {} lines", la.len(), lb.len()));
+        }
+        for (i, (x, y)) in la.iter().zip(&lb).enumerate() {
+            if without_execution_fields(x) != without_execution_fields(y) {
+                return Err(format!("{name}:{}: records differ:\n{x}\n{y}", i + 1));
+            }
+        }
+    }
+    let (ea, eb) = (
+        read(a.join("report/episodes.csv"))?,
+        read(b.join("report/episodes.csv"))?,
+    );
+    if csv_without_columns(&ea, &EXECUTION_FIELDS) != csv_without_columns(&eb, &EXECUTION_FIELDS) {
+        return Err("report/episodes.csv differs".into());
+    }
+    if read(a.join("report/conditions.csv"))? != read(b.join("report/conditions.csv"))? {
+        return Err("report/conditions.csv differs".into());
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn execution_fields_are_cut_out_and_nothing_else() {
+        let line = r#"{"agent":3,"condition":"state/K=0","episode":1,"actor":2,"trajectory":[[0.0,1.0]],"efe_terms":[0.0,1.0,2.0,3.0],"planning_ms":12.5}"#;
+        assert_eq!(
+            without_execution_fields(line),
+            r#"{"agent":3,"condition":"state/K=0","episode":1,"trajectory":[[0.0,1.0]],"efe_terms":[0.0,1.0,2.0,3.0]}"#
+        );
+        let other = line.replace("\"actor\":2", "\"actor\":0").replace("12.5", "3e-2");
+        assert_eq!(without_execution_fields(&other), without_execution_fields(line));
+        let changed = line.replace("[0.0,1.0]]", "[0.0,2.0]]");
+        assert_ne!(without_execution_fields(&changed), without_execution_fields(line));
+    }
+
+    #[test]
+    fn csv_columns_are_dropped_by_name_with_quotes_respected() {
+        let text = "a,actor,b,planning_ms\n1,2,\"x,y\",3.5\n4,0,z,1\n";
+        assert_eq!(
+            csv_without_columns(text, &EXECUTION_FIELDS),
+            "a,b\n1,\"x,y\"\n4,z\n"
+        );
+    }
 }

@@ -69,7 +69,7 @@ pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
     let cancel = Cancel::on_signals()?;
     cancel.watch_parent(heartbeat);
-    let agents = u32::try_from(cfg.agents().len()).context("too many agents")?;
+    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
     let transport = Iceoryx2Transport::new(TransportSettings::new(
         manifest.run_id.clone(),
         agents,

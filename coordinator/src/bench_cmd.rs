@@ -696,6 +696,7 @@ fn run_iceoryx2(
         snapshot: snapshot.to_path_buf(),
         model: ModelKind::Snapshot,
         hold: None,
+        shard: None,
     };
     let prefix = format!("pepper_{run_id}_");
     let stop = AtomicBool::new(false);

@@ -40,6 +40,9 @@ pub enum Command {
     /// Run a grid of conditions (objective x volatility x any config key) x seeds with a
     /// progress bar and results tables; `--resume RUN_DIR` continues an interrupted sweep.
     Sweep(crate::run_cmd::SweepArgs),
+    /// Join the shards of one sweep (`pepper sweep --shard i/n`) into one run directory with
+    /// the sweep's records and report.
+    Merge(crate::merge::MergeArgs),
     /// Write the figures, tables and index.html of a run directory.
     Report(crate::report::ReportArgs),
     /// Summarise a run's per-process traces; optionally export Chrome trace-event JSON.
@@ -213,6 +216,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Collector(args) => crate::train_dist::collector_main(&args),
         Command::Run(args) => crate::run_cmd::run(&args).map(|_| ()),
         Command::Sweep(args) => crate::run_cmd::sweep(&args).map(|_| ()),
+        Command::Merge(args) => crate::merge::run(&args).map(|_| ()),
         Command::Report(args) => crate::report::run(&args),
         Command::Trace(args) => crate::trace::run(&args),
         Command::Bench(args) => crate::bench_cmd::run(&args),
@@ -278,6 +282,7 @@ fn run_processes_cmd(args: &ProcessesArgs) -> anyhow::Result<()> {
         hold: args
             .hold_after
             .map(|after_episodes| Hold { after_episodes }),
+        shard: None,
     };
     let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
     let bar = episode_bar(total, 0, args.quiet);

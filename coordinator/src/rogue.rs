@@ -358,7 +358,7 @@ pub fn run_rogue(
     let cfg = load_config(run_dir)?;
     let manifest = RunManifest::read(run_dir)?;
     let run_id = manifest.run_id.as_str();
-    let agents = u32::try_from(cfg.agents().len()).context("too many agents")?;
+    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
     let actors = manifest.actors;
     // Only for the run's iceoryx2 configuration (prefix, port limits).
     let transport =

@@ -78,12 +78,14 @@ pub fn create_run_dir(
     Ok(dir)
 }
 
-/// The agents of actor `actor` out of `actors`: agent ids dealt round-robin.
+/// The agents of actor `actor` out of `actors`: the run's agents (a shard's, for a sharded
+/// sweep) dealt round-robin in id order.
 pub fn agents_of(cfg: &ExperimentConfig, actor: u32, actors: u32) -> Vec<u32> {
     cfg.agents()
         .into_iter()
-        .map(|s| s.id)
-        .filter(|id| id % actors == actor)
+        .enumerate()
+        .filter(|(i, _)| actors > 0 && *i as u32 % actors == actor)
+        .map(|(_, s)| s.id)
         .collect()
 }
 
@@ -239,10 +241,10 @@ pub fn run_in_process(
         quiet,
         done,
     } = opts;
-    let agents = cfg.agents().len() as u32;
+    let agents = cfg.agent_id_bound() as u32;
     let transport = InProcessTransport::new(TransportSettings::new(run_id, agents, actors))?;
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms);
-    let total = u64::from(agents) * u64::from(cfg.agent.episodes);
+    let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
     let bar = episode_bar(total, done, quiet);
     let mut coordinator = transport.open(Role::Coordinator)?;
     let snapshot = &snapshot;

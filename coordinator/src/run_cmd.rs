@@ -24,7 +24,7 @@ use crate::train_cmd::QualityFile;
 use anyhow::{Context, bail};
 use pepper_learner::quality;
 use pepper_learner::train::TrainInputs;
-use pepper_shared::config::ExperimentConfig;
+use pepper_shared::config::{ExperimentConfig, Shard};
 use pepper_shared::env::EnvKind;
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::{Hold, ModelKind, RunManifest, load_config};
@@ -90,6 +90,27 @@ pub struct SweepArgs {
     /// (process runtime; tests).
     #[arg(long, hide = true, value_name = "EPISODES")]
     pub hold_after: Option<u64>,
+    /// Run only shard `i` of `n` (0-based) of the sweep's agents: agent `id` is in shard
+    /// `id % n`, whatever the actor count. The shard's run directory records the sweep's config
+    /// hash, the snapshot hash and the shard; running the same shard again resumes it.
+    #[arg(long, value_name = "I/N", value_parser = parse_shard, conflicts_with = "resume")]
+    pub shard: Option<Shard>,
+    /// The run directory of a `--shard` run (default:
+    /// `<runtime.runs_dir>/<name>-<config hash>-shard-<i>-of-<n>`).
+    #[arg(long, value_name = "DIR", requires = "shard")]
+    pub run_dir: Option<PathBuf>,
+    /// Write Slurm batch scripts for this sweep into a new run directory and submit them: one job
+    /// trains or checks the model, a job array runs the shards, a job merges and reports.
+    #[arg(long, conflicts_with_all = ["resume", "shard", "in_process"])]
+    pub slurm: bool,
+    /// Slurm options (with `--slurm`).
+    #[command(flatten)]
+    pub slurm_opts: crate::slurm::SlurmOptions,
+}
+
+/// Parses `--shard i/n`.
+fn parse_shard(s: &str) -> Result<Shard, String> {
+    Shard::parse(s).map_err(|e| format!("{s:?} (allowed: {})", e.allowed))
 }
 
 /// The training inputs of an experiment config. The model is named after the environment, so
@@ -170,7 +191,7 @@ pub fn read_snapshot(path: &Path) -> anyhow::Result<ModelSnapshot> {
 }
 
 /// The marker file that stands for the snapshot of a tabular run.
-const TABULAR_SNAPSHOT: &str = "model.snapshot";
+pub const TABULAR_SNAPSHOT: &str = "model.snapshot";
 
 /// `pepper run`.
 pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
@@ -185,14 +206,31 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
         model: ModelKind::Snapshot,
         run_id: None,
         hold_after: None,
+        shard: None,
+        run_dir: None,
+        slurm: false,
+        slurm_opts: crate::slurm::SlurmOptions::default(),
     })
 }
 
 /// `pepper sweep` (and `pepper run`): returns the run directory.
 pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
-    let (cfg, dir, manifest) = match &args.resume {
-        Some(dir) => prepare_resume(dir, args)?,
-        None => prepare_new(args)?,
+    if args.slurm {
+        return crate::slurm::run(args);
+    }
+    if args.slurm_opts.given() {
+        bail!("--shards, --partition, --time, --cpus-per-task, --throttle and --dry-run need --slurm");
+    }
+    let (cfg, dir, manifest, resumed) = match (&args.resume, args.shard) {
+        (Some(dir), _) => {
+            let (cfg, dir, manifest) = prepare_resume(dir, args)?;
+            (cfg, dir, manifest, true)
+        }
+        (None, Some(shard)) => crate::shard::prepare(args, shard)?,
+        (None, None) => {
+            let (cfg, dir, manifest) = prepare_new(args)?;
+            (cfg, dir, manifest, false)
+        }
     };
     let _lock = RunLock::acquire(&dir)?;
     pepper_shared::telemetry::init(Some(&dir.join("traces").join("coordinator.jsonl")))?;
@@ -206,11 +244,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     };
     println!(
         "{} {}: {agents} agents x {} episodes x {} steps on {} actor{} ({transport}), model {}",
-        if args.resume.is_some() {
-            "resuming run"
-        } else {
-            "run"
-        },
+        if resumed { "resuming run" } else { "run" },
         manifest.run_id,
         cfg.agent.episodes,
         cfg.agent.steps,
@@ -224,7 +258,8 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         total,
         done,
         actors = manifest.actors,
-        resumed = args.resume.is_some(),
+        resumed,
+        shard = ?cfg.sweep.shard.map(|s| s.to_string()),
         "sweep"
     );
     if done >= total {
@@ -269,31 +304,10 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
     let Some(config) = &args.config else {
         bail!("a config file is needed (or --resume RUN_DIR)");
     };
-    let mut overlays = args.set.clone();
-    if let Some(seeds) = args.seeds {
-        overlays.push(format!("sweep.seeds={seeds}"));
-    }
+    let overlays = sweep_overlays(args);
     let cfg = ExperimentConfig::load(config, &overlays)?;
     let actors = check_actors(args.actors.unwrap_or_else(|| default_actors(&cfg)))?;
-    let snapshot = match args.model {
-        ModelKind::Snapshot => {
-            let path = ensure_snapshot(&cfg)?;
-            let snapshot = read_snapshot(&path)?;
-            // Refuse a snapshot that does not fit before starting anything.
-            load_planning_model(&snapshot, &cfg).map_err(|e| {
-                anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
-            })?;
-            if let Some(warning) = quality_warning(&path) {
-                tracing::warn!(snapshot = %path.display(), "{warning}");
-                eprintln!("warning: {warning}");
-            }
-            Some(
-                std::path::absolute(&path)
-                    .with_context(|| format!("resolving {}", path.display()))?,
-            )
-        }
-        ModelKind::Tabular => None,
-    };
+    let snapshot = resolve_snapshot(&cfg, args.model)?;
     let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
     let dir = create_run_dir(&cfg, &cfg.runtime.runs_dir, &run_id)?;
     let snapshot = match snapshot {
@@ -312,14 +326,48 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
         hold: args
             .hold_after
             .map(|after_episodes| Hold { after_episodes }),
+        shard: None,
     };
     manifest.validate().map_err(anyhow::Error::msg)?;
     manifest.write(&dir)?;
     Ok((cfg, dir, manifest))
 }
 
+/// The overlays of a new sweep: `--set` then `--seeds`.
+pub fn sweep_overlays(args: &SweepArgs) -> Vec<String> {
+    let mut overlays = args.set.clone();
+    if let Some(seeds) = args.seeds {
+        overlays.push(format!("sweep.seeds={seeds}"));
+    }
+    overlays
+}
+
+/// The model of a new run: for `snapshot`, the config's snapshot (trained now if missing),
+/// checked against the config, as an absolute path; `None` for the tabular model.
+pub fn resolve_snapshot(cfg: &ExperimentConfig, model: ModelKind) -> anyhow::Result<Option<PathBuf>> {
+    match model {
+        ModelKind::Snapshot => {
+            let path = ensure_snapshot(cfg)?;
+            let snapshot = read_snapshot(&path)?;
+            // Refuse a snapshot that does not fit before starting anything.
+            load_planning_model(&snapshot, cfg).map_err(|e| {
+                anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
+            })?;
+            if let Some(warning) = quality_warning(&path) {
+                tracing::warn!(snapshot = %path.display(), "{warning}");
+                eprintln!("warning: {warning}");
+            }
+            Ok(Some(
+                std::path::absolute(&path)
+                    .with_context(|| format!("resolving {}", path.display()))?,
+            ))
+        }
+        ModelKind::Tabular => Ok(None),
+    }
+}
+
 /// A resumed sweep: the run directory's own config and manifest.
-fn prepare_resume(
+pub fn prepare_resume(
     dir: &Path,
     args: &SweepArgs,
 ) -> anyhow::Result<(ExperimentConfig, PathBuf, RunManifest)> {
@@ -361,7 +409,8 @@ fn prepare_resume(
     Ok((cfg, dir.to_path_buf(), manifest))
 }
 
-fn check_actors(actors: u32) -> anyhow::Result<u32> {
+/// Checks `--actors`.
+pub fn check_actors(actors: u32) -> anyhow::Result<u32> {
     if !(1..=64).contains(&actors) {
         bail!("--actors {actors}: allowed 1 to 64");
     }

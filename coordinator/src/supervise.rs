@@ -592,7 +592,7 @@ pub fn run_processes_with(
         .with_context(|| format!("run directory {}", run_dir.display()))?;
     std::fs::create_dir_all(run_dir.join("traces")).context("creating traces/")?;
     manifest.write(&run_dir)?;
-    let agents = u32::try_from(cfg.agents().len()).context("too many agents")?;
+    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
     let transport = Iceoryx2Transport::new(TransportSettings::new(
         manifest.run_id.clone(),
         agents,
@@ -817,6 +817,7 @@ mod tests {
             snapshot: PathBuf::from("model.snapshot"),
             model: ModelKind::Tabular,
             hold: None,
+            shard: None,
         };
         std::fs::write(dir.path().join("model.snapshot"), b"tabular\n").unwrap();
         let opts = SuperviseOptions {

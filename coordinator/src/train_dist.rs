@@ -142,6 +142,7 @@ pub fn run_distributed(
         snapshot: snapshot.clone(),
         model: ModelKind::Snapshot,
         hold: None,
+        shard: None,
     };
     manifest.validate().map_err(anyhow::Error::msg)?;
     manifest.write(&dir)?;

@@ -194,7 +194,7 @@ pub fn run_process(args: &LearnerArgs) -> anyhow::Result<LearnerOutcome> {
     cancel.watch_parent(heartbeat);
     let dims = pref_dims(manifest.model, &cfg).map_err(anyhow::Error::msg)?;
     let snapshot = manifest.read_snapshot(dir)?;
-    let agents = u32::try_from(cfg.agents().len()).context("too many agents")?;
+    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
     let transport = Iceoryx2Transport::new(TransportSettings::new(
         manifest.run_id.clone(),
         agents,

@@ -168,6 +168,10 @@ pub struct SweepConfig {
     pub seeds: u32,
     /// Any other config key and the values to sweep it over, e.g. `"agent.prefs.alpha" = [0.5, 1.0]`.
     pub grid: BTreeMap<String, Vec<toml::Value>>,
+    /// Run only one shard of the grid's agents (`pepper sweep --shard i/n`); absent for a whole
+    /// sweep.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
 }
 
 impl Default for SweepConfig {
@@ -177,7 +181,48 @@ impl Default for SweepConfig {
             volatility: Vec::new(),
             seeds: 1,
             grid: BTreeMap::new(),
+            shard: None,
         }
+    }
+}
+
+/// One of `count` fixed, disjoint parts of a sweep's agents: agent `id` belongs to shard
+/// `id % count`. The split depends only on the grid (never on how many actors run a shard), and
+/// agents keep their ids (and so their random streams) inside a shard.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Shard {
+    /// Which part, 0-based (`index < count`).
+    pub index: u32,
+    /// How many parts the sweep is split into.
+    pub count: u32,
+}
+
+impl Shard {
+    /// Whether agent `id` belongs to this shard.
+    pub fn contains(&self, id: u32) -> bool {
+        self.count > 0 && id % self.count == self.index
+    }
+
+    /// Parses `i/n` (0-based `i`, `i < n`, `1 <= n <= 4096`), as given to `--shard`.
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        let allowed = "i/n with 0 <= i < n <= 4096, e.g. 0/3 (shards are numbered from 0)";
+        let (i, n) = text
+            .split_once('/')
+            .ok_or_else(|| ConfigError::new("--shard", text, allowed))?;
+        let parse = |v: &str| v.trim().parse::<u32>().ok();
+        match (parse(i), parse(n)) {
+            (Some(index), Some(count)) if (1..=4096).contains(&count) && index < count => {
+                Ok(Self { index, count })
+            }
+            _ => Err(ConfigError::new("--shard", text, allowed)),
+        }
+    }
+}
+
+impl fmt::Display for Shard {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
     }
 }
 
@@ -357,6 +402,23 @@ impl ExperimentConfig {
                 ),
             ));
         }
+        if let Some(shard) = self.sweep.shard {
+            let agents = self.agents_unchecked().len();
+            if shard.count == 0 || shard.index >= shard.count {
+                return Err(ConfigError::new(
+                    "sweep.shard",
+                    shard,
+                    "index/count with index < count",
+                ));
+            }
+            if shard.count as usize > agents {
+                return Err(ConfigError::new(
+                    "sweep.shard",
+                    shard,
+                    format!("at most {agents} shards: the sweep has {agents} agents"),
+                ));
+            }
+        }
         // Every grid cell must itself be a valid config.
         for spec in self.agents_unchecked() {
             self.for_agent_inner(&spec).map_err(|e| match e {
@@ -427,9 +489,27 @@ impl ExperimentConfig {
         out
     }
 
-    /// Every agent (cell x seed) of the sweep, ids dense from 0.
+    /// Every agent (cell x seed) of the sweep, ids dense from 0; with `sweep.shard`, only the
+    /// shard's agents (keeping their ids).
     pub fn agents(&self) -> Vec<AgentSpec> {
-        self.agents_unchecked()
+        let all = self.agents_unchecked();
+        match self.sweep.shard {
+            Some(shard) => all.into_iter().filter(|s| shard.contains(s.id)).collect(),
+            None => all,
+        }
+    }
+
+    /// One more than the largest agent id of the whole sweep (shard or not): what the processes
+    /// of a run accept as agent ids.
+    pub fn agent_id_bound(&self) -> usize {
+        self.agents_unchecked().len()
+    }
+
+    /// The config of the whole sweep this config is a shard of (itself when it is no shard).
+    pub fn unsharded(&self) -> ExperimentConfig {
+        let mut cfg = self.clone();
+        cfg.sweep.shard = None;
+        cfg
     }
 
     /// The config one agent runs with: objective, volatility and extra grid keys applied.
@@ -652,5 +732,47 @@ seeds = 3
         let b = load(MINIMAL, &["seed=3"]).unwrap();
         assert_ne!(a.hash8(), b.hash8());
         assert_eq!(a.hash8(), a.clone().hash8());
+    }
+
+    #[test]
+    fn shards_split_the_agents_into_disjoint_parts_that_keep_their_ids() {
+        let text = "name = \"s\"\n[sweep]\nobjectives = [\"efe\", \"state\"]\nvolatility = [0, 1]\nseeds = 2\n";
+        let whole = load(text, &[]).unwrap();
+        let all: Vec<u32> = whole.agents().iter().map(|a| a.id).collect();
+        assert_eq!(all, (0..8).collect::<Vec<_>>());
+        let mut seen = Vec::new();
+        for i in 0..3 {
+            let shard = load(text, &[&format!("sweep.shard={{index = {i}, count = 3}}")]).unwrap();
+            assert_eq!(shard.agent_id_bound(), 8);
+            assert_eq!(shard.unsharded(), whole);
+            assert_ne!(shard.hash8(), whole.hash8());
+            assert_eq!(shard.unsharded().hash8(), whole.hash8());
+            let specs = shard.agents();
+            assert!(specs.iter().all(|s| s.id % 3 == i));
+            for s in &specs {
+                assert_eq!(s, &whole.agents()[s.id as usize]);
+            }
+            seen.extend(specs.iter().map(|s| s.id));
+            let again = load(&shard.to_toml_string(), &[]).unwrap();
+            assert_eq!(again, shard, "a shard's config round-trips");
+        }
+        seen.sort_unstable();
+        assert_eq!(seen, all);
+        assert!(!whole.to_toml_string().contains("shard"));
+        let err = load(text, &["sweep.shard={index = 0, count = 9}"]).unwrap_err();
+        assert!(err.to_string().contains("at most 8 shards"), "{err}");
+        let err = load(text, &["sweep.shard={index = 3, count = 3}"]).unwrap_err();
+        assert!(err.to_string().contains("sweep.shard"), "{err}");
+    }
+
+    #[test]
+    fn shard_flags_parse_and_refuse_bad_values() {
+        assert_eq!(Shard::parse("1/3").unwrap(), Shard { index: 1, count: 3 });
+        assert_eq!(Shard::parse("0/1").unwrap().to_string(), "0/1");
+        for bad in ["3/3", "1", "a/3", "1/0", "-1/3", "0/5000", ""] {
+            let err = Shard::parse(bad).unwrap_err();
+            assert_eq!(err.field, "--shard", "{bad}");
+            assert!(err.allowed.contains("0 <= i < n"), "{bad}");
+        }
     }
 }

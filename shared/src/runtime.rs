@@ -115,6 +115,25 @@ pub struct RunManifest {
     /// Optional hold of the learner (debugging and tests).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub hold: Option<Hold>,
+    /// For one shard of a sweep (`pepper sweep --shard i/n`): which shard, of which sweep and
+    /// model; `pepper merge` joins shards only when these agree.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardOrigin>,
+}
+
+/// What a shard's run directory records about where it comes from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardOrigin {
+    /// Shard index, 0-based.
+    pub index: u32,
+    /// Number of shards of the sweep.
+    pub count: u32,
+    /// [`ExperimentConfig::hash8`] of the whole sweep's config (the shard's config without its
+    /// shard).
+    pub sweep_hash: String,
+    /// SHA-256 (hex) of the snapshot file's bytes (the marker file for a tabular model).
+    pub snapshot_sha256: String,
 }
 
 impl RunManifest {
@@ -344,6 +363,12 @@ mod tests {
             snapshot: PathBuf::from("model.snapshot"),
             model: ModelKind::Tabular,
             hold: Some(Hold { after_episodes: 4 }),
+            shard: Some(ShardOrigin {
+                index: 1,
+                count: 3,
+                sweep_hash: "0123abcd".into(),
+                snapshot_sha256: "ff".repeat(32),
+            }),
         }
     }
 
@@ -380,8 +405,10 @@ mod tests {
     fn manifest_without_hold_omits_it() {
         let mut m = manifest();
         m.hold = None;
+        m.shard = None;
         let text = serde_json::to_string(&m).unwrap();
         assert!(!text.contains("hold"), "{text}");
+        assert!(!text.contains("shard"), "{text}");
         let back: RunManifest = serde_json::from_str(&text).unwrap();
         assert_eq!(back, m);
     }

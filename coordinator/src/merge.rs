@@ -1,0 +1,486 @@
+//! `pepper merge <shard dirs...> --out <dir>`: joins the shards of one sweep into one run
+//! directory with the records, the summary and the report of the whole sweep.
+//!
+//! ```text
+//! pepper merge runs/s-0 runs/s-1 runs/s-2 --out runs/s
+//!     every dir: run.json with a shard (i/n, sweep hash, snapshot sha256), config.toml, records
+//!     refused (one line, nothing written): shards of different sweeps, splits, models or
+//!     snapshots; a shard given twice; a missing shard; an unfinished shard
+//!     -> out/config.toml (the whole sweep's config), out/run.json, out/merge.json (the shards)
+//!     -> out/agents/, out/checkpoints/: each agent's files copied byte for byte from its shard
+//!     -> out/traces/shard-<i>-<role>.jsonl (so `pepper trace out` shows every shard's processes)
+//!     -> summary table, out/report/ (episodes.csv, conditions.csv, figures, index.html)
+//! ```
+//!
+//! An agent's records depend only on (run seed, agent, episode), so the merged records are those
+//! of an unsharded run of the same sweep, up to the two fields that describe how an episode was
+//! executed rather than what happened in it: `actor` (which actor process ran it) and
+//! `planning_ms` (planner wall time), which differ between any two runs.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use pepper_learner::store::PreferenceStore;
+use pepper_shared::config::ExperimentConfig;
+use pepper_shared::runtime::{CONFIG_FILE, MANIFEST_FILE, RunManifest, ShardOrigin, load_config};
+use serde::{Deserialize, Serialize};
+
+use crate::run::{read_records, summary_table};
+use crate::run_cmd::episodes_done;
+use crate::shard::short;
+
+/// Name of the merge record in a merged run directory.
+pub const MERGE_FILE: &str = "merge.json";
+
+/// Arguments of `pepper merge`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct MergeArgs {
+    /// The run directories of every shard of one sweep (`pepper sweep --shard i/n`), each once.
+    #[arg(required = true, value_name = "SHARD_DIR")]
+    pub shards: Vec<PathBuf>,
+    /// The merged run directory (created if missing; an earlier merge of the same sweep there is
+    /// replaced).
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// No report (records, config and summary only).
+    #[arg(long)]
+    pub no_report: bool,
+}
+
+/// `merge.json`: which shards a merged run came from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MergeRecord {
+    /// The whole sweep's config hash.
+    pub sweep_hash: String,
+    /// SHA-256 of the snapshot every shard used.
+    pub snapshot_sha256: String,
+    /// The shards, by index.
+    pub shards: Vec<MergedShard>,
+}
+
+/// One shard of a merged run.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MergedShard {
+    /// `i/n`.
+    pub shard: String,
+    /// Its run directory, as given.
+    pub dir: PathBuf,
+    /// Its run id.
+    pub run_id: String,
+    /// Its agents.
+    pub agents: Vec<u32>,
+}
+
+/// A shard directory, read and checked on its own.
+#[derive(Debug)]
+struct ShardDir {
+    dir: PathBuf,
+    cfg: ExperimentConfig,
+    manifest: RunManifest,
+    origin: ShardOrigin,
+}
+
+fn read_shard(dir: &Path) -> anyhow::Result<ShardDir> {
+    if !dir.is_dir() {
+        bail!("{}: no such shard directory", dir.display());
+    }
+    let manifest = RunManifest::read(dir).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: not a shard run directory (pepper sweep --shard i/n makes one): {e}",
+            dir.display()
+        )
+    })?;
+    let Some(origin) = manifest.shard.clone() else {
+        bail!(
+            "{}: a run of a whole sweep, not a shard (its {MANIFEST_FILE} names no shard)",
+            dir.display()
+        );
+    };
+    let cfg = load_config(dir).with_context(|| format!("{}", dir.display()))?;
+    let consistent = cfg
+        .sweep
+        .shard
+        .is_some_and(|s| (s.index, s.count) == (origin.index, origin.count))
+        && cfg.unsharded().hash8() == origin.sweep_hash;
+    if !consistent {
+        bail!(
+            "{}: {CONFIG_FILE} does not match its {MANIFEST_FILE} (shard {}/{} of sweep {})",
+            dir.display(),
+            origin.index,
+            origin.count,
+            origin.sweep_hash
+        );
+    }
+    Ok(ShardDir {
+        dir: dir.to_path_buf(),
+        cfg,
+        manifest,
+        origin,
+    })
+}
+
+/// Checks that `shards` are every shard of one sweep, each once, all finished; returns them by
+/// index.
+fn check(shards: Vec<ShardDir>) -> anyhow::Result<Vec<ShardDir>> {
+    let Some(first) = shards.first() else {
+        bail!("no shard directories given");
+    };
+    let (d0, o0) = (first.dir.display().to_string(), first.origin.clone());
+    let m0 = first.manifest.model;
+    for s in &shards[1..] {
+        let (d, o) = (s.dir.display(), &s.origin);
+        if o.sweep_hash != o0.sweep_hash {
+            bail!(
+                "shards of different sweeps: {d0} is of config {}, {d} of config {}",
+                o0.sweep_hash,
+                o.sweep_hash
+            );
+        }
+        if o.count != o0.count {
+            bail!(
+                "shards of different splits: {d0} is shard {}/{}, {d} is shard {}/{}",
+                o0.index,
+                o0.count,
+                o.index,
+                o.count
+            );
+        }
+        if s.manifest.model != m0 {
+            bail!(
+                "shards of different models: {d0} ran --model {}, {d} --model {}",
+                m0.name(),
+                s.manifest.model.name()
+            );
+        }
+        if o.snapshot_sha256 != o0.snapshot_sha256 {
+            bail!(
+                "shards of different snapshots: {d0} used sha256 {}, {d} sha256 {}",
+                short(&o0.snapshot_sha256),
+                short(&o.snapshot_sha256)
+            );
+        }
+    }
+    let mut by_index: BTreeMap<u32, ShardDir> = BTreeMap::new();
+    for s in shards {
+        if let Some(prev) = by_index.get(&s.origin.index) {
+            bail!(
+                "shard {}/{} given twice: {} and {}",
+                s.origin.index,
+                s.origin.count,
+                prev.dir.display(),
+                s.dir.display()
+            );
+        }
+        by_index.insert(s.origin.index, s);
+    }
+    let missing: Vec<String> = (0..o0.count)
+        .filter(|i| !by_index.contains_key(i))
+        .map(|i| format!("{i}/{}", o0.count))
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "shard{} {} of sweep {} missing (given: {})",
+            if missing.len() == 1 { "" } else { "s" },
+            missing.join(", "),
+            o0.sweep_hash,
+            by_index
+                .keys()
+                .map(|i| format!("{i}/{}", o0.count))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    for s in by_index.values() {
+        let total = s.cfg.agents().len() as u64 * u64::from(s.cfg.agent.episodes);
+        let done = episodes_done(&s.dir, &s.cfg);
+        if done < total {
+            bail!(
+                "shard {}/{} in {} is not finished: {done} of {total} episodes; continue it with \
+                 pepper sweep --resume {}",
+                s.origin.index,
+                s.origin.count,
+                s.dir.display(),
+                s.dir.display()
+            );
+        }
+    }
+    Ok(by_index.into_values().collect())
+}
+
+/// Refuses an output directory that holds something else than an earlier merge of this sweep.
+fn check_out(out: &Path, sweep: &ExperimentConfig, sweep_hash: &str) -> anyhow::Result<()> {
+    if out.exists() && !out.is_dir() {
+        bail!("--out {}: not a directory", out.display());
+    }
+    let merge = out.join(MERGE_FILE);
+    if merge.is_file() {
+        let text =
+            std::fs::read_to_string(&merge).with_context(|| format!("reading {}", merge.display()))?;
+        let earlier: MergeRecord = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a merge record", merge.display()))?;
+        if earlier.sweep_hash != sweep_hash {
+            bail!(
+                "--out {} holds a merge of sweep {}, not {sweep_hash}",
+                out.display(),
+                earlier.sweep_hash
+            );
+        }
+        return Ok(());
+    }
+    if RunManifest::path(out).exists() {
+        bail!(
+            "--out {} already holds a run ({MANIFEST_FILE}); give a new directory",
+            out.display()
+        );
+    }
+    let cfg_path = out.join(CONFIG_FILE);
+    if cfg_path.is_file() {
+        let own = load_config(out).with_context(|| format!("--out {}", out.display()))?;
+        if own != *sweep {
+            bail!(
+                "--out {}: its {CONFIG_FILE} is not this sweep's config",
+                out.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn copy(from: &Path, to: &Path) -> anyhow::Result<()> {
+    std::fs::copy(from, to)
+        .map(|_| ())
+        .with_context(|| format!("copying {} to {}", from.display(), to.display()))
+}
+
+/// `pepper merge`: returns the merged run directory.
+pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
+    let shards = args
+        .shards
+        .iter()
+        .map(|d| read_shard(d))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let shards = check(shards)?;
+    let first = &shards[0];
+    let sweep = first.cfg.unsharded();
+    let sweep_hash = first.origin.sweep_hash.clone();
+    let out = &args.out;
+    check_out(out, &sweep, &sweep_hash)?;
+    for sub in ["agents", "checkpoints", "traces"] {
+        std::fs::create_dir_all(out.join(sub))
+            .with_context(|| format!("creating {}", out.join(sub).display()))?;
+    }
+    pepper_shared::telemetry::init(Some(&out.join("traces").join("merge.jsonl")))?;
+    tracing::info!(
+        shards = shards.len(),
+        sweep = %sweep_hash,
+        out = %out.display(),
+        "merge"
+    );
+    let mut record = MergeRecord {
+        sweep_hash: sweep_hash.clone(),
+        snapshot_sha256: first.origin.snapshot_sha256.clone(),
+        shards: Vec::new(),
+    };
+    for s in &shards {
+        let agents: Vec<u32> = s.cfg.agents().iter().map(|a| a.id).collect();
+        for &id in &agents {
+            copy(
+                &PreferenceStore::records_path(&s.dir, id),
+                &PreferenceStore::records_path(out, id),
+            )?;
+            let ck = format!("agent-{id:05}.json");
+            let from = s.dir.join("checkpoints").join(&ck);
+            if from.is_file() {
+                copy(&from, &out.join("checkpoints").join(&ck))?;
+            }
+        }
+        if let Ok(entries) = std::fs::read_dir(s.dir.join("traces")) {
+            for e in entries.filter_map(Result::ok) {
+                let name = e.file_name().to_string_lossy().into_owned();
+                if e.path().is_file() {
+                    let to = out
+                        .join("traces")
+                        .join(format!("shard-{}-{name}", s.origin.index));
+                    copy(&e.path(), &to)?;
+                }
+            }
+        }
+        tracing::info!(shard = s.origin.index, agents = agents.len(), "shard copied");
+        record.shards.push(MergedShard {
+            shard: format!("{}/{}", s.origin.index, s.origin.count),
+            dir: s.dir.clone(),
+            run_id: s.manifest.run_id.clone(),
+            agents,
+        });
+    }
+    std::fs::write(out.join(CONFIG_FILE), sweep.to_toml_string())
+        .with_context(|| format!("writing {}", out.join(CONFIG_FILE).display()))?;
+    let mut manifest = first.manifest.clone();
+    manifest.run_id = format!("{}-{sweep_hash}-merged", sweep.name);
+    manifest.hold = None;
+    manifest.shard = None;
+    if !manifest.snapshot.is_absolute() {
+        copy(
+            &first.manifest.snapshot_path(&first.dir),
+            &out.join(&manifest.snapshot),
+        )?;
+    }
+    manifest.write(out)?;
+    let text = serde_json::to_string_pretty(&record).context("encoding merge.json")? + "\n";
+    std::fs::write(out.join(MERGE_FILE), text)
+        .with_context(|| format!("writing {}", out.join(MERGE_FILE).display()))?;
+    let records = read_records(out, &sweep)?;
+    let episodes: usize = records.values().map(Vec::len).sum();
+    println!(
+        "merged {} shards of sweep {sweep_hash}: {} agents, {episodes} episodes",
+        shards.len(),
+        records.len()
+    );
+    print!("{}", summary_table(&records));
+    println!("run directory: {}", out.display());
+    if !args.no_report {
+        let summary = crate::report::report(out).context("writing the report")?;
+        println!("report: {}", summary.index.display());
+    }
+    Ok(out.clone())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pepper_shared::config::Shard;
+    use pepper_shared::runtime::ModelKind;
+
+    const SWEEP: &str = "name = \"m\"\n[agent]\nepisodes = 2\n[sweep]\nobjectives = [\"efe\", \"state\"]\nseeds = 2\n";
+
+    /// A fake finished shard: config, manifest and one record line per episode.
+    fn fake_shard(root: &Path, shard: Shard, sweep_text: &str, snapshot_sha: &str) -> PathBuf {
+        let overlay = format!(
+            "sweep.shard={{index = {}, count = {}}}",
+            shard.index, shard.count
+        );
+        let cfg = ExperimentConfig::from_toml_str(sweep_text, "t", &[overlay]).unwrap();
+        let dir = root.join(format!("s{}-{}-{}", shard.index, shard.count, cfg.hash8()));
+        std::fs::create_dir_all(dir.join("agents")).unwrap();
+        std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string()).unwrap();
+        for a in cfg.agents() {
+            std::fs::write(
+                PreferenceStore::records_path(&dir, a.id),
+                "{}\n".repeat(cfg.agent.episodes as usize),
+            )
+            .unwrap();
+        }
+        RunManifest {
+            run_id: "r".into(),
+            actors: 1,
+            snapshot: "model.snapshot".into(),
+            model: ModelKind::Tabular,
+            hold: None,
+            shard: Some(ShardOrigin {
+                index: shard.index,
+                count: shard.count,
+                sweep_hash: cfg.unsharded().hash8(),
+                snapshot_sha256: snapshot_sha.into(),
+            }),
+        }
+        .write(&dir)
+        .unwrap();
+        dir
+    }
+
+    fn checked(dirs: &[PathBuf]) -> anyhow::Result<Vec<ShardDir>> {
+        check(dirs.iter().map(|d| read_shard(d).unwrap()).collect())
+    }
+
+    #[test]
+    fn shards_of_one_sweep_pass_and_every_mismatch_is_refused_with_one_line() {
+        let tmp = tempfile::tempdir().unwrap();
+        let root = tmp.path();
+        let s = |i, n| Shard { index: i, count: n };
+        let a0 = fake_shard(root, s(0, 2), SWEEP, "aa");
+        let a1 = fake_shard(root, s(1, 2), SWEEP, "aa");
+        let ok = checked(&[a1.clone(), a0.clone()]).unwrap();
+        assert_eq!(ok[0].origin.index, 0, "sorted by index");
+
+        let err = |dirs: &[PathBuf]| format!("{:#}", checked(dirs).unwrap_err());
+        let e = err(&[a0.clone(), a0.clone()]);
+        assert!(e.starts_with("shard 0/2 given twice"), "{e}");
+        let e = err(std::slice::from_ref(&a0));
+        assert!(e.starts_with("shard 1/2 of sweep") && e.contains("missing"), "{e}");
+        let other = SWEEP.replace("seeds = 2", "seeds = 3");
+        let b1 = fake_shard(root, s(1, 2), &other, "aa");
+        let e = err(&[a0.clone(), b1]);
+        assert!(e.starts_with("shards of different sweeps"), "{e}");
+        let c1 = fake_shard(root, s(1, 3), SWEEP, "aa");
+        let e = err(&[a0.clone(), c1]);
+        assert!(e.starts_with("shards of different splits"), "{e}");
+        let tmp2 = tempfile::tempdir().unwrap();
+        let d1 = fake_shard(tmp2.path(), s(1, 2), SWEEP, "bb");
+        let e = err(&[a0.clone(), d1]);
+        assert!(e.starts_with("shards of different snapshots"), "{e}");
+        // An unfinished shard: one record line missing.
+        let rec = std::fs::read_dir(a1.join("agents"))
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        std::fs::write(&rec, "{}\n").unwrap();
+        let e = err(&[a0.clone(), a1.clone()]);
+        assert!(e.starts_with("shard 1/2 in") && e.contains("not finished: 3 of 4"), "{e}");
+        for e in [
+            err(&[a0.clone(), a0.clone()]),
+            err(std::slice::from_ref(&a0)),
+        ] {
+            assert!(!e.contains('\n'), "one line: {e}");
+        }
+    }
+
+    #[test]
+    fn a_whole_run_or_a_tampered_shard_is_not_merged() {
+        let tmp = tempfile::tempdir().unwrap();
+        let a0 = fake_shard(tmp.path(), Shard { index: 0, count: 2 }, SWEEP, "aa");
+        let mut m = RunManifest::read(&a0).unwrap();
+        let origin = m.shard.take();
+        m.write(&a0).unwrap();
+        let e = format!("{:#}", read_shard(&a0).unwrap_err());
+        assert!(e.contains("not a shard"), "{e}");
+        m.shard = origin.map(|mut o| {
+            o.sweep_hash = "00000000".into();
+            o
+        });
+        m.write(&a0).unwrap();
+        let e = format!("{:#}", read_shard(&a0).unwrap_err());
+        assert!(e.contains("does not match"), "{e}");
+        let e = format!("{:#}", read_shard(&tmp.path().join("nope")).unwrap_err());
+        assert!(e.contains("no such shard directory"), "{e}");
+    }
+
+    #[test]
+    fn the_output_must_be_new_or_an_earlier_merge_of_the_same_sweep() {
+        let tmp = tempfile::tempdir().unwrap();
+        let sweep = ExperimentConfig::from_toml_str(SWEEP, "t", &[]).unwrap();
+        let out = tmp.path().join("out");
+        check_out(&out, &sweep, "h1").unwrap();
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join(CONFIG_FILE), sweep.to_toml_string()).unwrap();
+        check_out(&out, &sweep, "h1").unwrap();
+        let other = ExperimentConfig::from_toml_str(SWEEP, "t", &["seed=9".into()]).unwrap();
+        assert!(check_out(&out, &other, "h2").is_err());
+        std::fs::write(out.join(MANIFEST_FILE), "{}").unwrap();
+        let e = check_out(&out, &sweep, "h1").unwrap_err().to_string();
+        assert!(e.contains("already holds a run"), "{e}");
+        let record = MergeRecord {
+            sweep_hash: "h1".into(),
+            snapshot_sha256: "aa".into(),
+            shards: vec![],
+        };
+        std::fs::write(out.join(MERGE_FILE), serde_json::to_string(&record).unwrap()).unwrap();
+        check_out(&out, &sweep, "h1").unwrap();
+        let e = check_out(&out, &sweep, "h2").unwrap_err().to_string();
+        assert!(e.contains("holds a merge of sweep h1"), "{e}");
+    }
+}
