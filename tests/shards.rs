@@ -64,7 +64,6 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
             .map(|s| s.to_string())
             .collect::<Vec<_>>()
     };
-    let args = |v: &Vec<String>| v.iter().map(String::as_str).collect::<Vec<_>>().clone();
 
     let whole = run_dir(&ok(root, &args(&with(&["--actors", "2"]))));
     let mut shards = Vec::new();
@@ -148,6 +147,10 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     assert!(e.contains("--shard") && e.contains("0 <= i < n"), "{e}");
 }
 
+fn args(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).expect("mkdir");
     for e in std::fs::read_dir(from).expect("read_dir").filter_map(Result::ok) {
@@ -158,4 +161,119 @@ fn copy_dir(from: &Path, to: &Path) {
             std::fs::copy(&p, to.join(e.file_name())).expect("copy");
         }
     }
+}
+
+#[test]
+fn slurm_dry_run_prints_the_scripts_and_a_missing_sbatch_is_one_line() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = tmp.path();
+    let mut cfg = tiny_config();
+    cfg.runtime.runs_dir = root.join("runs");
+    std::fs::write(root.join("tiny.toml"), cfg.to_toml_string()).expect("config");
+    let base = [
+        "sweep",
+        "tiny.toml",
+        "--model",
+        "tabular",
+        "--slurm",
+        "--shards",
+        "4",
+        "--throttle",
+        "2",
+        "--time",
+        "30",
+        "--run-id",
+        "dry",
+    ];
+    let mut dry = base.to_vec();
+    dry.push("--dry-run");
+    let out = ok(root, &dry);
+    for s in ["prepare.sbatch", "shards.sbatch", "merge.sbatch"] {
+        assert!(out.contains(&format!("/runs/dry/slurm/{s} <==")), "{out}");
+    }
+    for line in [
+        "#SBATCH --array=0-3%2",
+        "#SBATCH --requeue",
+        "#SBATCH --signal=B:USR1@60",
+        "#SBATCH --time=30",
+        "--shard \"$shard/4\"",
+        "sbatch --parsable --dependency=afterok:<shards>",
+    ] {
+        assert!(out.contains(line), "{line} in\n{out}");
+    }
+    assert!(!root.join("runs").exists(), "a dry run writes nothing");
+
+    // No Slurm client on PATH: one line, nothing written.
+    let empty = root.join("empty-path");
+    std::fs::create_dir_all(&empty).expect("mkdir");
+    let o = Command::new(pepper_bin())
+        .current_dir(root)
+        .env("PATH", &empty)
+        .args(base)
+        .output()
+        .expect("pepper");
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+    assert_eq!(
+        e,
+        "error: sbatch not found on PATH: --slurm needs the Slurm client commands (--dry-run \
+         prints the scripts without them)"
+    );
+    assert!(!root.join("runs").exists());
+    let e = refused(root, &["sweep", "tiny.toml", "--slurm", "--shards", "13", "--dry-run"]);
+    assert!(e.contains("--shards 13: the sweep has 12 agents; allowed 1 to 12"), "{e}");
+    let e = refused(root, &["sweep", "tiny.toml", "--slurm", "--time", "1h", "--dry-run"]);
+    assert!(e.starts_with("error: --time \"1h\": allowed"), "{e}");
+    let e = refused(root, &["sweep", "tiny.toml", "--shards", "3"]);
+    assert!(e.contains("need --slurm"), "{e}");
+}
+
+#[test]
+fn a_failed_submission_is_one_line_and_cancels_what_was_submitted() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = tmp.path();
+    let mut cfg = tiny_config();
+    cfg.runtime.runs_dir = root.join("runs");
+    std::fs::write(root.join("tiny.toml"), cfg.to_toml_string()).expect("config");
+    // Stand-ins for the Slurm client: the first sbatch succeeds, the second is refused; scancel
+    // writes down what it was asked to cancel.
+    let bin = root.join("bin");
+    std::fs::create_dir_all(&bin).expect("mkdir");
+    let log = root.join("calls.log");
+    let stub = |name: &str, body: &str| {
+        let path = bin.join(name);
+        std::fs::write(&path, format!("#!/bin/sh\necho \"{name} $*\" >> '{}'\n{body}\n", log.display()))
+            .expect("stub");
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    };
+    stub(
+        "sbatch",
+        &format!(
+            "if [ -e '{0}' ]; then echo 'sbatch: error: Batch job submission failed: Invalid account' >&2; exit 1; fi\ntouch '{0}'; echo '101;cluster'",
+            root.join("once").display()
+        ),
+    );
+    stub("sinfo", "echo debug");
+    stub("scontrol", "exit 0");
+    stub("scancel", "exit 0");
+    let path = format!("{}:/usr/bin:/bin", bin.display());
+    let o = Command::new(pepper_bin())
+        .current_dir(root)
+        .env("PATH", &path)
+        .args(["sweep", "tiny.toml", "--model", "tabular", "--slurm", "--shards", "2"])
+        .args(["--partition", "debug", "--run-id", "fails"])
+        .output()
+        .expect("pepper");
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+    assert_eq!(e.lines().count(), 1, "one line: {e}");
+    assert!(
+        e.starts_with("error: sbatch --parsable --dependency=afterok:101 ")
+            && e.ends_with("failed (exit status: 1): sbatch: error: Batch job submission failed: Invalid account"),
+        "{e}"
+    );
+    let calls = std::fs::read_to_string(&log).expect("calls");
+    assert!(calls.lines().any(|l| l == "scancel 101"), "{calls}");
+    assert!(root.join("runs/fails/slurm/shards.sbatch").is_file());
 }

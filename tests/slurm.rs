@@ -286,3 +286,32 @@ fn a_shard_killed_mid_run_and_requeued_still_merges_to_the_same_bytes() {
     finish_and_check(&dir, &jobs, &reference);
     drop(jobs);
 }
+
+#[test]
+fn an_unknown_partition_is_refused_with_one_line_naming_the_known_ones() {
+    let Some(partition) = cluster() else { return };
+    let _one = CLUSTER.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let root = tmp.path();
+    write_config(root);
+    let run = |args: &[&str]| -> String {
+        let o = Command::new(pepper_bin())
+            .current_dir(root)
+            .args(args)
+            .output()
+            .expect("pepper");
+        assert!(!o.status.success(), "pepper {args:?} should fail:\n{}", text(&o));
+        let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+        assert_eq!(e.lines().count(), 1, "one line: {e}");
+        e
+    };
+    let base = ["sweep", "tiny.toml", "--model", "tabular", "--slurm"];
+    let mut args = base.to_vec();
+    args.extend(["--partition", "no-such-partition"]);
+    let e = run(&args);
+    assert!(
+        e.starts_with("error: --partition no-such-partition: no such partition (sinfo lists: ")
+            && e.contains(&partition),
+        "{e}"
+    );
+}
