@@ -270,7 +270,10 @@ fn a_failed_submission_is_one_line_and_cancels_what_was_submitted() {
     assert_eq!(e.lines().count(), 1, "one line: {e}");
     assert!(
         e.starts_with("error: sbatch --parsable --dependency=afterok:101 ")
-            && e.ends_with("failed (exit status: 1): sbatch: error: Batch job submission failed: Invalid account"),
+            && e.ends_with(
+                "failed (exit status: 1): sbatch: error: Batch job submission failed: Invalid \
+                 account; cancelled job 101 submitted before it"
+            ),
         "{e}"
     );
     let calls = std::fs::read_to_string(&log).expect("calls");

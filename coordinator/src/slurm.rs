@@ -477,12 +477,17 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     let jobs = match result {
         Ok(jobs) => jobs,
         Err(e) => {
-            if !submitted.is_empty() {
-                // Leave nothing half-submitted behind.
-                let _ = slurm_cmd("scancel", &submitted);
-                tracing::warn!(jobs = ?submitted, "cancelled after a failed submission");
+            if submitted.is_empty() {
+                return Err(e);
             }
-            return Err(e);
+            // Leave nothing half-submitted behind.
+            let cancelled = slurm_cmd("scancel", &submitted).is_ok();
+            tracing::info!(jobs = ?submitted, cancelled, "after a failed submission");
+            bail!(
+                "{e:#}; {} job {} submitted before it",
+                if cancelled { "cancelled" } else { "could not cancel" },
+                submitted.join(", ")
+            );
         }
     };
     let text = serde_json::to_string_pretty(&jobs).context("encoding jobs.json")? + "\n";
