@@ -713,7 +713,8 @@ pub fn compare_runs(a: &Path, b: &Path) -> Result<(), String> {
         v.sort();
         Ok(v)
     };
-    let read = |p: PathBuf| std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()));
+    let read =
+        |p: PathBuf| std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()));
     let (na, nb) = (names(a)?, names(b)?);
     if na != nb {
         return Err(format!("agent files differ: {na:?} vs {nb:?}"));
@@ -722,7 +723,10 @@ pub fn compare_runs(a: &Path, b: &Path) -> Result<(), String> {
         return Err(format!("{}: no agent records", a.display()));
     }
     for name in &na {
-        let (ta, tb) = (read(a.join("agents").join(name))?, read(b.join("agents").join(name))?);
+        let (ta, tb) = (
+            read(a.join("agents").join(name))?,
+            read(b.join("agents").join(name))?,
+        );
         let (la, lb): (Vec<&str>, Vec<&str>) = (ta.lines().collect(), tb.lines().collect());
         if la.len() != lb.len() || ta.ends_with('\n') != tb.ends_with('\n') {
             return Err(format!("{name}: {} vs {} lines", la.len(), lb.len()));
@@ -757,10 +761,18 @@ mod tests {
             without_execution_fields(line),
             r#"{"agent":3,"condition":"state/K=0","episode":1,"trajectory":[[0.0,1.0]],"efe_terms":[0.0,1.0,2.0,3.0]}"#
         );
-        let other = line.replace("\"actor\":2", "\"actor\":0").replace("12.5", "3e-2");
-        assert_eq!(without_execution_fields(&other), without_execution_fields(line));
+        let other = line
+            .replace("\"actor\":2", "\"actor\":0")
+            .replace("12.5", "3e-2");
+        assert_eq!(
+            without_execution_fields(&other),
+            without_execution_fields(line)
+        );
         let changed = line.replace("[0.0,1.0]]", "[0.0,2.0]]");
-        assert_ne!(without_execution_fields(&changed), without_execution_fields(line));
+        assert_ne!(
+            without_execution_fields(&changed),
+            without_execution_fields(line)
+        );
     }
 
     #[test]

@@ -10,7 +10,11 @@ use pepper::testing::{compare_runs, pepper_bin, tiny_config};
 use pepper_shared::runtime::RunManifest;
 
 fn pepper(dir: &Path, args: &[&str]) -> Output {
-    match Command::new(pepper_bin()).current_dir(dir).args(args).output() {
+    match Command::new(pepper_bin())
+        .current_dir(dir)
+        .args(args)
+        .output()
+    {
         Ok(o) => o,
         Err(e) => panic!("running pepper {args:?}: {e}"),
     }
@@ -33,7 +37,11 @@ fn ok(dir: &Path, args: &[&str]) -> String {
 /// The one-line error of a failing command.
 fn refused(dir: &Path, args: &[&str]) -> String {
     let o = pepper(dir, args);
-    assert!(!o.status.success(), "pepper {args:?} should fail:\n{}", text(&o));
+    assert!(
+        !o.status.success(),
+        "pepper {args:?} should fail:\n{}",
+        text(&o)
+    );
     let err = String::from_utf8_lossy(&o.stderr).trim().to_string();
     assert_eq!(err.lines().count(), 1, "one line: {err}");
     err
@@ -90,13 +98,23 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     // The same shard again resumes it (here: nothing left to do).
     let again = ok(root, &args(&with(&["--shard", "1/3"])));
     assert!(again.contains("resuming run"), "{again}");
-    assert!(again.contains("all 12 episodes are done already"), "{again}");
+    assert!(
+        again.contains("all 12 episodes are done already"),
+        "{again}"
+    );
 
     let merged = root.join("merged");
     let s: Vec<&str> = shards.iter().map(|p| p.to_str().expect("utf-8")).collect();
     let out = ok(
         root,
-        &["merge", s[2], s[0], s[1], "--out", merged.to_str().expect("utf-8")],
+        &[
+            "merge",
+            s[2],
+            s[0],
+            s[1],
+            "--out",
+            merged.to_str().expect("utf-8"),
+        ],
     );
     assert!(out.contains("merged 3 shards"), "{out}");
     if let Err(diff) = compare_runs(&whole, &merged) {
@@ -120,7 +138,17 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
         root,
         &args(&with(&["--set", "agent.episodes=1", "--shard", "0/3"])),
     ));
-    let e = refused(root, &["merge", other.to_str().expect("utf-8"), s[1], s[2], "--out", o]);
+    let e = refused(
+        root,
+        &[
+            "merge",
+            other.to_str().expect("utf-8"),
+            s[1],
+            s[2],
+            "--out",
+            o,
+        ],
+    );
     assert!(e.starts_with("error: shards of different sweeps"), "{e}");
     // A shard whose model bytes were different.
     let forged = root.join("forged");
@@ -132,7 +160,14 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     m.write(&forged).expect("write");
     let e = refused(
         root,
-        &["merge", s[0], s[1], forged.to_str().expect("utf-8"), "--out", o],
+        &[
+            "merge",
+            s[0],
+            s[1],
+            forged.to_str().expect("utf-8"),
+            "--out",
+            o,
+        ],
     );
     assert!(e.starts_with("error: shards of different snapshots"), "{e}");
     let e = refused(root, &["merge", whole.to_str().expect("utf-8"), "--out", o]);
@@ -140,7 +175,10 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     assert!(!out_dir.exists(), "a refused merge writes nothing");
 
     let e = refused(root, &args(&with(&["--shard", "0/13"])));
-    assert!(e.contains("the sweep has 12 agents, so at most 12 shards"), "{e}");
+    assert!(
+        e.contains("the sweep has 12 agents, so at most 12 shards"),
+        "{e}"
+    );
     let o = pepper(root, &args(&with(&["--shard", "3/3"])));
     assert!(!o.status.success());
     let e = String::from_utf8_lossy(&o.stderr);
@@ -153,7 +191,10 @@ fn args(v: &[String]) -> Vec<&str> {
 
 fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).expect("mkdir");
-    for e in std::fs::read_dir(from).expect("read_dir").filter_map(Result::ok) {
+    for e in std::fs::read_dir(from)
+        .expect("read_dir")
+        .filter_map(Result::ok)
+    {
         let p = e.path();
         if p.is_dir() {
             copy_dir(&p, &to.join(e.file_name()));
@@ -220,9 +261,25 @@ fn slurm_dry_run_prints_the_scripts_and_a_missing_sbatch_is_one_line() {
          prints the scripts without them)"
     );
     assert!(!root.join("runs").exists());
-    let e = refused(root, &["sweep", "tiny.toml", "--slurm", "--shards", "13", "--dry-run"]);
-    assert!(e.contains("--shards 13: the sweep has 12 agents; allowed 1 to 12"), "{e}");
-    let e = refused(root, &["sweep", "tiny.toml", "--slurm", "--time", "1h", "--dry-run"]);
+    let e = refused(
+        root,
+        &[
+            "sweep",
+            "tiny.toml",
+            "--slurm",
+            "--shards",
+            "13",
+            "--dry-run",
+        ],
+    );
+    assert!(
+        e.contains("--shards 13: the sweep has 12 agents; allowed 1 to 12"),
+        "{e}"
+    );
+    let e = refused(
+        root,
+        &["sweep", "tiny.toml", "--slurm", "--time", "1h", "--dry-run"],
+    );
     assert!(e.starts_with("error: --time \"1h\": allowed"), "{e}");
     let e = refused(root, &["sweep", "tiny.toml", "--shards", "3"]);
     assert!(e.contains("need --slurm"), "{e}");
@@ -243,8 +300,14 @@ fn a_failed_submission_is_one_line_and_cancels_what_was_submitted() {
     let log = root.join("calls.log");
     let stub = |name: &str, body: &str| {
         let path = bin.join(name);
-        std::fs::write(&path, format!("#!/bin/sh\necho \"{name} $*\" >> '{}'\n{body}\n", log.display()))
-            .expect("stub");
+        std::fs::write(
+            &path,
+            format!(
+                "#!/bin/sh\necho \"{name} $*\" >> '{}'\n{body}\n",
+                log.display()
+            ),
+        )
+        .expect("stub");
         std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o755)).expect("chmod");
     };
     stub(
@@ -261,7 +324,15 @@ fn a_failed_submission_is_one_line_and_cancels_what_was_submitted() {
     let o = Command::new(pepper_bin())
         .current_dir(root)
         .env("PATH", &path)
-        .args(["sweep", "tiny.toml", "--model", "tabular", "--slurm", "--shards", "2"])
+        .args([
+            "sweep",
+            "tiny.toml",
+            "--model",
+            "tabular",
+            "--slurm",
+            "--shards",
+            "2",
+        ])
         .args(["--partition", "debug", "--run-id", "fails"])
         .output()
         .expect("pepper");

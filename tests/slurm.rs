@@ -84,7 +84,11 @@ fn write_config(root: &Path) {
 }
 
 fn pepper(root: &Path, args: &[&str]) -> String {
-    let o = match Command::new(pepper_bin()).current_dir(root).args(args).output() {
+    let o = match Command::new(pepper_bin())
+        .current_dir(root)
+        .args(args)
+        .output()
+    {
         Ok(o) => o,
         Err(e) => panic!("running pepper {args:?}: {e}"),
     };
@@ -107,7 +111,13 @@ fn unsharded(root: &Path) -> PathBuf {
     run_dir(&pepper(
         root,
         &[
-            "sweep", "tiny.toml", "--model", "tabular", "--actors", "2", "--quiet",
+            "sweep",
+            "tiny.toml",
+            "--model",
+            "tabular",
+            "--actors",
+            "2",
+            "--quiet",
         ],
     ))
 }
@@ -138,7 +148,10 @@ fn submit(root: &Path, partition: &str, run_id: &str, extra: &[&str]) -> (PathBu
         .iter()
         .map(|k| jobs[k].as_str().expect("a job id").to_string())
         .collect();
-    assert!(out.contains(&format!("squeue -j {}", ids.join(","))), "{out}");
+    assert!(
+        out.contains(&format!("squeue -j {}", ids.join(","))),
+        "{out}"
+    );
     (dir, Jobs(ids))
 }
 
@@ -236,10 +249,9 @@ fn a_three_shard_sweep_through_sbatch_merges_to_the_bytes_of_the_unsharded_sweep
     let run_id = format!("sl{}-plain", std::process::id());
     let (dir, jobs) = submit(root, &partition, &run_id, &[]);
     finish_and_check(&dir, &jobs, &reference);
-    let merge: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(dir.join("merge.json")).expect("merge.json"),
-    )
-    .expect("merge.json is JSON");
+    let merge: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("merge.json")).expect("merge.json"))
+            .expect("merge.json is JSON");
     assert_eq!(merge["shards"].as_array().map(Vec::len), Some(3));
     drop(jobs);
 }
@@ -268,7 +280,10 @@ fn a_shard_killed_mid_run_and_requeued_still_merges_to_the_same_bytes() {
         String::from_utf8_lossy(&o.stdout).trim() == "PENDING"
     });
     // Slurm delays a requeued job by about two minutes; start it now.
-    let o = sh("scontrol", &["update", &format!("jobid={task}"), "StartTime=now"]);
+    let o = sh(
+        "scontrol",
+        &["update", &format!("jobid={task}"), "StartTime=now"],
+    );
     assert!(o.status.success(), "scontrol update {task}: {}", text(&o));
     let log = dir.join("slurm/logs/shard-1.out");
     wait_until("shard 1 to resume", &dir, || {
@@ -300,7 +315,11 @@ fn an_unknown_partition_is_refused_with_one_line_naming_the_known_ones() {
             .args(args)
             .output()
             .expect("pepper");
-        assert!(!o.status.success(), "pepper {args:?} should fail:\n{}", text(&o));
+        assert!(
+            !o.status.success(),
+            "pepper {args:?} should fail:\n{}",
+            text(&o)
+        );
         let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
         assert_eq!(e.lines().count(), 1, "one line: {e}");
         e

@@ -217,8 +217,8 @@ fn check_out(out: &Path, sweep: &ExperimentConfig, sweep_hash: &str) -> anyhow::
     }
     let merge = out.join(MERGE_FILE);
     if merge.is_file() {
-        let text =
-            std::fs::read_to_string(&merge).with_context(|| format!("reading {}", merge.display()))?;
+        let text = std::fs::read_to_string(&merge)
+            .with_context(|| format!("reading {}", merge.display()))?;
         let earlier: MergeRecord = serde_json::from_str(&text)
             .with_context(|| format!("{}: not a merge record", merge.display()))?;
         if earlier.sweep_hash != sweep_hash {
@@ -308,7 +308,11 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
                 }
             }
         }
-        tracing::info!(shard = s.origin.index, agents = agents.len(), "shard copied");
+        tracing::info!(
+            shard = s.origin.index,
+            agents = agents.len(),
+            "shard copied"
+        );
         record.shards.push(MergedShard {
             shard: format!("{}/{}", s.origin.index, s.origin.count),
             dir: s.dir.clone(),
@@ -409,7 +413,10 @@ mod tests {
         let e = err(&[a0.clone(), a0.clone()]);
         assert!(e.starts_with("shard 0/2 given twice"), "{e}");
         let e = err(std::slice::from_ref(&a0));
-        assert!(e.starts_with("shard 1/2 of sweep") && e.contains("missing"), "{e}");
+        assert!(
+            e.starts_with("shard 1/2 of sweep") && e.contains("missing"),
+            "{e}"
+        );
         let other = SWEEP.replace("seeds = 2", "seeds = 3");
         let b1 = fake_shard(root, s(1, 2), &other, "aa");
         let e = err(&[a0.clone(), b1]);
@@ -430,7 +437,10 @@ mod tests {
             .path();
         std::fs::write(&rec, "{}\n").unwrap();
         let e = err(&[a0.clone(), a1.clone()]);
-        assert!(e.starts_with("shard 1/2 in") && e.contains("not finished: 3 of 4"), "{e}");
+        assert!(
+            e.starts_with("shard 1/2 in") && e.contains("not finished: 3 of 4"),
+            "{e}"
+        );
         for e in [
             err(&[a0.clone(), a0.clone()]),
             err(std::slice::from_ref(&a0)),
@@ -478,7 +488,11 @@ mod tests {
             snapshot_sha256: "aa".into(),
             shards: vec![],
         };
-        std::fs::write(out.join(MERGE_FILE), serde_json::to_string(&record).unwrap()).unwrap();
+        std::fs::write(
+            out.join(MERGE_FILE),
+            serde_json::to_string(&record).unwrap(),
+        )
+        .unwrap();
         check_out(&out, &sweep, "h1").unwrap();
         let e = check_out(&out, &sweep, "h2").unwrap_err().to_string();
         assert!(e.contains("holds a merge of sweep h1"), "{e}");

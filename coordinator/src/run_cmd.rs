@@ -219,7 +219,9 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         return crate::slurm::run(args);
     }
     if args.slurm_opts.given() {
-        bail!("--shards, --partition, --time, --cpus-per-task, --throttle and --dry-run need --slurm");
+        bail!(
+            "--shards, --partition, --time, --cpus-per-task, --throttle and --dry-run need --slurm"
+        );
     }
     let (cfg, dir, manifest, resumed) = match (&args.resume, args.shard) {
         (Some(dir), _) => {
@@ -344,7 +346,10 @@ pub fn sweep_overlays(args: &SweepArgs) -> Vec<String> {
 
 /// The model of a new run: for `snapshot`, the config's snapshot (trained now if missing),
 /// checked against the config, as an absolute path; `None` for the tabular model.
-pub fn resolve_snapshot(cfg: &ExperimentConfig, model: ModelKind) -> anyhow::Result<Option<PathBuf>> {
+pub fn resolve_snapshot(
+    cfg: &ExperimentConfig,
+    model: ModelKind,
+) -> anyhow::Result<Option<PathBuf>> {
     match model {
         ModelKind::Snapshot => {
             let path = ensure_snapshot(cfg)?;
@@ -357,10 +362,9 @@ pub fn resolve_snapshot(cfg: &ExperimentConfig, model: ModelKind) -> anyhow::Res
                 tracing::warn!(snapshot = %path.display(), "{warning}");
                 eprintln!("warning: {warning}");
             }
-            Ok(Some(
-                std::path::absolute(&path)
-                    .with_context(|| format!("resolving {}", path.display()))?,
-            ))
+            Ok(Some(std::path::absolute(&path).with_context(|| {
+                format!("resolving {}", path.display())
+            })?))
         }
         ModelKind::Tabular => Ok(None),
     }

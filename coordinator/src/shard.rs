@@ -114,7 +114,8 @@ pub fn prepare(
                 origin.sweep_hash
             );
         }
-        let own = load_config(&dir).with_context(|| format!("shard directory {}", dir.display()))?;
+        let own =
+            load_config(&dir).with_context(|| format!("shard directory {}", dir.display()))?;
         if own != cfg {
             bail!(
                 "{}/{CONFIG_FILE} differs from this shard's config; give another --run-dir",

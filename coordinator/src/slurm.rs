@@ -156,8 +156,7 @@ pub fn check_time(t: &str) -> Result<(), String> {
 pub fn check_partition_name(p: &str) -> Result<(), String> {
     if !p.is_empty()
         && p.len() <= 64
-        && p
-            .chars()
+        && p.chars()
             .all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
     {
         Ok(())
@@ -170,7 +169,10 @@ pub fn check_partition_name(p: &str) -> Result<(), String> {
 
 fn header(plan: &Plan, job: &str, log: &str) -> String {
     let mut h = String::from("#!/bin/bash\n");
-    h.push_str(&format!("#SBATCH --job-name=pepper-{}-{job}\n", plan.run_id));
+    h.push_str(&format!(
+        "#SBATCH --job-name=pepper-{}-{job}\n",
+        plan.run_id
+    ));
     h.push_str(&format!(
         "#SBATCH --output={}\n",
         sh_quote(&plan.dir.join("slurm/logs").join(log).to_string_lossy())
@@ -294,16 +296,19 @@ fn slurm_cmd(program: &str, args: &[String]) -> anyhow::Result<String> {
             .map(str::trim)
             .find(|l| !l.is_empty())
             .unwrap_or("no message");
-        bail!("{program} {} failed ({}): {line}", args.join(" "), out.status);
+        bail!(
+            "{program} {} failed ({}): {line}",
+            args.join(" "),
+            out.status
+        );
     }
     Ok(String::from_utf8_lossy(&out.stdout).into_owned())
 }
 
 /// Whether a program is on `PATH`.
 fn on_path(program: &str) -> bool {
-    std::env::var_os("PATH").is_some_and(|paths| {
-        std::env::split_paths(&paths).any(|d| d.join(program).is_file())
-    })
+    std::env::var_os("PATH")
+        .is_some_and(|paths| std::env::split_paths(&paths).any(|d| d.join(program).is_file()))
 }
 
 /// The cluster's partitions (`sinfo -h -o %R`).
@@ -329,7 +334,13 @@ fn submit(script: &Path, dependency: Option<&str>) -> anyhow::Result<String> {
     }
     args.push(script.to_string_lossy().into_owned());
     let out = slurm_cmd("sbatch", &args)?;
-    let id = out.trim().split(';').next().unwrap_or("").trim().to_string();
+    let id = out
+        .trim()
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_string();
     if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit()) {
         bail!(
             "sbatch {} printed no job id (got {:?})",
@@ -431,8 +442,14 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
             print!("{}", s.text);
             println!();
         }
-        println!("# would write {} (the resolved sweep) and run:", dir.join(CONFIG_FILE).display());
-        println!("#   sbatch --parsable {}", slurm_dir.join("prepare.sbatch").display());
+        println!(
+            "# would write {} (the resolved sweep) and run:",
+            dir.join(CONFIG_FILE).display()
+        );
+        println!(
+            "#   sbatch --parsable {}",
+            slurm_dir.join("prepare.sbatch").display()
+        );
         println!(
             "#   sbatch --parsable --dependency=afterok:<prepare> {}",
             slurm_dir.join("shards.sbatch").display()
@@ -485,7 +502,11 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
             tracing::info!(jobs = ?submitted, cancelled, "after a failed submission");
             bail!(
                 "{e:#}; {} job {} submitted before it",
-                if cancelled { "cancelled" } else { "could not cancel" },
+                if cancelled {
+                    "cancelled"
+                } else {
+                    "could not cancel"
+                },
                 submitted.join(", ")
             );
         }
@@ -509,7 +530,10 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         shards - 1,
         jobs.prepare
     );
-    println!("  job {:<10} merge and report, after {}", jobs.merge, jobs.shards);
+    println!(
+        "  job {:<10} merge and report, after {}",
+        jobs.merge, jobs.shards
+    );
     println!("follow:");
     println!(
         "  squeue -j {},{},{}",
@@ -568,9 +592,10 @@ mod tests {
             assert!(script.text.contains("#SBATCH --cpus-per-task=4\n"));
             assert!(script.text.contains("#SBATCH --chdir=/shared/work\n"));
         }
-        assert!(s[0].text.contains(
-            "exec /opt/pepper/bin/pepper config /shared/work/runs/q-1/config.toml\n"
-        ));
+        assert!(
+            s[0].text
+                .contains("exec /opt/pepper/bin/pepper config /shared/work/runs/q-1/config.toml\n")
+        );
         let array = &s[1].text;
         for line in [
             "#SBATCH --array=0-2%2\n",
@@ -595,7 +620,11 @@ mod tests {
         p.dir = "/shared/my runs/q-1".into();
         let s = scripts(&p);
         assert!(!s[1].text.contains("--partition") && !s[1].text.contains("--time"));
-        assert!(s[2].text.contains("'/shared/my runs/q-1/shards/0'"), "{}", s[2].text);
+        assert!(
+            s[2].text.contains("'/shared/my runs/q-1/shards/0'"),
+            "{}",
+            s[2].text
+        );
     }
 
     #[test]
@@ -609,12 +638,23 @@ mod tests {
 
     #[test]
     fn time_limits_in_slurm_formats_pass_and_others_are_refused() {
-        for ok in ["30", "0:30", "1:30:00", "2-00", "2-12:00", "1-00:00:00", "UNLIMITED"] {
+        for ok in [
+            "30",
+            "0:30",
+            "1:30:00",
+            "2-00",
+            "2-12:00",
+            "1-00:00:00",
+            "UNLIMITED",
+        ] {
             assert_eq!(check_time(ok), Ok(()), "{ok}");
         }
         for bad in ["", "0", "1h", "1:2:3:4", "-1", "a-1", "1-", "00:00"] {
             let e = check_time(bad).unwrap_err();
-            assert!(e.starts_with("--time") && e.contains("allowed"), "{bad}: {e}");
+            assert!(
+                e.starts_with("--time") && e.contains("allowed"),
+                "{bad}: {e}"
+            );
         }
     }
 
