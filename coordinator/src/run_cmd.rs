@@ -466,9 +466,10 @@ pub fn episodes_done(dir: &Path, cfg: &ExperimentConfig) -> u64 {
         .sum()
 }
 
-/// The coordinator's claim on a run directory: `DIR/coordinator.lock` holds its pid while it
-/// runs and is removed when it ends. A lock whose process is gone (a killed coordinator) is taken
-/// over.
+/// The coordinator's claim on a run directory: `DIR/coordinator.lock` holds its pid and host
+/// name while it runs and is removed when it ends. A lock whose process is gone (a killed
+/// coordinator) is taken over; one of another host (a run directory on shared storage) is
+/// taken over only inside a Slurm job, where Slurm has ended the earlier task.
 #[derive(Debug)]
 pub struct RunLock {
     path: PathBuf,
@@ -488,15 +489,29 @@ impl RunLock {
                 .open(&path)
             {
                 Ok(mut f) => {
-                    writeln!(f, "{}", std::process::id())
+                    writeln!(f, "{}\n{}", std::process::id(), this_host())
                         .with_context(|| format!("writing {}", path.display()))?;
                     return Ok(Self { path });
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let holder = std::fs::read_to_string(&path)
-                        .ok()
-                        .and_then(|t| t.trim().parse::<u32>().ok());
-                    if let Some(pid) = holder.filter(|&pid| process_alive(pid)) {
+                    let text = std::fs::read_to_string(&path).unwrap_or_default();
+                    let mut lines = text.lines().map(str::trim);
+                    let holder = lines.next().and_then(|l| l.parse::<u32>().ok());
+                    let host = lines.next().filter(|h| !h.is_empty());
+                    if let (Some(pid), Some(host)) = (holder, host)
+                        && host != this_host()
+                    {
+                        // A pid of another machine (shared storage) cannot be checked from here.
+                        // Slurm starts a requeued task only once the earlier one has ended.
+                        if std::env::var_os("SLURM_JOB_ID").is_none() {
+                            bail!(
+                                "run directory {} is in use by a coordinator on host {host} \
+                                 (pid {pid}); if it is gone, remove {}",
+                                dir.display(),
+                                path.display()
+                            );
+                        }
+                    } else if let Some(pid) = holder.filter(|&pid| process_alive(pid)) {
                         bail!(
                             "run directory {} is in use by another coordinator (pid {pid})",
                             dir.display()
@@ -517,6 +532,13 @@ impl Drop for RunLock {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.path);
     }
+}
+
+/// This machine's host name (empty if unknown).
+fn this_host() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_default()
 }
 
 /// Whether a process with this pid exists and is not a zombie.
@@ -616,7 +638,15 @@ mod tests {
         assert!(!tmp.path().join(LOCK_FILE).exists());
         // A lock left by a process that no longer exists.
         std::fs::write(tmp.path().join(LOCK_FILE), "4294967\n").expect("write");
-        let _again = RunLock::acquire(tmp.path()).expect("stale lock taken over");
+        let again = RunLock::acquire(tmp.path()).expect("stale lock taken over");
+        drop(again);
+        // A live pid, but of another machine: not checkable from here, so refused outside Slurm.
+        let foreign = format!("{}\nanother-host-{}\n", std::process::id(), this_host());
+        std::fs::write(tmp.path().join(LOCK_FILE), foreign).expect("write");
+        if std::env::var_os("SLURM_JOB_ID").is_none() {
+            let err = RunLock::acquire(tmp.path()).expect_err("foreign lock");
+            assert!(err.to_string().contains("on host another-host-"), "{err}");
+        }
     }
 
     #[test]
