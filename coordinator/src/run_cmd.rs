@@ -24,7 +24,7 @@ use crate::train_cmd::QualityFile;
 use anyhow::{Context, bail};
 use pepper_learner::quality;
 use pepper_learner::train::TrainInputs;
-use pepper_shared::config::ExperimentConfig;
+use pepper_shared::config::{ExperimentConfig, Shard};
 use pepper_shared::env::EnvKind;
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::{Hold, ModelKind, RunManifest, load_config};
@@ -90,6 +90,27 @@ pub struct SweepArgs {
     /// (process runtime; tests).
     #[arg(long, hide = true, value_name = "EPISODES")]
     pub hold_after: Option<u64>,
+    /// Run only shard `i` of `n` (0-based) of the sweep's agents: agent `id` is in shard
+    /// `id % n`, whatever the actor count. The shard's run directory records the sweep's config
+    /// hash, the snapshot hash and the shard; running the same shard again resumes it.
+    #[arg(long, value_name = "I/N", value_parser = parse_shard, conflicts_with = "resume")]
+    pub shard: Option<Shard>,
+    /// The run directory of a `--shard` run (default:
+    /// `<runtime.runs_dir>/<name>-<config hash>-shard-<i>-of-<n>`).
+    #[arg(long, value_name = "DIR", requires = "shard")]
+    pub run_dir: Option<PathBuf>,
+    /// Write Slurm batch scripts for this sweep into a new run directory and submit them: one job
+    /// trains or checks the model, a job array runs the shards, a job merges and reports.
+    #[arg(long, conflicts_with_all = ["resume", "shard", "in_process"])]
+    pub slurm: bool,
+    /// Slurm options (with `--slurm`).
+    #[command(flatten)]
+    pub slurm_opts: crate::slurm::SlurmOptions,
+}
+
+/// Parses `--shard i/n`.
+fn parse_shard(s: &str) -> Result<Shard, String> {
+    Shard::parse(s).map_err(|e| format!("{s:?} (allowed: {})", e.allowed))
 }
 
 /// The training inputs of an experiment config. The model is named after the environment, so
@@ -177,7 +198,7 @@ pub fn read_snapshot(path: &Path) -> anyhow::Result<ModelSnapshot> {
 }
 
 /// The marker file that stands for the snapshot of a tabular run.
-const TABULAR_SNAPSHOT: &str = "model.snapshot";
+pub const TABULAR_SNAPSHOT: &str = "model.snapshot";
 
 /// `pepper run`.
 pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
@@ -192,14 +213,33 @@ pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {
         model: ModelKind::Snapshot,
         run_id: None,
         hold_after: None,
+        shard: None,
+        run_dir: None,
+        slurm: false,
+        slurm_opts: crate::slurm::SlurmOptions::default(),
     })
 }
 
 /// `pepper sweep` (and `pepper run`): returns the run directory.
 pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
-    let (cfg, dir, manifest) = match &args.resume {
-        Some(dir) => prepare_resume(dir, args)?,
-        None => prepare_new(args)?,
+    if args.slurm {
+        return crate::slurm::run(args);
+    }
+    if args.slurm_opts.given() {
+        bail!(
+            "--shards, --partition, --time, --cpus-per-task, --throttle and --dry-run need --slurm"
+        );
+    }
+    let (cfg, dir, manifest, resumed) = match (&args.resume, args.shard) {
+        (Some(dir), _) => {
+            let (cfg, dir, manifest) = prepare_resume(dir, args)?;
+            (cfg, dir, manifest, true)
+        }
+        (None, Some(shard)) => crate::shard::prepare(args, shard)?,
+        (None, None) => {
+            let (cfg, dir, manifest) = prepare_new(args)?;
+            (cfg, dir, manifest, false)
+        }
     };
     let _lock = RunLock::acquire(&dir)?;
     pepper_shared::telemetry::init(Some(&dir.join("traces").join("coordinator.jsonl")))?;
@@ -213,11 +253,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     };
     println!(
         "{} {}: {agents} agents x {} episodes x {} steps on {} actor{} ({transport}), model {}",
-        if args.resume.is_some() {
-            "resuming run"
-        } else {
-            "run"
-        },
+        if resumed { "resuming run" } else { "run" },
         manifest.run_id,
         cfg.agent.episodes,
         cfg.agent.steps,
@@ -231,7 +267,8 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         total,
         done,
         actors = manifest.actors,
-        resumed = args.resume.is_some(),
+        resumed,
+        shard = ?cfg.sweep.shard.map(|s| s.to_string()),
         "sweep"
     );
     if done >= total {
@@ -276,31 +313,10 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
     let Some(config) = &args.config else {
         bail!("a config file is needed (or --resume RUN_DIR)");
     };
-    let mut overlays = args.set.clone();
-    if let Some(seeds) = args.seeds {
-        overlays.push(format!("sweep.seeds={seeds}"));
-    }
+    let overlays = sweep_overlays(args);
     let cfg = ExperimentConfig::load(config, &overlays)?;
     let actors = check_actors(args.actors.unwrap_or_else(|| default_actors(&cfg)))?;
-    let snapshot = match args.model {
-        ModelKind::Snapshot => {
-            let path = ensure_snapshot(&cfg)?;
-            let snapshot = read_snapshot(&path)?;
-            // Refuse a snapshot that does not fit before starting anything.
-            load_planning_model(&snapshot, &cfg).map_err(|e| {
-                anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
-            })?;
-            if let Some(warning) = quality_warning(&path) {
-                tracing::warn!(snapshot = %path.display(), "{warning}");
-                eprintln!("warning: {warning}");
-            }
-            Some(
-                std::path::absolute(&path)
-                    .with_context(|| format!("resolving {}", path.display()))?,
-            )
-        }
-        ModelKind::Tabular => None,
-    };
+    let snapshot = resolve_snapshot(&cfg, args.model)?;
     let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
     let dir = create_run_dir(&cfg, &cfg.runtime.runs_dir, &run_id)?;
     let snapshot = match snapshot {
@@ -319,14 +335,50 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
         hold: args
             .hold_after
             .map(|after_episodes| Hold { after_episodes }),
+        shard: None,
     };
     manifest.validate().map_err(anyhow::Error::msg)?;
     manifest.write(&dir)?;
     Ok((cfg, dir, manifest))
 }
 
+/// The overlays of a new sweep: `--set` then `--seeds`.
+pub fn sweep_overlays(args: &SweepArgs) -> Vec<String> {
+    let mut overlays = args.set.clone();
+    if let Some(seeds) = args.seeds {
+        overlays.push(format!("sweep.seeds={seeds}"));
+    }
+    overlays
+}
+
+/// The model of a new run: for `snapshot`, the config's snapshot (trained now if missing),
+/// checked against the config, as an absolute path; `None` for the tabular model.
+pub fn resolve_snapshot(
+    cfg: &ExperimentConfig,
+    model: ModelKind,
+) -> anyhow::Result<Option<PathBuf>> {
+    match model {
+        ModelKind::Snapshot => {
+            let path = ensure_snapshot(cfg)?;
+            let snapshot = read_snapshot(&path)?;
+            // Refuse a snapshot that does not fit before starting anything.
+            load_planning_model(&snapshot, cfg).map_err(|e| {
+                anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
+            })?;
+            if let Some(warning) = quality_warning(&path) {
+                tracing::warn!(snapshot = %path.display(), "{warning}");
+                eprintln!("warning: {warning}");
+            }
+            Ok(Some(std::path::absolute(&path).with_context(|| {
+                format!("resolving {}", path.display())
+            })?))
+        }
+        ModelKind::Tabular => Ok(None),
+    }
+}
+
 /// A resumed sweep: the run directory's own config and manifest.
-fn prepare_resume(
+pub fn prepare_resume(
     dir: &Path,
     args: &SweepArgs,
 ) -> anyhow::Result<(ExperimentConfig, PathBuf, RunManifest)> {
@@ -368,7 +420,8 @@ fn prepare_resume(
     Ok((cfg, dir.to_path_buf(), manifest))
 }
 
-fn check_actors(actors: u32) -> anyhow::Result<u32> {
+/// Checks `--actors`.
+pub fn check_actors(actors: u32) -> anyhow::Result<u32> {
     if !(1..=64).contains(&actors) {
         bail!("--actors {actors}: allowed 1 to 64");
     }
@@ -420,9 +473,10 @@ pub fn episodes_done(dir: &Path, cfg: &ExperimentConfig) -> u64 {
         .sum()
 }
 
-/// The coordinator's claim on a run directory: `DIR/coordinator.lock` holds its pid while it
-/// runs and is removed when it ends. A lock whose process is gone (a killed coordinator) is taken
-/// over.
+/// The coordinator's claim on a run directory: `DIR/coordinator.lock` holds its pid and host
+/// name while it runs and is removed when it ends. A lock whose process is gone (a killed
+/// coordinator) is taken over; one of another host (a run directory on shared storage) is
+/// taken over only inside a Slurm job, where Slurm has ended the earlier task.
 #[derive(Debug)]
 pub struct RunLock {
     path: PathBuf,
@@ -442,15 +496,29 @@ impl RunLock {
                 .open(&path)
             {
                 Ok(mut f) => {
-                    writeln!(f, "{}", std::process::id())
+                    writeln!(f, "{}\n{}", std::process::id(), this_host())
                         .with_context(|| format!("writing {}", path.display()))?;
                     return Ok(Self { path });
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
-                    let holder = std::fs::read_to_string(&path)
-                        .ok()
-                        .and_then(|t| t.trim().parse::<u32>().ok());
-                    if let Some(pid) = holder.filter(|&pid| process_alive(pid)) {
+                    let text = std::fs::read_to_string(&path).unwrap_or_default();
+                    let mut lines = text.lines().map(str::trim);
+                    let holder = lines.next().and_then(|l| l.parse::<u32>().ok());
+                    let host = lines.next().filter(|h| !h.is_empty());
+                    if let (Some(pid), Some(host)) = (holder, host)
+                        && host != this_host()
+                    {
+                        // A pid of another machine (shared storage) cannot be checked from here.
+                        // Slurm starts a requeued task only once the earlier one has ended.
+                        if std::env::var_os("SLURM_JOB_ID").is_none() {
+                            bail!(
+                                "run directory {} is in use by a coordinator on host {host} \
+                                 (pid {pid}); if it is gone, remove {}",
+                                dir.display(),
+                                path.display()
+                            );
+                        }
+                    } else if let Some(pid) = holder.filter(|&pid| process_alive(pid)) {
                         bail!(
                             "run directory {} is in use by another coordinator (pid {pid})",
                             dir.display()
@@ -471,6 +539,13 @@ impl Drop for RunLock {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.path);
     }
+}
+
+/// This machine's host name (empty if unknown).
+fn this_host() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_default()
 }
 
 /// Whether a process with this pid exists and is not a zombie.
@@ -571,7 +646,15 @@ mod tests {
         assert!(!tmp.path().join(LOCK_FILE).exists());
         // A lock left by a process that no longer exists.
         std::fs::write(tmp.path().join(LOCK_FILE), "4294967\n").expect("write");
-        let _again = RunLock::acquire(tmp.path()).expect("stale lock taken over");
+        let again = RunLock::acquire(tmp.path()).expect("stale lock taken over");
+        drop(again);
+        // A live pid, but of another machine: not checkable from here, so refused outside Slurm.
+        let foreign = format!("{}\nanother-host-{}\n", std::process::id(), this_host());
+        std::fs::write(tmp.path().join(LOCK_FILE), foreign).expect("write");
+        if std::env::var_os("SLURM_JOB_ID").is_none() {
+            let err = RunLock::acquire(tmp.path()).expect_err("foreign lock");
+            assert!(err.to_string().contains("on host another-host-"), "{err}");
+        }
     }
 
     #[test]
