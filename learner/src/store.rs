@@ -336,7 +336,6 @@ impl PreferenceStore {
         h: &EpisodeHistory,
     ) -> Result<(Preferences, EpisodeRecord), StoreError> {
         let episodes = self.cfg.agent.episodes;
-        let state_counts = self.cfg.agent.prefs.state_counts;
         let dims = self.dims;
         let a = self
             .agents
@@ -371,6 +370,15 @@ impl PreferenceStore {
         if h.steps.is_empty() {
             return Err(malformed("no steps".into()));
         }
+        // The agent's own resolved setting (a sweep grid may vary it), as its actor and its
+        // initial preferences use it.
+        let state_counts = self
+            .cfg
+            .for_agent(&a.spec)
+            .map_err(|e| malformed(e.to_string()))?
+            .agent
+            .prefs
+            .state_counts;
         let counts = match a.prefs.kind() {
             PrefKind::Reward => {
                 let cats: Vec<usize> = h.steps.iter().map(|s| usize::from(s.category)).collect();
@@ -611,6 +619,53 @@ mod tests {
             .unwrap()
             .lines()
             .count()
+    }
+
+    #[test]
+    fn state_counts_follow_each_agents_own_setting_in_a_sweep_over_the_key() {
+        let grid = |global: &str| {
+            let text = format!(
+                "name = \"s\"\n[agent]\nobjective = \"state\"\nepisodes = 3\nsteps = 2\n\
+                 [agent.prefs]\nstate_counts = \"{global}\"\n[sweep]\nobjectives = [\"state\"]\n\
+                 volatility = [0]\nseeds = 1\n[sweep.grid]\n\
+                 \"agent.prefs.state_counts\" = [\"one_hot\", \"probs\"]\n"
+            );
+            ExperimentConfig::from_toml_str(&text, "test", &[]).unwrap()
+        };
+        // One history carrying both kinds of counts: a prior sample of class 0 and prior
+        // probabilities spread over the classes.
+        let mut h = history(0);
+        for s in &mut h.steps {
+            s.prior_probs = Some(vec![0.1, 0.2, 0.3, 0.4]);
+        }
+        // What a config without the grid gives for each setting.
+        let single = |setting: &str| {
+            let text = format!(
+                "name = \"s\"\n[agent]\nobjective = \"state\"\nepisodes = 3\nsteps = 2\n\
+                 [agent.prefs]\nstate_counts = \"{setting}\"\n"
+            );
+            let c = ExperimentConfig::from_toml_str(&text, "test", &[]).unwrap();
+            let mut store = PreferenceStore::open(&c, DIMS, None).unwrap();
+            store.apply(&h).unwrap().0.concentrations
+        };
+        let (one_hot, probs) = (single("one_hot"), single("probs"));
+        assert_ne!(one_hot, probs);
+        for global in ["one_hot", "probs"] {
+            let c = grid(global);
+            let mut store = PreferenceStore::open(&c, DIMS, None).unwrap();
+            for spec in c.agents() {
+                let own = c.for_agent(&spec).unwrap().agent.prefs.state_counts;
+                let mut hist = h.clone();
+                hist.agent = spec.id;
+                let got = store.apply(&hist).unwrap().0.concentrations;
+                let want = if own == StateCounts::Probs {
+                    &probs
+                } else {
+                    &one_hot
+                };
+                assert_eq!(&got, want, "agent {} ({own:?}), global {global}", spec.id);
+            }
+        }
     }
 
     #[test]
