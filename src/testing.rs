@@ -150,6 +150,26 @@ pub fn in_process_records(
 /// How long a test waits for a run to reach a state before it fails.
 pub const PROCESS_WAIT: Duration = Duration::from_secs(120);
 
+/// A finished command's stdout followed by its stderr, as text.
+pub fn output_text(o: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// The run directory a `pepper run` / `sweep` printed (`run directory: DIR`); panics without one.
+pub fn printed_run_dir(output: &str) -> PathBuf {
+    match output
+        .lines()
+        .find_map(|l| l.strip_prefix("run directory: "))
+    {
+        Some(d) => PathBuf::from(d.trim()),
+        None => panic!("no run directory in:\n{output}"),
+    }
+}
+
 /// The `pepper` binary next to the running test executable: tests run from
 /// `target/<profile>/deps/`, the binary is `target/<profile>/pepper`; the environment variable
 /// `PEPPER_BIN` overrides it. Panics with a clear message when it is missing (build it first:

@@ -3,10 +3,10 @@
 //! byte for byte up to the execution fields (`actor`, `planning_ms`); a shard run again resumes;
 //! `pepper merge` refuses gaps, overlaps and shards of other sweeps or snapshots with one line.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
-use pepper::testing::{compare_runs, pepper_bin, tiny_config};
+use pepper::testing::{compare_runs, output_text, pepper_bin, printed_run_dir, tiny_config};
 use pepper_shared::runtime::RunManifest;
 
 fn pepper(dir: &Path, args: &[&str]) -> Output {
@@ -20,18 +20,14 @@ fn pepper(dir: &Path, args: &[&str]) -> Output {
     }
 }
 
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
 fn ok(dir: &Path, args: &[&str]) -> String {
     let o = pepper(dir, args);
-    assert!(o.status.success(), "pepper {args:?} failed:\n{}", text(&o));
-    text(&o)
+    assert!(
+        o.status.success(),
+        "pepper {args:?} failed:\n{}",
+        output_text(&o)
+    );
+    output_text(&o)
 }
 
 /// The one-line error of a failing command.
@@ -40,21 +36,11 @@ fn refused(dir: &Path, args: &[&str]) -> String {
     assert!(
         !o.status.success(),
         "pepper {args:?} should fail:\n{}",
-        text(&o)
+        output_text(&o)
     );
     let err = String::from_utf8_lossy(&o.stderr).trim().to_string();
     assert_eq!(err.lines().count(), 1, "one line: {err}");
     err
-}
-
-fn run_dir(output: &str) -> PathBuf {
-    match output
-        .lines()
-        .find_map(|l| l.strip_prefix("run directory: "))
-    {
-        Some(d) => PathBuf::from(d.trim()),
-        None => panic!("no run directory in:\n{output}"),
-    }
 }
 
 #[test]
@@ -73,7 +59,7 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
             .collect::<Vec<_>>()
     };
 
-    let whole = run_dir(&ok(root, &args(&with(&["--actors", "2"]))));
+    let whole = printed_run_dir(&ok(root, &args(&with(&["--actors", "2"]))));
     let mut shards = Vec::new();
     for (i, actors) in [(0, "1"), (1, "2"), (2, "3")] {
         let out = ok(
@@ -81,7 +67,7 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
             &args(&with(&["--shard", &format!("{i}/3"), "--actors", actors])),
         );
         assert!(out.contains("4 agents x 3 episodes"), "{out}");
-        shards.push(run_dir(&out));
+        shards.push(printed_run_dir(&out));
     }
     let hash = cfg.hash8();
     for (i, dir) in shards.iter().enumerate() {
@@ -134,7 +120,7 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     );
     let e = refused(root, &["merge", s[0], s[1], s[1], s[2], "--out", o]);
     assert!(e.starts_with("error: shard 1/3 given twice"), "{e}");
-    let other = run_dir(&ok(
+    let other = printed_run_dir(&ok(
         root,
         &args(&with(&["--set", "agent.episodes=1", "--shard", "0/3"])),
     ));

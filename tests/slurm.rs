@@ -13,7 +13,9 @@ use std::process::{Command, Output};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use pepper::testing::{compare_runs, leftovers, pepper_bin, tiny_config};
+use pepper::testing::{
+    compare_runs, leftovers, output_text, pepper_bin, printed_run_dir, tiny_config,
+};
 use pepper_shared::runtime::{HOLD_RELEASE_FILE, RunManifest};
 
 /// How long a test waits for the cluster to get through a sweep.
@@ -29,20 +31,15 @@ fn sh(program: &str, args: &[&str]) -> Output {
     }
 }
 
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
 /// The partition to use, or `None` (after printing why) when no cluster answers.
 fn cluster() -> Option<String> {
     let reason = match Command::new("sinfo").args(["-h", "-o", "%R %a"]).output() {
         Err(e) => format!("sinfo cannot run ({e})"),
         Ok(o) if !o.status.success() => {
-            format!("sinfo failed: {}", text(&o).lines().next().unwrap_or(""))
+            format!(
+                "sinfo failed: {}",
+                output_text(&o).lines().next().unwrap_or("")
+            )
         }
         Ok(o) => {
             let out = String::from_utf8_lossy(&o.stdout).into_owned();
@@ -92,23 +89,17 @@ fn pepper(root: &Path, args: &[&str]) -> String {
         Ok(o) => o,
         Err(e) => panic!("running pepper {args:?}: {e}"),
     };
-    assert!(o.status.success(), "pepper {args:?} failed:\n{}", text(&o));
-    text(&o)
-}
-
-fn run_dir(output: &str) -> PathBuf {
-    match output
-        .lines()
-        .find_map(|l| l.strip_prefix("run directory: "))
-    {
-        Some(d) => PathBuf::from(d.trim()),
-        None => panic!("no run directory in:\n{output}"),
-    }
+    assert!(
+        o.status.success(),
+        "pepper {args:?} failed:\n{}",
+        output_text(&o)
+    );
+    output_text(&o)
 }
 
 /// The unsharded sweep (the reference), without Slurm.
 fn unsharded(root: &Path) -> PathBuf {
-    run_dir(&pepper(
+    printed_run_dir(&pepper(
         root,
         &[
             "sweep",
@@ -139,7 +130,7 @@ fn submit(root: &Path, partition: &str, run_id: &str, extra: &[&str]) -> (PathBu
     ];
     args.extend_from_slice(extra);
     let out = pepper(root, &args);
-    let dir = run_dir(&out);
+    let dir = printed_run_dir(&out);
     let jobs: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("slurm/jobs.json")).expect("jobs.json"),
     )
@@ -176,7 +167,7 @@ fn wait_until(what: &str, dir: &Path, mut cond: impl FnMut() -> bool) {
     let until = Instant::now() + CLUSTER_WAIT;
     while !cond() {
         if Instant::now() >= until {
-            let q = text(&sh("squeue", &[]));
+            let q = output_text(&sh("squeue", &[]));
             panic!("timed out waiting for {what}\nsqueue:\n{q}\n{}", logs(dir));
         }
         std::thread::sleep(Duration::from_millis(250));
@@ -274,7 +265,11 @@ fn a_shard_killed_mid_run_and_requeued_still_merges_to_the_same_bytes() {
     });
     let task = format!("{}_1", jobs.0[1]);
     let o = sh("scontrol", &["requeue", &task]);
-    assert!(o.status.success(), "scontrol requeue {task}: {}", text(&o));
+    assert!(
+        o.status.success(),
+        "scontrol requeue {task}: {}",
+        output_text(&o)
+    );
     wait_until("the requeued task to be pending", &dir, || {
         let o = sh("squeue", &["-h", "-o", "%T", "-j", &task]);
         String::from_utf8_lossy(&o.stdout).trim() == "PENDING"
@@ -284,7 +279,11 @@ fn a_shard_killed_mid_run_and_requeued_still_merges_to_the_same_bytes() {
         "scontrol",
         &["update", &format!("jobid={task}"), "StartTime=now"],
     );
-    assert!(o.status.success(), "scontrol update {task}: {}", text(&o));
+    assert!(
+        o.status.success(),
+        "scontrol update {task}: {}",
+        output_text(&o)
+    );
     let log = dir.join("slurm/logs/shard-1.out");
     wait_until("shard 1 to resume", &dir, || {
         std::fs::read_to_string(&log)
@@ -318,7 +317,7 @@ fn an_unknown_partition_is_refused_with_one_line_naming_the_known_ones() {
         assert!(
             !o.status.success(),
             "pepper {args:?} should fail:\n{}",
-            text(&o)
+            output_text(&o)
         );
         let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
         assert_eq!(e.lines().count(), 1, "one line: {e}");

@@ -319,6 +319,20 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
     let snapshot = resolve_snapshot(&cfg, args.model)?;
     let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
     let dir = create_run_dir(&cfg, &cfg.runtime.runs_dir, &run_id)?;
+    let manifest = new_sweep_manifest(args, &dir, run_id, actors, snapshot)?;
+    manifest.write(&dir)?;
+    Ok((cfg, dir, manifest))
+}
+
+/// The validated (not yet written) manifest of a new sweep in `dir`: `snapshot` is the model
+/// file, or `None` for the tabular model, whose marker file is written into `dir` here.
+pub(crate) fn new_sweep_manifest(
+    args: &SweepArgs,
+    dir: &Path,
+    run_id: String,
+    actors: u32,
+    snapshot: Option<PathBuf>,
+) -> anyhow::Result<RunManifest> {
     let snapshot = match snapshot {
         Some(path) => path,
         None => {
@@ -338,8 +352,7 @@ fn prepare_new(args: &SweepArgs) -> anyhow::Result<(ExperimentConfig, PathBuf, R
         shard: None,
     };
     manifest.validate().map_err(anyhow::Error::msg)?;
-    manifest.write(&dir)?;
-    Ok((cfg, dir, manifest))
+    Ok(manifest)
 }
 
 /// The overlays of a new sweep: `--set` then `--seeds`.

@@ -21,12 +21,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use pepper_shared::config::{ExperimentConfig, Shard};
-use pepper_shared::runtime::{CONFIG_FILE, Hold, RunManifest, ShardOrigin, load_config};
-use sha2::{Digest, Sha256};
+use pepper_shared::runtime::{CONFIG_FILE, RunManifest, ShardOrigin, load_config};
 
 use crate::run::{default_actors, new_run_id};
 use crate::run_cmd::{
-    SweepArgs, TABULAR_SNAPSHOT, check_actors, prepare_resume, resolve_snapshot, sweep_overlays,
+    SweepArgs, check_actors, new_sweep_manifest, prepare_resume, resolve_snapshot, sweep_overlays,
 };
 
 /// The default run directory of a shard: `<runs_dir>/<name>-<sweep hash>-shard-<i>-of-<n>`.
@@ -43,10 +42,7 @@ pub fn default_dir(sweep: &ExperimentConfig, shard: Shard) -> PathBuf {
 /// SHA-256 (hex) of a file's bytes.
 pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Sha256::digest(&bytes)
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
+    Ok(pepper_shared::model::snapshot::sha256_hex(&bytes))
 }
 
 /// The config of shard `shard` of the sweep `args` describes (config file, `--set`, `--seeds`).
@@ -164,25 +160,8 @@ pub fn prepare(
     }
     std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
         .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
-    let snapshot = match snapshot {
-        Some(path) => path,
-        None => {
-            std::fs::write(dir.join(TABULAR_SNAPSHOT), b"tabular\n")
-                .with_context(|| format!("writing {}", dir.join(TABULAR_SNAPSHOT).display()))?;
-            PathBuf::from(TABULAR_SNAPSHOT)
-        }
-    };
-    let mut manifest = RunManifest {
-        run_id: args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg)),
-        actors,
-        snapshot,
-        model: args.model,
-        hold: args
-            .hold_after
-            .map(|after_episodes| Hold { after_episodes }),
-        shard: None,
-    };
-    manifest.validate().map_err(anyhow::Error::msg)?;
+    let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
+    let mut manifest = new_sweep_manifest(args, &dir, run_id, actors, snapshot)?;
     manifest.shard = Some(ShardOrigin {
         index: shard.index,
         count: shard.count,

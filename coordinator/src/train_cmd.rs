@@ -25,24 +25,6 @@ use pepper_shared::model::Snapshot;
 use pepper_shared::model::snapshot::write_atomic;
 use serde::{Deserialize, Serialize};
 
-/// Arguments of `pepper train`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct TrainArgs {
-    /// The config (TOML with `name`, `seed`, `[env]`, `[model]`, `[train]`; other sections are
-    /// ignored).
-    pub config: PathBuf,
-    /// Retrain even when the snapshot of this config exists.
-    #[arg(long)]
-    pub force: bool,
-    /// Continue a stopped training of this config from its last checkpoint (the
-    /// `.partial.*` files next to the snapshot); without one, train from the start.
-    #[arg(long)]
-    pub resume: bool,
-    /// burn backend: `flex` (default) or `ndarray` (needs the `ndarray` cargo feature).
-    #[arg(long, default_value = "flex")]
-    pub backend: String,
-}
-
 /// Prints a line above the progress bar, or plainly when the bar is hidden (output is not a
 /// terminal), so logs of background runs keep every line.
 fn say(bar: &ProgressBar, line: String) {
@@ -143,21 +125,6 @@ pub fn prefix(inputs: &TrainInputs) -> PathBuf {
 /// The snapshot path of this config.
 pub fn snapshot_path(inputs: &TrainInputs) -> PathBuf {
     quality::with_suffix(&prefix(inputs), ".snapshot")
-}
-
-/// `pepper train` from parsed arguments.
-pub fn run_args(args: &TrainArgs) -> anyhow::Result<PathBuf> {
-    let inputs = load_inputs(&args.config)?;
-    run_with(
-        &inputs,
-        args.force,
-        &device_for(&args.backend)?,
-        &args.backend,
-        TrainHooks {
-            resume: args.resume,
-            ..TrainHooks::default()
-        },
-    )
 }
 
 /// Static-map probes taken at checkpoints: `(update, quality)`.
@@ -622,18 +589,29 @@ mod tests {
         std::fs::remove_file(&path).unwrap();
         let partial = PartialPaths::of(&prefix(&inputs));
 
-        // A crash right after the checkpoint at update 20 (its files are written first).
-        let mut crash = |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
-            if step >= 20 {
-                anyhow::bail!("simulated crash")
-            }
-            Ok(())
+        // Training that fails right after the checkpoint at update `at` (its files are written
+        // before the snapshot hook runs), as a crash there would; and a resumed training.
+        let crash_after = |at: u64| {
+            let mut crash = move |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
+                if step >= at {
+                    anyhow::bail!("simulated crash")
+                }
+                Ok(())
+            };
+            let hooks = TrainHooks {
+                on_snapshot: Some(&mut crash),
+                ..TrainHooks::default()
+            };
+            run_with(&inputs, false, &Device::flex(), "flex", hooks)
         };
-        let hooks = TrainHooks {
-            on_snapshot: Some(&mut crash),
-            ..TrainHooks::default()
+        let resume = || {
+            let hooks = TrainHooks {
+                resume: true,
+                ..TrainHooks::default()
+            };
+            run_with(&inputs, false, &Device::flex(), "flex", hooks)
         };
-        assert!(run_with(&inputs, false, &Device::flex(), "flex", hooks).is_err());
+        assert!(crash_after(20).is_err());
         assert!(partial.json.exists() && !path.exists());
         let (r, probes) = partial.load(&inputs.hash8()).unwrap().unwrap();
         assert_eq!(
@@ -641,11 +619,7 @@ mod tests {
             (20, 2, 2)
         );
 
-        let resume = TrainHooks {
-            resume: true,
-            ..TrainHooks::default()
-        };
-        run_with(&inputs, false, &Device::flex(), "flex", resume).unwrap();
+        resume().unwrap();
         assert_eq!(
             std::fs::read(&path).unwrap(),
             want,
@@ -661,35 +635,14 @@ mod tests {
 
         // --resume without a checkpoint trains from the start, to the same bytes.
         std::fs::remove_file(&path).unwrap();
-        let resume = TrainHooks {
-            resume: true,
-            ..TrainHooks::default()
-        };
-        run_with(&inputs, false, &Device::flex(), "flex", resume).unwrap();
+        resume().unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), want);
 
         // A checkpoint whose files do not belong together is refused, and left as it is.
         std::fs::remove_file(&path).unwrap();
-        let mut crash = |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
-            if step >= 10 {
-                anyhow::bail!("simulated crash")
-            }
-            Ok(())
-        };
-        let hooks = TrainHooks {
-            on_snapshot: Some(&mut crash),
-            ..TrainHooks::default()
-        };
-        assert!(run_with(&inputs, false, &Device::flex(), "flex", hooks).is_err());
+        assert!(crash_after(10).is_err());
         std::fs::write(&partial.adam, b"not the optimiser state").unwrap();
-        let resume = TrainHooks {
-            resume: true,
-            ..TrainHooks::default()
-        };
-        let err = format!(
-            "{:#}",
-            run_with(&inputs, false, &Device::flex(), "flex", resume).unwrap_err()
-        );
+        let err = format!("{:#}", resume().unwrap_err());
         assert!(
             err.contains("unusable") && err.contains("different checkpoints"),
             "{err}"

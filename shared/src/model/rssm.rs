@@ -597,18 +597,6 @@ impl Rssm {
         set(&mut norm.scale, scale);
     }
 
-    /// The per-plane standardisation `(shift, scale)`, `None` without `model.standardise`.
-    pub fn input_norm(&self) -> Option<(Vec<f32>, Vec<f32>)> {
-        let norm = self.enc_mlp.as_ref()?.norm.as_ref()?;
-        let vals = |p: &Param<Tensor<1>>| {
-            p.val()
-                .into_data()
-                .try_into_vec_as::<f32>()
-                .unwrap_or_default()
-        };
-        Some((vals(&norm.shift), vals(&norm.scale)))
-    }
-
     /// The sizes of this model.
     pub fn shape(&self) -> RssmShape {
         self.shape
