@@ -199,7 +199,7 @@ impl PartialPaths {
         }
         let bad = |what: &str| {
             anyhow::anyhow!(
-                "checkpoint {} is unusable ({what}); remove the .partial.* files or train                  without --resume",
+                "checkpoint {} is unusable ({what}); remove the .partial.* files or train without --resume",
                 self.json.display()
             )
         };
@@ -481,13 +481,14 @@ fn print_report(r: &QualityReport) {
     let opt = |v: Option<f64>| v.map_or("n/a".to_string(), |p| format!("{p:.4}"));
     for s in [&r.static_map, &r.volatile] {
         println!(
-            "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}), {}-step open loop {:.4} \
+            "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}, read off the decoder {}), {}-step open loop {:.4} \
              (reward base rate {:.4}), position {} (most frequent cell {}, linear probe {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {})",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
             s.prior_1step_mode_reward_acc,
+            opt(s.prior_1step_decoded_reward_acc),
             s.open_loop_reward_acc.len(),
             s.open_loop_final_reward_acc,
             s.reward_base_rate,

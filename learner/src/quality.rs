@@ -120,6 +120,12 @@ pub struct SettingQuality {
     /// FrozenLake: the tile-plane accuracy of naming each plane's most frequent value.
     #[serde(default)]
     pub tile_plane_base_rate: Option<f64>,
+    /// FrozenLake: 1-step prior reward-category accuracy read off the decoder instead of the
+    /// reward head: the tile plane that is most probable at the decoded agent cell of
+    /// `dec(h_t, s_t)`, `s_t ~ p(s | h_t)`. Beside `prior_1step_reward_acc` it tells whether
+    /// the prior sample holds the next tile and the reward head fails to read it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_1step_decoded_reward_acc: Option<f64>,
 }
 
 /// Pass/fail against the FrozenLake paper targets (static-map episodes).
@@ -232,6 +238,8 @@ struct Tally {
     /// Tile-plane values right, and per plane the count of values above 0.5 and all values.
     tiles: (usize, usize),
     tile_ones: Vec<(usize, usize)>,
+    /// FrozenLake: 1-step prior categories read off the decoded prior sample.
+    prior_decoded: (usize, usize),
 }
 
 impl Tally {
@@ -259,6 +267,16 @@ fn predicted_cell(recon: &[f32], obs_shape: [usize; 3], rng: &mut ChaCha8Rng) ->
     recon
         .get(AGENT_PLANE * plane..(AGENT_PLANE + 1) * plane)
         .map(|p| argmax_fair(p, rng))
+}
+
+/// FrozenLake reward category read off reconstruction probabilities of one observation: the
+/// most probable tile plane (frozen, hole, sub-goal, goal: the category's index) at the agent
+/// cell of [`predicted_cell`] (`None` without an agent plane).
+fn decoded_category(recon: &[f32], obs_shape: [usize; 3], rng: &mut ChaCha8Rng) -> Option<usize> {
+    let plane = obs_shape[1] * obs_shape[2];
+    let cell = predicted_cell(recon, obs_shape, rng)?;
+    let probs: Vec<f32> = (0..AGENT_PLANE).map(|p| recon[p * plane + cell]).collect();
+    Some(argmax(&probs))
 }
 
 /// Filters `eps` (equal lengths) through `model`; tallies posterior and 1-step prior numbers.
@@ -308,6 +326,8 @@ fn filter(
         let s_prior = sample_flat(prior, rng);
         let (_, mode_r) = rows(model.reward_logits(h.clone(), s_mode));
         let (c, post_r) = rows(model.reward_logits(h.clone(), s.clone()));
+        let prior_recon = frozen_lake
+            .then(|| tensor_values(sigmoid(model.decode_logits(h.clone(), s_prior.clone()))));
         let (_, prior_r) = rows(model.reward_logits(h.clone(), s_prior));
         let logits = model.decode_logits(h.clone(), s.clone());
         let ll = pepper_shared::model::loss::bernoulli_log_lik(logits.clone(), obs_t);
@@ -330,6 +350,11 @@ fn filter(
                 tally.prior_reward.1 += 1;
                 tally.prior_mode_reward.0 += (argmax(&mode_r[i * c..(i + 1) * c]) == cat) as usize;
                 tally.prior_mode_reward.1 += 1;
+                if let Some(pr) = &prior_recon {
+                    let got = decoded_category(&pr[i * o..(i + 1) * o], sh.input.obs_shape, rng);
+                    tally.prior_decoded.0 += (got == Some(cat)) as usize;
+                    tally.prior_decoded.1 += 1;
+                }
             }
             let r = &recon[i * o..(i + 1) * o];
             let x = &obs[i * o..(i + 1) * o];
@@ -525,6 +550,7 @@ pub fn evaluate_setting(
         position_probe_acc: probe,
         tile_plane_acc: frozen_lake.then(|| ratio(tally.tiles)),
         tile_plane_base_rate: frozen_lake.then_some(tile_base),
+        prior_1step_decoded_reward_acc: frozen_lake.then(|| ratio(tally.prior_decoded)),
     })
 }
 
@@ -1012,6 +1038,22 @@ mod tests {
     }
 
     #[test]
+    fn the_decoded_category_is_the_tile_under_the_agent() {
+        use pepper_shared::env::Environment;
+        let mut env =
+            pepper_shared::env::frozen_lake::on_map(&["SFFF", "FHUH", "FFFH", "HFFG"]).unwrap();
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
+        let mut step = env.reset(0);
+        // RIGHT, DOWN: onto the hole at (1, 1); RIGHT: the sub-goal at (1, 2); then around.
+        for a in [2, 1, 2, 2, 1, 1, 0, 3] {
+            let got = decoded_category(&step.obs, [5, 4, 4], &mut rng);
+            assert_eq!(got, Some(step.category), "{:?}", step.position);
+            step = env.step(a);
+        }
+        assert_eq!(decoded_category(&[0.5; 12], [0, 2, 2], &mut rng), None);
+    }
+
+    #[test]
     fn a_trained_model_scores_better_than_an_untrained_one() {
         let (m, d, t) = tiny();
         let dev = Device::flex();
@@ -1034,6 +1076,7 @@ mod tests {
             assert_eq!(q.open_loop_reward_acc.len(), 4);
             assert_eq!((q.episodes, q.steps_per_episode), (6, 13));
             assert!(q.position_acc.is_none());
+            assert!(q.prior_1step_decoded_reward_acc.is_none());
         }
         assert!(after.posterior_reward_acc > 0.95, "{after:?}");
         assert!(
@@ -1132,6 +1175,8 @@ mod tests {
             assert!(q.posterior_reward_acc >= 0.95, "{q:?}");
             assert!(q.posterior_reward_acc > q.reward_base_rate, "{q:?}");
             assert!(q.position_probe_acc.unwrap() > 0.5, "{q:?}");
+            let decoded = q.prior_1step_decoded_reward_acc.unwrap();
+            assert!((0.0..=1.0).contains(&decoded), "{q:?}");
         }
         // Without the input transform and the agent-plane weight the same budget does not
         // localise the agent.
