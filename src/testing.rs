@@ -13,7 +13,7 @@ use pepper_actor::model::planning_model;
 use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_coordinator::supervise::RuntimeReport;
 use pepper_learner::process::pref_dims;
-use pepper_learner::store::EpisodeRecord;
+use pepper_learner::store::{EpisodeRecord, EpisodeTiming, PreferenceStore};
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::ModelSnapshot;
@@ -73,48 +73,10 @@ pub fn lake_tabular() -> TabularModel {
     }
 }
 
-/// What must not depend on how a run was executed: per record the agent, the episode, the
-/// trajectory, the actions and the concentrations, floats compared bit for bit.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Science {
-    /// Agent id.
-    pub agent: u32,
-    /// Episode index.
-    pub episode: u32,
-    /// Trajectory positions as `f32` bit patterns.
-    pub trajectory: Vec<[u32; 2]>,
-    /// Actions taken.
-    pub actions: Vec<u8>,
-    /// Concentrations after the episode, as `f32` bit patterns.
-    pub concentrations: Vec<u32>,
-}
-
-/// The [`Science`] of every record, ordered by agent then episode.
-pub fn science(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> Vec<Science> {
-    records
-        .values()
-        .flatten()
-        .map(|r| Science {
-            agent: r.agent,
-            episode: r.episode,
-            trajectory: r
-                .trajectory
-                .iter()
-                .map(|p| [p[0].to_bits(), p[1].to_bits()])
-                .collect(),
-            actions: r.actions.clone(),
-            concentrations: r.concentrations.iter().map(|c| c.to_bits()).collect(),
-        })
-        .collect()
-}
-
 /// Runs `cfg` in-process (threads, crossbeam transport) with the tabular model in `dir` and
-/// returns its records: the reference the process runtime must reproduce.
-pub fn in_process_records(
-    cfg: &ExperimentConfig,
-    dir: &Path,
-    actors: u32,
-) -> BTreeMap<u32, Vec<EpisodeRecord>> {
+/// returns its run directory (`dir/ref-<actors>`): the reference whose `agents/` the process
+/// runtime must reproduce byte for byte.
+pub fn in_process_run(cfg: &ExperimentConfig, dir: &Path, actors: u32) -> PathBuf {
     let run_id = format!("ref-{actors}");
     let run_dir = match create_run_dir(cfg, dir, &run_id) {
         Ok(d) => d,
@@ -141,6 +103,16 @@ pub fn in_process_records(
     ) {
         panic!("the in-process reference run failed: {e:#}");
     }
+    run_dir
+}
+
+/// [`in_process_run`]'s records, by agent.
+pub fn in_process_records(
+    cfg: &ExperimentConfig,
+    dir: &Path,
+    actors: u32,
+) -> BTreeMap<u32, Vec<EpisodeRecord>> {
+    let run_dir = in_process_run(cfg, dir, actors);
     match read_records(&run_dir, cfg) {
         Ok(r) => r,
         Err(e) => panic!("reading the reference records: {e:#}"),
@@ -555,6 +527,14 @@ impl ProcessRun {
         }
     }
 
+    /// The timings of every agent, each episode exactly once: see [`timings`].
+    pub fn timings(&self) -> BTreeMap<u32, Vec<EpisodeTiming>> {
+        match timings(&self.dir, &self.cfg) {
+            Ok(t) => t,
+            Err(e) => panic!("reading timings: {e}\n{}", self.context()),
+        }
+    }
+
     /// Whatever the run left behind: see [`leftovers`].
     pub fn leftovers(&self) -> Vec<String> {
         let pids: Vec<u32> = self
@@ -642,165 +622,173 @@ pub fn leftovers(run_id: &str, dir: &Path, pids: &[u32]) -> Vec<String> {
     found
 }
 
-/// The fields of an episode record that say how the episode was executed, not what happened in
-/// it: which actor process ran it and the planner's wall time. They differ between any two runs
-/// of one sweep; every other byte of a record must not.
-pub const EXECUTION_FIELDS: [&str; 2] = ["actor", "planning_ms"];
-
-/// A record line (`agents/agent-<id>.jsonl`, as the learner writes it) without the
-/// [`EXECUTION_FIELDS`], every other byte unchanged. Panics on a line without them.
-pub fn without_execution_fields(line: &str) -> String {
-    let mut s = line.to_string();
-    for field in EXECUTION_FIELDS {
-        let key = format!("\"{field}\":");
-        // Top-level keys: string values hold quotes only escaped, so the first match is the key.
-        let Some(start) = s.find(&key) else {
-            panic!("record without {key}: {line}");
-        };
-        let value = start + key.len();
-        let Some(len) = s[value..].find([',', '}']) else {
-            panic!("record with an unterminated {key}: {line}");
-        };
-        let end = value + len;
-        if s[end..].starts_with(',') {
-            s.replace_range(start..=end, "");
-        } else if s[..start].ends_with(',') {
-            s.replace_range(start - 1..end, "");
-        } else {
-            s.replace_range(start..end, "");
+/// The files named `*.<ext>` directly in `dir/<sub>` (e.g. `agents`, `jsonl`), by file name, as
+/// bytes.
+pub fn run_files(dir: &Path, sub: &str, ext: &str) -> Result<BTreeMap<String, Vec<u8>>, String> {
+    let folder = dir.join(sub);
+    let entries = std::fs::read_dir(&folder).map_err(|e| format!("{}: {e}", folder.display()))?;
+    let mut files = BTreeMap::new();
+    for e in entries {
+        let path = e.map_err(|e| format!("{}: {e}", folder.display()))?.path();
+        if !path.is_file() || path.extension().and_then(|x| x.to_str()) != Some(ext) {
+            continue;
         }
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let bytes = std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        files.insert(name, bytes);
     }
-    s
+    Ok(files)
 }
 
-/// Splits one CSV line into its fields (RFC 4180 quotes kept as written).
-fn csv_fields(line: &str) -> Vec<&str> {
-    let mut out = Vec::new();
-    let (mut start, mut quoted) = (0, false);
-    for (i, c) in line.char_indices() {
-        match c {
-            '"' => quoted = !quoted,
-            ',' if !quoted => {
-                out.push(&line[start..i]);
-                start = i + 1;
-            }
-            _ => {}
+/// Checks that two sets of files ([`run_files`]) have the same names and the same bytes; the
+/// error names the first file that differs and its first differing line (`what` prefixes the
+/// file names, e.g. `agents`).
+pub fn same_files(
+    what: &str,
+    a: &BTreeMap<String, Vec<u8>>,
+    b: &BTreeMap<String, Vec<u8>>,
+) -> Result<(), String> {
+    let (na, nb): (Vec<&String>, Vec<&String>) = (a.keys().collect(), b.keys().collect());
+    if na != nb {
+        return Err(format!("{what}/ files differ: {na:?} vs {nb:?}"));
+    }
+    for (name, x) in a {
+        let y = &b[name];
+        if x == y {
+            continue;
         }
+        let (tx, ty) = (String::from_utf8_lossy(x), String::from_utf8_lossy(y));
+        let (lx, ly): (Vec<&str>, Vec<&str>) = (tx.lines().collect(), ty.lines().collect());
+        let line = lx
+            .iter()
+            .zip(&ly)
+            .position(|(p, q)| p != q)
+            .unwrap_or(lx.len().min(ly.len()));
+        let show = |l: &[&str]| l.get(line).copied().unwrap_or("(no line)").to_string();
+        return Err(format!(
+            "{what}/{name}:{}: the bytes differ ({} vs {} lines):\n{}\n{}",
+            line + 1,
+            lx.len(),
+            ly.len(),
+            show(&lx),
+            show(&ly)
+        ));
     }
-    out.push(&line[start..]);
-    out
-}
-
-/// A CSV text without the named columns (found in its header line), every other byte unchanged.
-pub fn csv_without_columns(text: &str, columns: &[&str]) -> String {
-    let mut lines = text.lines();
-    let Some(header) = lines.next() else {
-        return String::new();
-    };
-    let names = csv_fields(header);
-    let drop: Vec<usize> = columns
-        .iter()
-        .map(|c| match names.iter().position(|n| n == c) {
-            Some(i) => i,
-            None => panic!("CSV without column {c}: {header}"),
-        })
-        .collect();
-    let mut out = String::new();
-    for line in std::iter::once(header).chain(lines) {
-        let kept: Vec<&str> = csv_fields(line)
-            .into_iter()
-            .enumerate()
-            .filter(|(i, _)| !drop.contains(i))
-            .map(|(_, f)| f)
-            .collect();
-        out.push_str(&kept.join(","));
-        out.push('\n');
-    }
-    out
+    Ok(())
 }
 
 /// Compares two run directories of one sweep byte for byte: the same `agents/*.jsonl` files
-/// with the same lines up to [`EXECUTION_FIELDS`], `report/episodes.csv` likewise up to its
-/// `actor` and `planning_ms` columns, and `report/conditions.csv` exactly. Returns the first
-/// difference.
+/// with the same bytes, and the same `report/*.csv` files (`episodes.csv`, `conditions.csv`)
+/// with the same bytes. The records and tables hold only what happened in each episode, which
+/// does not depend on how the run was executed (actor count, shards, restarts, resumes); the
+/// execution facts are in `timings/`, which is not compared. Returns the first difference.
 pub fn compare_runs(a: &Path, b: &Path) -> Result<(), String> {
-    let names = |dir: &Path| -> Result<Vec<String>, String> {
-        let mut v: Vec<String> = std::fs::read_dir(dir.join("agents"))
-            .map_err(|e| format!("{}: {e}", dir.join("agents").display()))?
-            .filter_map(Result::ok)
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .collect();
-        v.sort();
-        Ok(v)
-    };
-    let read =
-        |p: PathBuf| std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()));
-    let (na, nb) = (names(a)?, names(b)?);
-    if na != nb {
-        return Err(format!("agent files differ: {na:?} vs {nb:?}"));
-    }
-    if na.is_empty() {
+    let agents = run_files(a, "agents", "jsonl")?;
+    if agents.is_empty() {
         return Err(format!("{}: no agent records", a.display()));
     }
-    for name in &na {
-        let (ta, tb) = (
-            read(a.join("agents").join(name))?,
-            read(b.join("agents").join(name))?,
-        );
-        let (la, lb): (Vec<&str>, Vec<&str>) = (ta.lines().collect(), tb.lines().collect());
-        if la.len() != lb.len() || ta.ends_with('\n') != tb.ends_with('\n') {
-            return Err(format!("{name}: {} vs {} lines", la.len(), lb.len()));
-        }
-        for (i, (x, y)) in la.iter().zip(&lb).enumerate() {
-            if without_execution_fields(x) != without_execution_fields(y) {
-                return Err(format!("{name}:{}: records differ:\n{x}\n{y}", i + 1));
+    same_files("agents", &agents, &run_files(b, "agents", "jsonl")?)?;
+    let report = run_files(a, "report", "csv")?;
+    if report.is_empty() {
+        return Err(format!("{}: no report tables", a.display()));
+    }
+    same_files("report", &report, &run_files(b, "report", "csv")?)
+}
+
+/// Reads the timing side files (`timings/agent-<id>.jsonl`) of every agent of `cfg` in `dir`
+/// and checks that each holds every episode of its agent exactly once, in order; returns them by
+/// agent, or the first problem.
+pub fn timings(
+    dir: &Path,
+    cfg: &ExperimentConfig,
+) -> Result<BTreeMap<u32, Vec<EpisodeTiming>>, String> {
+    let mut out = BTreeMap::new();
+    for spec in cfg.agents() {
+        let path = PreferenceStore::timings_path(dir, spec.id);
+        let text =
+            std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut lines = Vec::new();
+        for (i, line) in text.lines().enumerate() {
+            let t: EpisodeTiming = serde_json::from_str(line)
+                .map_err(|e| format!("{}:{}: {e}", path.display(), i + 1))?;
+            if (t.agent, t.episode, &t.condition) != (spec.id, i as u32, &spec.condition) {
+                return Err(format!(
+                    "{}:{}: agent {} episode {} ({}), expected agent {} episode {i} ({})",
+                    path.display(),
+                    i + 1,
+                    t.agent,
+                    t.episode,
+                    t.condition,
+                    spec.id,
+                    spec.condition
+                ));
             }
+            lines.push(t);
         }
+        if lines.len() as u32 != cfg.agent.episodes {
+            return Err(format!(
+                "{}: {} timing lines for {} episodes",
+                path.display(),
+                lines.len(),
+                cfg.agent.episodes
+            ));
+        }
+        out.insert(spec.id, lines);
     }
-    let (ea, eb) = (
-        read(a.join("report/episodes.csv"))?,
-        read(b.join("report/episodes.csv"))?,
-    );
-    if csv_without_columns(&ea, &EXECUTION_FIELDS) != csv_without_columns(&eb, &EXECUTION_FIELDS) {
-        return Err("report/episodes.csv differs".into());
-    }
-    if read(a.join("report/conditions.csv"))? != read(b.join("report/conditions.csv"))? {
-        return Err("report/conditions.csv differs".into());
-    }
-    Ok(())
+    Ok(out)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn execution_fields_are_cut_out_and_nothing_else() {
-        let line = r#"{"agent":3,"condition":"state/K=0","episode":1,"actor":2,"trajectory":[[0.0,1.0]],"efe_terms":[0.0,1.0,2.0,3.0],"planning_ms":12.5}"#;
-        assert_eq!(
-            without_execution_fields(line),
-            r#"{"agent":3,"condition":"state/K=0","episode":1,"trajectory":[[0.0,1.0]],"efe_terms":[0.0,1.0,2.0,3.0]}"#
-        );
-        let other = line
-            .replace("\"actor\":2", "\"actor\":0")
-            .replace("12.5", "3e-2");
-        assert_eq!(
-            without_execution_fields(&other),
-            without_execution_fields(line)
-        );
-        let changed = line.replace("[0.0,1.0]]", "[0.0,2.0]]");
-        assert_ne!(
-            without_execution_fields(&changed),
-            without_execution_fields(line)
-        );
+    fn files(pairs: &[(&str, &str)]) -> BTreeMap<String, Vec<u8>> {
+        pairs
+            .iter()
+            .map(|(n, t)| (n.to_string(), t.as_bytes().to_vec()))
+            .collect()
     }
 
     #[test]
-    fn csv_columns_are_dropped_by_name_with_quotes_respected() {
-        let text = "a,actor,b,planning_ms\n1,2,\"x,y\",3.5\n4,0,z,1\n";
-        assert_eq!(
-            csv_without_columns(text, &EXECUTION_FIELDS),
-            "a,b\n1,\"x,y\"\n4,z\n"
+    fn files_compare_by_name_and_bytes_and_name_the_first_differing_line() {
+        let a = files(&[
+            ("agent-00000.jsonl", "{\"a\":1}\n{\"a\":2}\n"),
+            ("x.jsonl", ""),
+        ]);
+        assert_eq!(same_files("agents", &a, &a.clone()), Ok(()));
+        let b = files(&[
+            ("agent-00000.jsonl", "{\"a\":1}\n{\"a\":3}\n"),
+            ("x.jsonl", ""),
+        ]);
+        let e = same_files("agents", &a, &b).unwrap_err();
+        assert!(
+            e.starts_with("agents/agent-00000.jsonl:2: the bytes differ"),
+            "{e}"
         );
+        assert!(e.ends_with("{\"a\":2}\n{\"a\":3}"), "{e}");
+        // A missing final newline is a difference too.
+        let c = files(&[
+            ("agent-00000.jsonl", "{\"a\":1}\n{\"a\":2}"),
+            ("x.jsonl", ""),
+        ]);
+        assert!(same_files("agents", &a, &c).is_err());
+        let d = files(&[("agent-00000.jsonl", "{\"a\":1}\n{\"a\":2}\n")]);
+        let e = same_files("agents", &a, &d).unwrap_err();
+        assert!(e.starts_with("agents/ files differ"), "{e}");
+    }
+
+    #[test]
+    fn run_files_lists_one_folder_by_extension() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("report");
+        std::fs::create_dir_all(dir.join("nested.csv")).unwrap();
+        std::fs::write(dir.join("episodes.csv"), "a\n1\n").unwrap();
+        std::fs::write(dir.join("index.html"), "<html>").unwrap();
+        let got = run_files(tmp.path(), "report", "csv").unwrap();
+        assert_eq!(got, files(&[("episodes.csv", "a\n1\n")]));
+        assert!(run_files(tmp.path(), "agents", "jsonl").is_err());
     }
 }

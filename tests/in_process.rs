@@ -1,15 +1,24 @@
 //! The whole runtime (learner, actors, coordinator) as threads over the in-process transport.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use pepper::testing::{lake_tabular, tiny_config};
+use pepper::testing::{lake_tabular, run_files, same_files, timings, tiny_config};
 use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_learner::store::{EpisodeRecord, PrefDims};
 use pepper_shared::infer::Imagination;
 use pepper_shared::protocol::ModelSnapshot;
 
-fn run(actors: u32) -> (tempfile::TempDir, BTreeMap<u32, Vec<EpisodeRecord>>) {
+/// Runs the tiny sweep on `actors` actor threads; returns the temporary root, the run directory
+/// and the records.
+fn run(
+    actors: u32,
+) -> (
+    tempfile::TempDir,
+    PathBuf,
+    BTreeMap<u32, Vec<EpisodeRecord>>,
+) {
     let cfg = tiny_config();
     let tmp = tempfile::tempdir().expect("tempdir");
     let run_id = format!("tiny-{actors}");
@@ -40,32 +49,12 @@ fn run(actors: u32) -> (tempfile::TempDir, BTreeMap<u32, Vec<EpisodeRecord>>) {
     let agents = cfg.agents().len() as u64;
     assert_eq!(stats.episodes, agents * 3);
     let records = read_records(&dir, &cfg).expect("records");
-    (tmp, records)
-}
-
-/// One episode's results: agent, episode, trajectory, actions, concentrations.
-type Science = (u32, u32, Vec<[f32; 2]>, Vec<u8>, Vec<f32>);
-
-/// What must not depend on how agents are spread over actors.
-fn science(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> Vec<Science> {
-    records
-        .values()
-        .flatten()
-        .map(|r| {
-            (
-                r.agent,
-                r.episode,
-                r.trajectory.clone(),
-                r.actions.clone(),
-                r.concentrations.clone(),
-            )
-        })
-        .collect()
+    (tmp, dir, records)
 }
 
 #[test]
 fn every_agent_runs_every_episode_once_with_learnt_preferences() {
-    let (_tmp, records) = run(2);
+    let (_tmp, _, records) = run(2);
     assert_eq!(records.len(), 12);
     for (agent, recs) in &records {
         let episodes: Vec<u32> = recs.iter().map(|r| r.episode).collect();
@@ -88,8 +77,19 @@ fn every_agent_runs_every_episode_once_with_learnt_preferences() {
 }
 
 #[test]
-fn results_do_not_depend_on_the_number_of_actors() {
-    let (_a, one) = run(1);
-    let (_b, three) = run(3);
-    assert_eq!(science(&one), science(&three));
+fn records_are_byte_identical_on_any_number_of_actors_and_timings_say_who_ran_what() {
+    let (_a, one, _) = run(1);
+    let (_b, three, _) = run(3);
+    let records = |dir: &Path| run_files(dir, "agents", "jsonl").expect("records");
+    if let Err(diff) = same_files("agents", &records(&one), &records(&three)) {
+        panic!("1 vs 3 actors: {diff}");
+    }
+    let cfg = tiny_config();
+    for (dir, actors) in [(&one, 1), (&three, 3)] {
+        let timings = timings(dir, &cfg).expect("timings");
+        for t in timings.values().flatten() {
+            assert!(t.actor < actors, "{t:?}");
+            assert!(t.planning_ms.is_finite() && t.planning_ms >= 0.0, "{t:?}");
+        }
+    }
 }

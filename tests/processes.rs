@@ -1,6 +1,7 @@
 //! The process runtime end to end: `pepper __processes` starts a coordinator that supervises a
 //! learner and actor processes over iceoryx2; the tests kill, freeze and attack those processes
-//! and check that the records stay identical to an in-process run and that nothing is left
+//! and check that the records (`agents/`) stay byte-identical to an in-process run's, that the
+//! timing side files (`timings/`) hold every episode exactly once, and that nothing is left
 //! behind.
 //!
 //! The binary must have been built (`cargo build --bins`). Every test uses its own run id (so its
@@ -13,7 +14,8 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use pepper::testing::{
-    ProcessRun, Science, in_process_records, science, send_signal, tiny_config, tiny_config_with,
+    ProcessRun, compare_runs, in_process_run, run_files, same_files, send_signal, tiny_config,
+    tiny_config_with,
 };
 use pepper_coordinator::rogue::RogueCase;
 use pepper_coordinator::supervise::{RunState, RuntimeReport};
@@ -29,45 +31,50 @@ fn config() -> ExperimentConfig {
     tiny_config_with(&["runtime.heartbeat_ms=100"])
 }
 
-/// The in-process run's records (2 threads), computed once.
-fn reference() -> &'static [Science] {
-    static REF: OnceLock<Vec<Science>> = OnceLock::new();
+/// The bytes of the in-process run's `agents/` files (2 threads), computed once.
+fn reference() -> &'static BTreeMap<String, Vec<u8>> {
+    static REF: OnceLock<BTreeMap<String, Vec<u8>>> = OnceLock::new();
     REF.get_or_init(|| {
         let tmp = tempfile::tempdir().expect("tempdir");
-        let records = in_process_records(&tiny_config(), tmp.path(), 2);
-        let s = science(&records);
-        assert_eq!(s.len() as u64, TOTAL);
-        s
+        let dir = in_process_run(&tiny_config(), tmp.path(), 2);
+        let files = run_files(&dir, "agents", "jsonl").expect("reference records");
+        let lines: usize = files
+            .values()
+            .map(|b| b.iter().filter(|&&c| c == b'\n').count())
+            .sum();
+        assert_eq!(lines as u64, TOTAL);
+        files
     })
 }
 
-/// Checks a finished run: identical records, a finished report with every episode, no
-/// leftovers. Returns the report.
+/// Checks that the records of the run in `dir` are the reference's, byte for byte.
+fn same_as_reference(dir: &Path, what: &str) {
+    let got = run_files(dir, "agents", "jsonl").expect("records");
+    if let Err(diff) = same_files("agents", &got, reference()) {
+        panic!("{what}: the records differ from the in-process run: {diff}");
+    }
+}
+
+/// Checks a finished run: byte-identical records, every episode's timing once, a finished report
+/// with every episode, no leftovers. Returns the report.
 fn check_finished(run: &mut ProcessRun) -> RuntimeReport {
     let report = run.finish();
     assert_eq!(report.state, RunState::Finished, "{report:?}");
     assert_eq!(report.error, None);
     assert_eq!(report.cleanup, None, "everything was cleaned up");
     assert_eq!(report.roles["learner"].episodes, TOTAL, "{report:?}");
-    let got = science(&run.records());
+    same_as_reference(&run.dir, &run.run_id);
+    let timings = run.timings();
     assert!(
-        got == reference(),
-        "records differ from the in-process run\n{}",
-        first_difference(&got, reference())
+        timings
+            .values()
+            .flatten()
+            .all(|t| t.actor < run.actors && t.planning_ms.is_finite() && t.planning_ms >= 0.0),
+        "{timings:?}"
     );
     let left = run.leftovers();
     assert!(left.is_empty(), "the run left: {left:#?}");
     report
-}
-
-fn first_difference(a: &[Science], b: &[Science]) -> String {
-    if a.len() != b.len() {
-        return format!("{} records vs {}", a.len(), b.len());
-    }
-    a.iter()
-        .zip(b)
-        .find(|(x, y)| x != y)
-        .map_or_else(String::new, |(x, y)| format!("{x:?}\nvs\n{y:?}"))
 }
 
 fn every_process_exited_cleanly(report: &RuntimeReport) {
@@ -81,7 +88,7 @@ fn every_process_exited_cleanly(report: &RuntimeReport) {
 }
 
 #[test]
-fn records_are_identical_on_1_2_and_4_actor_processes_and_in_process() {
+fn records_are_byte_identical_on_1_2_and_4_actor_processes_and_in_process() {
     let tmp = tempfile::tempdir().expect("tempdir");
     for actors in [1, 2, 4] {
         let mut run =
@@ -97,11 +104,9 @@ fn records_are_identical_on_1_2_and_4_actor_processes_and_in_process() {
             assert_eq!(r.pids.len(), 1, "{role}");
         }
         every_process_exited_cleanly(&report);
-        // Every record was made by the actor its agent was dealt to.
-        for recs in run.records().values() {
-            for r in recs {
-                assert_eq!(r.actor, r.agent % actors);
-            }
+        // Every episode was run by the actor its agent was dealt to (the side file says which).
+        for t in run.timings().values().flatten() {
+            assert_eq!(t.actor, t.agent % actors, "{t:?}");
         }
     }
 }
@@ -387,12 +392,9 @@ fn an_interrupted_sweep_resumes_from_the_checkpoints_with_identical_results_besi
     );
     assert!(out.contains("report: "), "{out}");
     assert_eq!(report.state, RunState::Finished);
-    let got = science(&run.records());
-    assert!(
-        got == reference(),
-        "resumed sweep differs from the in-process reference: {}",
-        first_difference(&got, reference())
-    );
+    same_as_reference(&run.dir, "the resumed sweep");
+    // The resume appended no timing line twice.
+    run.timings();
     assert!(run.leftovers().is_empty(), "{:#?}", run.leftovers());
     // Resuming a finished sweep runs nothing and reports again.
     run.resume(&[]);
@@ -404,11 +406,12 @@ fn an_interrupted_sweep_resumes_from_the_checkpoints_with_identical_results_besi
     );
 
     other.finish();
-    let got = science(&other.records());
-    assert!(
-        got == reference(),
-        "the concurrent sweep differs: {}",
-        first_difference(&got, reference())
-    );
+    same_as_reference(&other.dir, "the concurrent sweep");
+    other.timings();
     assert!(other.dir.join("report").join("index.html").is_file());
+    // The interrupted and resumed sweep and the uninterrupted one: the same record and table
+    // bytes.
+    if let Err(diff) = compare_runs(&other.dir, &run.dir) {
+        panic!("the resumed sweep differs from the uninterrupted one: {diff}");
+    }
 }

@@ -1,12 +1,15 @@
 //! Sharded sweeps without a cluster: three `pepper sweep --shard i/3` runs (on different actor
-//! counts) joined by `pepper merge` give the records and tables of one unsharded `pepper sweep`,
-//! byte for byte up to the execution fields (`actor`, `planning_ms`); a shard run again resumes;
-//! `pepper merge` refuses gaps, overlaps and shards of other sweeps or snapshots with one line.
+//! counts) joined by `pepper merge` give the records (`agents/`) and tables (`report/*.csv`) of
+//! one unsharded `pepper sweep`, byte for byte (how episodes were executed is only in
+//! `timings/`, which the merge copies from each shard); a shard run again resumes; `pepper merge`
+//! refuses gaps, overlaps and shards of other sweeps or snapshots with one line.
 
 use std::path::Path;
 use std::process::{Command, Output};
 
-use pepper::testing::{compare_runs, output_text, pepper_bin, printed_run_dir, tiny_config};
+use pepper::testing::{
+    compare_runs, output_text, pepper_bin, printed_run_dir, timings, tiny_config,
+};
 use pepper_shared::runtime::RunManifest;
 
 fn pepper(dir: &Path, args: &[&str]) -> Output {
@@ -105,6 +108,14 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     assert!(out.contains("merged 3 shards"), "{out}");
     if let Err(diff) = compare_runs(&whole, &merged) {
         panic!("the merged run differs from the unsharded one: {diff}");
+    }
+    // The execution facts: every episode once, in the unsharded run and copied from the shards
+    // (agent a ran in shard a % 3, on 1, 2 and 3 actors for shards 0, 1 and 2).
+    timings(&whole, &cfg).expect("the unsharded run's timings");
+    let merged_timings = timings(&merged, &cfg).expect("the merged timings");
+    for (agent, ts) in &merged_timings {
+        let actors = [1, 2, 3][*agent as usize % 3];
+        assert!(ts.iter().all(|t| t.actor < actors), "agent {agent}: {ts:?}");
     }
     assert!(merged.join("report/index.html").is_file());
     // `pepper trace` reads every shard's processes from the merged run.

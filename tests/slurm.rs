@@ -1,8 +1,9 @@
 //! `pepper sweep --slurm` on a real Slurm cluster (`scripts/slurm-local.sh start`: munge,
 //! slurmctld and two emulated slurmd nodes on this machine): a 3-shard sweep through `sbatch`
-//! merges to the bytes of the unsharded sweep (up to the execution fields `actor` and
-//! `planning_ms`), also when a shard is killed mid-run and requeued with `scontrol requeue`; and
-//! nothing is left running, queued or in /dev/shm afterwards.
+//! merges to the bytes of the unsharded sweep (its records in `agents/` and its tables in
+//! `report/*.csv`; the execution facts are only in `timings/`), also when a shard is killed
+//! mid-run and requeued with `scontrol requeue`; and nothing is left running, queued or in
+//! /dev/shm afterwards.
 //!
 //! Where no cluster answers (`sinfo` fails), each test prints why and passes without running;
 //! with `PEPPER_REQUIRE_SLURM` set (as `.ci/run` does after starting the cluster), a missing

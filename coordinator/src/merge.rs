@@ -8,14 +8,19 @@
 //!     snapshots; a shard given twice; a missing shard; an unfinished shard
 //!     -> out/config.toml (the whole sweep's config), out/run.json, out/merge.json (the shards)
 //!     -> out/agents/, out/checkpoints/: each agent's files copied byte for byte from its shard
+//!     -> out/timings/: each agent's timing side file copied from its shard (where it has one)
 //!     -> out/traces/shard-<i>-<role>.jsonl (so `pepper trace out` shows every shard's processes)
 //!     -> summary table, out/report/ (episodes.csv, conditions.csv, figures, index.html)
 //! ```
 //!
-//! An agent's records depend only on (run seed, agent, episode), so the merged records are those
-//! of an unsharded run of the same sweep, up to the two fields that describe how an episode was
-//! executed rather than what happened in it: `actor` (which actor process ran it) and
-//! `planning_ms` (planner wall time), which differ between any two runs.
+//! An agent's records depend only on (run seed, agent, episode), so the merged `agents/` and
+//! the merged report's tables are byte for byte those of an unsharded run of the same sweep. How
+//! each episode was executed (which actor process ran it, the planner's wall time) is not in the
+//! records: it is in each shard's `timings/agent-<id>.jsonl`
+//! ([`EpisodeTiming`](pepper_learner::store::EpisodeTiming)), copied as it is, so the merged
+//! `timings/` holds each shard's own actor indices and times and differs from any other run's.
+//! A shard without a timings file for an agent (written before the side file existed) leaves
+//! that agent without one.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -268,7 +273,7 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
     let sweep_hash = first.origin.sweep_hash.clone();
     let out = &args.out;
     check_out(out, &sweep, &sweep_hash)?;
-    for sub in ["agents", "checkpoints", "traces"] {
+    for sub in ["agents", "checkpoints", "timings", "traces"] {
         std::fs::create_dir_all(out.join(sub))
             .with_context(|| format!("creating {}", out.join(sub).display()))?;
     }
@@ -291,6 +296,16 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
                 &PreferenceStore::records_path(&s.dir, id),
                 &PreferenceStore::records_path(out, id),
             )?;
+            let (timings, to) = (
+                PreferenceStore::timings_path(&s.dir, id),
+                PreferenceStore::timings_path(out, id),
+            );
+            if timings.is_file() {
+                copy(&timings, &to)?;
+            } else if to.is_file() {
+                // Not the timings of this merge's shard (an earlier merge's).
+                std::fs::remove_file(&to).with_context(|| format!("removing {}", to.display()))?;
+            }
             let ck = format!("agent-{id:05}.json");
             let from = s.dir.join("checkpoints").join(&ck);
             if from.is_file() {

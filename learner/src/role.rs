@@ -157,7 +157,15 @@ pub fn run_learner(
                     store.apply(&h)
                 };
                 match result {
-                    Ok((prefs, _record)) => {
+                    Ok((prefs, _record, timing)) => {
+                        // The execution facts kept out of the records (also in `timings/`).
+                        tracing::info!(
+                            agent = timing.agent,
+                            episode = timing.episode,
+                            actor = timing.actor,
+                            planning_ms = timing.planning_ms,
+                            "episode timing"
+                        );
                         {
                             let _span = tracing::info_span!("send", kind = "preferences").entered();
                             endpoint.send(&Message::Preferences(prefs))?;

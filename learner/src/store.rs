@@ -7,13 +7,22 @@
 //! 1. builds the episode's counts (reward categories, or the prior samples of the latent state),
 //! 2. scores them: log marginal likelihood under the preferences the agent acted with,
 //! 3. updates `c <- c + alpha * counts` (with the short-term rule, if any),
-//! 4. appends the episode record to `agents/<id>.jsonl` and writes the agent's checkpoint
-//!    atomically (temp file + rename), in that order,
+//! 4. appends the episode record to `agents/agent-<id>.jsonl`, appends the episode's timing to
+//!    `timings/agent-<id>.jsonl` and writes the agent's checkpoint atomically (temp file +
+//!    rename), in that order,
 //! 5. returns the preferences of version `e + 1` to broadcast.
 //!
-//! A restart restores every agent from its checkpoint and drops record lines of episodes the
-//! checkpoint does not contain, so a crash between steps 4a and 4b costs nothing and duplicates
-//! nothing.
+//! A restart restores every agent from its checkpoint and drops record and timing lines of
+//! episodes the checkpoint does not contain, so a crash anywhere in step 4 costs nothing and
+//! duplicates nothing: both files hold each applied episode exactly once.
+//!
+//! The records ([`EpisodeRecord`]) hold only what happened in an episode, which depends on
+//! (run seed, agent, episode) alone, so two runs of one sweep write them byte for byte alike on
+//! any number of actors, after restarts and after a resume. How an episode was executed (which
+//! actor process ran it, the planner's wall time) differs between runs and goes to the side file
+//! ([`EpisodeTiming`]) instead. A run directory written before the side file existed has no
+//! `timings/` (or lacks the lines of the episodes applied before); timings are a diagnostic, and
+//! nothing requires a line for every episode.
 
 use std::collections::BTreeMap;
 use std::fs::{self, File, OpenOptions};
@@ -118,8 +127,6 @@ pub struct EpisodeRecord {
     pub seed_index: u32,
     /// Episode index.
     pub episode: u32,
-    /// Actor that ran it.
-    pub actor: u32,
     /// Agent positions at each decision.
     pub trajectory: Vec<[f32; 2]>,
     /// Observed tile category at each decision.
@@ -151,6 +158,21 @@ pub struct EpisodeRecord {
     pub colour_shares: Option<[f32; 3]>,
     /// Mean over steps of the chosen plans' EFE terms.
     pub efe_terms: [f32; 4],
+}
+
+/// How one applied episode was executed (one JSON line in `timings/agent-<id>.jsonl`, beside
+/// the agent's [`EpisodeRecord`]s): facts that differ between two runs of one sweep and so are
+/// kept out of the records.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeTiming {
+    /// Agent id.
+    pub agent: u32,
+    /// Condition label (as in the record).
+    pub condition: String,
+    /// Episode index.
+    pub episode: u32,
+    /// Actor process that ran the episode.
+    pub actor: u32,
     /// Planner wall time over the episode, milliseconds.
     pub planning_ms: f64,
 }
@@ -209,7 +231,7 @@ impl PreferenceStore {
             agents.insert(spec.id, ck);
         }
         if let Some(d) = dir {
-            for sub in ["agents", "checkpoints"] {
+            for sub in [AGENTS_DIR, TIMINGS_DIR, "checkpoints"] {
                 let p = d.join(sub);
                 fs::create_dir_all(&p).map_err(|source| StoreError::Io { path: p, source })?;
             }
@@ -227,9 +249,15 @@ impl PreferenceStore {
             .join(format!("agent-{agent:05}.json"))
     }
 
-    /// The records file of one agent.
+    /// The records file of one agent (`agents/agent-<id:05>.jsonl`).
     pub fn records_path(dir: &Path, agent: u32) -> PathBuf {
-        dir.join("agents").join(format!("agent-{agent:05}.jsonl"))
+        dir.join(AGENTS_DIR).join(format!("agent-{agent:05}.jsonl"))
+    }
+
+    /// The timings file of one agent (`timings/agent-<id:05>.jsonl`), see [`EpisodeTiming`].
+    pub fn timings_path(dir: &Path, agent: u32) -> PathBuf {
+        dir.join(TIMINGS_DIR)
+            .join(format!("agent-{agent:05}.jsonl"))
     }
 
     fn restore(dir: &Path, spec: &AgentSpec) -> Result<Option<AgentCheckpoint>, StoreError> {
@@ -237,11 +265,13 @@ impl PreferenceStore {
         let text = match fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                // No checkpoint: no episode of this agent was confirmed, so any record lines
-                // (written just before a crash) are unconfirmed and dropped.
-                let rec_path = Self::records_path(dir, spec.id);
-                if rec_path.exists() {
-                    write_atomic(&rec_path, b"")?;
+                // No checkpoint: no episode of this agent was confirmed, so any record or timing
+                // lines (written just before a crash) are unconfirmed and dropped.
+                for p in [
+                    Self::records_path(dir, spec.id),
+                    Self::timings_path(dir, spec.id),
+                ] {
+                    keep_applied(&p, 0)?;
                 }
                 return Ok(None);
             }
@@ -260,33 +290,14 @@ impl PreferenceStore {
                 ),
             });
         }
-        // Drop record lines the checkpoint does not contain (crash between append and checkpoint).
+        // Drop record and timing lines the checkpoint does not contain (a crash between the
+        // appends and the checkpoint).
         let applied = ck.prefs.episode();
-        let rec_path = Self::records_path(dir, spec.id);
-        if let Ok(file) = File::open(&rec_path) {
-            let mut keep = Vec::new();
-            let mut dropped = false;
-            for line in BufReader::new(file).lines() {
-                let line = line.map_err(|source| StoreError::Io {
-                    path: rec_path.clone(),
-                    source,
-                })?;
-                let episode = serde_json::from_str::<EpisodeHeader>(&line)
-                    .map(|h| u64::from(h.episode))
-                    .unwrap_or(u64::MAX);
-                if episode < applied {
-                    keep.push(line);
-                } else {
-                    dropped = true;
-                }
-            }
-            if dropped {
-                let mut text = keep.join("\n");
-                if !text.is_empty() {
-                    text.push('\n');
-                }
-                write_atomic(&rec_path, text.as_bytes())?;
-            }
+        for p in [
+            Self::records_path(dir, spec.id),
+            Self::timings_path(dir, spec.id),
+        ] {
+            keep_applied(&p, applied)?;
         }
         Ok(Some(ck))
     }
@@ -330,11 +341,12 @@ impl PreferenceStore {
         Ok(preferences_message(agent, &a.prefs))
     }
 
-    /// Applies one history exactly once and returns the next preferences and the record written.
+    /// Applies one history exactly once and returns the next preferences, the record written and
+    /// the episode's timing (written to the side file).
     pub fn apply(
         &mut self,
         h: &EpisodeHistory,
-    ) -> Result<(Preferences, EpisodeRecord), StoreError> {
+    ) -> Result<(Preferences, EpisodeRecord, EpisodeTiming), StoreError> {
         let episodes = self.cfg.agent.episodes;
         let dims = self.dims;
         let a = self
@@ -458,7 +470,6 @@ impl PreferenceStore {
             volatility_every: a.spec.volatility_every,
             seed_index: a.spec.seed_index,
             episode: h.episode,
-            actor: h.actor,
             trajectory: trajectory.clone(),
             categories: h.steps.iter().map(|s| s.category).collect(),
             actions: h.steps.iter().map(|s| s.action).collect(),
@@ -480,6 +491,12 @@ impl PreferenceStore {
             task_reward: h.summary.task_reward,
             colour_shares,
             efe_terms,
+        };
+        let timing = EpisodeTiming {
+            agent: h.agent,
+            condition: a.spec.condition.clone(),
+            episode: h.episode,
+            actor: h.actor,
             planning_ms: h.summary.planning_ms,
         };
         let ck = AgentCheckpoint {
@@ -489,6 +506,7 @@ impl PreferenceStore {
         };
         if let Some(dir) = &self.dir {
             append_line(&Self::records_path(dir, h.agent), &record)?;
+            append_line(&Self::timings_path(dir, h.agent), &timing)?;
             let text = serde_json::to_vec(&ck).map_err(|e| StoreError::Corrupt {
                 path: Self::checkpoint_path(dir, h.agent),
                 message: e.to_string(),
@@ -497,14 +515,59 @@ impl PreferenceStore {
         }
         let prefs_msg = preferences_message(h.agent, &ck.prefs);
         *a = ck;
-        Ok((prefs_msg, record))
+        Ok((prefs_msg, record, timing))
     }
 }
 
-/// Only the episode field of a record, for restoring.
+/// The folder of per-agent episode records in a run directory.
+pub const AGENTS_DIR: &str = "agents";
+/// The folder of per-agent timing side files in a run directory (see [`EpisodeTiming`]).
+pub const TIMINGS_DIR: &str = "timings";
+
+/// Only the episode field of a record or timing line, for restoring.
 #[derive(Deserialize)]
 struct EpisodeHeader {
     episode: u32,
+}
+
+/// Rewrites the JSON-lines file `path` (a records or timings file) with only its lines of
+/// episodes below `applied`; a line that does not parse (torn by a crash) is dropped too. A
+/// missing file, or one with nothing to drop, is left as it is.
+fn keep_applied(path: &Path, applied: u64) -> Result<(), StoreError> {
+    let file = match File::open(path) {
+        Ok(f) => f,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(source) => {
+            return Err(StoreError::Io {
+                path: path.to_path_buf(),
+                source,
+            });
+        }
+    };
+    let mut keep = Vec::new();
+    let mut dropped = false;
+    for line in BufReader::new(file).lines() {
+        let line = line.map_err(|source| StoreError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let episode = serde_json::from_str::<EpisodeHeader>(&line)
+            .map(|h| u64::from(h.episode))
+            .unwrap_or(u64::MAX);
+        if episode < applied {
+            keep.push(line);
+        } else {
+            dropped = true;
+        }
+    }
+    if dropped {
+        let mut text = keep.join("\n");
+        if !text.is_empty() {
+            text.push('\n');
+        }
+        write_atomic(path, text.as_bytes())?;
+    }
+    Ok(())
 }
 
 fn fresh_prefs(
@@ -614,11 +677,13 @@ mod tests {
         }
     }
 
-    fn lines(dir: &Path) -> usize {
-        fs::read_to_string(PreferenceStore::records_path(dir, 0))
-            .unwrap()
-            .lines()
-            .count()
+    /// Lines of agent 0's records file and of its timings file.
+    fn lines(dir: &Path) -> (usize, usize) {
+        let count = |p: PathBuf| fs::read_to_string(p).unwrap().lines().count();
+        (
+            count(PreferenceStore::records_path(dir, 0)),
+            count(PreferenceStore::timings_path(dir, 0)),
+        )
     }
 
     #[test]
@@ -673,16 +738,17 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let c = cfg();
         let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
-        let (_, first) = store.apply(&history(0)).unwrap();
+        let (_, first, first_timing) = store.apply(&history(0)).unwrap();
         drop(store);
-        // A crash between the first record's append and the first checkpoint.
+        // A crash between the first record's appends and the first checkpoint.
         fs::remove_file(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
         let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         assert_eq!(store.next_episode(0).unwrap(), 0);
-        assert_eq!(lines(dir.path()), 0);
-        let (_, again) = store.apply(&history(0)).unwrap();
+        assert_eq!(lines(dir.path()), (0, 0));
+        let (_, again, timing) = store.apply(&history(0)).unwrap();
         assert_eq!(again, first);
-        assert_eq!(lines(dir.path()), 1);
+        assert_eq!(timing, first_timing);
+        assert_eq!(lines(dir.path()), (1, 1));
     }
 
     #[test]
@@ -694,10 +760,90 @@ mod tests {
         let ck = fs::read(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
         store.apply(&history(1)).unwrap();
         drop(store);
-        // A crash after the second append, before its checkpoint replaced the first one.
+        // A crash after the second appends, before its checkpoint replaced the first one.
+        fs::write(PreferenceStore::checkpoint_path(dir.path(), 0), ck).unwrap();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        assert_eq!(store.next_episode(0).unwrap(), 1);
+        assert_eq!(lines(dir.path()), (1, 1));
+        // Applied again after the restart: each episode once in both files.
+        store.apply(&history(1)).unwrap();
+        assert_eq!(lines(dir.path()), (2, 2));
+        let timings = fs::read_to_string(PreferenceStore::timings_path(dir.path(), 0)).unwrap();
+        let episodes: Vec<u32> = timings
+            .lines()
+            .map(|l| serde_json::from_str::<EpisodeTiming>(l).unwrap().episode)
+            .collect();
+        assert_eq!(episodes, [0, 1]);
+    }
+
+    #[test]
+    fn a_torn_timing_line_is_dropped_on_restore() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        store.apply(&history(0)).unwrap();
+        let ck = fs::read(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        store.apply(&history(1)).unwrap();
+        drop(store);
+        // A crash in the middle of the second timing line, before the second checkpoint.
+        let path = PreferenceStore::timings_path(dir.path(), 0);
+        let text = fs::read_to_string(&path).unwrap();
+        let torn = text.len() - 10;
+        fs::write(&path, &text[..torn]).unwrap();
         fs::write(PreferenceStore::checkpoint_path(dir.path(), 0), ck).unwrap();
         let store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         assert_eq!(store.next_episode(0).unwrap(), 1);
-        assert_eq!(lines(dir.path()), 1);
+        assert_eq!(lines(dir.path()), (1, 1));
+        assert!(fs::read_to_string(&path).unwrap().ends_with('\n'));
+    }
+
+    #[test]
+    fn records_hold_no_execution_facts_and_the_side_file_holds_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = cfg();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+        let mut h = history(0);
+        h.actor = 3;
+        h.summary.planning_ms = 12.5;
+        let (_, record, timing) = store.apply(&h).unwrap();
+        let line = fs::read_to_string(PreferenceStore::records_path(dir.path(), 0)).unwrap();
+        assert!(
+            !line.contains("\"actor\"") && !line.contains("planning_ms"),
+            "{line}"
+        );
+        // The same science from another actor at another speed: the same record bytes.
+        let other = tempfile::tempdir().unwrap();
+        let mut store = PreferenceStore::open(&c, DIMS, Some(other.path())).unwrap();
+        let (_, same, _) = store.apply(&history(0)).unwrap();
+        assert_eq!(same, record);
+        let again = fs::read_to_string(PreferenceStore::records_path(other.path(), 0)).unwrap();
+        assert_eq!(again, line);
+        let timings = fs::read_to_string(PreferenceStore::timings_path(dir.path(), 0)).unwrap();
+        assert_eq!(
+            timings,
+            format!("{}\n", serde_json::to_string(&timing).unwrap())
+        );
+        assert_eq!(
+            timing,
+            EpisodeTiming {
+                agent: 0,
+                condition: c.agents()[0].condition.clone(),
+                episode: 0,
+                actor: 3,
+                planning_ms: 12.5,
+            }
+        );
+    }
+
+    #[test]
+    fn a_record_of_an_earlier_version_with_execution_fields_still_reads() {
+        let mut store = PreferenceStore::open(&cfg(), DIMS, None).unwrap();
+        let (_, record, _) = store.apply(&history(0)).unwrap();
+        let mut old = serde_json::to_value(&record).unwrap();
+        let obj = old.as_object_mut().unwrap();
+        obj.insert("actor".into(), 1.into());
+        obj.insert("planning_ms".into(), 2.5.into());
+        let read: EpisodeRecord = serde_json::from_value(old).unwrap();
+        assert_eq!(read, record);
     }
 }

@@ -514,7 +514,6 @@ impl<'a> Expected<'a> {
             ("log_marginal_likelihood", r.log_marginal_likelihood),
             ("lml_per_step", r.lml_per_step),
             ("task_reward", f64::from(r.task_reward)),
-            ("planning_ms", r.planning_ms),
             ("hausdorff_prev", r.hausdorff_prev.map_or(0.0, f64::from)),
         ];
         if let Some((name, v)) = finite.iter().find(|(_, v)| !v.is_finite()) {

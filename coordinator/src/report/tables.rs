@@ -26,8 +26,13 @@
 //! | `efe_param_info_gain` | mean over steps of the parameter information gain term |
 //! | `efe_reward_pref` | mean over steps of the reward preference term |
 //! | `efe_state_pref` | mean over steps of the state preference term |
-//! | `planning_ms` | planner wall time over the episode (ms) |
-//! | `actor` | actor that ran the episode |
+//!
+//! Every cell depends only on the run seed, the agent and the episode, so two runs of one sweep
+//! (on any number of actors, sharded and merged, restarted or resumed) write the same bytes. How
+//! an episode was executed is not in the table: which actor process ran it and the planner's wall
+//! time are in the run's side files `timings/agent-<id:05>.jsonl`, one JSON line per episode
+//! (`agent`, `condition`, `episode`, `actor`, `planning_ms`; see
+//! `pepper_learner::store::EpisodeTiming`), and in the learner's trace (`episode timing` events).
 //!
 //! # `conditions.csv`: one row per condition
 //!
@@ -133,8 +138,6 @@ pub const EPISODES_COLUMNS: &[(&str, &str)] = &[
         "efe_state_pref",
         "mean over steps of the state preference term",
     ),
-    ("planning_ms", "planner wall time over the episode (ms)"),
-    ("actor", "actor that ran the episode"),
 ];
 
 /// The columns of `conditions.csv`, in order, with their meaning.
@@ -243,8 +246,6 @@ pub(crate) fn episodes_csv(run: &RunData) -> String {
                 r.efe_terms[1].to_string(),
                 r.efe_terms[2].to_string(),
                 r.efe_terms[3].to_string(),
-                r.planning_ms.to_string(),
-                r.actor.to_string(),
             ];
             debug_assert_eq!(cells.len(), EPISODES_COLUMNS.len());
             csv_line(&mut out, &cells);

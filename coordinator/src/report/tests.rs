@@ -170,7 +170,6 @@ impl Synthetic {
                     volatility_every: spec.volatility_every,
                     seed_index: spec.seed_index,
                     episode: e,
-                    actor: spec.id % 2,
                     trajectory: trajectory.clone(),
                     categories,
                     actions: (0..steps).map(|_| r.random_range(0..3) as u8).collect(),
@@ -190,7 +189,6 @@ impl Synthetic {
                     task_reward: r.random_range(0..2) as f32,
                     colour_shares,
                     efe_terms: [0.1, 0.2, 0.3, 0.4],
-                    planning_ms: 1.5,
                 });
                 prev = Some(trajectory);
             }
