@@ -30,33 +30,20 @@ pub fn new_run_id(cfg: &ExperimentConfig) -> String {
         .duration_since(UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    let (y, mo, d) = civil_from_days((secs / 86_400) as i64);
-    let rem = secs % 86_400;
+    run_id_at(cfg, secs, std::process::id())
+}
+
+/// The run id of config `cfg` started `secs` seconds after the Unix epoch by process `pid`.
+fn run_id_at(cfg: &ExperimentConfig, secs: u64, pid: u32) -> String {
+    let when = i64::try_from(secs)
+        .ok()
+        .and_then(|s| chrono::DateTime::from_timestamp(s, 0))
+        .unwrap_or_default();
     let mut name: String = cfg.name.chars().take(32).collect();
     if name.is_empty() {
         name.push_str("run");
     }
-    format!(
-        "{name}-{y:04}{mo:02}{d:02}-{:02}{:02}{:02}-{}",
-        rem / 3600,
-        (rem / 60) % 60,
-        rem % 60,
-        std::process::id() % 100_000
-    )
-}
-
-/// Days since 1970-01-01 to (year, month, day), proleptic Gregorian.
-fn civil_from_days(z: i64) -> (i64, u32, u32) {
-    let z = z + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let y = yoe + era * 400;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = (doy - (153 * mp + 2) / 5 + 1) as u32;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 } as u32;
-    (if m <= 2 { y + 1 } else { y }, m, d)
+    format!("{name}-{}-{}", when.format("%Y%m%d-%H%M%S"), pid % 100_000)
 }
 
 /// Creates `runs_dir/<run_id>/` with its subfolders and writes the resolved config into it.
@@ -415,9 +402,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn civil_dates() {
-        assert_eq!(civil_from_days(0), (1970, 1, 1));
-        assert_eq!(civil_from_days(19_723), (2024, 1, 1));
-        assert_eq!(civil_from_days(20_819), (2027, 1, 1));
+    fn run_ids_name_the_utc_time_and_the_process() {
+        let cfg = ExperimentConfig::from_toml_str("name = \"q\"\n", "test", &[]).unwrap();
+        assert_eq!(run_id_at(&cfg, 0, 42), "q-19700101-000000-42");
+        // 2024-02-29 23:59:59 UTC, a leap day; pids keep their last five digits.
+        assert_eq!(
+            run_id_at(&cfg, 1_709_251_199, 1_234_567),
+            "q-20240229-235959-34567"
+        );
+        assert_eq!(run_id_at(&cfg, 1_798_761_600, 7), "q-20270101-000000-7");
     }
 }

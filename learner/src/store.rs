@@ -32,7 +32,7 @@ use std::path::{Path, PathBuf};
 use pepper_shared::config::{AgentSpec, ExperimentConfig};
 use pepper_shared::efe::Objective;
 use pepper_shared::metrics;
-use pepper_shared::prefs::{self, Dirichlet, PrefKind, StateCounts};
+use pepper_shared::prefs::{self, Dirichlet, EpisodeStats, PrefKind, StateCounts};
 use pepper_shared::protocol::{EpisodeHistory, PREF_KIND_REWARD, PREF_KIND_STATE, Preferences};
 use serde::{Deserialize, Serialize};
 
@@ -347,11 +347,44 @@ impl PreferenceStore {
         &mut self,
         h: &EpisodeHistory,
     ) -> Result<(Preferences, EpisodeRecord, EpisodeTiming), StoreError> {
+        let a = self.expected_agent(h)?;
+        let counts = self.episode_counts(a, h)?;
+        // Work on a copy: the stored state changes only once everything has succeeded.
+        let mut updated = a.prefs.clone();
+        let stats = updated.learn_episode(&counts)?;
+        let trajectory: Vec<[f32; 2]> = h.steps.iter().map(|s| s.position).collect();
+        let hausdorff_prev = if a.last_trajectory.is_empty() {
+            None
+        } else {
+            metrics::hausdorff(&a.last_trajectory, &trajectory).ok()
+        };
+        let record = episode_record(h, &a.spec, &updated, &stats, &trajectory, hausdorff_prev);
+        let timing = EpisodeTiming {
+            agent: h.agent,
+            condition: a.spec.condition.clone(),
+            episode: h.episode,
+            actor: h.actor,
+            planning_ms: h.summary.planning_ms,
+        };
+        let ck = AgentCheckpoint {
+            spec: a.spec.clone(),
+            prefs: updated,
+            last_trajectory: trajectory,
+        };
+        self.persist(h.agent, &record, &timing, &ck)?;
+        let prefs_msg = preferences_message(h.agent, &ck.prefs);
+        self.agents.insert(h.agent, ck);
+        Ok((prefs_msg, record, timing))
+    }
+
+    /// The state of the history's agent, if `h` is the episode that agent waits for: refuses an
+    /// unknown agent, a duplicate (an episode already applied), an agent that has finished all
+    /// its episodes, and a history from the future, in that order.
+    fn expected_agent(&self, h: &EpisodeHistory) -> Result<&AgentCheckpoint, StoreError> {
         let episodes = self.cfg.agent.episodes;
-        let dims = self.dims;
         let a = self
             .agents
-            .get_mut(&h.agent)
+            .get(&h.agent)
             .ok_or(StoreError::UnknownAgent(h.agent))?;
         let next = a.prefs.episode() as u32;
         if h.episode < next {
@@ -374,31 +407,38 @@ impl PreferenceStore {
                 next,
             });
         }
-        let malformed = |reason: String| StoreError::Malformed {
-            agent: h.agent,
-            episode: h.episode,
-            reason,
-        };
+        Ok(a)
+    }
+
+    /// The episode's counts for agent `a`'s preferences: reward categories, or the prior samples
+    /// (one-hot) or prior probabilities of the latent state, as the agent's own setting says.
+    /// A history whose contents do not fit the agent is [`StoreError::Malformed`].
+    fn episode_counts(
+        &self,
+        a: &AgentCheckpoint,
+        h: &EpisodeHistory,
+    ) -> Result<Vec<f32>, StoreError> {
+        let dims = self.dims;
         if h.steps.is_empty() {
-            return Err(malformed("no steps".into()));
+            return Err(malformed(h, "no steps".into()));
         }
         // The agent's own resolved setting (a sweep grid may vary it), as its actor and its
         // initial preferences use it.
         let state_counts = self
             .cfg
             .for_agent(&a.spec)
-            .map_err(|e| malformed(e.to_string()))?
+            .map_err(|e| malformed(h, e.to_string()))?
             .agent
             .prefs
             .state_counts;
-        let counts = match a.prefs.kind() {
+        Ok(match a.prefs.kind() {
             PrefKind::Reward => {
                 let cats: Vec<usize> = h.steps.iter().map(|s| usize::from(s.category)).collect();
                 if let Some(&bad) = cats.iter().find(|&&c| c >= dims.reward_cats) {
-                    return Err(malformed(format!(
-                        "category {bad} out of range 0..{}",
-                        dims.reward_cats
-                    )));
+                    return Err(malformed(
+                        h,
+                        format!("category {bad} out of range 0..{}", dims.reward_cats),
+                    ));
                 }
                 prefs::reward_counts(&cats, dims.reward_cats)?
             }
@@ -407,11 +447,14 @@ impl PreferenceStore {
                     let mut samples = Vec::with_capacity(h.steps.len() * dims.latent_vars);
                     for (t, s) in h.steps.iter().enumerate() {
                         if s.prior_sample.len() != dims.latent_vars {
-                            return Err(malformed(format!(
-                                "step {t}: {} latent variables, expected {}",
-                                s.prior_sample.len(),
-                                dims.latent_vars
-                            )));
+                            return Err(malformed(
+                                h,
+                                format!(
+                                    "step {t}: {} latent variables, expected {}",
+                                    s.prior_sample.len(),
+                                    dims.latent_vars
+                                ),
+                            ));
                         }
                         samples.extend_from_slice(&s.prior_sample);
                     }
@@ -424,99 +467,119 @@ impl PreferenceStore {
                         match &s.prior_probs {
                             Some(p) if p.len() == len => probs.extend_from_slice(p),
                             _ => {
-                                return Err(malformed(format!(
-                                    "step {t}: prior_probs missing or not of length {len}"
-                                )));
+                                return Err(malformed(
+                                    h,
+                                    format!("step {t}: prior_probs missing or not of length {len}"),
+                                ));
                             }
                         }
                     }
                     prefs::state_counts_probs(&probs, dims.latent_vars, dims.latent_classes)?
                 }
             },
-        };
-        // Work on a copy: the stored state changes only once everything has succeeded.
-        let mut updated = a.prefs.clone();
-        let stats = updated.learn_episode(&counts)?;
-        let trajectory: Vec<[f32; 2]> = h.steps.iter().map(|s| s.position).collect();
-        let hausdorff_prev = if a.last_trajectory.is_empty() {
-            None
-        } else {
-            metrics::hausdorff(&a.last_trajectory, &trajectory).ok()
-        };
-        let n = h.steps.len() as f32;
-        let mut efe_terms = [0f32; 4];
-        for s in &h.steps {
-            for (acc, v) in efe_terms.iter_mut().zip(s.efe) {
-                *acc += v / n;
-            }
-        }
-        let colour_shares = if h.steps.iter().all(|s| s.colour_shares.is_some()) {
-            let mut acc = [0f32; 3];
-            for s in &h.steps {
-                if let Some(c) = s.colour_shares {
-                    for (a, v) in acc.iter_mut().zip(c) {
-                        *a += v / n;
-                    }
-                }
-            }
-            Some(acc)
-        } else {
-            None
-        };
-        let record = EpisodeRecord {
-            agent: h.agent,
-            condition: a.spec.condition.clone(),
-            objective: a.spec.objective.name().to_string(),
-            volatility_every: a.spec.volatility_every,
-            seed_index: a.spec.seed_index,
-            episode: h.episode,
-            trajectory: trajectory.clone(),
-            categories: h.steps.iter().map(|s| s.category).collect(),
-            actions: h.steps.iter().map(|s| s.action).collect(),
-            map_changes: h
-                .steps
-                .iter()
-                .enumerate()
-                .filter(|(_, s)| s.map_changed)
-                .map(|(t, _)| t as u32)
-                .collect(),
-            post_samples: h.steps.iter().map(|s| s.post_sample.clone()).collect(),
-            pref_kind: updated.kind(),
-            pref_shape: [updated.rows() as u32, updated.cols() as u32],
-            concentrations: updated.concentrations().to_vec(),
-            entropy: stats.entropy_of_mean,
-            log_marginal_likelihood: stats.log_marginal_likelihood,
-            lml_per_step: stats.log_marginal_likelihood / f64::from(n),
-            hausdorff_prev,
-            task_reward: h.summary.task_reward,
-            colour_shares,
-            efe_terms,
-        };
-        let timing = EpisodeTiming {
-            agent: h.agent,
-            condition: a.spec.condition.clone(),
-            episode: h.episode,
-            actor: h.actor,
-            planning_ms: h.summary.planning_ms,
-        };
-        let ck = AgentCheckpoint {
-            spec: a.spec.clone(),
-            prefs: updated,
-            last_trajectory: trajectory,
-        };
-        if let Some(dir) = &self.dir {
-            append_line(&Self::records_path(dir, h.agent), &record)?;
-            append_line(&Self::timings_path(dir, h.agent), &timing)?;
-            let text = serde_json::to_vec(&ck).map_err(|e| StoreError::Corrupt {
-                path: Self::checkpoint_path(dir, h.agent),
-                message: e.to_string(),
-            })?;
-            write_atomic(&Self::checkpoint_path(dir, h.agent), &text)?;
-        }
-        let prefs_msg = preferences_message(h.agent, &ck.prefs);
-        *a = ck;
-        Ok((prefs_msg, record, timing))
+        })
     }
+
+    /// Writes one applied episode to the run directory (if any): appends the record, then the
+    /// timing, then replaces the agent's checkpoint atomically, in that order, so a restart
+    /// (see [`Self::restore`]) drops the lines of an episode whose checkpoint was not written.
+    fn persist(
+        &self,
+        agent: u32,
+        record: &EpisodeRecord,
+        timing: &EpisodeTiming,
+        ck: &AgentCheckpoint,
+    ) -> Result<(), StoreError> {
+        let Some(dir) = &self.dir else {
+            return Ok(());
+        };
+        append_line(&Self::records_path(dir, agent), record)?;
+        append_line(&Self::timings_path(dir, agent), timing)?;
+        let text = serde_json::to_vec(ck).map_err(|e| StoreError::Corrupt {
+            path: Self::checkpoint_path(dir, agent),
+            message: e.to_string(),
+        })?;
+        write_atomic(&Self::checkpoint_path(dir, agent), &text)
+    }
+}
+
+/// A [`StoreError::Malformed`] for history `h`.
+fn malformed(h: &EpisodeHistory, reason: String) -> StoreError {
+    StoreError::Malformed {
+        agent: h.agent,
+        episode: h.episode,
+        reason,
+    }
+}
+
+/// The record of history `h` of the agent `spec`, after the update to `updated` with `stats`.
+fn episode_record(
+    h: &EpisodeHistory,
+    spec: &AgentSpec,
+    updated: &Dirichlet,
+    stats: &EpisodeStats,
+    trajectory: &[[f32; 2]],
+    hausdorff_prev: Option<f32>,
+) -> EpisodeRecord {
+    let n = h.steps.len() as f32;
+    EpisodeRecord {
+        agent: h.agent,
+        condition: spec.condition.clone(),
+        objective: spec.objective.name().to_string(),
+        volatility_every: spec.volatility_every,
+        seed_index: spec.seed_index,
+        episode: h.episode,
+        trajectory: trajectory.to_vec(),
+        categories: h.steps.iter().map(|s| s.category).collect(),
+        actions: h.steps.iter().map(|s| s.action).collect(),
+        map_changes: h
+            .steps
+            .iter()
+            .enumerate()
+            .filter(|(_, s)| s.map_changed)
+            .map(|(t, _)| t as u32)
+            .collect(),
+        post_samples: h.steps.iter().map(|s| s.post_sample.clone()).collect(),
+        pref_kind: updated.kind(),
+        pref_shape: [updated.rows() as u32, updated.cols() as u32],
+        concentrations: updated.concentrations().to_vec(),
+        entropy: stats.entropy_of_mean,
+        log_marginal_likelihood: stats.log_marginal_likelihood,
+        lml_per_step: stats.log_marginal_likelihood / f64::from(n),
+        hausdorff_prev,
+        task_reward: h.summary.task_reward,
+        colour_shares: colour_share_means(h),
+        efe_terms: efe_term_means(h),
+    }
+}
+
+/// Mean over the history's steps of the chosen plans' EFE terms.
+fn efe_term_means(h: &EpisodeHistory) -> [f32; 4] {
+    let n = h.steps.len() as f32;
+    let mut efe_terms = [0f32; 4];
+    for s in &h.steps {
+        for (acc, v) in efe_terms.iter_mut().zip(s.efe) {
+            *acc += v / n;
+        }
+    }
+    efe_terms
+}
+
+/// Mean over the history's steps of the colour shares, if every step has them.
+fn colour_share_means(h: &EpisodeHistory) -> Option<[f32; 3]> {
+    if !h.steps.iter().all(|s| s.colour_shares.is_some()) {
+        return None;
+    }
+    let n = h.steps.len() as f32;
+    let mut acc = [0f32; 3];
+    for s in &h.steps {
+        if let Some(c) = s.colour_shares {
+            for (a, v) in acc.iter_mut().zip(c) {
+                *a += v / n;
+            }
+        }
+    }
+    Some(acc)
 }
 
 /// The folder of per-agent episode records in a run directory.
@@ -731,6 +794,138 @@ mod tests {
                 assert_eq!(&got, want, "agent {} ({own:?}), global {global}", spec.id);
             }
         }
+    }
+
+    /// Every way a history can be refused, in one table: the error's kind, and nothing changes
+    /// (the agent's next episode, its preferences, its record and timing lines).
+    #[test]
+    fn apply_refuses_out_of_turn_and_malformed_histories_and_changes_nothing() {
+        type Case = (
+            &'static str,
+            u32,
+            fn(&mut EpisodeHistory),
+            fn(&StoreError) -> bool,
+        );
+        let cases: [Case; 7] = [
+            (
+                "duplicate",
+                2,
+                |h| h.episode = 1,
+                |e| {
+                    matches!(
+                        e,
+                        StoreError::Duplicate {
+                            episode: 1,
+                            next: 2,
+                            ..
+                        }
+                    )
+                },
+            ),
+            (
+                "future",
+                1,
+                |h| h.episode = 2,
+                |e| {
+                    matches!(
+                        e,
+                        StoreError::Future {
+                            episode: 2,
+                            next: 1,
+                            ..
+                        }
+                    )
+                },
+            ),
+            (
+                "finished",
+                3,
+                |h| h.episode = 3,
+                |e| matches!(e, StoreError::Finished { episodes: 3, .. }),
+            ),
+            (
+                "unknown agent",
+                1,
+                |h| {
+                    h.agent = 7;
+                    h.episode = 1;
+                },
+                |e| matches!(e, StoreError::UnknownAgent(7)),
+            ),
+            (
+                "no steps",
+                1,
+                |h| {
+                    h.episode = 1;
+                    h.steps.clear();
+                },
+                |e| matches!(e, StoreError::Malformed { episode: 1, .. }),
+            ),
+            (
+                "category out of range",
+                1,
+                |h| {
+                    h.episode = 1;
+                    h.steps[1].category = 4;
+                },
+                |e| matches!(e, StoreError::Malformed { reason, .. } if reason.contains("category 4")),
+            ),
+            (
+                "episode 0 again after a restart",
+                1,
+                |h| h.episode = 0,
+                |e| {
+                    matches!(
+                        e,
+                        StoreError::Duplicate {
+                            episode: 0,
+                            next: 1,
+                            ..
+                        }
+                    )
+                },
+            ),
+        ];
+        let c = cfg();
+        for (name, applied, edit, want) in cases {
+            let dir = tempfile::tempdir().unwrap();
+            let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+            for e in 0..applied {
+                store.apply(&history(e)).unwrap();
+            }
+            if name.contains("restart") {
+                drop(store);
+                store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
+            }
+            let before = (store.current(0).unwrap(), lines(dir.path()));
+            let mut h = history(0);
+            edit(&mut h);
+            let err = store.apply(&h).unwrap_err();
+            assert!(want(&err), "{name}: {err}");
+            assert_eq!(store.next_episode(0).unwrap(), applied, "{name}");
+            assert_eq!(
+                (store.current(0).unwrap(), lines(dir.path())),
+                before,
+                "{name}"
+            );
+        }
+        // A state agent's history whose prior samples have the wrong number of variables.
+        let text = "name = \"s\"\n[agent]\nobjective = \"state\"\nepisodes = 3\nsteps = 2\n";
+        let c = ExperimentConfig::from_toml_str(text, "test", &[]).unwrap();
+        let mut store = PreferenceStore::open(&c, DIMS, None).unwrap();
+        let mut h = history(0);
+        h.steps[0].prior_sample = vec![0, 1];
+        let err = store.apply(&h).unwrap_err();
+        assert!(
+            matches!(&err, StoreError::Malformed { reason, .. } if reason.contains("2 latent variables")),
+            "{err}"
+        );
+        assert_eq!(store.next_episode(0).unwrap(), 0);
+        // In order, each episode is applied once and the last one finishes the agent.
+        for e in 0..3 {
+            assert_eq!(store.apply(&history(e)).unwrap().0.version, e + 1);
+        }
+        assert!(store.all_done());
     }
 
     #[test]
