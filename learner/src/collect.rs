@@ -179,6 +179,33 @@ pub struct Batch {
     pub categories: Vec<usize>,
 }
 
+impl Batch {
+    /// The windows `start..start + len` of this minibatch (columns `b` of every row `t*B + b`),
+    /// as a minibatch of `len` windows in the same time-major layout.
+    pub fn columns(&self, start: usize, len: usize) -> Batch {
+        let (b, o) = (self.batch, self.obs_len);
+        let end = (start + len).min(b);
+        let len = end.saturating_sub(start);
+        let mut obs = Vec::with_capacity(self.seq_len * len * o);
+        let mut actions = Vec::with_capacity(self.seq_len * len);
+        let mut categories = Vec::with_capacity(self.seq_len * len);
+        for t in 0..self.seq_len {
+            let rows = t * b + start..t * b + end;
+            obs.extend_from_slice(&self.obs[rows.start * o..rows.end * o]);
+            actions.extend_from_slice(&self.actions[rows.clone()]);
+            categories.extend_from_slice(&self.categories[rows]);
+        }
+        Batch {
+            batch: len,
+            seq_len: self.seq_len,
+            obs_len: o,
+            obs,
+            actions,
+            categories,
+        }
+    }
+}
+
 /// Uniform sequence replay over stored episodes.
 #[derive(Debug, Clone, Default)]
 pub struct Replay {
@@ -384,5 +411,17 @@ pub(crate) mod tests {
             }
         }
         assert!(replay.sample(2, 13, &mut rng).is_none());
+    }
+
+    #[test]
+    fn column_blocks_of_a_minibatch_are_the_minibatches_of_their_windows() {
+        let eps = corridor_episodes(4, 12);
+        let picks: Vec<(&Episode, usize)> =
+            vec![(&eps[0], 1), (&eps[1], 0), (&eps[2], 3), (&eps[3], 2)];
+        let whole = Replay::assemble(&picks, 6);
+        for (start, len) in [(0, 2), (2, 2), (1, 3)] {
+            let part = whole.columns(start, len);
+            assert_eq!(part, Replay::assemble(&picks[start..start + len], 6));
+        }
     }
 }

@@ -22,7 +22,7 @@
 
 use std::time::Instant;
 
-use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -34,6 +34,7 @@ use pepper_shared::model::loss::{
 use pepper_shared::model::rssm::OneHotLatent;
 use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
 use pepper_shared::rng::{self, Purpose};
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
@@ -335,6 +336,115 @@ fn elbo(
     }
 }
 
+/// The losses and gradients of one block of a minibatch.
+struct BlockGradients {
+    losses: Losses,
+    model: GradientsParams,
+    ens: GradientsParams,
+}
+
+/// The ELBO and ensemble losses of `batch` under `model` and their gradients, split into the
+/// world model's (`ids.0`) and the ensemble's (`ids.1`) parameters.
+fn block_gradients(
+    model: &Rssm,
+    batch: &Batch,
+    cfg: &TrainConfig,
+    noise: &mut ChaCha8Rng,
+    dev: &Device,
+    ids: (&[ParamId], &[ParamId]),
+) -> BlockGradients {
+    let l = elbo(model, batch, cfg, noise, dev);
+    let losses = Losses {
+        total: scalar(l.model.clone()),
+        image: scalar(l.image),
+        reward: scalar(l.reward),
+        kl: scalar(l.kl),
+        kl_loss: scalar(l.kl_loss),
+        ensemble: scalar(l.ensemble.clone()),
+        grad_norm: 0.0,
+    };
+    if !losses.total.is_finite() || !losses.ensemble.is_finite() {
+        // The update is refused; no gradient is needed.
+        return BlockGradients {
+            losses,
+            model: GradientsParams::new(),
+            ens: GradientsParams::new(),
+        };
+    }
+    let mut grads = (l.model + l.ensemble).backward();
+    BlockGradients {
+        model: GradientsParams::from_params(&mut grads, model, ids.0),
+        ens: GradientsParams::from_params(&mut grads, model, ids.1),
+        losses,
+    }
+}
+
+/// The mean of the blocks' losses (the losses themselves for one block).
+fn mean_losses<'a>(parts: impl Iterator<Item = &'a Losses>) -> Losses {
+    let mut acc = Losses::default();
+    let mut n = 0usize;
+    for p in parts {
+        acc.total += p.total;
+        acc.image += p.image;
+        acc.reward += p.reward;
+        acc.kl += p.kl;
+        acc.kl_loss += p.kl_loss;
+        acc.ensemble += p.ensemble;
+        n += 1;
+    }
+    if n > 1 {
+        let w = 1.0 / n as f32;
+        for x in [
+            &mut acc.total,
+            &mut acc.image,
+            &mut acc.reward,
+            &mut acc.kl,
+            &mut acc.kl_loss,
+            &mut acc.ensemble,
+        ] {
+            *x *= w;
+        }
+    }
+    acc
+}
+
+/// Maps a module to a copy whose trainable parameters are new autodiff leaves with the same
+/// ids and values: a forward pass on the copy builds a graph of its own that no other copy's
+/// pass shares, so copies can run forward and backward on separate threads.
+struct FreshLeaves;
+
+impl ModuleMapper for FreshLeaves {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        param.map(|t| {
+            if t.is_require_grad() {
+                t.detach().require_grad()
+            } else {
+                t
+            }
+        })
+    }
+}
+
+/// Adds `w` times the gradients of `from` to those of `into`, for the visited parameters.
+struct AddScaled<'a> {
+    into: &'a mut GradientsParams,
+    from: &'a GradientsParams,
+    w: f32,
+}
+
+impl ModuleVisitor for AddScaled<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.from.get::<D>(param.id) {
+            let g = g.mul_scalar(self.w);
+            let sum = match self.into.remove::<D>(param.id) {
+                Some(acc) => acc + g,
+                None => g,
+            };
+            self.into.register::<D>(param.id, sum);
+        }
+    }
+}
+
 /// Collects the ids of every float parameter.
 #[derive(Default)]
 struct Ids(Vec<ParamId>);
@@ -532,22 +642,18 @@ impl Trainer {
         self.step_on(&batch)
     }
 
-    /// One update on `batch`.
+    /// One update on `batch`. With `train.threads = n > 1` the batch is split into `n` column
+    /// blocks of `B / n` windows; block `i` runs on its own thread, on a copy of the model with
+    /// fresh autodiff leaves, with Gumbel noise from a ChaCha stream seeded by the `i`-th draw
+    /// of the noise stream, and the update applies the mean of the blocks' gradients,
+    /// `g = (1/n) sum_i g_i` (summed in block order, so the result does not depend on timing).
+    /// Each block's KL free nats apply to that block's mean.
     pub fn step_on(&mut self, batch: &Batch) -> Result<Losses, TrainError> {
         let model = self
             .model
             .take()
             .unwrap_or_else(|| unreachable!("model present between steps"));
-        let l = elbo(&model, batch, &self.cfg, &mut self.noise_rng, &self.device);
-        let mut losses = Losses {
-            total: scalar(l.model.clone()),
-            image: scalar(l.image),
-            reward: scalar(l.reward),
-            kl: scalar(l.kl),
-            kl_loss: scalar(l.kl_loss),
-            ensemble: scalar(l.ensemble.clone()),
-            grad_norm: 0.0,
-        };
+        let (mut losses, mut g_model, mut g_ens) = self.gradients(&model, batch);
         if !losses.total.is_finite() || !losses.ensemble.is_finite() {
             self.model = Some(model);
             let loss = if losses.total.is_finite() {
@@ -561,9 +667,6 @@ impl Trainer {
                 terms: Box::new(losses),
             });
         }
-        let mut grads = (l.model + l.ensemble).backward();
-        let mut g_model = GradientsParams::from_params(&mut grads, &model, &self.model_ids);
-        let mut g_ens = GradientsParams::from_params(&mut grads, &model, &self.ens_ids);
         losses.grad_norm = clip_global_norm(&model, &mut g_model, self.cfg.grad_clip);
         let ens_norm = clip_global_norm(&model, &mut g_ens, self.cfg.grad_clip);
         let apply = match self.guard.admit(&[losses.grad_norm, ens_norm]) {
@@ -592,6 +695,72 @@ impl Trainer {
         self.model = Some(model);
         self.step += 1;
         Ok(losses)
+    }
+
+    /// The losses of `batch` under `model` (the trainer's model) and the gradients of the
+    /// update, world model's and ensemble's, before clipping (see [`Self::step_on`] for the
+    /// threads); draws from the noise stream.
+    fn gradients(
+        &mut self,
+        model: &Rssm,
+        batch: &Batch,
+    ) -> (Losses, GradientsParams, GradientsParams) {
+        let n = self.cfg.threads.max(1);
+        let mut parts = if n == 1 {
+            vec![block_gradients(
+                model,
+                batch,
+                &self.cfg,
+                &mut self.noise_rng,
+                &self.device,
+                (&self.model_ids, &self.ens_ids),
+            )]
+        } else {
+            let per = batch.batch / n;
+            let seeds: Vec<u64> = (0..n).map(|_| self.noise_rng.random()).collect();
+            let ids: (&[ParamId], &[ParamId]) = (&self.model_ids, &self.ens_ids);
+            let (cfg, dev) = (&self.cfg, &self.device);
+            std::thread::scope(|s| {
+                let handles: Vec<_> = seeds
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &seed)| {
+                        let replica = model.clone().map(&mut FreshLeaves);
+                        let block = batch.columns(i * per, per);
+                        s.spawn(move || {
+                            let mut noise = ChaCha8Rng::seed_from_u64(seed);
+                            block_gradients(&replica, &block, cfg, &mut noise, dev, ids)
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                    .collect()
+            })
+        };
+        let losses = mean_losses(parts.iter().map(|p| &p.losses));
+        let (g_model, g_ens) = if n == 1 {
+            let p = parts.remove(0);
+            (p.model, p.ens)
+        } else {
+            let w = 1.0 / n as f32;
+            let (mut g_model, mut g_ens) = (GradientsParams::new(), GradientsParams::new());
+            for p in &parts {
+                model.visit(&mut AddScaled {
+                    into: &mut g_model,
+                    from: &p.model,
+                    w,
+                });
+                model.visit(&mut AddScaled {
+                    into: &mut g_ens,
+                    from: &p.ens,
+                    w,
+                });
+            }
+            (g_model, g_ens)
+        };
+        (losses, g_model, g_ens)
     }
 
     /// Losses of `batch` without updating (no gradient), with the noise stream `noise`.
@@ -1105,6 +1274,110 @@ mod tests {
         assert_eq!(a, b);
         assert_eq!(sa, sb);
         assert_ne!(a, c);
+    }
+
+    /// The largest `|got - want| / max(1, |want|)` over the visited parameters, where `want`
+    /// is the mean of the blocks' gradients.
+    struct MeanGap<'a> {
+        got: &'a GradientsParams,
+        blocks: Vec<&'a GradientsParams>,
+        worst: f32,
+        compared: usize,
+    }
+
+    impl ModuleVisitor for MeanGap<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let Some(got) = self.got.get::<D>(param.id) else {
+                return;
+            };
+            let n = self.blocks.len() as f32;
+            let want = self
+                .blocks
+                .iter()
+                .map(|g| g.get::<D>(param.id).unwrap().mul_scalar(1.0 / n))
+                .reduce(|a, b| a + b)
+                .unwrap();
+            let got = pepper_shared::model::loss::tensor_values(got);
+            let want = pepper_shared::model::loss::tensor_values(want);
+            for (g, w) in got.iter().zip(&want) {
+                self.worst = self.worst.max((g - w).abs() / w.abs().max(1.0));
+            }
+            self.compared += 1;
+        }
+    }
+
+    #[test]
+    fn a_two_thread_update_applies_the_mean_of_its_blocks_gradients() {
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let dev = Device::flex();
+        let cfg = TrainConfig {
+            threads: 2,
+            ..tiny_train()
+        };
+        let mut tr = Trainer::new(&tiny_model(), corridor_dims(), &cfg, 3, &dev).unwrap();
+        for _ in 0..3 {
+            tr.step(&replay).unwrap();
+        }
+        let batch = replay
+            .sample(8, 8, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        let model = tr.model.take().unwrap();
+        // Each block's noise stream is seeded by one draw of the trainer's noise stream.
+        let mut noise = tr.noise_rng.clone();
+        let seeds: Vec<u64> = (0..2).map(|_| noise.random()).collect();
+        let (losses, g_model, g_ens) = tr.gradients(&model, &batch);
+        // The same blocks one after the other, on the trainer's own model (no copies).
+        let ids: (&[ParamId], &[ParamId]) = (&tr.model_ids, &tr.ens_ids);
+        let blocks: Vec<BlockGradients> = (0..2)
+            .map(|i| {
+                let mut rng = ChaCha8Rng::seed_from_u64(seeds[i]);
+                block_gradients(&model, &batch.columns(4 * i, 4), &cfg, &mut rng, &dev, ids)
+            })
+            .collect();
+        let mean = (blocks[0].losses.total + blocks[1].losses.total) * 0.5;
+        assert!(
+            (losses.total - mean).abs() <= 1e-6 * mean.abs(),
+            "{losses:?}"
+        );
+        assert_ne!(blocks[0].losses.total, blocks[1].losses.total);
+        for (got, part) in [(&g_model, 0), (&g_ens, 1)] {
+            let mut gap = MeanGap {
+                got,
+                blocks: blocks
+                    .iter()
+                    .map(|b| if part == 0 { &b.model } else { &b.ens })
+                    .collect(),
+                worst: 0.0,
+                compared: 0,
+            };
+            model.visit(&mut gap);
+            assert!(gap.compared > 4, "{} tensors compared", gap.compared);
+            assert!(gap.worst < 1e-5, "largest gap {}", gap.worst);
+        }
+        // Two runs of the threaded update give the same weights, and the thread count is part
+        // of the snapshot name (only when it is not 1).
+        let run = || {
+            let mut tr = Trainer::new(&tiny_model(), corridor_dims(), &cfg, 3, &dev).unwrap();
+            for _ in 0..3 {
+                tr.step(&replay).unwrap();
+            }
+            pepper_shared::model::Snapshot::encode(&tr.model(), &tiny_model(), corridor_dims())
+                .unwrap()
+        };
+        assert_eq!(run(), run());
+        let text = serde_json::to_string(&tiny_train()).unwrap();
+        assert!(!text.contains("threads"), "{text}");
+        assert!(
+            serde_json::to_string(&cfg)
+                .unwrap()
+                .contains("\"threads\":2")
+        );
+        let odd = TrainConfig {
+            threads: 3,
+            ..tiny_train()
+        };
+        let e = odd.validate().unwrap_err().to_string();
+        assert!(e.contains("train.threads") && e.contains("divisor"), "{e}");
     }
 
     #[test]

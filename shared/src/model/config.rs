@@ -251,8 +251,23 @@ pub struct TrainConfig {
     /// Stop at the first `log_every` checkpoint whose static-map quality meets the paper
     /// targets (FrozenLake: posterior reward >= 0.98, 1-step prior >= 0.95, position >= 0.95).
     pub early_stop: bool,
+    /// Threads of one update (data-parallel): the minibatch is split into this many equal
+    /// column blocks, each block's ELBO gradient is computed on its own thread with its own
+    /// Gumbel-noise stream, and the update applies their mean. A value of the config, not of
+    /// the machine, so a run is the same wherever it runs; 1 (absent from the serialised
+    /// config, so snapshot names hold) is the single-threaded update.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub threads: usize,
     /// Quality report settings.
     pub eval: EvalConfig,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 impl Default for TrainConfig {
@@ -279,6 +294,7 @@ impl Default for TrainConfig {
             out_dir: "models".to_string(),
             log_every: 100,
             early_stop: false,
+            threads: 1,
             eval: EvalConfig::default(),
         }
     }
@@ -289,6 +305,14 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         in_range("train.batch", self.batch, 1, 4096)?;
         in_range("train.seq_len", self.seq_len, 2, 10_000)?;
+        in_range("train.threads", self.threads, 1, 64)?;
+        if !self.batch.is_multiple_of(self.threads) {
+            return Err(ConfigError::new(
+                "train.threads",
+                self.threads,
+                format!("a divisor of train.batch ({})", self.batch),
+            ));
+        }
         if self.steps > 100_000_000 {
             return Err(ConfigError::new(
                 "train.steps",
