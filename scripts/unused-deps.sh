@@ -6,8 +6,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Names of the packages' dependencies that are used without being named in code.
-allowed=" "
+# Dependencies declared to align features with the test build, never named in code (see the
+# workspace Cargo.toml).
+allowed=" regex regex-syntax fastrand ciborium "
 
 status=0
 for manifest in Cargo.toml */Cargo.toml; do
