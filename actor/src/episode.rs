@@ -49,22 +49,49 @@ pub enum EpisodeError {
     Config(String),
 }
 
-/// Runs episode `prefs.version` of agent `spec` and returns its history.
+/// One agent's resolved config (its sweep cell's overlays applied) and planner, built once when
+/// the agent is assigned to an actor and reused for each of its episodes.
+#[derive(Debug, Clone)]
+pub struct AgentPlan {
+    /// The agent.
+    pub spec: AgentSpec,
+    /// The experiment's seed (of every random stream).
+    pub run_seed: u64,
+    /// The agent's own config.
+    pub cfg: ExperimentConfig,
+    /// The agent's planner.
+    pub planner: Planner,
+}
+
+impl AgentPlan {
+    /// Resolves agent `spec` of experiment `cfg`.
+    pub fn new(cfg: &ExperimentConfig, spec: &AgentSpec) -> Result<Self, EpisodeError> {
+        let agent_cfg = cfg
+            .for_agent(spec)
+            .map_err(|e| EpisodeError::Config(e.to_string()))?;
+        let planner = Planner::new(&agent_cfg.planner, spec.objective)
+            .map_err(|e| EpisodeError::Config(e.to_string()))?;
+        Ok(Self {
+            spec: spec.clone(),
+            run_seed: cfg.seed,
+            cfg: agent_cfg,
+            planner,
+        })
+    }
+}
+
+/// Runs episode `prefs.version` of agent `plan` and returns its history.
 ///
-/// `cfg` is the experiment config (the agent's own config is resolved from it); `model` is the
-/// frozen world model; `actor` is recorded in the history. `tick` is called after every step
-/// (the actor sends heartbeats from it).
+/// `model` is the frozen world model; `actor` is recorded in the history. `tick` is called
+/// after every step (the actor sends heartbeats from it).
 pub fn run_episode(
-    cfg: &ExperimentConfig,
-    spec: &AgentSpec,
+    plan: &AgentPlan,
     prefs_msg: &Preferences,
     model: &dyn Imagination,
     actor: u32,
     tick: &mut dyn FnMut(),
 ) -> Result<EpisodeHistory, EpisodeError> {
-    let agent_cfg = cfg
-        .for_agent(spec)
-        .map_err(|e| EpisodeError::Config(e.to_string()))?;
+    let (spec, agent_cfg, planner) = (&plan.spec, &plan.cfg, &plan.planner);
     let episode = prefs_msg.version;
     let dims = model.dims();
     let rows = prefs_msg.rows as usize;
@@ -78,18 +105,16 @@ pub fn run_episode(
             ),
         });
     }
-    let planner = Planner::new(&agent_cfg.planner, spec.objective)
-        .map_err(|e| EpisodeError::Config(e.to_string()))?;
     let keep_probs = agent_cfg.agent.prefs.state_counts == StateCounts::Probs;
-    let mut environment = env::make_env(&agent_cfg.env, cfg.seed, u64::from(spec.seed_index))?;
+    let mut environment = env::make_env(&agent_cfg.env, plan.run_seed, u64::from(spec.seed_index))?;
     let is_tile_world = agent_cfg.env.kind == EnvKind::TileWorld;
     let resolution = agent_cfg.env.tile_world.resolution;
 
     let agent = u64::from(spec.id);
     let ep = u64::from(episode);
-    let mut latent_rng = rng::stream(cfg.seed, agent, ep, Purpose::Latent);
-    let mut plan_rng = rng::stream(cfg.seed, agent, ep, Purpose::Planner);
-    let mut thompson_rng = rng::stream(cfg.seed, agent, ep, Purpose::Thompson);
+    let mut latent_rng = rng::stream(plan.run_seed, agent, ep, Purpose::Latent);
+    let mut plan_rng = rng::stream(plan.run_seed, agent, ep, Purpose::Planner);
+    let mut thompson_rng = rng::stream(plan.run_seed, agent, ep, Purpose::Thompson);
 
     let mut belief = Belief::initial(&dims);
     let mut obs = environment.reset(ep);

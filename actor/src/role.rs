@@ -27,7 +27,7 @@ use pepper_shared::protocol::{
 };
 use pepper_shared::transport::{Endpoint, Incoming, TransportError};
 
-use crate::episode::{EpisodeError, run_episode};
+use crate::episode::{AgentPlan, EpisodeError, run_episode};
 
 /// Builds the planning model from snapshot bytes.
 pub type ModelFactory<'a> =
@@ -72,7 +72,7 @@ pub struct ActorOutcome {
 }
 
 struct AgentSlot {
-    spec: AgentSpec,
+    plan: AgentPlan,
     prefs: Option<Preferences>,
     unacked: Option<(EpisodeHistory, Instant)>,
 }
@@ -198,11 +198,15 @@ pub fn run_actor(
                         let mut next = BTreeMap::new();
                         for id in a.agents {
                             let Some(spec) = specs.get(&id) else { continue };
-                            let slot = slots.remove(&id).unwrap_or_else(|| AgentSlot {
-                                spec: spec.clone(),
-                                prefs: early.remove(&id),
-                                unacked: None,
-                            });
+                            let slot = match slots.remove(&id) {
+                                Some(slot) => slot,
+                                // Resolved once per assignment, not per episode.
+                                None => AgentSlot {
+                                    plan: AgentPlan::new(cfg, spec)?,
+                                    prefs: early.remove(&id),
+                                    unacked: None,
+                                },
+                            };
                             next.insert(id, slot);
                         }
                         slots = next;
@@ -288,7 +292,7 @@ pub fn run_actor(
                         // Heartbeats keep flowing during long episodes.
                         let _ = beat.due(endpoint, RoleState::Running);
                     };
-                    run_episode(cfg, &slot.spec, &prefs, m, opts.actor, &mut tick)?
+                    run_episode(&slot.plan, &prefs, m, opts.actor, &mut tick)?
                 };
                 {
                     let _span = tracing::info_span!("send", kind = "history", agent = id, episode)
