@@ -486,63 +486,67 @@ pub fn episodes_done(dir: &Path, cfg: &ExperimentConfig) -> u64 {
         .sum()
 }
 
-/// The coordinator's claim on a run directory: `DIR/coordinator.lock` holds its pid and host
-/// name while it runs and is removed when it ends. A lock whose process is gone (a killed
-/// coordinator) is taken over; one of another host (a run directory on shared storage) is
-/// taken over only inside a Slurm job, where Slurm has ended the earlier task.
+/// The coordinator's claim on a run directory: an exclusive lock (`flock`, std's
+/// [`File::try_lock`](std::fs::File::try_lock)) on `DIR/coordinator.lock`, which also holds the
+/// holder's pid and host name for the error message. The operating system releases the lock
+/// when the process ends, however it ends (a killed coordinator leaves nothing to take over);
+/// the file is removed when the lock is dropped.
 #[derive(Debug)]
 pub struct RunLock {
     path: PathBuf,
+    file: std::fs::File,
 }
 
 /// File name of [`RunLock`].
 pub const LOCK_FILE: &str = "coordinator.lock";
 
 impl RunLock {
-    /// Takes the lock of `dir`, or fails naming the live process that holds it.
+    /// Takes the lock of `dir`, or fails naming the process that holds it.
     pub fn acquire(dir: &Path) -> anyhow::Result<Self> {
+        use std::os::unix::fs::MetadataExt;
         let path = dir.join(LOCK_FILE);
-        for _ in 0..2 {
-            match std::fs::OpenOptions::new()
+        let open = || {
+            std::fs::OpenOptions::new()
+                .read(true)
                 .write(true)
-                .create_new(true)
+                .create(true)
+                .truncate(false)
                 .open(&path)
-            {
-                Ok(mut f) => {
-                    writeln!(f, "{}\n{}", std::process::id(), this_host())
-                        .with_context(|| format!("writing {}", path.display()))?;
-                    return Ok(Self { path });
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                .with_context(|| format!("opening {}", path.display()))
+        };
+        // A holder that is just ending removes the file after we opened it: lock the file
+        // that is at the path, so try again when the locked one is no longer there.
+        for _ in 0..3 {
+            let mut file = open()?;
+            match file.try_lock() {
+                Ok(()) => {}
+                Err(std::fs::TryLockError::WouldBlock) => {
                     let text = std::fs::read_to_string(&path).unwrap_or_default();
                     let mut lines = text.lines().map(str::trim);
-                    let holder = lines.next().and_then(|l| l.parse::<u32>().ok());
-                    let host = lines.next().filter(|h| !h.is_empty());
-                    if let (Some(pid), Some(host)) = (holder, host)
-                        && host != this_host()
-                    {
-                        // A pid of another machine (shared storage) cannot be checked from here.
-                        // Slurm starts a requeued task only once the earlier one has ended.
-                        if std::env::var_os("SLURM_JOB_ID").is_none() {
-                            bail!(
-                                "run directory {} is in use by a coordinator on host {host} \
-                                 (pid {pid}); if it is gone, remove {}",
-                                dir.display(),
-                                path.display()
-                            );
-                        }
-                    } else if let Some(pid) = holder.filter(|&pid| process_alive(pid)) {
-                        bail!(
-                            "run directory {} is in use by another coordinator (pid {pid})",
-                            dir.display()
-                        );
-                    }
-                    tracing::warn!(path = %path.display(), ?holder, "taking over a stale lock");
-                    std::fs::remove_file(&path)
-                        .with_context(|| format!("removing the stale {}", path.display()))?;
+                    let pid = lines.next().filter(|l| !l.is_empty()).unwrap_or("unknown");
+                    let host = lines.next().filter(|h| !h.is_empty()).unwrap_or("unknown");
+                    bail!(
+                        "run directory {} is in use by another coordinator (pid {pid} on host \
+                         {host})",
+                        dir.display()
+                    );
                 }
-                Err(e) => return Err(e).with_context(|| format!("creating {}", path.display())),
+                Err(std::fs::TryLockError::Error(e)) => {
+                    return Err(e).with_context(|| format!("locking {}", path.display()));
+                }
             }
+            let same = std::fs::metadata(&path)
+                .ok()
+                .zip(file.metadata().ok())
+                .is_some_and(|(at_path, locked)| at_path.ino() == locked.ino());
+            if !same {
+                continue;
+            }
+            file.set_len(0)
+                .and_then(|()| writeln!(file, "{}\n{}", std::process::id(), this_host()))
+                .and_then(|()| file.flush())
+                .with_context(|| format!("writing {}", path.display()))?;
+            return Ok(Self { path, file });
         }
         bail!("cannot take the lock {}", path.display())
     }
@@ -550,7 +554,9 @@ impl RunLock {
 
 impl Drop for RunLock {
     fn drop(&mut self) {
+        // Removed while still locked, so nobody locks a file that is about to go.
         let _ = std::fs::remove_file(&self.path);
+        let _ = self.file.unlock();
     }
 }
 
@@ -559,18 +565,6 @@ fn this_host() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|h| h.trim().to_string())
         .unwrap_or_default()
-}
-
-/// Whether a process with this pid exists and is not a zombie.
-fn process_alive(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        // Field 3 (after the parenthesised command name) is the state; Z is a zombie.
-        Ok(stat) => stat
-            .rsplit_once(')')
-            .and_then(|(_, rest)| rest.split_whitespace().next())
-            .is_some_and(|state| state != "Z"),
-        Err(_) => false,
-    }
 }
 
 #[cfg(test)]
@@ -650,30 +644,20 @@ mod tests {
     }
 
     #[test]
-    fn a_lock_is_exclusive_while_held_and_taken_over_when_stale() {
+    fn a_lock_is_exclusive_while_held_and_free_once_its_holder_is_gone() {
         let tmp = tempfile::tempdir().expect("tempdir");
         let lock = RunLock::acquire(tmp.path()).expect("first");
         let err = RunLock::acquire(tmp.path()).expect_err("second");
-        assert!(err.to_string().contains("in use"), "{err}");
+        let want = format!("pid {} on host {}", std::process::id(), this_host());
+        assert!(err.to_string().contains(&want), "{err}");
         drop(lock);
         assert!(!tmp.path().join(LOCK_FILE).exists());
-        // A lock left by a process that no longer exists.
-        std::fs::write(tmp.path().join(LOCK_FILE), "4294967\n").expect("write");
-        let again = RunLock::acquire(tmp.path()).expect("stale lock taken over");
+        // A file left behind with nobody holding its lock (a killed coordinator's) is no claim.
+        std::fs::write(tmp.path().join(LOCK_FILE), "4294967\nsome-host\n").expect("write");
+        let again = RunLock::acquire(tmp.path()).expect("a file without a holder");
+        let text = std::fs::read_to_string(tmp.path().join(LOCK_FILE)).expect("read");
+        assert_eq!(text, format!("{}\n{}\n", std::process::id(), this_host()));
         drop(again);
-        // A live pid, but of another machine: not checkable from here, so refused outside Slurm.
-        let foreign = format!("{}\nanother-host-{}\n", std::process::id(), this_host());
-        std::fs::write(tmp.path().join(LOCK_FILE), foreign).expect("write");
-        if std::env::var_os("SLURM_JOB_ID").is_none() {
-            let err = RunLock::acquire(tmp.path()).expect_err("foreign lock");
-            assert!(err.to_string().contains("on host another-host-"), "{err}");
-        }
-    }
-
-    #[test]
-    fn this_process_is_alive_and_an_absent_one_is_not() {
-        assert!(process_alive(std::process::id()));
-        assert!(!process_alive(4_294_967));
     }
 
     #[test]
