@@ -197,10 +197,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let cfg = args.source.load()?;
             let inputs = crate::run_cmd::train_inputs(&cfg);
             let dev = crate::model::device(cfg.runtime.backend).map_err(anyhow::Error::msg)?;
-            let backend = match cfg.runtime.backend {
-                pepper_shared::config::Backend::Flex => "flex",
-                pepper_shared::config::Backend::Ndarray => "ndarray",
-            };
+            let backend = cfg.runtime.backend.name();
             match args.actors {
                 Some(actors) => {
                     let snapshot = crate::train_cmd::snapshot_path(&inputs);

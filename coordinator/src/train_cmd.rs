@@ -105,18 +105,6 @@ pub fn load_inputs(path: &Path) -> anyhow::Result<TrainInputs> {
     Ok(inputs)
 }
 
-/// The device of a backend name.
-pub fn device_for(backend: &str) -> anyhow::Result<Device> {
-    match backend {
-        "flex" => Ok(Device::flex()),
-        #[cfg(feature = "ndarray")]
-        "ndarray" => Ok(Device::ndarray()),
-        #[cfg(not(feature = "ndarray"))]
-        "ndarray" => anyhow::bail!("backend `ndarray` needs a build with the `ndarray` feature"),
-        other => anyhow::bail!("unknown backend `{other}` (flex or ndarray)"),
-    }
-}
-
 /// `<out_dir>/<name>-<hash8>`, the prefix of every file of this config.
 pub fn prefix(inputs: &TrainInputs) -> PathBuf {
     Path::new(&inputs.train.out_dir).join(format!("{}-{}", inputs.name, inputs.hash8()))
@@ -670,6 +658,5 @@ mod tests {
         std::fs::write(&cfg, "name = \"x\"\n[train]\nbatch = 0\n").unwrap();
         let err = format!("{:#}", load_inputs(&cfg).unwrap_err());
         assert!(err.contains("train.batch"), "{err}");
-        assert!(device_for("cuda").is_err());
     }
 }

@@ -35,7 +35,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use pepper_learner::collect::Episode;
 use pepper_learner::train::{self, TrainInputs};
-use pepper_shared::config::ExperimentConfig;
+use pepper_shared::config::{Backend, ExperimentConfig};
 use pepper_shared::protocol::{
     Assignment, CollectedEpisode, Counters, Message, ModelSnapshot, Role, Status, StatusEvent,
     Stop, StopReason,
@@ -63,8 +63,8 @@ pub struct TrainRoleArgs {
     #[arg(long, value_name = "I", default_value_t = 0)]
     pub index: u32,
     /// burn backend of the learner: `flex` or `ndarray`.
-    #[arg(long, default_value = "flex")]
-    pub backend: String,
+    #[arg(long, default_value_t = Backend::Flex)]
+    pub backend: Backend,
 }
 
 /// The transport settings of a training run: its "agents" are the episodes to collect.
@@ -485,7 +485,7 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
     let dir = &args.run_dir;
     let role = Role::Learner;
     let (_cfg, inputs, mut endpoint, cancel) = open_role(dir, role)?;
-    let device = crate::train_cmd::device_for(&args.backend)?;
+    let device = crate::model::device(args.backend).map_err(anyhow::Error::msg)?;
     tracing::info!(pid = std::process::id(), "training learner started");
     // Its subscriber exists now: the coordinator starts the collection rounds.
     endpoint.send(&status(role, StatusEvent::Ready, Counters::default()))?;
@@ -570,7 +570,7 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
         &inputs,
         true,
         &device,
-        &args.backend,
+        args.backend.name(),
         crate::train_cmd::TrainHooks {
             data: Some((episodes, collect_s)),
             on_snapshot: Some(&mut publish),

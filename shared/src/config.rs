@@ -237,6 +237,37 @@ pub enum Backend {
     Ndarray,
 }
 
+impl Backend {
+    /// Every backend, in the order of their names in messages.
+    pub const ALL: [Backend; 2] = [Backend::Flex, Backend::Ndarray];
+
+    /// The name in configs and on the command line (`runtime.backend`, `--backend`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Flex => "flex",
+            Backend::Ndarray => "ndarray",
+        }
+    }
+}
+
+impl fmt::Display for Backend {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+
+    /// A backend by its [`name`](Backend::name).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Backend::ALL
+            .into_iter()
+            .find(|b| b.name() == s)
+            .ok_or_else(|| format!("unknown backend `{s}` (allowed: flex, ndarray)"))
+    }
+}
+
 /// Processes, directories and backend.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -623,6 +654,17 @@ fn split_key(key: &str) -> Result<Vec<String>, String> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn backend_names_are_those_of_the_config_files_and_parse_back() {
+        for b in Backend::ALL {
+            assert_eq!(b.name().parse::<Backend>(), Ok(b));
+            let toml_name = serde_json::to_string(&b).unwrap();
+            assert_eq!(toml_name, format!("\"{}\"", b.name()));
+        }
+        let e = "cuda".parse::<Backend>().unwrap_err();
+        assert!(e.contains("cuda") && e.contains("flex, ndarray"), "{e}");
+    }
+
     use super::*;
 
     const MINIMAL: &str = "name = \"t\"\n";
