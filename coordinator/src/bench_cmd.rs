@@ -29,6 +29,7 @@ use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::{EnvConfig, EnvKind, Environment, FrozenLake, TileWorld};
 use pepper_shared::infer::bench::{W1Config, bench_w1, w1_model};
 use pepper_shared::infer::kernels::Threads;
+use pepper_shared::metrics::quantiles::median;
 use pepper_shared::model::{Rssm, Snapshot};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::rng::{Purpose, stream};
@@ -948,15 +949,6 @@ pub fn summarise(samples: &[Sample]) -> Vec<Summary> {
         .collect()
 }
 
-/// Median of sorted `v` (mean of the two middle values for an even count; NaN when empty).
-pub fn median(v: &[f64]) -> f64 {
-    match v.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => v[n / 2],
-        n => (v[n / 2 - 1] + v[n / 2]) / 2.0,
-    }
-}
-
 /// The targets of the benchmark issue, checked on the medians that were measured.
 pub fn targets(summaries: &[Summary]) -> Vec<TargetCheck> {
     let find = |w: Workload, m: &str| {
@@ -1155,13 +1147,6 @@ mod tests {
             rep,
             value,
         }
-    }
-
-    #[test]
-    fn median_of_odd_and_even_counts() {
-        assert_eq!(median(&[1.0, 2.0, 9.0]), 2.0);
-        assert_eq!(median(&[1.0, 2.0, 4.0, 9.0]), 3.0);
-        assert!(median(&[]).is_nan());
     }
 
     #[test]

@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 pub use chrome::{ChromeEvent, ChromeTrace, chrome_trace, write_chrome};
 pub use parse::{EventRecord, FileReport, Restarts, SpanRecord, Trace};
-pub use table::{ProcessStats, Report, percentile, summarize};
+pub use table::{ProcessStats, Report, summarize};
 
 /// Arguments of `pepper trace`.
 #[derive(Debug, Clone, clap::Args)]

@@ -25,6 +25,7 @@ use std::fmt;
 use std::path::PathBuf;
 
 use super::parse::{Restarts, Trace, role_order};
+use pepper_shared::metrics::quantiles::nearest_rank;
 
 /// The statistics of one process role.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -69,18 +70,6 @@ impl ProcessStats {
     pub fn blocked_pct(&self) -> Option<f64> {
         (self.wall_s > 0.0).then(|| 100.0 * self.blocked_s / self.wall_s)
     }
-}
-
-/// Nearest-rank percentile of ascending `sorted` values: the value at 1-based rank
-/// `ceil(p/100 * n)` (at least 1). `None` for no values or `p` outside [0, 100].
-pub fn percentile(sorted: &[f64], p: f64) -> Option<f64> {
-    if sorted.is_empty() || !(0.0..=100.0).contains(&p) {
-        return None;
-    }
-    let n = sorted.len();
-    // The small tolerance keeps p*n/100 that is an integer up to rounding on that integer.
-    let rank = (p * n as f64 / 100.0 - 1e-9).ceil().max(1.0) as usize;
-    Some(sorted[rank.min(n) - 1])
 }
 
 /// Whether an event is a rejection the role loops logged.
@@ -143,8 +132,8 @@ pub fn summarize(trace: &Trace, restarts: &Restarts) -> Vec<ProcessStats> {
             ProcessStats {
                 restarts: restarts.of(&role),
                 role,
-                decision_p50_ms: percentile(&a.decision_ms, 50.0),
-                decision_p99_ms: percentile(&a.decision_ms, 99.0),
+                decision_p50_ms: nearest_rank(&a.decision_ms, 0.5),
+                decision_p99_ms: nearest_rank(&a.decision_ms, 0.99),
                 wall_s: (a.last_us - a.first_us).max(0.0) / 1e6,
                 ..a.stats
             }
@@ -322,23 +311,6 @@ mod tests {
         format!(
             r#"{{"timestamp":"1970-01-01T00:00:{at_s:02}.000000Z","level":"{level}","fields":{{"message":"{message}"}},"target":"t","threadName":"{thread}"}}"#
         )
-    }
-
-    #[test]
-    fn nearest_rank_percentiles() {
-        let v: Vec<f64> = (1..=100).map(f64::from).collect();
-        assert_eq!(percentile(&v, 50.0), Some(50.0));
-        assert_eq!(percentile(&v, 99.0), Some(99.0));
-        assert_eq!(percentile(&v, 100.0), Some(100.0));
-        assert_eq!(percentile(&v, 0.0), Some(1.0));
-        assert_eq!(percentile(&v, 7.0), Some(7.0));
-        assert_eq!(percentile(&v, 99.5), Some(100.0));
-        let ten: Vec<f64> = (1..=10).map(f64::from).collect();
-        assert_eq!(percentile(&ten, 50.0), Some(5.0));
-        assert_eq!(percentile(&ten, 99.0), Some(10.0));
-        assert_eq!(percentile(&[4.0], 99.0), Some(4.0));
-        assert_eq!(percentile(&[], 50.0), None);
-        assert_eq!(percentile(&v, 101.0), None);
     }
 
     #[test]

@@ -1,12 +1,14 @@
 //! Metrics of a run (DESIGN section 9): Hausdorff distance between consecutive trajectories,
 //! entropy of the expected preferences, log marginal likelihood per step, TileWorld colour
-//! shares, summaries over seeds, and PCA with k-means of posterior latents.
+//! shares, summaries over seeds, PCA with k-means of posterior latents, and quantiles
+//! ([`quantiles`]).
 //!
 //! Everything here is pure maths over slices; inputs that cannot be measured (empty, wrong
 //! length, non-finite) give a typed [`MetricsError`].
 
 mod kmeans;
 mod pca;
+pub mod quantiles;
 
 pub use kmeans::{KMeans, kmeans};
 pub use pca::{Pca, pca2};

@@ -249,13 +249,9 @@ fn micros(d: Duration) -> f64 {
     d.as_secs_f64() * 1e6
 }
 
-/// Value at quantile `q` of sorted `v` (nearest rank).
+/// Nearest-rank quantile `q` of ascending `v` (NaN when empty).
 fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
-    v[rank - 1]
+    crate::metrics::quantiles::nearest_rank(v, q).unwrap_or(f64::NAN)
 }
 
 fn sorted(mut v: Vec<f64>) -> Vec<f64> {
@@ -434,16 +430,6 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn quantiles_use_nearest_rank() {
-        let v: Vec<f64> = (1..=100).map(f64::from).collect();
-        assert_eq!(quantile(&v, 0.5), 50.0);
-        assert_eq!(quantile(&v, 0.99), 99.0);
-        assert_eq!(quantile(&v, 1.0), 100.0);
-        assert_eq!(quantile(&[3.0], 0.99), 3.0);
-        assert!(quantile(&[], 0.5).is_nan());
-    }
 
     /// Test-sized W3 on both transports; prints the numbers (timings are not asserted).
     #[test]

@@ -16,6 +16,7 @@ use super::{
 };
 use crate::report::load::{RunData, volatility_label};
 use crate::report::{ReportError, ReportOptions};
+use pepper_shared::metrics::quantiles::linear as quantile;
 
 /// Points at which each density is evaluated.
 const GRID: usize = 64;
@@ -36,20 +37,6 @@ pub(crate) fn silverman_bandwidth(sorted: &[f64]) -> f64 {
         h
     } else {
         1e-3 * sorted[n - 1].abs().max(1.0)
-    }
-}
-
-/// Linear-interpolation quantile `q` in `[0, 1]` of ascending `sorted` (NaN when empty).
-pub(crate) fn quantile(sorted: &[f64], q: f64) -> f64 {
-    match sorted.len() {
-        0 => f64::NAN,
-        1 => sorted[0],
-        n => {
-            let pos = q.clamp(0.0, 1.0) * (n - 1) as f64;
-            let i = pos.floor() as usize;
-            let j = (i + 1).min(n - 1);
-            sorted[i] + (pos - i as f64) * (sorted[j] - sorted[i])
-        }
     }
 }
 
@@ -305,16 +292,6 @@ pub(crate) fn build(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn quantiles_interpolate() {
-        let xs = [1.0, 2.0, 3.0, 4.0];
-        assert_eq!(quantile(&xs, 0.0), 1.0);
-        assert_eq!(quantile(&xs, 1.0), 4.0);
-        assert_eq!(quantile(&xs, 0.5), 2.5);
-        assert_eq!(quantile(&[7.0], 0.3), 7.0);
-        assert!(quantile(&[], 0.5).is_nan());
-    }
 
     #[test]
     fn silverman_matches_the_formula() {
