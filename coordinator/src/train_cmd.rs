@@ -77,13 +77,14 @@ pub struct TrainingSummary {
     pub probes: Vec<(u64, quality::SettingQuality)>,
 }
 
-/// Reads the training sections of a config file: top-level `name` and `seed` and the
-/// `[env]`, `[model]`, `[train]` tables (every other section is ignored).
+/// Reads the training sections of a config file (its `extends` chain resolved): top-level
+/// `name` and `seed` and the `[env]`, `[model]`, `[train]` tables (every other section is
+/// ignored).
 pub fn load_inputs(path: &Path) -> anyhow::Result<TrainInputs> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let table: toml::Table =
-        toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let tree = pepper_shared::config::read_tree(path)?;
+    let toml::Value::Table(table) = tree else {
+        anyhow::bail!("{}: a config is a TOML table", path.display());
+    };
     let mut keep = toml::Table::new();
     for key in ["name", "seed", "env", "model", "train"] {
         if let Some(v) = table.get(key) {

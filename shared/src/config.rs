@@ -320,11 +320,13 @@ pub struct AgentSpec {
 impl ExperimentConfig {
     /// Reads `path`, applies `overlays` (`key=value`) and validates.
     pub fn load(path: &Path, overlays: &[String]) -> Result<Self, LoadError> {
-        let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml_str(&text, &path.display().to_string(), overlays)
+        let mut tree = read_tree(path)?;
+        for overlay in overlays {
+            apply_overlay(&mut tree, overlay)?;
+        }
+        let cfg = Self::from_tree(tree)?;
+        cfg.validate()?;
+        Ok(cfg)
     }
 
     /// Parses `text` (from `origin`, for messages), applies `overlays` and validates.
@@ -587,6 +589,71 @@ impl ExperimentConfig {
     }
 }
 
+/// How deep `extends` chains may go (a longer one is taken for a cycle).
+const MAX_EXTENDS: usize = 8;
+
+/// The TOML tree of config file `path`, with its `extends = "base.toml"` chain resolved: the
+/// base file (a path relative to the file that names it) is read first and this file's values
+/// are laid over it, tables merged key by key and every other value replaced, so a config
+/// states only what differs from its base. `extends` itself is not part of the result.
+pub fn read_tree(path: &Path) -> Result<toml::Value, LoadError> {
+    read_tree_at(path, 0)
+}
+
+fn read_tree_at(path: &Path, depth: usize) -> Result<toml::Value, LoadError> {
+    let text = std::fs::read_to_string(path).map_err(|source| LoadError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut tree: toml::Value = toml::from_str(&text).map_err(|e| LoadError::Syntax {
+        origin: path.display().to_string(),
+        message: e.message().to_string(),
+    })?;
+    let Some(table) = tree.as_table_mut() else {
+        return Ok(tree);
+    };
+    let Some(base) = table.remove("extends") else {
+        return Ok(tree);
+    };
+    let field = |message: String| LoadError::Field {
+        field: "extends".into(),
+        message,
+    };
+    let Some(base) = base.as_str() else {
+        return Err(field(format!(
+            "{}: expected a file name, e.g. extends = \"frozenlake-long-term.toml\"",
+            path.display()
+        )));
+    };
+    if depth >= MAX_EXTENDS {
+        return Err(field(format!(
+            "{}: more than {MAX_EXTENDS} files deep (a cycle?)",
+            path.display()
+        )));
+    }
+    let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
+    let mut merged = read_tree_at(&base_path, depth + 1)?;
+    merge_tree(&mut merged, tree);
+    Ok(merged)
+}
+
+/// Lays `over` onto `base`: tables are merged key by key, every other value replaces.
+fn merge_tree(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (key, value) in o {
+                match b.get_mut(&key) {
+                    Some(slot) => merge_tree(slot, value),
+                    None => {
+                        b.insert(key, value);
+                    }
+                }
+            }
+        }
+        (slot, value) => *slot = value,
+    }
+}
+
 /// Applies one `key.path=value` overlay to a TOML tree.
 pub fn apply_overlay(tree: &mut toml::Value, overlay: &str) -> Result<(), LoadError> {
     let Some((key, raw)) = overlay.split_once('=') else {
@@ -654,6 +721,77 @@ fn split_key(key: &str) -> Result<Vec<String>, String> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_config_extends_its_base_and_states_only_what_differs() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, text: &str| std::fs::write(dir.path().join(name), text).unwrap();
+        write(
+            "base.toml",
+            "name = \"base\"\nseed = 4\n[agent]\nepisodes = 7\nsteps = 9\n\
+             [sweep]\nobjectives = [\"efe\", \"state\"]\nseeds = 3\n",
+        );
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        // A relative base path is relative to the file that names it.
+        write(
+            "sub/child.toml",
+            "extends = \"../base.toml\"\nname = \"child\"\n[agent]\nsteps = 5\n\
+             [sweep]\nobjectives = [\"state\"]\n",
+        );
+        let child = ExperimentConfig::load(&dir.path().join("sub/child.toml"), &[]).unwrap();
+        assert_eq!((child.name.as_str(), child.seed), ("child", 4));
+        // Tables merge key by key; arrays and other values are replaced.
+        assert_eq!((child.agent.episodes, child.agent.steps), (7, 5));
+        assert_eq!(child.sweep.objectives, vec![Objective::State]);
+        assert_eq!(child.sweep.seeds, 3);
+        // Overlays apply after the chain.
+        let set = ExperimentConfig::load(&dir.path().join("sub/child.toml"), &["seed=8".into()]);
+        assert_eq!(set.unwrap().seed, 8);
+        // A cycle, a missing base and a base that is not a file name are refused by name.
+        write("a.toml", "extends = \"b.toml\"\n");
+        write("b.toml", "extends = \"a.toml\"\n");
+        let e = ExperimentConfig::load(&dir.path().join("a.toml"), &[]).unwrap_err();
+        assert!(
+            e.to_string().contains("`extends`") && e.to_string().contains("cycle"),
+            "{e}"
+        );
+        write("c.toml", "extends = \"missing.toml\"\n");
+        let e = ExperimentConfig::load(&dir.path().join("c.toml"), &[]).unwrap_err();
+        assert!(e.to_string().contains("missing.toml"), "{e}");
+        write("d.toml", "extends = 3\n");
+        let e = ExperimentConfig::load(&dir.path().join("d.toml"), &[]).unwrap_err();
+        assert!(e.to_string().contains("`extends`"), "{e}");
+    }
+
+    #[test]
+    fn the_shipped_configs_that_extend_another_resolve_to_their_base_plus_their_changes() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let long = ExperimentConfig::load(&dir.join("frozenlake-long-term.toml"), &[]).unwrap();
+        let short = ExperimentConfig::load(&dir.join("frozenlake-short-term.toml"), &[]).unwrap();
+        let dims = ExperimentConfig::load(&dir.join("frozenlake-paper-dims.toml"), &[]).unwrap();
+        assert_eq!(
+            (short.env.clone(), short.model.clone()),
+            (long.env.clone(), long.model.clone())
+        );
+        assert_eq!(
+            (short.train.clone(), short.planner.clone()),
+            (long.train.clone(), long.planner.clone())
+        );
+        assert_eq!(short.sweep.objectives, vec![Objective::State]);
+        assert_eq!(
+            (dims.env.clone(), dims.train.clone()),
+            (long.env.clone(), long.train.clone())
+        );
+        assert_eq!(
+            (
+                dims.model.latent_vars,
+                dims.model.latent_classes,
+                dims.model.deter
+            ),
+            (50, 64, 200)
+        );
+        assert_eq!(dims.sweep, long.sweep);
+    }
+
     #[test]
     fn backend_names_are_those_of_the_config_files_and_parse_back() {
         for b in Backend::ALL {
