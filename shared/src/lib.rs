@@ -1,7 +1,8 @@
 //! Pepper's shared library: everything two processes must agree on, and the science.
 //!
 //! # Layout
-//! - [`config`]: the experiment configuration (TOML, serde, `--set` overlays, validation).
+//! - [`config`]: the experiment configuration (TOML, serde, `extends` chains, `--set` overlays,
+//!   validation).
 //! - [`rng`]: deterministic random streams derived from (run seed, agent, episode, purpose).
 //! - [`telemetry`]: tracing setup (JSON-lines trace file per process).
 //! - [`env`]: FrozenLake and TileWorld environments and their renderers.
@@ -9,7 +10,8 @@
 //! - [`infer`]: fast batched inference over a snapshot's weights for the planner.
 //! - [`efe`]: expected-free-energy terms and the random-shooting planner.
 //! - [`prefs`]: Dirichlet preference maths (updates, Thompson samples, entropies, marginal likelihood).
-//! - [`metrics`]: Hausdorff distance, preference entropy, colour shares, PCA and k-means.
+//! - [`metrics`]: Hausdorff distance, preference entropy, colour shares, PCA and k-means,
+//!   quantiles.
 //! - [`protocol`]: message types and service names shared by all processes.
 //! - [`wire`]: the one module that encodes and decodes messages (bincode 2).
 //! - [`transport`]: message transport over iceoryx2 or in-process crossbeam channels.
