@@ -569,6 +569,44 @@ mod tests {
     }
 
     #[test]
+    fn a_two_thread_training_stopped_at_a_checkpoint_resumes_to_the_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut inputs = tiny(dir.path());
+        inputs.train.steps = 30;
+        inputs.train.threads = 2;
+        inputs.train.eval.figures = false;
+        let path = run(&inputs, false).unwrap();
+        let want = std::fs::read(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        let mut crash = |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
+            if step >= 20 {
+                anyhow::bail!("simulated crash")
+            }
+            Ok(())
+        };
+        let hooks = TrainHooks {
+            on_snapshot: Some(&mut crash),
+            ..TrainHooks::default()
+        };
+        assert!(run_with(&inputs, false, &Device::flex(), "flex", hooks).is_err());
+        assert!(!path.exists());
+        let hooks = TrainHooks {
+            resume: true,
+            ..TrainHooks::default()
+        };
+        run_with(&inputs, false, &Device::flex(), "flex", hooks).unwrap();
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            want,
+            "resumed != uninterrupted"
+        );
+        // The thread count is part of the weights, so of the name.
+        let mut one = inputs.clone();
+        one.train.threads = 1;
+        assert_ne!(one.hash8(), inputs.hash8());
+    }
+
+    #[test]
     fn a_training_stopped_at_a_checkpoint_resumes_to_the_same_bytes() {
         let dir = tempfile::tempdir().unwrap();
         let mut inputs = tiny(dir.path());
