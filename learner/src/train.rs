@@ -384,28 +384,14 @@ fn mean_losses<'a>(parts: impl Iterator<Item = &'a Losses>) -> Losses {
     let mut acc = Losses::default();
     let mut n = 0usize;
     for p in parts {
-        acc.total += p.total;
-        acc.image += p.image;
-        acc.reward += p.reward;
-        acc.kl += p.kl;
-        acc.kl_loss += p.kl_loss;
-        acc.ensemble += p.ensemble;
+        add(&mut acc, p);
         n += 1;
     }
     if n > 1 {
-        let w = 1.0 / n as f32;
-        for x in [
-            &mut acc.total,
-            &mut acc.image,
-            &mut acc.reward,
-            &mut acc.kl,
-            &mut acc.kl_loss,
-            &mut acc.ensemble,
-        ] {
-            *x *= w;
-        }
+        scaled(&acc, 1.0 / n as f32)
+    } else {
+        acc
     }
-    acc
 }
 
 /// Maps a module to a copy whose trainable parameters are new autodiff leaves with the same
