@@ -1,6 +1,6 @@
 //! Helpers for the end-to-end tests: a tiny FrozenLake config and a tabular planning model that
 //! reads FrozenLake observations, so the runtime can be exercised without a trained world model;
-//! and, for the tests that start real processes, a handle on a run of `pepper __processes`
+//! and, for the tests that start real processes, a handle on a run of `pepper-testkit processes`
 //! ([`ProcessRun`]) with probes for what a run may leave behind ([`leftovers`]).
 
 use std::collections::BTreeMap;
@@ -17,7 +17,9 @@ use pepper_learner::store::{EpisodeRecord, EpisodeTiming, PreferenceStore};
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::ModelSnapshot;
-use pepper_shared::runtime::{HOLD_RELEASE_FILE, ModelKind};
+use pepper_shared::runtime::ModelKind;
+
+use crate::hold::HOLD_RELEASE_FILE;
 use pepper_shared::transport::TransportSettings;
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 
@@ -147,10 +149,20 @@ pub fn printed_run_dir(output: &str) -> PathBuf {
 /// `PEPPER_BIN` overrides it. Panics with a clear message when it is missing (build it first:
 /// `cargo build --bins`).
 pub fn pepper_bin() -> PathBuf {
-    if let Some(bin) = std::env::var_os("PEPPER_BIN") {
+    built_bin("pepper", "PEPPER_BIN")
+}
+
+/// The `pepper-testkit` binary (the `pepper` command line plus `processes`, `rogue` and
+/// `--hold-after`), found like [`pepper_bin`]; `PEPPER_TESTKIT_BIN` overrides it.
+pub fn testkit_bin() -> PathBuf {
+    built_bin("pepper-testkit", "PEPPER_TESTKIT_BIN")
+}
+
+fn built_bin(name: &str, var: &str) -> PathBuf {
+    if let Some(bin) = std::env::var_os(var) {
         let bin = PathBuf::from(bin);
         if !bin.is_file() {
-            panic!("PEPPER_BIN={} is not a file", bin.display());
+            panic!("{var}={} is not a file", bin.display());
         }
         return bin;
     }
@@ -162,10 +174,10 @@ pub fn pepper_bin() -> PathBuf {
         .parent()
         .and_then(Path::parent)
         .unwrap_or(Path::new("."));
-    let bin = profile_dir.join("pepper");
+    let bin = profile_dir.join(name);
     if !bin.is_file() {
         panic!(
-            "the pepper binary is missing at {}: build it before running these tests \
+            "the {name} binary is missing at {}: build it before running these tests \
              (cargo build --bins)",
             bin.display()
         );
@@ -196,7 +208,7 @@ pub fn wait_for(mut cond: impl FnMut() -> bool) -> bool {
     true
 }
 
-/// A run of `pepper __processes` (the coordinator supervising a learner and actor processes over
+/// A run of `pepper-testkit processes` (the coordinator supervising a learner and actor processes over
 /// iceoryx2) with the tabular model, in its own directory and under its own run id.
 #[derive(Debug)]
 pub struct ProcessRun {
@@ -231,7 +243,7 @@ impl ProcessRun {
         Self::start_with(root, name, cfg, actors, &args)
     }
 
-    /// Starts `pepper __processes` for `cfg` on `actors` actor processes in `root/<name>` with
+    /// Starts `pepper-testkit processes` for `cfg` on `actors` actor processes in `root/<name>` with
     /// extra arguments (`--model`, `--snapshot`, `--hold-after`).
     pub fn start_with(
         root: &Path,
@@ -255,8 +267,8 @@ impl ProcessRun {
             Ok(f) => f,
             Err(e) => panic!("cloning {}: {e}", output.display()),
         };
-        let child = Command::new(pepper_bin())
-            .arg("__processes")
+        let child = Command::new(testkit_bin())
+            .arg("processes")
             .arg(&config)
             .arg("--run-dir")
             .arg(&dir)
@@ -274,7 +286,7 @@ impl ProcessRun {
             .spawn();
         let child = match child {
             Ok(c) => c,
-            Err(e) => panic!("starting pepper __processes: {e}"),
+            Err(e) => panic!("starting pepper-testkit processes: {e}"),
         };
         Self {
             run_id,
@@ -353,7 +365,7 @@ impl ProcessRun {
             Ok(f) => f,
             Err(e) => panic!("cloning {}: {e}", self.output.display()),
         };
-        let child = Command::new(pepper_bin())
+        let child = Command::new(testkit_bin())
             .args(argv)
             .args(["--actors", &self.actors.to_string(), "--quiet"])
             .stdin(Stdio::null())

@@ -1,4 +1,4 @@
-//! The process runtime end to end: `pepper __processes` starts a coordinator that supervises a
+//! The process runtime end to end: `pepper-testkit processes` starts a coordinator that supervises a
 //! learner and actor processes over iceoryx2; the tests kill, freeze and attack those processes
 //! and check that the records (`agents/`) stay byte-identical to an in-process run's, that the
 //! timing side files (`timings/`) hold every episode exactly once, and that nothing is left
@@ -13,11 +13,11 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::OnceLock;
 
+use pepper::rogue::RogueCase;
 use pepper::testing::{
     ProcessRun, compare_runs, in_process_run, run_files, same_files, send_signal, tiny_config,
     tiny_config_with,
 };
-use pepper_coordinator::rogue::RogueCase;
 use pepper_coordinator::supervise::{RunState, RuntimeReport};
 use pepper_shared::config::ExperimentConfig;
 
@@ -223,12 +223,12 @@ fn rogue(dir: &Path, case: RogueCase) -> String {
         Ok(serde_json::Value::String(s)) => s,
         other => panic!("case name: {other:?}"),
     };
-    let out = std::process::Command::new(pepper::testing::pepper_bin())
-        .args(["__rogue", "--run-dir"])
+    let out = std::process::Command::new(pepper::testing::testkit_bin())
+        .args(["rogue", "--run-dir"])
         .arg(dir)
         .args(["--case", &name, "--timeout-s", "100"])
         .output()
-        .expect("running pepper __rogue");
+        .expect("running pepper-testkit rogue");
     assert!(
         out.status.success(),
         "rogue {name} failed: {}\n{}",

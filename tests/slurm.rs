@@ -14,10 +14,11 @@ use std::process::{Command, Output};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use pepper::hold::HOLD_RELEASE_FILE;
 use pepper::testing::{
-    compare_runs, leftovers, output_text, pepper_bin, printed_run_dir, tiny_config,
+    compare_runs, leftovers, output_text, pepper_bin, printed_run_dir, testkit_bin, tiny_config,
 };
-use pepper_shared::runtime::{HOLD_RELEASE_FILE, RunManifest};
+use pepper_shared::runtime::RunManifest;
 
 /// How long a test waits for the cluster to get through a sweep.
 const CLUSTER_WAIT: Duration = Duration::from_secs(420);
@@ -81,12 +82,15 @@ fn write_config(root: &Path) {
     std::fs::write(root.join("tiny.toml"), cfg.to_toml_string()).expect("config");
 }
 
+/// Runs `pepper` (`pepper-testkit` when `--hold-after` is among the arguments: the hold is a
+/// test tool, and the scripts it submits then run the testkit too).
 fn pepper(root: &Path, args: &[&str]) -> String {
-    let o = match Command::new(pepper_bin())
-        .current_dir(root)
-        .args(args)
-        .output()
-    {
+    let bin = if args.contains(&"--hold-after") {
+        testkit_bin()
+    } else {
+        pepper_bin()
+    };
+    let o = match Command::new(bin).current_dir(root).args(args).output() {
         Ok(o) => o,
         Err(e) => panic!("running pepper {args:?}: {e}"),
     };

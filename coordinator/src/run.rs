@@ -9,6 +9,7 @@
 //! child processes over iceoryx2. Both produce identical records for the same config.
 
 use std::collections::BTreeMap;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -397,6 +398,101 @@ pub fn summary_table(records: &BTreeMap<u32, Vec<EpisodeRecord>>) -> String {
     out
 }
 
+/// Episodes recorded so far in `dir` (0 for an agent without records).
+pub fn episodes_done(dir: &Path, cfg: &ExperimentConfig) -> u64 {
+    cfg.agents()
+        .iter()
+        .map(|spec| {
+            let path = pepper_learner::store::PreferenceStore::records_path(dir, spec.id);
+            std::fs::read_to_string(path)
+                .map(|t| t.lines().filter(|l| !l.trim().is_empty()).count() as u64)
+                .unwrap_or(0)
+                .min(u64::from(cfg.agent.episodes))
+        })
+        .sum()
+}
+
+/// The coordinator's claim on a run directory: an exclusive lock (`flock`, std's
+/// [`File::try_lock`](std::fs::File::try_lock)) on `DIR/coordinator.lock`, which also holds the
+/// holder's pid and host name for the error message. The operating system releases the lock
+/// when the process ends, however it ends (a killed coordinator leaves nothing to take over);
+/// the file is removed when the lock is dropped.
+#[derive(Debug)]
+pub struct RunLock {
+    path: PathBuf,
+    file: std::fs::File,
+}
+
+/// File name of [`RunLock`].
+pub const LOCK_FILE: &str = "coordinator.lock";
+
+impl RunLock {
+    /// Takes the lock of `dir`, or fails naming the process that holds it.
+    pub fn acquire(dir: &Path) -> anyhow::Result<Self> {
+        use std::os::unix::fs::MetadataExt;
+        let path = dir.join(LOCK_FILE);
+        let open = || {
+            std::fs::OpenOptions::new()
+                .read(true)
+                .write(true)
+                .create(true)
+                .truncate(false)
+                .open(&path)
+                .with_context(|| format!("opening {}", path.display()))
+        };
+        // A holder that is just ending removes the file after we opened it: lock the file
+        // that is at the path, so try again when the locked one is no longer there.
+        for _ in 0..3 {
+            let mut file = open()?;
+            match file.try_lock() {
+                Ok(()) => {}
+                Err(std::fs::TryLockError::WouldBlock) => {
+                    let text = std::fs::read_to_string(&path).unwrap_or_default();
+                    let mut lines = text.lines().map(str::trim);
+                    let pid = lines.next().filter(|l| !l.is_empty()).unwrap_or("unknown");
+                    let host = lines.next().filter(|h| !h.is_empty()).unwrap_or("unknown");
+                    bail!(
+                        "run directory {} is in use by another coordinator (pid {pid} on host \
+                         {host})",
+                        dir.display()
+                    );
+                }
+                Err(std::fs::TryLockError::Error(e)) => {
+                    return Err(e).with_context(|| format!("locking {}", path.display()));
+                }
+            }
+            let same = std::fs::metadata(&path)
+                .ok()
+                .zip(file.metadata().ok())
+                .is_some_and(|(at_path, locked)| at_path.ino() == locked.ino());
+            if !same {
+                continue;
+            }
+            file.set_len(0)
+                .and_then(|()| writeln!(file, "{}\n{}", std::process::id(), this_host()))
+                .and_then(|()| file.flush())
+                .with_context(|| format!("writing {}", path.display()))?;
+            return Ok(Self { path, file });
+        }
+        bail!("cannot take the lock {}", path.display())
+    }
+}
+
+impl Drop for RunLock {
+    fn drop(&mut self) {
+        // Removed while still locked, so nobody locks a file that is about to go.
+        let _ = std::fs::remove_file(&self.path);
+        let _ = self.file.unlock();
+    }
+}
+
+/// This machine's host name (empty if unknown).
+fn this_host() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_default()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -411,5 +507,39 @@ mod tests {
             "q-20240229-235959-34567"
         );
         assert_eq!(run_id_at(&cfg, 1_798_761_600, 7), "q-20270101-000000-7");
+    }
+
+    #[test]
+    fn a_lock_is_exclusive_while_held_and_free_once_its_holder_is_gone() {
+        let tmp = tempfile::tempdir().expect("tempdir");
+        let lock = RunLock::acquire(tmp.path()).expect("first");
+        let err = RunLock::acquire(tmp.path()).expect_err("second");
+        let want = format!("pid {} on host {}", std::process::id(), this_host());
+        assert!(err.to_string().contains(&want), "{err}");
+        drop(lock);
+        assert!(!tmp.path().join(LOCK_FILE).exists());
+        // A file left behind with nobody holding its lock (a killed coordinator's) is no claim.
+        std::fs::write(tmp.path().join(LOCK_FILE), "4294967\nsome-host\n").expect("write");
+        let again = RunLock::acquire(tmp.path()).expect("a file without a holder");
+        let text = std::fs::read_to_string(tmp.path().join(LOCK_FILE)).expect("read");
+        assert_eq!(text, format!("{}\n{}\n", std::process::id(), this_host()));
+        drop(again);
+    }
+
+    #[test]
+    fn episodes_done_counts_record_lines_per_agent() {
+        let cfg = ExperimentConfig::from_toml_str(
+            "name = \"t\"\n[sweep]\nseeds = 2\n[agent]\nepisodes = 3\n",
+            "test",
+            &[],
+        )
+        .expect("config");
+        let tmp = tempfile::tempdir().expect("tempdir");
+        assert_eq!(episodes_done(tmp.path(), &cfg), 0);
+        let specs = cfg.agents();
+        let p0 = pepper_learner::store::PreferenceStore::records_path(tmp.path(), specs[0].id);
+        std::fs::create_dir_all(p0.parent().expect("parent")).expect("mkdir");
+        std::fs::write(&p0, "{}\n{}\n").expect("write");
+        assert_eq!(episodes_done(tmp.path(), &cfg), 2);
     }
 }

@@ -15,7 +15,7 @@
 //! Agent `id` belongs to shard `id % n` ([`Shard::contains`]): the split depends only on the
 //! grid, never on the actor count, and spreads every condition over the shards. Every agent's
 //! records depend only on (run seed, agent, episode), so the shards' records joined by
-//! [`crate::merge`] are those of one unsharded run.
+//! [`crate::cmd::merge`] are those of one unsharded run.
 
 use std::path::{Path, PathBuf};
 
@@ -23,10 +23,9 @@ use anyhow::{Context, bail};
 use pepper_shared::config::{ExperimentConfig, Shard};
 use pepper_shared::runtime::{CONFIG_FILE, RunManifest, ShardOrigin, load_config};
 
+use crate::cmd::run::{check_actors, resolve_snapshot};
+use crate::cmd::sweep::{SweepArgs, new_sweep_manifest, prepare_resume, sweep_overlays};
 use crate::run::{default_actors, new_run_id};
-use crate::run_cmd::{
-    SweepArgs, check_actors, new_sweep_manifest, prepare_resume, resolve_snapshot, sweep_overlays,
-};
 
 /// The default run directory of a shard: `<runs_dir>/<name>-<sweep hash>-shard-<i>-of-<n>`.
 pub fn default_dir(sweep: &ExperimentConfig, shard: Shard) -> PathBuf {

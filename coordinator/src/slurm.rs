@@ -26,8 +26,8 @@ use pepper_shared::config::ExperimentConfig;
 use pepper_shared::runtime::{CONFIG_FILE, ModelKind};
 use serde::{Deserialize, Serialize};
 
+use crate::cmd::sweep::{SweepArgs, sweep_overlays};
 use crate::run::new_run_id;
-use crate::run_cmd::{SweepArgs, sweep_overlays};
 
 /// Seconds before the time limit at which a shard task is told to stop and requeue itself.
 pub const SIGNAL_GRACE_S: u32 = 60;
@@ -115,8 +115,6 @@ pub struct Plan {
     pub model: ModelKind,
     /// The model job's command (after `pepper`).
     pub prepare: Vec<String>,
-    /// Hidden `--hold-after` for the shards (tests).
-    pub hold_after: Option<u64>,
 }
 
 /// Quotes `s` for bash (single quotes unless it is plainly safe).
@@ -217,10 +215,6 @@ pub fn scripts(plan: &Plan) -> Vec<Script> {
          #SBATCH --signal=B:USR1@{SIGNAL_GRACE_S}\n",
         plan.throttle
     ));
-    let hold = plan
-        .hold_after
-        .map(|e| format!(" --hold-after {e}"))
-        .unwrap_or_default();
     shards.push_str(&format!(
         r#"# Shard i of {n} = job-array task i. USR1 ({SIGNAL_GRACE_S} s before the time limit): stop the
 # shard cleanly and requeue this task; TERM (scancel, preemption, requeue): stop it cleanly.
@@ -229,7 +223,7 @@ set -u
 shard="${{SLURM_ARRAY_TASK_ID:?not a Slurm job-array task}}"
 echo "shard $shard/{n}: job ${{SLURM_ARRAY_JOB_ID:-}}_$shard, start ${{SLURM_RESTART_COUNT:-0}}, on $(hostname)"
 {pepper} sweep {config} --model {model} --shard "$shard/{n}" \
-  --run-dir {shard_dir}"/$shard" --actors {actors} --quiet{hold} &
+  --run-dir {shard_dir}"/$shard" --actors {actors} --quiet &
 pid=$!
 requeue=0
 trap 'requeue=1; kill -TERM "$pid" 2>/dev/null' USR1
@@ -377,7 +371,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     if !(1..=1024).contains(&cpus) {
         bail!("--cpus-per-task {cpus}: allowed 1 to 1024");
     }
-    let actors = crate::run_cmd::check_actors(args.actors.unwrap_or(cpus.min(64)))?;
+    let actors = crate::cmd::run::check_actors(args.actors.unwrap_or(cpus.min(64)))?;
     if let Some(t) = &opts.time {
         check_time(t).map_err(anyhow::Error::msg)?;
     }
@@ -432,7 +426,6 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         time: opts.time.clone(),
         model: args.model,
         prepare,
-        hold_after: args.hold_after,
     };
     let scripts = scripts(&plan);
     let slurm_dir = dir.join("slurm");
@@ -574,7 +567,6 @@ mod tests {
             time: Some("1:00:00".into()),
             model: ModelKind::Tabular,
             prepare: vec!["config".into(), "/shared/work/runs/q-1/config.toml".into()],
-            hold_after: None,
         }
     }
 
@@ -609,7 +601,6 @@ mod tests {
         ] {
             assert!(array.contains(line), "{line} in\n{array}");
         }
-        assert!(!array.contains("--hold-after"));
         assert!(s[2].text.contains(
             "merge /shared/work/runs/q-1/shards/0 /shared/work/runs/q-1/shards/1 \
              /shared/work/runs/q-1/shards/2 --out /shared/work/runs/q-1\n"

@@ -39,7 +39,7 @@ use indicatif::ProgressBar;
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::protocol::{Assignment, Counters, Message, Role, Stop, StopReason};
 use pepper_shared::runtime::{Cancel, RUNTIME_FILE, stderr_path};
-pub use pepper_shared::runtime::{Hold, ModelKind, RunManifest};
+pub use pepper_shared::runtime::{ModelKind, RunManifest};
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 use pepper_shared::transport::{Endpoint, Incoming, TransportSettings};
 use serde::{Deserialize, Serialize};
@@ -816,7 +816,6 @@ mod tests {
             actors: 1,
             snapshot: PathBuf::from("model.snapshot"),
             model: ModelKind::Tabular,
-            hold: None,
             shard: None,
         };
         std::fs::write(dir.path().join("model.snapshot"), b"tabular\n").unwrap();

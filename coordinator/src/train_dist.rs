@@ -120,7 +120,7 @@ pub fn run_distributed(
     if !(1..=64).contains(&actors) {
         bail!("--actors {actors}: allowed 1 to 64");
     }
-    let snapshot = crate::train_cmd::snapshot_path(inputs);
+    let snapshot = crate::cmd::train::snapshot_path(inputs);
     let snapshot = std::path::absolute(&snapshot)
         .with_context(|| format!("resolving {}", snapshot.display()))?;
     let run_id = format!("{}-train", new_run_id(cfg))
@@ -141,7 +141,6 @@ pub fn run_distributed(
         actors,
         snapshot: snapshot.clone(),
         model: ModelKind::Snapshot,
-        hold: None,
         shard: None,
     };
     manifest.validate().map_err(anyhow::Error::msg)?;
@@ -392,7 +391,7 @@ fn open_role(
 )> {
     let cfg = load_config(dir)?;
     let manifest = RunManifest::read(dir)?;
-    let inputs = crate::run_cmd::train_inputs(&cfg);
+    let inputs = crate::cmd::run::train_inputs(&cfg);
     pepper_shared::telemetry::init(Some(&trace_path(dir, role)))?;
     pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
@@ -566,12 +565,12 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
         );
         Ok(())
     };
-    let path = crate::train_cmd::run_with(
+    let path = crate::cmd::train::run_with(
         &inputs,
         true,
         &device,
         args.backend.name(),
-        crate::train_cmd::TrainHooks {
+        crate::cmd::train::TrainHooks {
             data: Some((episodes, collect_s)),
             on_snapshot: Some(&mut publish),
             resume: false,

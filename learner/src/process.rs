@@ -8,10 +8,9 @@
 //! continues where the previous one stopped. SIGINT, SIGTERM, SIGHUP or the death of its parent
 //! stop it cleanly with exit code 1 ("interrupted"); any other failure exits 1 with one error line.
 
-use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Context, bail};
 use clap::Parser;
@@ -19,16 +18,13 @@ use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::env_spec;
 use pepper_shared::infer::Imagination;
 use pepper_shared::infer::tabular::TabularModel;
-use pepper_shared::protocol::{EpisodeHistory, Message, ModelSnapshot, Role};
+use pepper_shared::protocol::Role;
 use pepper_shared::runtime::{
-    Cancel, CancellableEndpoint, HOLD_RELEASE_FILE, Hold, ModelKind, RunManifest, load_config,
-    trace_path,
+    Cancel, CancellableEndpoint, ModelKind, RunManifest, load_config, trace_path,
 };
 use pepper_shared::telemetry;
-use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
-use pepper_shared::transport::{
-    Endpoint, EndpointStats, Incoming, TransportError, TransportSettings,
-};
+use pepper_shared::transport::iceoryx2::{Iceoryx2Endpoint, Iceoryx2Transport};
+use pepper_shared::transport::{Endpoint, TransportSettings};
 
 use crate::role::{LearnerOptions, LearnerOutcome, run_learner};
 use crate::store::PrefDims;
@@ -76,114 +72,22 @@ pub fn pref_dims(kind: ModelKind, cfg: &ExperimentConfig) -> Result<PrefDims, St
     }
 }
 
-/// An [`Endpoint`] that implements a [`Hold`]: once the learner has reported `after_episodes`
-/// applied episodes (in its status and heartbeat counters), received histories are kept back until
-/// the release file exists, then handed out in arrival order. Everything else passes through.
-pub struct HoldGate<E> {
-    inner: E,
-    after: u64,
-    release: PathBuf,
-    applied: u64,
-    released: bool,
-    announced: bool,
-    deferred: VecDeque<EpisodeHistory>,
-}
-
-impl<E: Endpoint> HoldGate<E> {
-    /// Wraps `inner`; `release` is the file whose existence ends the hold.
-    pub fn new(inner: E, hold: Hold, release: PathBuf) -> Self {
-        Self {
-            inner,
-            after: hold.after_episodes,
-            release,
-            applied: 0,
-            released: false,
-            announced: false,
-            deferred: VecDeque::new(),
-        }
-    }
-
-    /// Histories kept back so far.
-    pub fn deferred(&self) -> usize {
-        self.deferred.len()
-    }
-
-    fn holding(&mut self) -> bool {
-        if self.released || self.applied < self.after {
-            return false;
-        }
-        if self.release.exists() {
-            self.released = true;
-            tracing::info!(
-                applied = self.applied,
-                deferred = self.deferred.len(),
-                "hold released"
-            );
-            return false;
-        }
-        if !self.announced {
-            self.announced = true;
-            tracing::info!(
-                applied = self.applied,
-                release = %self.release.display(),
-                "holding: histories are kept back until the release file exists"
-            );
-        }
-        true
-    }
-}
-
-impl<E: Endpoint> Endpoint for HoldGate<E> {
-    fn role(&self) -> Role {
-        self.inner.role()
-    }
-
-    fn send(&mut self, msg: &Message) -> Result<(), TransportError> {
-        match msg {
-            Message::Status(s) => self.applied = s.counters.episodes_done,
-            Message::Heartbeat(h) => self.applied = h.counters.episodes_done,
-            _ => {}
-        }
-        self.inner.send(msg)
-    }
-
-    fn publish_snapshot(&mut self, snapshot: &ModelSnapshot) -> Result<(), TransportError> {
-        self.inner.publish_snapshot(snapshot)
-    }
-
-    fn recv(&mut self, timeout: Duration) -> Result<Option<Incoming>, TransportError> {
-        let deadline = Instant::now().checked_add(timeout);
-        loop {
-            if !self.holding()
-                && let Some(h) = self.deferred.pop_front()
-            {
-                return Ok(Some(Incoming::History(h)));
-            }
-            let remaining = match deadline {
-                Some(d) => d.saturating_duration_since(Instant::now()),
-                None => Duration::MAX,
-            };
-            match self.inner.recv(remaining)? {
-                Some(Incoming::History(h)) if self.holding() => {
-                    tracing::info!(agent = h.agent, episode = h.episode, "history kept back");
-                    self.deferred.push_back(h);
-                    if remaining.is_zero() {
-                        return Ok(None);
-                    }
-                }
-                other => return Ok(other),
-            }
-        }
-    }
-
-    fn stats(&self) -> EndpointStats {
-        self.inner.stats()
-    }
-}
+/// The learner's endpoint on the run's iceoryx2 transport, as [`run_process_with`] hands it to
+/// its `wrap`.
+pub type LearnerEndpoint = CancellableEndpoint<Iceoryx2Endpoint>;
 
 /// Runs one learner process to completion. Errors carry the reason; an interruption is the error
 /// `interrupted`.
 pub fn run_process(args: &LearnerArgs) -> anyhow::Result<LearnerOutcome> {
+    run_process_with(args, |endpoint, _dir| endpoint)
+}
+
+/// [`run_process`] with the learner's endpoint wrapped by `wrap` (given the run directory)
+/// before the learner loop runs on it: a test harness can put a gate in front of the transport.
+pub fn run_process_with<W: Endpoint>(
+    args: &LearnerArgs,
+    wrap: impl FnOnce(LearnerEndpoint, &Path) -> W,
+) -> anyhow::Result<LearnerOutcome> {
     let dir: &Path = &args.run_dir;
     let cfg = load_config(dir)?;
     let manifest = RunManifest::read(dir)?;
@@ -214,16 +118,8 @@ pub fn run_process(args: &LearnerArgs) -> anyhow::Result<LearnerOutcome> {
         restarts: args.restarts,
         republish_idle: crate::role::REPUBLISH_IDLE,
     };
-    let outcome = match manifest.hold {
-        Some(hold) => {
-            let mut gated = HoldGate::new(endpoint, hold, dir.join(HOLD_RELEASE_FILE));
-            run_learner(&cfg, dims, Some(dir), &snapshot, &mut gated, &opts)?
-        }
-        None => {
-            let mut endpoint = endpoint;
-            run_learner(&cfg, dims, Some(dir), &snapshot, &mut endpoint, &opts)?
-        }
-    };
+    let mut endpoint = wrap(endpoint, dir);
+    let outcome = run_learner(&cfg, dims, Some(dir), &snapshot, &mut endpoint, &opts)?;
     tracing::info!(
         applied = outcome.applied,
         rejected = outcome.rejected,
@@ -257,10 +153,6 @@ pub fn main() -> ExitCode {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pepper_shared::protocol::{
-        Counters, EpisodeSummary, Heartbeat, RoleState, Status, StatusEvent,
-    };
-    use pepper_shared::transport::in_process::InProcessTransport;
 
     fn cfg(map: bool) -> ExperimentConfig {
         let map = if map {
@@ -301,79 +193,5 @@ mod tests {
         let mut tw = cfg(false);
         tw.env.kind = pepper_shared::env::EnvKind::TileWorld;
         assert!(pref_dims(ModelKind::Tabular, &tw).is_err());
-    }
-
-    fn history(agent: u32, episode: u32) -> EpisodeHistory {
-        EpisodeHistory {
-            agent,
-            episode,
-            actor: 0,
-            steps: vec![],
-            summary: EpisodeSummary {
-                task_reward: 0.0,
-                decisions: 0,
-                planning_ms: 0.0,
-            },
-        }
-    }
-
-    fn applied(n: u64) -> Message {
-        Message::Status(Status {
-            role: Role::Learner,
-            pid: 1,
-            event: StatusEvent::Ready,
-            counters: Counters {
-                episodes_done: n,
-                ..Counters::default()
-            },
-        })
-    }
-
-    #[test]
-    fn the_gate_keeps_histories_back_until_released() {
-        let t = InProcessTransport::new(TransportSettings::new("gate", 4, 1)).unwrap();
-        let dir = tempfile::tempdir().unwrap();
-        let release = dir.path().join(HOLD_RELEASE_FILE);
-        let mut actor = t.open(Role::Actor(0)).unwrap();
-        let mut gate = HoldGate::new(
-            t.open(Role::Learner).unwrap(),
-            Hold { after_episodes: 2 },
-            release.clone(),
-        );
-        let short = Duration::from_millis(20);
-        // Below the threshold histories pass.
-        gate.send(&applied(1)).unwrap();
-        actor.send(&Message::History(history(0, 1))).unwrap();
-        assert_eq!(
-            gate.recv(short).unwrap(),
-            Some(Incoming::History(history(0, 1)))
-        );
-        // At the threshold they are kept back; other messages still pass.
-        gate.send(&Message::Heartbeat(Heartbeat {
-            role: Role::Learner,
-            pid: 1,
-            seq: 1,
-            state: RoleState::Running,
-            counters: Counters {
-                episodes_done: 2,
-                ..Counters::default()
-            },
-        }))
-        .unwrap();
-        actor.send(&Message::History(history(1, 0))).unwrap();
-        actor.send(&Message::History(history(2, 0))).unwrap();
-        assert_eq!(gate.recv(short).unwrap(), None);
-        assert_eq!(gate.deferred(), 2);
-        // Released: in arrival order.
-        std::fs::write(&release, b"").unwrap();
-        assert_eq!(
-            gate.recv(short).unwrap(),
-            Some(Incoming::History(history(1, 0)))
-        );
-        assert_eq!(
-            gate.recv(short).unwrap(),
-            Some(Incoming::History(history(2, 0)))
-        );
-        assert_eq!(gate.recv(short).unwrap(), None);
     }
 }

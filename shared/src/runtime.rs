@@ -9,7 +9,6 @@
 //! | `traces/<role>.jsonl` | each role (tracing) | `pepper trace` |
 //! | `traces/<role>.stderr` | each role's stdout and stderr | people |
 //! | `runtime.json` | coordinator (restarts, rejections, pids) | `pepper trace`, tests |
-//! | `hold.release` | whoever releases a [`Hold`] | learner |
 //!
 //! # Cancellation
 //! A role process stops cleanly on SIGINT, SIGTERM or SIGHUP, and when its parent process goes
@@ -34,8 +33,6 @@ pub const MANIFEST_FILE: &str = "run.json";
 pub const CONFIG_FILE: &str = "config.toml";
 /// Name of the coordinator's runtime report in a run directory.
 pub const RUNTIME_FILE: &str = "runtime.json";
-/// Name of the file that releases a [`Hold`].
-pub const HOLD_RELEASE_FILE: &str = "hold.release";
 
 /// Errors reading what a role process needs to start.
 #[derive(Debug, thiserror::Error)]
@@ -88,18 +85,6 @@ impl ModelKind {
     }
 }
 
-/// Debugging and tests: the learner stops applying histories once `after_episodes` episodes (over
-/// all agents) are applied, until the file [`HOLD_RELEASE_FILE`] exists in the run directory. It
-/// keeps doing everything else (heartbeats, replays to restarted actors, rejections); deferred
-/// histories are applied in arrival order once released. This gives a run a well-defined
-/// mid-point at which processes can be killed or fed hostile input.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Hold {
-    /// Episodes applied before the learner holds.
-    pub after_episodes: u64,
-}
-
 /// `run.json`: what the coordinator tells every role process about the run.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -112,9 +97,6 @@ pub struct RunManifest {
     pub snapshot: PathBuf,
     /// How actors turn the snapshot into a planning model.
     pub model: ModelKind,
-    /// Optional hold of the learner (debugging and tests).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub hold: Option<Hold>,
     /// For one shard of a sweep (`pepper sweep --shard i/n`): which shard, of which sweep and
     /// model; `pepper merge` joins shards only when these agree.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -362,7 +344,6 @@ mod tests {
             actors: 2,
             snapshot: PathBuf::from("model.snapshot"),
             model: ModelKind::Tabular,
-            hold: Some(Hold { after_episodes: 4 }),
             shard: Some(ShardOrigin {
                 index: 1,
                 count: 3,
@@ -402,12 +383,10 @@ mod tests {
     }
 
     #[test]
-    fn manifest_without_hold_omits_it() {
+    fn manifest_without_a_shard_omits_it() {
         let mut m = manifest();
-        m.hold = None;
         m.shard = None;
         let text = serde_json::to_string(&m).unwrap();
-        assert!(!text.contains("hold"), "{text}");
         assert!(!text.contains("shard"), "{text}");
         let back: RunManifest = serde_json::from_str(&text).unwrap();
         assert_eq!(back, m);

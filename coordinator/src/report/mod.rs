@@ -257,48 +257,5 @@ pub fn report_with(run_dir: &Path, opts: &ReportOptions) -> Result<ReportSummary
     })
 }
 
-/// Arguments of `pepper report`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct ReportArgs {
-    /// The run directory (`runs/<run-id>`), or a run id under `runs/`.
-    pub run: PathBuf,
-    /// No progress bar.
-    #[arg(long)]
-    pub quiet: bool,
-}
-
-/// Runs `pepper report`: writes the report and prints the page's path and any skipped figures.
-pub fn run(args: &ReportArgs) -> anyhow::Result<()> {
-    let dir = if args.run.is_dir() {
-        args.run.clone()
-    } else {
-        let under_runs = Path::new("runs").join(&args.run);
-        if under_runs.is_dir() {
-            under_runs
-        } else {
-            anyhow::bail!(
-                "{}: no such run directory (nor runs/{})",
-                args.run.display(),
-                args.run.display()
-            );
-        }
-    };
-    let opts = ReportOptions {
-        progress: !args.quiet,
-        ..ReportOptions::default()
-    };
-    let summary = report_with(&dir, &opts)?;
-    for s in &summary.skipped {
-        eprintln!("skipped {}: {}", s.name, s.reason);
-    }
-    println!(
-        "{} ({} figures, {} tables)",
-        summary.index.display(),
-        summary.figures.len(),
-        summary.tables.len()
-    );
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests;

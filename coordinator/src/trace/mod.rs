@@ -21,16 +21,6 @@ pub use chrome::{ChromeEvent, ChromeTrace, chrome_trace, write_chrome};
 pub use parse::{EventRecord, FileReport, Restarts, SpanRecord, Trace};
 pub use table::{ProcessStats, Report, summarize};
 
-/// Arguments of `pepper trace`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct TraceArgs {
-    /// The run directory (`runs/<id>`), or a run id under `runs/`.
-    pub run: PathBuf,
-    /// Also write the trace as Chrome trace-event JSON (open it in ui.perfetto.dev).
-    #[arg(long, value_name = "FILE")]
-    pub chrome: Option<PathBuf>,
-}
-
 /// Why a run's traces could not be read or exported.
 #[derive(Debug, thiserror::Error)]
 pub enum TraceError {
@@ -73,22 +63,6 @@ pub fn resolve_run_dir(run: &Path) -> PathBuf {
 pub fn load(run_dir: &Path) -> Result<(Trace, Restarts), TraceError> {
     let trace = Trace::read_dir(&run_dir.join("traces"))?;
     Ok((trace, Restarts::read(run_dir)))
-}
-
-/// Runs `pepper trace`: prints the table and, with `--chrome`, writes the export.
-pub fn run(args: &TraceArgs) -> anyhow::Result<()> {
-    let run_dir = resolve_run_dir(&args.run);
-    let (trace, restarts) = load(&run_dir)?;
-    let report = Report::new(run_dir, &trace, &restarts);
-    print!("{report}");
-    if let Some(path) = &args.chrome {
-        let events = write_chrome(&trace, path)?;
-        println!(
-            "wrote {events} trace events to {} (open in https://ui.perfetto.dev or chrome://tracing)",
-            path.display()
-        );
-    }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -345,7 +319,7 @@ mod tests {
     #[test]
     fn run_directory_errors_are_clear() {
         let dir = tempfile::tempdir().unwrap();
-        let err = run(&TraceArgs {
+        let err = crate::cmd::trace::run(&crate::cmd::trace::TraceArgs {
             run: dir.path().join("nope"),
             chrome: None,
         })

@@ -16,7 +16,6 @@
 //! `M` ensemble members, `E` embedding size. The flattened latent index is `v*K + k`. All batched
 //! buffers are row-major with the rollout index outermost (ensemble: member outermost).
 
-pub mod bench;
 pub mod burn_ref;
 pub mod conv;
 pub mod fast;

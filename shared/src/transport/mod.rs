@@ -27,7 +27,6 @@
 //! The sender checks what it sends as well (right role, valid content, size limit), so a bug is
 //! reported where it happens, as a [`TransportError`].
 
-pub mod bench;
 pub mod iceoryx2;
 pub mod in_process;
 
@@ -39,8 +38,6 @@ use crate::protocol::{
     ModelSnapshot, Preferences, ProtocolError, Role, SnapshotHeader, Status, Stop, validate_run_id,
 };
 use crate::wire::{self, WireError};
-
-pub use bench::{W3Options, W3Report, W3Transport, bench_w3};
 
 /// Largest number of actors a run may have (sizes the services' port counts).
 pub const MAX_ACTORS: u32 = 64;

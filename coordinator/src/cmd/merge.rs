@@ -31,8 +31,8 @@ use pepper_shared::config::ExperimentConfig;
 use pepper_shared::runtime::{CONFIG_FILE, MANIFEST_FILE, RunManifest, ShardOrigin, load_config};
 use serde::{Deserialize, Serialize};
 
+use crate::run::episodes_done;
 use crate::run::{read_records, summary_table};
-use crate::run_cmd::episodes_done;
 use crate::shard::short;
 
 /// Name of the merge record in a merged run directory.
@@ -339,7 +339,6 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
         .with_context(|| format!("writing {}", out.join(CONFIG_FILE).display()))?;
     let mut manifest = first.manifest.clone();
     manifest.run_id = format!("{}-{sweep_hash}-merged", sweep.name);
-    manifest.hold = None;
     manifest.shard = None;
     if !manifest.snapshot.is_absolute() {
         copy(
@@ -397,7 +396,6 @@ mod tests {
             actors: 1,
             snapshot: "model.snapshot".into(),
             model: ModelKind::Tabular,
-            hold: None,
             shard: Some(ShardOrigin {
                 index: shard.index,
                 count: shard.count,

@@ -4,7 +4,7 @@
 //! private copy, into a fresh buffer and into a recycled one) next to a plain memcpy and one
 //! CRC-32 pass.
 //!
-//! `cargo bench -p pepper-shared --bench wire`. The end-to-end numbers over both transports are
+//! `cargo bench -p pepper-coordinator --bench wire`. The end-to-end numbers over both transports are
 //! `pepper bench --workload W3`.
 
 use std::hint::black_box;

@@ -17,6 +17,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use burn::tensor::Device;
+use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use pepper_learner::collect::Episode;
 use pepper_learner::quality::{self, QualityReport};
@@ -24,6 +25,8 @@ use pepper_learner::train::{self, CurvePoint, Losses, Progress, TrainInputs};
 use pepper_shared::model::Snapshot;
 use pepper_shared::model::snapshot::write_atomic;
 use serde::{Deserialize, Serialize};
+
+use super::ConfigSource;
 
 /// Prints a line above the progress bar, or plainly when the bar is hidden (output is not a
 /// terminal), so logs of background runs keep every line.
@@ -227,9 +230,62 @@ impl PartialPaths {
     }
 }
 
+/// Arguments of `pepper train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The config and overlays (its `name`, `seed`, `[env]`, `[model]` and `[train]` matter).
+    #[command(flatten)]
+    pub source: ConfigSource,
+    /// Retrain even when the snapshot of this config exists.
+    #[arg(long)]
+    pub force: bool,
+    /// Continue a stopped training of this config from its last checkpoint (the `.partial.*`
+    /// files written every `train.log_every` updates); the final snapshot is the same as an
+    /// uninterrupted run's. Without a checkpoint, training starts from the beginning.
+    #[arg(long, conflicts_with = "actors")]
+    pub resume: bool,
+    /// Collect the training episodes on N actor processes and train in a learner process, over
+    /// iceoryx2 (the snapshot is the same as without).
+    #[arg(long, value_name = "N")]
+    pub actors: Option<u32>,
+}
+
+/// `pepper train`: trains the config's world model (in this process, or with `--actors` over
+/// collector processes and a training learner) unless its snapshot exists, and writes the
+/// quality report.
+pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
+    let cfg = args.source.load()?;
+    let inputs = crate::cmd::run::train_inputs(&cfg);
+    let dev = crate::model::device(cfg.runtime.backend).map_err(anyhow::Error::msg)?;
+    let backend = cfg.runtime.backend.name();
+    match args.actors {
+        Some(actors) => {
+            if snapshot_path(&inputs).exists() && !args.force {
+                // Reuse (and report on) the existing snapshot exactly as without --actors.
+                run_on(&inputs, false, &dev, backend).map(|_| ())
+            } else {
+                let path = crate::train_dist::run_distributed(&cfg, &inputs, actors, backend)?;
+                println!("snapshot {}", path.display());
+                Ok(())
+            }
+        }
+        None => run_with(
+            &inputs,
+            args.force,
+            &dev,
+            backend,
+            TrainHooks {
+                resume: args.resume,
+                ..Default::default()
+            },
+        )
+        .map(|_| ()),
+    }
+}
+
 /// Trains the world model of `inputs` on Flex unless its snapshot exists (or `force`); returns
 /// the snapshot path.
-pub fn run(inputs: &TrainInputs, force: bool) -> anyhow::Result<PathBuf> {
+pub fn train_or_reuse(inputs: &TrainInputs, force: bool) -> anyhow::Result<PathBuf> {
     run_on(inputs, force, &Device::flex(), "flex")
 }
 
@@ -254,7 +310,7 @@ pub struct TrainHooks<'a> {
     pub resume: bool,
 }
 
-/// [`run`] on `device` (`backend` names it in the summary).
+/// [`train_or_reuse`] on `device` (`backend` names it in the summary).
 pub fn run_on(
     inputs: &TrainInputs,
     force: bool,
@@ -530,7 +586,7 @@ mod tests {
     fn train_writes_snapshot_and_report_then_reuses_them() {
         let dir = tempfile::tempdir().unwrap();
         let inputs = tiny(dir.path());
-        let path = run(&inputs, false).unwrap();
+        let path = train_or_reuse(&inputs, false).unwrap();
         assert_eq!(path, snapshot_path(&inputs));
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
         assert_eq!(name, format!("tiny-{}.snapshot", inputs.hash8()));
@@ -549,13 +605,13 @@ mod tests {
         // Same config: the snapshot is reused, byte for byte.
         let before = std::fs::read(&path).unwrap();
         let modified = std::fs::metadata(&path).unwrap().modified().unwrap();
-        assert_eq!(run(&inputs, false).unwrap(), path);
+        assert_eq!(train_or_reuse(&inputs, false).unwrap(), path);
         assert_eq!(
             std::fs::metadata(&path).unwrap().modified().unwrap(),
             modified
         );
         // Forced: retrained deterministically, the same bytes again.
-        run(&inputs, true).unwrap();
+        train_or_reuse(&inputs, true).unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), before);
 
         // Another config gets another file; eval settings and out_dir do not change the name.
@@ -575,7 +631,7 @@ mod tests {
         inputs.train.steps = 30;
         inputs.train.threads = 2;
         inputs.train.eval.figures = false;
-        let path = run(&inputs, false).unwrap();
+        let path = train_or_reuse(&inputs, false).unwrap();
         let want = std::fs::read(&path).unwrap();
         std::fs::remove_file(&path).unwrap();
         let mut crash = |step: u64, _: &[u8], _: bool| -> anyhow::Result<()> {
@@ -612,7 +668,7 @@ mod tests {
         let mut inputs = tiny(dir.path());
         inputs.train.steps = 30;
         inputs.train.eval.figures = false;
-        let path = run(&inputs, false).unwrap();
+        let path = train_or_reuse(&inputs, false).unwrap();
         let want = std::fs::read(&path).unwrap();
         std::fs::remove_file(&path).unwrap();
         let partial = PartialPaths::of(&prefix(&inputs));

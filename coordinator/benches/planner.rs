@@ -1,15 +1,16 @@
 //! Criterion benchmark of W1 (DESIGN section 11): one planner decision at FrozenLake paper scale
 //! (N = 256, H = 15) with the fast inference and with the burn reference, per objective.
 //!
-//! `cargo bench -p pepper-shared --bench planner` (release profile). The same workload as a plain
-//! function, with sgemm at the planner's shapes, is `pepper_shared::infer::bench::bench_w1`.
+//! `cargo bench -p pepper-coordinator --bench planner` (release profile). The same workload as a plain
+//! function, with sgemm at the planner's shapes, is `pepper_coordinator::bench::planner::bench_w1`.
 
 use burn::tensor::Device;
 use criterion::{Criterion, criterion_group, criterion_main};
+use pepper_coordinator::bench::planner as bench;
 use pepper_shared::efe::{Objective, Planner, PlannerConfig, PrefSample};
 use pepper_shared::infer::burn_ref::BurnModel;
 use pepper_shared::infer::fast::FastModel;
-use pepper_shared::infer::{Belief, Dims, Imagination, bench};
+use pepper_shared::infer::{Belief, Dims, Imagination};
 use pepper_shared::rng::{Purpose, stream};
 
 fn prefs(objective: Objective, dims: &Dims) -> PrefSample {

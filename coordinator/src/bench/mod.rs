@@ -1,4 +1,10 @@
-//! `pepper bench`: the fixed benchmark workloads W1 to W5 (DESIGN section 11).
+//! The fixed benchmark workloads W1 to W5 (DESIGN section 11), run by `pepper bench`
+//! ([`crate::cmd::bench`]).
+//!
+//! # Layout
+//! - here: the workloads' runners, the samples, summaries, targets and the table;
+//! - [`planner`]: W1, one planner decision at FrozenLake paper scale, and sgemm at its shapes;
+//! - [`transport`]: W3, IPC latency and snapshot throughput on both transports.
 //!
 //! Every workload runs `--reps` times; each repetition yields a set of named samples, and each
 //! sample is reported as the median with the spread (min..max) over repetitions. Every figure
@@ -6,9 +12,9 @@
 //! against burn's forward and against sgemm at the same shapes, iceoryx2 against memcpy and
 //! against the in-process transport, 2 actors against 1), so machine load moves both sides.
 //!
-//! - W1 planner decision at FrozenLake paper scale ([`pepper_shared::infer::bench::bench_w1`]);
+//! - W1 planner decision at FrozenLake paper scale ([`crate::bench::planner::bench_w1`]);
 //! - W2 environments: FrozenLake 16x16 steps/s at K = 1, TileWorld frames/s at 32x32;
-//! - W3 IPC ([`pepper_shared::transport::bench::bench_w3`]) on both transports, the snapshot at
+//! - W3 IPC ([`transport::bench_w3`]) on both transports, the snapshot at
 //!   the encoded size of the paper-scale FrozenLake model;
 //! - W4 end to end: one fixed small sweep ([`W4_CONFIG`], a seeded untrained model) on 1 and 2
 //!   actors, in-process ([`run_in_process`]) and over iceoryx2 ([`run_processes`]), plus peak
@@ -16,56 +22,35 @@
 //!   paper-scale FrozenLake run over iceoryx2 (one short episode);
 //! - W5 ELBO updates/s at batch 16 x 50 on the paper-scale FrozenLake model.
 
+pub mod planner;
+pub mod transport;
+
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use crate::bench::planner::{W1Config, bench_w1, w1_model};
 use anyhow::Context;
 use burn::tensor::Device;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::{EnvConfig, EnvKind, Environment, FrozenLake, TileWorld};
-use pepper_shared::infer::bench::{W1Config, bench_w1, w1_model};
 use pepper_shared::infer::kernels::Threads;
 use pepper_shared::metrics::quantiles::median;
 use pepper_shared::model::{Rssm, Snapshot};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::rng::{Purpose, stream};
 use pepper_shared::runtime::{CONFIG_FILE, ModelKind, RunManifest};
-use pepper_shared::transport::bench::{W3Options, W3Transport, bench_w3};
 use rand::Rng;
 use serde::Serialize;
+use transport::{W3Options, W3Transport, bench_w3};
 
 use crate::model::{load_planning_model, pref_dims};
 use crate::run::{InProcessOptions, RunStats, run_in_process};
 use crate::supervise::run_processes;
 use pepper_shared::model::input_dims;
-
-/// Arguments of `pepper bench`.
-#[derive(Debug, Clone, clap::Args)]
-pub struct BenchArgs {
-    /// Workloads to run (repeatable; default: all).
-    #[arg(long = "workload", value_enum, ignore_case = true)]
-    pub workloads: Vec<Workload>,
-    /// Repetitions of each workload (the table shows the median and min..max over them).
-    #[arg(long, default_value_t = 3)]
-    pub reps: usize,
-    /// Also write every sample, summary and target as JSON to this file.
-    #[arg(long, value_name = "FILE")]
-    pub json: Option<PathBuf>,
-    /// Smaller workloads (fewer decisions, round trips and episodes) for a fast check.
-    #[arg(long)]
-    pub quick: bool,
-    /// No progress bar.
-    #[arg(long)]
-    pub quiet: bool,
-    /// Keep the W4 run directories (traces for `pepper trace`) in DIR, which must not exist;
-    /// default: a temporary directory removed at the end.
-    #[arg(long, value_name = "DIR")]
-    pub keep: Option<PathBuf>,
-}
 
 /// The workloads of DESIGN section 11.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize, clap::ValueEnum)]
@@ -180,14 +165,14 @@ pub struct BenchReport {
 }
 
 /// Collects the samples of one repetition of one workload.
-struct Rep<'a> {
-    workload: Workload,
-    rep: usize,
-    out: &'a mut Vec<Sample>,
+pub(crate) struct Rep<'a> {
+    pub(crate) workload: Workload,
+    pub(crate) rep: usize,
+    pub(crate) out: &'a mut Vec<Sample>,
 }
 
 impl Rep<'_> {
-    fn push(&mut self, metric: impl Into<String>, unit: &str, value: f64) {
+    pub(crate) fn push(&mut self, metric: impl Into<String>, unit: &str, value: f64) {
         let metric = metric.into();
         tracing::info!(workload = ?self.workload, rep = self.rep, metric = %metric, unit, value, "bench sample");
         self.out.push(Sample {
@@ -200,127 +185,15 @@ impl Rep<'_> {
     }
 }
 
-/// `pepper bench`: runs the workloads, prints the table and the targets, writes the JSON.
-pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
-    if args.reps == 0 || args.reps > 1000 {
-        anyhow::bail!("--reps {}: allowed 1 to 1000", args.reps);
-    }
-    let mut workloads = if args.workloads.is_empty() {
-        Workload::ALL.to_vec()
-    } else {
-        args.workloads.clone()
-    };
-    workloads.sort();
-    workloads.dedup();
-    let work = WorkDir::create(args.keep.as_deref())?;
-    let load_start = loadavg();
-    let bar = if args.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new((workloads.len() * args.reps) as u64)
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:32} {pos}/{len}  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let mut samples = Vec::new();
-    for &w in &workloads {
-        for rep in 0..args.reps {
-            bar.set_message(format!("{w:?} rep {}/{}", rep + 1, args.reps));
-            tracing::info!(workload = ?w, rep, "bench workload start");
-            let mut r = Rep {
-                workload: w,
-                rep,
-                out: &mut samples,
-            };
-            let ctx = Ctx {
-                quick: args.quick,
-                rep,
-                work: &work.path,
-                bar: &bar,
-            };
-            match w {
-                Workload::W1 => w1(&ctx, &mut r),
-                Workload::W2 => w2(&ctx, &mut r),
-                Workload::W3 => w3(&ctx, &mut r),
-                Workload::W4 => w4(&ctx, &mut r),
-                Workload::W5 => w5(&ctx, &mut r),
-            }
-            .with_context(|| format!("workload {w:?}"))?;
-            bar.inc(1);
-        }
-    }
-    bar.finish_and_clear();
-    let summaries = summarise(&samples);
-    let targets = targets(&summaries);
-    let report = BenchReport {
-        machine: MachineInfo {
-            cpu: cpu_model(),
-            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-            load_start,
-            load_end: loadavg(),
-        },
-        reps: args.reps,
-        quick: args.quick,
-        samples,
-        summaries,
-        targets,
-    };
-    print!("{}", table(&report));
-    if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&report).context("encoding the report")?;
-        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
-        println!("json: {}", path.display());
-    }
-    Ok(())
-}
-
 /// What a workload needs besides its samples.
-struct Ctx<'a> {
-    quick: bool,
-    rep: usize,
-    work: &'a Path,
-    bar: &'a ProgressBar,
+pub(crate) struct Ctx<'a> {
+    pub(crate) quick: bool,
+    pub(crate) rep: usize,
+    pub(crate) work: &'a Path,
+    pub(crate) bar: &'a ProgressBar,
 }
 
-/// The scratch directory of this run: a temporary one removed at the end, or a kept one.
-struct WorkDir {
-    path: PathBuf,
-    keep: bool,
-}
-
-impl WorkDir {
-    fn create(keep: Option<&Path>) -> anyhow::Result<Self> {
-        let (path, kept) = match keep {
-            Some(p) => {
-                if p.exists() {
-                    anyhow::bail!("--keep {}: already exists", p.display());
-                }
-                (p.to_path_buf(), true)
-            }
-            None => (
-                std::env::temp_dir().join(format!("pepper-bench-{}", std::process::id())),
-                false,
-            ),
-        };
-        if !kept && path.exists() {
-            std::fs::remove_dir_all(&path)
-                .with_context(|| format!("clearing {}", path.display()))?;
-        }
-        std::fs::create_dir_all(&path).with_context(|| format!("creating {}", path.display()))?;
-        Ok(Self { path, keep: kept })
-    }
-}
-
-impl Drop for WorkDir {
-    fn drop(&mut self) {
-        if !self.keep {
-            let _ = std::fs::remove_dir_all(&self.path);
-        }
-    }
-}
-
-fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     let cfg = W1Config {
         decisions: if ctx.quick { 2 } else { 5 },
         burn_decisions: if ctx.quick { 1 } else { 2 },
@@ -332,7 +205,7 @@ fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     // The shipped 16x16 model's sizes, right after the paper's: its decision time over the
     // paper dims' (target <= 1/4).
     let chosen = bench_w1(&W1Config {
-        model: pepper_shared::infer::bench::chosen_frozen_lake_model(),
+        model: crate::bench::planner::chosen_frozen_lake_model(),
         burn_decisions: 0,
         ..cfg.clone()
     })?;
@@ -398,7 +271,7 @@ fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn w2(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+pub(crate) fn w2(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     let lake_steps = if ctx.quick { 20_000 } else { 200_000 };
     let cfg = EnvConfig {
         volatility_every: 1,
@@ -443,7 +316,7 @@ fn paper_snapshot_bytes() -> anyhow::Result<usize> {
     Ok(Snapshot::encode(&rssm, &cfg, input)?.len())
 }
 
-fn w3(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+pub(crate) fn w3(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     let snapshot_bytes = if ctx.quick {
         4 << 20
     } else {
@@ -722,7 +595,6 @@ fn run_iceoryx2(
         actors,
         snapshot: snapshot.to_path_buf(),
         model: ModelKind::Snapshot,
-        hold: None,
         shard: None,
     };
     let prefix = format!("pepper_{run_id}_");
@@ -775,7 +647,7 @@ fn run_threads(
     run_in_process(cfg, &dir, name, snapshot.clone(), dims, &factory, opts)
 }
 
-fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+pub(crate) fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     let overlays: Vec<String> = if ctx.quick {
         vec!["agent.episodes=2".into()]
     } else {
@@ -884,7 +756,7 @@ fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+pub(crate) fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     use pepper_learner::collect::{Replay, collect};
     use pepper_learner::train::Trainer;
     use pepper_shared::model::{ModelConfig, TrainConfig};
@@ -1103,13 +975,13 @@ pub fn table(report: &BenchReport) -> String {
     s
 }
 
-fn loadavg() -> String {
+pub(crate) fn loadavg() -> String {
     std::fs::read_to_string("/proc/loadavg")
         .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
         .unwrap_or_else(|_| "unknown".into())
 }
 
-fn cpu_model() -> String {
+pub(crate) fn cpu_model() -> String {
     std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|s| {
@@ -1130,10 +1002,10 @@ mod tests {
             let path = Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("../configs")
                 .join(name);
-            let inputs = crate::train_cmd::load_inputs(&path).unwrap();
+            let inputs = crate::cmd::train::load_inputs(&path).unwrap();
             assert_eq!(
                 inputs.model,
-                pepper_shared::infer::bench::chosen_frozen_lake_model(),
+                crate::bench::planner::chosen_frozen_lake_model(),
                 "{name}"
             );
         }

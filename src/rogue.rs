@@ -1,4 +1,4 @@
-//! A hostile process for the end-to-end tests: `pepper __rogue --run-dir DIR --case X`.
+//! A hostile process for the end-to-end tests: `pepper-testkit rogue --run-dir DIR --case X`.
 //!
 //! It joins a running run with an iceoryx2 node of its own (not through Pepper's transport, so
 //! nothing it sends is checked on the way out), publishes forged or corrupt messages on the run's

@@ -6,20 +6,20 @@
 //! imagined transitions per second (`N*H` per decision); and the machine's sgemm rate at the
 //! matrix shapes of one imagined step, so the planner's matrix work can be put against it.
 //!
-//! [`bench_w1`] is a plain function (the `pepper bench` command and a criterion bench call it);
+//! [`bench_w1`] is a plain function (the `pepper bench` command calls it; `coordinator/benches/planner.rs` times the same decision under criterion);
 //! timings are wall-clock, so they belong in reports, never in test assertions.
 
 use std::time::Instant;
 
 use burn::tensor::Device;
 
-use super::burn_ref::BurnModel;
-use super::fast::{FastError, FastModel};
-use super::kernels::{Threads, matmul};
-use super::{Belief, Dims, Imagination, Needs};
-use crate::efe::{Objective, PlanError, Planner, PlannerConfig, PrefSample};
-use crate::model::{EncoderKind, InputDims, ModelConfig, ModelError, Rssm};
-use crate::rng::{Purpose, stream};
+use pepper_shared::efe::{Objective, PlanError, Planner, PlannerConfig, PrefSample};
+use pepper_shared::infer::burn_ref::BurnModel;
+use pepper_shared::infer::fast::{FastError, FastModel};
+use pepper_shared::infer::kernels::{Threads, matmul};
+use pepper_shared::infer::{Belief, Dims, Imagination, Needs};
+use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, ModelError, Rssm};
+use pepper_shared::rng::{Purpose, stream};
 
 /// What W1 runs.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -73,7 +73,7 @@ pub enum BenchError {
     Plan(#[from] PlanError),
     /// The planner config is invalid.
     #[error("planner config: {0}")]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] pepper_shared::config::ConfigError),
 }
 
 /// Timing of one (model, threads, objective).
@@ -491,7 +491,7 @@ mod tests {
     use super::*;
 
     /// W1 at full size; run by hand:
-    /// `pepper_shared-<hash> --ignored --nocapture infer::bench::tests::w1`.
+    /// `cargo test -p pepper-coordinator --lib -- --ignored --nocapture bench::planner::tests::w1`.
     #[test]
     #[ignore]
     fn w1() {

@@ -16,14 +16,14 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::iceoryx2::Iceoryx2Transport;
-use super::in_process::InProcessTransport;
-use super::{Endpoint, Incoming, Transport, TransportError, TransportSettings};
-use crate::protocol::{
+use pepper_shared::protocol::{
     EpisodeHistory, EpisodeSummary, Message, ModelSnapshot, PREF_KIND_STATE, Preferences, Role,
     StepRecord,
 };
-use crate::wire;
+use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
+use pepper_shared::transport::in_process::InProcessTransport;
+use pepper_shared::transport::{Endpoint, Incoming, Transport, TransportError, TransportSettings};
+use pepper_shared::wire;
 
 /// Which transport W3 measures.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -251,7 +251,7 @@ fn micros(d: Duration) -> f64 {
 
 /// Nearest-rank quantile `q` of ascending `v` (NaN when empty).
 fn quantile(v: &[f64], q: f64) -> f64 {
-    crate::metrics::quantiles::nearest_rank(v, q).unwrap_or(f64::NAN)
+    pepper_shared::metrics::quantiles::nearest_rank(v, q).unwrap_or(f64::NAN)
 }
 
 fn sorted(mut v: Vec<f64>) -> Vec<f64> {
@@ -387,7 +387,7 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
             .collect(),
     );
 
-    let ids = crate::protocol::KnownIds::new(1, 1);
+    let ids = pepper_shared::protocol::KnownIds::new(1, 1);
     let codec = |msg: &Message| -> Result<f64, TransportError> {
         let mut v = Vec::with_capacity(opts.round_trips.max(1));
         for _ in 0..opts.round_trips.max(1) {
