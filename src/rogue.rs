@@ -29,13 +29,13 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use pepper_learner::store::PreferenceStore;
 use pepper_shared::protocol::{
     Assignment, Channel, Counters, EpisodeHistory, EpisodeSummary, Heartbeat, Message,
     PREF_KIND_REWARD, Preferences, Role, RoleState, SnapshotHeader, StepRecord, event_service_name,
     service_name,
 };
-use pepper_shared::runtime::{RunManifest, load_config};
+use pepper_shared::rundir::read_config;
+use pepper_shared::runtime::RunManifest;
 use pepper_shared::transport::TransportSettings;
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 use pepper_shared::wire;
@@ -343,7 +343,7 @@ fn encode(msg: &Message) -> anyhow::Result<Vec<u8>> {
 /// An agent with at least one applied episode (its records file has a line), if any.
 fn applied_agent(run_dir: &Path, agents: u32) -> Option<u32> {
     (0..agents).find(|&a| {
-        std::fs::read_to_string(PreferenceStore::records_path(run_dir, a))
+        std::fs::read_to_string(pepper_shared::rundir::records_file(run_dir, a))
             .is_ok_and(|t| t.lines().next().is_some())
     })
 }
@@ -355,7 +355,7 @@ pub fn run_rogue(
     timeout: Duration,
 ) -> anyhow::Result<RogueReport> {
     let deadline = Instant::now() + timeout;
-    let cfg = load_config(run_dir)?;
+    let cfg = read_config(run_dir)?;
     let manifest = RunManifest::read(run_dir)?;
     let run_id = manifest.run_id.as_str();
     let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;

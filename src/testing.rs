@@ -13,7 +13,7 @@ use pepper_actor::model::planning_model;
 use pepper_coordinator::run::{InProcessOptions, create_run_dir, read_records, run_in_process};
 use pepper_coordinator::supervise::RuntimeReport;
 use pepper_learner::process::pref_dims;
-use pepper_learner::store::{EpisodeRecord, EpisodeTiming, PreferenceStore};
+use pepper_learner::store::{EpisodeRecord, EpisodeTiming};
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::ModelSnapshot;
@@ -719,7 +719,7 @@ pub fn timings(
 ) -> Result<BTreeMap<u32, Vec<EpisodeTiming>>, String> {
     let mut out = BTreeMap::new();
     for spec in cfg.agents() {
-        let path = PreferenceStore::timings_path(dir, spec.id);
+        let path = pepper_shared::rundir::timings_file(dir, spec.id);
         let text =
             std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
         let mut lines = Vec::new();

@@ -13,7 +13,8 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Parser;
 use pepper_shared::protocol::{ModelSnapshot, Role};
-use pepper_shared::runtime::{Cancel, CancellableEndpoint, RunManifest, load_config, trace_path};
+use pepper_shared::rundir::{read_config, role_trace};
+use pepper_shared::runtime::{Cancel, CancellableEndpoint, RunManifest};
 use pepper_shared::telemetry;
 use pepper_shared::transport::TransportSettings;
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
@@ -54,7 +55,7 @@ pub fn resend_interval(heartbeat: Duration) -> Duration {
 /// `interrupted`.
 pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
     let dir = &args.run_dir;
-    let cfg = load_config(dir)?;
+    let cfg = read_config(dir)?;
     let manifest = RunManifest::read(dir)?;
     if args.index >= manifest.actors {
         bail!(
@@ -64,7 +65,7 @@ pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
         );
     }
     let role = Role::Actor(args.index);
-    telemetry::init(Some(&trace_path(dir, role)))?;
+    telemetry::init(Some(&role_trace(dir, role)))?;
     pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
     let cancel = Cancel::on_signals()?;

@@ -10,6 +10,8 @@
 
 use std::collections::BTreeMap;
 use std::io::Write;
+
+use pepper_shared::rundir::LOCK_FILE;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
@@ -17,7 +19,7 @@ use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use pepper_actor::role::{ActorOptions, ModelFactory, run_actor};
 use pepper_learner::role::{LearnerOptions, run_learner};
-use pepper_learner::store::{EpisodeRecord, PrefDims, PreferenceStore};
+use pepper_learner::store::{EpisodeRecord, PrefDims};
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::protocol::{
     Assignment, Message, ModelSnapshot, Role, RoleState, StatusEvent, Stop, StopReason,
@@ -54,15 +56,7 @@ pub fn create_run_dir(
     run_id: &str,
 ) -> anyhow::Result<PathBuf> {
     let dir = runs_dir.join(run_id);
-    if dir.exists() {
-        bail!("run directory {} already exists", dir.display());
-    }
-    for sub in ["traces", "agents", "checkpoints"] {
-        std::fs::create_dir_all(dir.join(sub))
-            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
-    }
-    std::fs::write(dir.join("config.toml"), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
+    pepper_shared::rundir::create(&dir, cfg)?;
     Ok(dir)
 }
 
@@ -320,7 +314,7 @@ pub fn read_records(
 ) -> anyhow::Result<BTreeMap<u32, Vec<EpisodeRecord>>> {
     let mut out = BTreeMap::new();
     for spec in cfg.agents() {
-        let path = PreferenceStore::records_path(run_dir, spec.id);
+        let path = pepper_shared::rundir::records_file(run_dir, spec.id);
         let text = std::fs::read_to_string(&path)
             .with_context(|| format!("reading {}", path.display()))?;
         let mut recs = Vec::new();
@@ -403,7 +397,7 @@ pub fn episodes_done(dir: &Path, cfg: &ExperimentConfig) -> u64 {
     cfg.agents()
         .iter()
         .map(|spec| {
-            let path = pepper_learner::store::PreferenceStore::records_path(dir, spec.id);
+            let path = pepper_shared::rundir::records_file(dir, spec.id);
             std::fs::read_to_string(path)
                 .map(|t| t.lines().filter(|l| !l.trim().is_empty()).count() as u64)
                 .unwrap_or(0)
@@ -422,9 +416,6 @@ pub struct RunLock {
     path: PathBuf,
     file: std::fs::File,
 }
-
-/// File name of [`RunLock`].
-pub const LOCK_FILE: &str = "coordinator.lock";
 
 impl RunLock {
     /// Takes the lock of `dir`, or fails naming the process that holds it.
@@ -537,7 +528,7 @@ mod tests {
         let tmp = tempfile::tempdir().expect("tempdir");
         assert_eq!(episodes_done(tmp.path(), &cfg), 0);
         let specs = cfg.agents();
-        let p0 = pepper_learner::store::PreferenceStore::records_path(tmp.path(), specs[0].id);
+        let p0 = pepper_shared::rundir::records_file(tmp.path(), specs[0].id);
         std::fs::create_dir_all(p0.parent().expect("parent")).expect("mkdir");
         std::fs::write(&p0, "{}\n{}\n").expect("write");
         assert_eq!(episodes_done(tmp.path(), &cfg), 2);

@@ -21,7 +21,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use pepper_shared::config::{ExperimentConfig, Shard};
-use pepper_shared::runtime::{CONFIG_FILE, RunManifest, ShardOrigin, load_config};
+use pepper_shared::rundir::{CONFIG_FILE, read_config};
+use pepper_shared::runtime::{RunManifest, ShardOrigin};
 
 use crate::cmd::run::{check_actors, resolve_snapshot};
 use crate::cmd::sweep::{SweepArgs, new_sweep_manifest, prepare_resume, sweep_overlays};
@@ -110,7 +111,7 @@ pub fn prepare(
             );
         }
         let own =
-            load_config(&dir).with_context(|| format!("shard directory {}", dir.display()))?;
+            read_config(&dir).with_context(|| format!("shard directory {}", dir.display()))?;
         if own != cfg {
             bail!(
                 "{}/{CONFIG_FILE} differs from this shard's config; give another --run-dir",
@@ -153,12 +154,8 @@ pub fn prepare(
     }
     let actors = check_actors(args.actors.unwrap_or_else(|| default_actors(&cfg)))?;
     let snapshot = resolve_snapshot(&cfg, args.model)?;
-    for sub in ["traces", "agents", "checkpoints"] {
-        std::fs::create_dir_all(dir.join(sub))
-            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
-    }
-    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    pepper_shared::rundir::create_folders(&dir)?;
+    pepper_shared::rundir::write_config(&dir, &cfg)?;
     let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
     let mut manifest = new_sweep_manifest(args, &dir, run_id, actors, snapshot)?;
     manifest.shard = Some(ShardOrigin {

@@ -23,7 +23,8 @@ use std::process::Command;
 
 use anyhow::{Context, bail};
 use pepper_shared::config::ExperimentConfig;
-use pepper_shared::runtime::{CONFIG_FILE, ModelKind};
+use pepper_shared::rundir::CONFIG_FILE;
+use pepper_shared::runtime::ModelKind;
 use serde::{Deserialize, Serialize};
 
 use crate::cmd::sweep::{SweepArgs, sweep_overlays};
@@ -460,15 +461,13 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         .with_context(|| format!("creating {}", slurm_dir.join("logs").display()))?;
     std::fs::create_dir_all(dir.join("shards"))
         .with_context(|| format!("creating {}", dir.join("shards").display()))?;
-    std::fs::create_dir_all(dir.join("traces"))
-        .with_context(|| format!("creating {}", dir.join("traces").display()))?;
-    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    pepper_shared::rundir::create_folders(&dir)?;
+    pepper_shared::rundir::write_config(&dir, &cfg)?;
     for s in &scripts {
         let path = slurm_dir.join(s.name);
         std::fs::write(&path, &s.text).with_context(|| format!("writing {}", path.display()))?;
     }
-    pepper_shared::telemetry::init(Some(&dir.join("traces").join("submit.jsonl")))?;
+    pepper_shared::telemetry::init(Some(&pepper_shared::rundir::trace_file(&dir, "submit")))?;
     let mut submitted: Vec<String> = Vec::new();
     let result = (|| -> anyhow::Result<Jobs> {
         let prepare = submit(&slurm_dir.join("prepare.sbatch"), None)?;
@@ -542,7 +541,9 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     );
     println!(
         "results: {} once job {} ends",
-        dir.join("report").join("index.html").display(),
+        dir.join(pepper_shared::rundir::REPORT_DIR)
+            .join("index.html")
+            .display(),
         jobs.merge
     );
     println!("run directory: {}", dir.display());

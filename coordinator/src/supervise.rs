@@ -38,7 +38,8 @@ use anyhow::{Context, bail};
 use indicatif::ProgressBar;
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::protocol::{Assignment, Counters, Message, Role, Stop, StopReason};
-use pepper_shared::runtime::{Cancel, RUNTIME_FILE, stderr_path};
+use pepper_shared::rundir::{RUNTIME_FILE, role_stderr};
+use pepper_shared::runtime::Cancel;
 pub use pepper_shared::runtime::{ModelKind, RunManifest};
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 use pepper_shared::transport::{Endpoint, Incoming, TransportSettings};
@@ -308,7 +309,7 @@ impl Supervisor<'_> {
     /// Starts the process of slot `idx`.
     fn spawn(&mut self, idx: usize) -> anyhow::Result<()> {
         let slot = &mut self.slots[idx];
-        let log_path = stderr_path(&self.run_dir, slot.role);
+        let log_path = role_stderr(&self.run_dir, slot.role);
         let log = OpenOptions::new()
             .create(true)
             .append(true)
@@ -446,7 +447,7 @@ impl Supervisor<'_> {
         self.dirty = true;
         tracing::warn!(%role, pid, how = %how, restarts = slot.restarts, "process ended");
         if slot.restarts >= self.opts.max_restarts {
-            let last = last_line(&stderr_path(&self.run_dir, role))
+            let last = last_line(&role_stderr(&self.run_dir, role))
                 .map(|l| format!("; its last words: {l}"))
                 .unwrap_or_default();
             bail!(
@@ -590,7 +591,7 @@ pub fn run_processes_with(
     let run_dir = run_dir
         .canonicalize()
         .with_context(|| format!("run directory {}", run_dir.display()))?;
-    std::fs::create_dir_all(run_dir.join("traces")).context("creating traces/")?;
+    pepper_shared::rundir::create_folders(&run_dir)?;
     manifest.write(&run_dir)?;
     let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
     let transport = Iceoryx2Transport::new(TransportSettings::new(

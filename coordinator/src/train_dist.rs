@@ -40,9 +40,8 @@ use pepper_shared::protocol::{
     Assignment, CollectedEpisode, Counters, Message, ModelSnapshot, Role, Status, StatusEvent,
     Stop, StopReason,
 };
-use pepper_shared::runtime::{
-    Cancel, CancellableEndpoint, ModelKind, RunManifest, load_config, stderr_path, trace_path,
-};
+use pepper_shared::rundir::{read_config, role_stderr, role_trace};
+use pepper_shared::runtime::{Cancel, CancellableEndpoint, ModelKind, RunManifest};
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 use pepper_shared::transport::{Endpoint, Incoming, MAX_AGENTS, TransportSettings};
 
@@ -129,13 +128,7 @@ pub fn run_distributed(
         .collect::<String>();
     let settings = transport_settings(&run_id, inputs, actors)?;
     let dir = cfg.runtime.runs_dir.join(&run_id);
-    if dir.exists() {
-        bail!("run directory {} already exists", dir.display());
-    }
-    std::fs::create_dir_all(dir.join("traces"))
-        .with_context(|| format!("creating {}", dir.join("traces").display()))?;
-    std::fs::write(dir.join("config.toml"), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join("config.toml").display()))?;
+    pepper_shared::rundir::create(&dir, cfg)?;
     let manifest = RunManifest {
         run_id: run_id.clone(),
         actors,
@@ -148,7 +141,7 @@ pub fn run_distributed(
     let dir = dir
         .canonicalize()
         .with_context(|| format!("run directory {}", dir.display()))?;
-    pepper_shared::telemetry::init(Some(&trace_path(&dir, Role::Coordinator)))?;
+    pepper_shared::telemetry::init(Some(&role_trace(&dir, Role::Coordinator)))?;
     pepper_shared::runtime::init_iceoryx2_logging();
     println!(
         "distributed training {run_id}: {} episodes collected by {actors} actor process{}, \
@@ -223,7 +216,7 @@ fn spawn(program: &Path, dir: &Path, role: Role, backend: &str) -> anyhow::Resul
                 .stderr(Stdio::inherit());
         }
         Role::Actor(i) => {
-            let path = stderr_path(dir, role);
+            let path = role_stderr(dir, role);
             let log = std::fs::File::create(&path)
                 .with_context(|| format!("creating {}", path.display()))?;
             let log2 = log.try_clone().context("duplicating a log file")?;
@@ -389,10 +382,10 @@ fn open_role(
     CancellableEndpoint<impl Endpoint>,
     Cancel,
 )> {
-    let cfg = load_config(dir)?;
+    let cfg = read_config(dir)?;
     let manifest = RunManifest::read(dir)?;
     let inputs = crate::cmd::run::train_inputs(&cfg);
-    pepper_shared::telemetry::init(Some(&trace_path(dir, role)))?;
+    pepper_shared::telemetry::init(Some(&role_trace(dir, role)))?;
     pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
     let cancel = Cancel::on_signals()?;
@@ -484,7 +477,7 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
     let dir = &args.run_dir;
     let role = Role::Learner;
     let (_cfg, inputs, mut endpoint, cancel) = open_role(dir, role)?;
-    let device = crate::model::device(args.backend).map_err(anyhow::Error::msg)?;
+    let device = pepper_actor::model::device(args.backend).map_err(anyhow::Error::msg)?;
     tracing::info!(pid = std::process::id(), "training learner started");
     // Its subscriber exists now: the coordinator starts the collection rounds.
     endpoint.send(&status(role, StatusEvent::Ready, Counters::default()))?;

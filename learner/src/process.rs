@@ -19,9 +19,8 @@ use pepper_shared::env::env_spec;
 use pepper_shared::infer::Imagination;
 use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::Role;
-use pepper_shared::runtime::{
-    Cancel, CancellableEndpoint, ModelKind, RunManifest, load_config, trace_path,
-};
+use pepper_shared::rundir::{read_config, role_trace};
+use pepper_shared::runtime::{Cancel, CancellableEndpoint, ModelKind, RunManifest};
 use pepper_shared::telemetry;
 use pepper_shared::transport::iceoryx2::{Iceoryx2Endpoint, Iceoryx2Transport};
 use pepper_shared::transport::{Endpoint, TransportSettings};
@@ -89,9 +88,9 @@ pub fn run_process_with<W: Endpoint>(
     wrap: impl FnOnce(LearnerEndpoint, &Path) -> W,
 ) -> anyhow::Result<LearnerOutcome> {
     let dir: &Path = &args.run_dir;
-    let cfg = load_config(dir)?;
+    let cfg = read_config(dir)?;
     let manifest = RunManifest::read(dir)?;
-    telemetry::init(Some(&trace_path(dir, Role::Learner)))?;
+    telemetry::init(Some(&role_trace(dir, Role::Learner)))?;
     pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
     let cancel = Cancel::on_signals()?;

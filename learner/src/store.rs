@@ -83,6 +83,9 @@ pub enum StoreError {
     /// Preference maths refused the counts.
     #[error(transparent)]
     Prefs(#[from] prefs::PrefsError),
+    /// The run directory's folders could not be created.
+    #[error(transparent)]
+    RunDir(#[from] pepper_shared::rundir::RunDirError),
     /// Reading or writing the run directory failed.
     #[error("{path}: {source}")]
     Io {
@@ -231,10 +234,7 @@ impl PreferenceStore {
             agents.insert(spec.id, ck);
         }
         if let Some(d) = dir {
-            for sub in [AGENTS_DIR, TIMINGS_DIR, "checkpoints"] {
-                let p = d.join(sub);
-                fs::create_dir_all(&p).map_err(|source| StoreError::Io { path: p, source })?;
-            }
+            pepper_shared::rundir::create_folders(d)?;
         }
         Ok(Self {
             agents,
@@ -244,32 +244,16 @@ impl PreferenceStore {
         })
     }
 
-    fn checkpoint_path(dir: &Path, agent: u32) -> PathBuf {
-        dir.join("checkpoints")
-            .join(format!("agent-{agent:05}.json"))
-    }
-
-    /// The records file of one agent (`agents/agent-<id:05>.jsonl`).
-    pub fn records_path(dir: &Path, agent: u32) -> PathBuf {
-        dir.join(AGENTS_DIR).join(format!("agent-{agent:05}.jsonl"))
-    }
-
-    /// The timings file of one agent (`timings/agent-<id:05>.jsonl`), see [`EpisodeTiming`].
-    pub fn timings_path(dir: &Path, agent: u32) -> PathBuf {
-        dir.join(TIMINGS_DIR)
-            .join(format!("agent-{agent:05}.jsonl"))
-    }
-
     fn restore(dir: &Path, spec: &AgentSpec) -> Result<Option<AgentCheckpoint>, StoreError> {
-        let path = Self::checkpoint_path(dir, spec.id);
+        let path = pepper_shared::rundir::checkpoint_file(dir, spec.id);
         let text = match fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 // No checkpoint: no episode of this agent was confirmed, so any record or timing
                 // lines (written just before a crash) are unconfirmed and dropped.
                 for p in [
-                    Self::records_path(dir, spec.id),
-                    Self::timings_path(dir, spec.id),
+                    pepper_shared::rundir::records_file(dir, spec.id),
+                    pepper_shared::rundir::timings_file(dir, spec.id),
                 ] {
                     keep_applied(&p, 0)?;
                 }
@@ -294,8 +278,8 @@ impl PreferenceStore {
         // appends and the checkpoint).
         let applied = ck.prefs.episode();
         for p in [
-            Self::records_path(dir, spec.id),
-            Self::timings_path(dir, spec.id),
+            pepper_shared::rundir::records_file(dir, spec.id),
+            pepper_shared::rundir::timings_file(dir, spec.id),
         ] {
             keep_applied(&p, applied)?;
         }
@@ -493,13 +477,13 @@ impl PreferenceStore {
         let Some(dir) = &self.dir else {
             return Ok(());
         };
-        append_line(&Self::records_path(dir, agent), record)?;
-        append_line(&Self::timings_path(dir, agent), timing)?;
+        append_line(&pepper_shared::rundir::records_file(dir, agent), record)?;
+        append_line(&pepper_shared::rundir::timings_file(dir, agent), timing)?;
         let text = serde_json::to_vec(ck).map_err(|e| StoreError::Corrupt {
-            path: Self::checkpoint_path(dir, agent),
+            path: pepper_shared::rundir::checkpoint_file(dir, agent),
             message: e.to_string(),
         })?;
-        write_atomic(&Self::checkpoint_path(dir, agent), &text)
+        write_atomic(&pepper_shared::rundir::checkpoint_file(dir, agent), &text)
     }
 }
 
@@ -581,11 +565,6 @@ fn colour_share_means(h: &EpisodeHistory) -> Option<[f32; 3]> {
     }
     Some(acc)
 }
-
-/// The folder of per-agent episode records in a run directory.
-pub const AGENTS_DIR: &str = "agents";
-/// The folder of per-agent timing side files in a run directory (see [`EpisodeTiming`]).
-pub const TIMINGS_DIR: &str = "timings";
 
 /// Only the episode field of a record or timing line, for restoring.
 #[derive(Deserialize)]
@@ -684,19 +663,12 @@ fn append_line<T: Serialize>(path: &Path, value: &T) -> Result<(), StoreError> {
     f.flush().map_err(io)
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename, so readers never see half.
+/// Writes `bytes` to `path` atomically ([`pepper_shared::rundir::write_atomic`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
-    let tmp = path.with_extension("tmp");
-    let io = |source| StoreError::Io {
+    pepper_shared::rundir::write_atomic(path, bytes).map_err(|source| StoreError::Io {
         path: path.to_path_buf(),
         source,
-    };
-    {
-        let mut f = File::create(&tmp).map_err(io)?;
-        f.write_all(bytes).map_err(io)?;
-        f.sync_data().map_err(io)?;
-    }
-    fs::rename(&tmp, path).map_err(io)
+    })
 }
 
 #[cfg(test)]
@@ -744,8 +716,8 @@ mod tests {
     fn lines(dir: &Path) -> (usize, usize) {
         let count = |p: PathBuf| fs::read_to_string(p).unwrap().lines().count();
         (
-            count(PreferenceStore::records_path(dir, 0)),
-            count(PreferenceStore::timings_path(dir, 0)),
+            count(pepper_shared::rundir::records_file(dir, 0)),
+            count(pepper_shared::rundir::timings_file(dir, 0)),
         )
     }
 
@@ -936,7 +908,7 @@ mod tests {
         let (_, first, first_timing) = store.apply(&history(0)).unwrap();
         drop(store);
         // A crash between the first record's appends and the first checkpoint.
-        fs::remove_file(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        fs::remove_file(pepper_shared::rundir::checkpoint_file(dir.path(), 0)).unwrap();
         let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         assert_eq!(store.next_episode(0).unwrap(), 0);
         assert_eq!(lines(dir.path()), (0, 0));
@@ -952,18 +924,19 @@ mod tests {
         let c = cfg();
         let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         store.apply(&history(0)).unwrap();
-        let ck = fs::read(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        let ck = fs::read(pepper_shared::rundir::checkpoint_file(dir.path(), 0)).unwrap();
         store.apply(&history(1)).unwrap();
         drop(store);
         // A crash after the second appends, before its checkpoint replaced the first one.
-        fs::write(PreferenceStore::checkpoint_path(dir.path(), 0), ck).unwrap();
+        fs::write(pepper_shared::rundir::checkpoint_file(dir.path(), 0), ck).unwrap();
         let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         assert_eq!(store.next_episode(0).unwrap(), 1);
         assert_eq!(lines(dir.path()), (1, 1));
         // Applied again after the restart: each episode once in both files.
         store.apply(&history(1)).unwrap();
         assert_eq!(lines(dir.path()), (2, 2));
-        let timings = fs::read_to_string(PreferenceStore::timings_path(dir.path(), 0)).unwrap();
+        let timings =
+            fs::read_to_string(pepper_shared::rundir::timings_file(dir.path(), 0)).unwrap();
         let episodes: Vec<u32> = timings
             .lines()
             .map(|l| serde_json::from_str::<EpisodeTiming>(l).unwrap().episode)
@@ -977,15 +950,15 @@ mod tests {
         let c = cfg();
         let mut store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         store.apply(&history(0)).unwrap();
-        let ck = fs::read(PreferenceStore::checkpoint_path(dir.path(), 0)).unwrap();
+        let ck = fs::read(pepper_shared::rundir::checkpoint_file(dir.path(), 0)).unwrap();
         store.apply(&history(1)).unwrap();
         drop(store);
         // A crash in the middle of the second timing line, before the second checkpoint.
-        let path = PreferenceStore::timings_path(dir.path(), 0);
+        let path = pepper_shared::rundir::timings_file(dir.path(), 0);
         let text = fs::read_to_string(&path).unwrap();
         let torn = text.len() - 10;
         fs::write(&path, &text[..torn]).unwrap();
-        fs::write(PreferenceStore::checkpoint_path(dir.path(), 0), ck).unwrap();
+        fs::write(pepper_shared::rundir::checkpoint_file(dir.path(), 0), ck).unwrap();
         let store = PreferenceStore::open(&c, DIMS, Some(dir.path())).unwrap();
         assert_eq!(store.next_episode(0).unwrap(), 1);
         assert_eq!(lines(dir.path()), (1, 1));
@@ -1001,7 +974,7 @@ mod tests {
         h.actor = 3;
         h.summary.planning_ms = 12.5;
         let (_, record, timing) = store.apply(&h).unwrap();
-        let line = fs::read_to_string(PreferenceStore::records_path(dir.path(), 0)).unwrap();
+        let line = fs::read_to_string(pepper_shared::rundir::records_file(dir.path(), 0)).unwrap();
         assert!(
             !line.contains("\"actor\"") && !line.contains("planning_ms"),
             "{line}"
@@ -1011,9 +984,11 @@ mod tests {
         let mut store = PreferenceStore::open(&c, DIMS, Some(other.path())).unwrap();
         let (_, same, _) = store.apply(&history(0)).unwrap();
         assert_eq!(same, record);
-        let again = fs::read_to_string(PreferenceStore::records_path(other.path(), 0)).unwrap();
+        let again =
+            fs::read_to_string(pepper_shared::rundir::records_file(other.path(), 0)).unwrap();
         assert_eq!(again, line);
-        let timings = fs::read_to_string(PreferenceStore::timings_path(dir.path(), 0)).unwrap();
+        let timings =
+            fs::read_to_string(pepper_shared::rundir::timings_file(dir.path(), 0)).unwrap();
         assert_eq!(
             timings,
             format!("{}\n", serde_json::to_string(&timing).unwrap())

@@ -92,9 +92,7 @@ impl TrainInputs {
         key.train.eval = Default::default();
         // Serialising plain config structs cannot fail; an empty key would only merge names.
         let text = serde_json::to_string(&key).unwrap_or_default();
-        let mut h = pepper_shared::model::snapshot::sha256_hex(text.as_bytes());
-        h.truncate(8);
-        h
+        pepper_shared::model::snapshot::hash8(text.as_bytes())
     }
 
     /// The training environment: the configured one with `volatility_every =

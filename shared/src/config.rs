@@ -583,9 +583,7 @@ impl ExperimentConfig {
 
     /// A short stable hash of the whole config (hex), for run ids and cache keys.
     pub fn hash8(&self) -> String {
-        use sha2::{Digest, Sha256};
-        let digest = Sha256::digest(self.to_toml_string().as_bytes());
-        digest.iter().take(4).map(|b| format!("{b:02x}")).collect()
+        crate::model::snapshot::hash8(self.to_toml_string().as_bytes())
     }
 }
 

@@ -15,6 +15,7 @@
 //! - [`protocol`]: message types and service names shared by all processes.
 //! - [`wire`]: the one module that encodes and decodes messages (bincode 2).
 //! - [`transport`]: message transport over iceoryx2 or in-process crossbeam channels.
+//! - [`rundir`]: the run directory's paths and files (`config.toml`, traces, records, ...).
 //! - [`runtime`]: what role processes share at start: run manifest, model kind, cancellation.
 
 pub mod config;
@@ -26,6 +27,7 @@ pub mod model;
 pub mod prefs;
 pub mod protocol;
 pub mod rng;
+pub mod rundir;
 pub mod runtime;
 pub mod telemetry;
 pub mod transport;

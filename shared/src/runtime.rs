@@ -1,14 +1,6 @@
 //! What the processes of a run share when they start: the run manifest (`run.json`), the kind of
-//! planning model, the run directory's file names, and cancellation on signals.
-//!
-//! # Run directory files used by the process runtime
-//! | file | written by | read by |
-//! |---|---|---|
-//! | `config.toml` | coordinator | every role |
-//! | `run.json` ([`RunManifest`]) | coordinator | every role |
-//! | `traces/<role>.jsonl` | each role (tracing) | `pepper trace` |
-//! | `traces/<role>.stderr` | each role's stdout and stderr | people |
-//! | `runtime.json` | coordinator (restarts, rejections, pids) | `pepper trace`, tests |
+//! planning model, and cancellation on signals. The run directory's files are named in
+//! [`crate::rundir`].
 //!
 //! # Cancellation
 //! A role process stops cleanly on SIGINT, SIGTERM or SIGHUP, and when its parent process goes
@@ -23,16 +15,9 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ExperimentConfig, LoadError};
+use crate::config::LoadError;
 use crate::protocol::{Message, ModelSnapshot, Role, Stop, StopReason, validate_run_id};
 use crate::transport::{Endpoint, EndpointStats, Incoming, MAX_ACTORS, TransportError};
-
-/// Name of the manifest file in a run directory.
-pub const MANIFEST_FILE: &str = "run.json";
-/// Name of the resolved config in a run directory.
-pub const CONFIG_FILE: &str = "config.toml";
-/// Name of the coordinator's runtime report in a run directory.
-pub const RUNTIME_FILE: &str = "runtime.json";
 
 /// Errors reading what a role process needs to start.
 #[derive(Debug, thiserror::Error)]
@@ -121,7 +106,7 @@ pub struct ShardOrigin {
 impl RunManifest {
     /// Path of the manifest in `run_dir`.
     pub fn path(run_dir: &Path) -> PathBuf {
-        run_dir.join(MANIFEST_FILE)
+        crate::rundir::manifest_file(run_dir)
     }
 
     /// Checks the run id and the number of actors.
@@ -177,21 +162,6 @@ impl RunManifest {
         let bytes = std::fs::read(&path).map_err(|source| RuntimeError::Io { path, source })?;
         Ok(ModelSnapshot::new(1, bytes))
     }
-}
-
-/// Reads `run_dir/config.toml`.
-pub fn load_config(run_dir: &Path) -> Result<ExperimentConfig, RuntimeError> {
-    Ok(ExperimentConfig::load(&run_dir.join(CONFIG_FILE), &[])?)
-}
-
-/// The trace file of `role`: `run_dir/traces/<role>.jsonl`.
-pub fn trace_path(run_dir: &Path, role: Role) -> PathBuf {
-    run_dir.join("traces").join(format!("{role}.jsonl"))
-}
-
-/// Where `role`'s stdout and stderr go: `run_dir/traces/<role>.stderr`.
-pub fn stderr_path(run_dir: &Path, role: Role) -> PathBuf {
-    run_dir.join("traces").join(format!("{role}.stderr"))
 }
 
 /// Sets iceoryx2's own log level from the environment variable `IOX2_LOG_LEVEL` (`Trace`,
@@ -390,19 +360,6 @@ mod tests {
         assert!(!text.contains("shard"), "{text}");
         let back: RunManifest = serde_json::from_str(&text).unwrap();
         assert_eq!(back, m);
-    }
-
-    #[test]
-    fn paths_name_the_role() {
-        let dir = Path::new("/runs/r");
-        assert_eq!(
-            trace_path(dir, Role::Actor(3)),
-            PathBuf::from("/runs/r/traces/actor-3.jsonl")
-        );
-        assert_eq!(
-            stderr_path(dir, Role::Learner),
-            PathBuf::from("/runs/r/traces/learner.stderr")
-        );
     }
 
     #[test]

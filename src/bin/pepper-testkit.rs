@@ -28,7 +28,8 @@ use pepper_coordinator::run::{default_actors, episode_bar, new_run_id};
 use pepper_coordinator::supervise::run_processes;
 use pepper_learner::process::{LearnerArgs, run_process, run_process_with};
 use pepper_shared::protocol::Role;
-use pepper_shared::runtime::{CONFIG_FILE, ModelKind, RunManifest, trace_path};
+use pepper_shared::rundir::{CONFIG_FILE, role_trace};
+use pepper_shared::runtime::{ModelKind, RunManifest};
 
 /// The testkit's own commands; anything else goes to the `pepper` command line.
 #[derive(Debug, Parser)]
@@ -175,17 +176,13 @@ fn processes(args: &ProcessesArgs) -> anyhow::Result<()> {
     if dir.join(CONFIG_FILE).exists() {
         bail!("{} already holds a run", dir.display());
     }
-    for sub in ["traces", "agents", "checkpoints"] {
-        std::fs::create_dir_all(dir.join(sub))
-            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
-    }
-    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
-    pepper_shared::telemetry::init(Some(&trace_path(dir, Role::Coordinator)))?;
+    pepper_shared::rundir::create_folders(dir)?;
+    pepper_shared::rundir::write_config(dir, &cfg)?;
+    pepper_shared::telemetry::init(Some(&role_trace(dir, Role::Coordinator)))?;
     let snapshot = match (&args.snapshot, args.model) {
         (Some(path), _) => path.clone(),
         (None, ModelKind::Tabular) => {
-            let path = PathBuf::from("model.snapshot");
+            let path = PathBuf::from(pepper_shared::rundir::TABULAR_SNAPSHOT);
             std::fs::write(dir.join(&path), b"tabular\n")
                 .with_context(|| format!("writing {}", dir.join(&path).display()))?;
             path

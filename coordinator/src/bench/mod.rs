@@ -42,14 +42,15 @@ use pepper_shared::metrics::quantiles::median;
 use pepper_shared::model::{Rssm, Snapshot};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::rng::{Purpose, stream};
-use pepper_shared::runtime::{CONFIG_FILE, ModelKind, RunManifest};
+use pepper_shared::runtime::{ModelKind, RunManifest};
 use rand::Rng;
 use serde::Serialize;
 use transport::{W3Options, W3Transport, bench_w3};
 
-use crate::model::{load_planning_model, pref_dims};
 use crate::run::{InProcessOptions, RunStats, run_in_process};
 use crate::supervise::run_processes;
+use pepper_actor::model::load_planning_model;
+use pepper_learner::process::pref_dims;
 use pepper_shared::model::input_dims;
 
 /// The workloads of DESIGN section 11.
@@ -583,12 +584,8 @@ fn run_iceoryx2(
     actors: u32,
 ) -> anyhow::Result<(RunStats, MemoryWatch)> {
     let dir = work.join(name);
-    for sub in ["traces", "agents", "checkpoints"] {
-        std::fs::create_dir_all(dir.join(sub))
-            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
-    }
-    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    pepper_shared::rundir::create_folders(&dir)?;
+    pepper_shared::rundir::write_config(&dir, cfg)?;
     let run_id = format!("{name}-{}", std::process::id());
     let manifest = RunManifest {
         run_id: run_id.clone(),
@@ -631,12 +628,8 @@ fn run_threads(
     actors: u32,
 ) -> anyhow::Result<RunStats> {
     let dir = work.join(name);
-    for sub in ["traces", "agents", "checkpoints"] {
-        std::fs::create_dir_all(dir.join(sub))
-            .with_context(|| format!("creating {}", dir.join(sub).display()))?;
-    }
-    std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string())
-        .with_context(|| format!("writing {}", dir.join(CONFIG_FILE).display()))?;
+    pepper_shared::rundir::create_folders(&dir)?;
+    pepper_shared::rundir::write_config(&dir, cfg)?;
     let dims = pref_dims(ModelKind::Snapshot, cfg).map_err(anyhow::Error::msg)?;
     let factory = |s: &ModelSnapshot| load_planning_model(s, cfg);
     let opts = InProcessOptions {

@@ -26,9 +26,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use pepper_learner::store::PreferenceStore;
 use pepper_shared::config::ExperimentConfig;
-use pepper_shared::runtime::{CONFIG_FILE, MANIFEST_FILE, RunManifest, ShardOrigin, load_config};
+use pepper_shared::rundir::{CONFIG_FILE, MANIFEST_FILE, read_config};
+use pepper_shared::runtime::{RunManifest, ShardOrigin};
 use serde::{Deserialize, Serialize};
 
 use crate::run::episodes_done;
@@ -104,7 +104,7 @@ fn read_shard(dir: &Path) -> anyhow::Result<ShardDir> {
             dir.display()
         );
     };
-    let cfg = load_config(dir).with_context(|| format!("{}", dir.display()))?;
+    let cfg = read_config(dir).with_context(|| format!("{}", dir.display()))?;
     let consistent = cfg
         .sweep
         .shard
@@ -243,7 +243,7 @@ fn check_out(out: &Path, sweep: &ExperimentConfig, sweep_hash: &str) -> anyhow::
     }
     let cfg_path = out.join(CONFIG_FILE);
     if cfg_path.is_file() {
-        let own = load_config(out).with_context(|| format!("--out {}", out.display()))?;
+        let own = read_config(out).with_context(|| format!("--out {}", out.display()))?;
         if own != *sweep {
             bail!(
                 "--out {}: its {CONFIG_FILE} is not this sweep's config",
@@ -273,11 +273,8 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
     let sweep_hash = first.origin.sweep_hash.clone();
     let out = &args.out;
     check_out(out, &sweep, &sweep_hash)?;
-    for sub in ["agents", "checkpoints", "timings", "traces"] {
-        std::fs::create_dir_all(out.join(sub))
-            .with_context(|| format!("creating {}", out.join(sub).display()))?;
-    }
-    pepper_shared::telemetry::init(Some(&out.join("traces").join("merge.jsonl")))?;
+    pepper_shared::rundir::create_folders(out)?;
+    pepper_shared::telemetry::init(Some(&pepper_shared::rundir::trace_file(out, "merge")))?;
     tracing::info!(
         shards = shards.len(),
         sweep = %sweep_hash,
@@ -293,12 +290,12 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
         let agents: Vec<u32> = s.cfg.agents().iter().map(|a| a.id).collect();
         for &id in &agents {
             copy(
-                &PreferenceStore::records_path(&s.dir, id),
-                &PreferenceStore::records_path(out, id),
+                &pepper_shared::rundir::records_file(&s.dir, id),
+                &pepper_shared::rundir::records_file(out, id),
             )?;
             let (timings, to) = (
-                PreferenceStore::timings_path(&s.dir, id),
-                PreferenceStore::timings_path(out, id),
+                pepper_shared::rundir::timings_file(&s.dir, id),
+                pepper_shared::rundir::timings_file(out, id),
             );
             if timings.is_file() {
                 copy(&timings, &to)?;
@@ -306,18 +303,16 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
                 // Not the timings of this merge's shard (an earlier merge's).
                 std::fs::remove_file(&to).with_context(|| format!("removing {}", to.display()))?;
             }
-            let ck = format!("agent-{id:05}.json");
-            let from = s.dir.join("checkpoints").join(&ck);
+            let from = pepper_shared::rundir::checkpoint_file(&s.dir, id);
             if from.is_file() {
-                copy(&from, &out.join("checkpoints").join(&ck))?;
+                copy(&from, &pepper_shared::rundir::checkpoint_file(out, id))?;
             }
         }
-        if let Ok(entries) = std::fs::read_dir(s.dir.join("traces")) {
+        if let Ok(entries) = std::fs::read_dir(pepper_shared::rundir::traces_dir(&s.dir)) {
             for e in entries.filter_map(Result::ok) {
                 let name = e.file_name().to_string_lossy().into_owned();
                 if e.path().is_file() {
-                    let to = out
-                        .join("traces")
+                    let to = pepper_shared::rundir::traces_dir(out)
                         .join(format!("shard-{}-{name}", s.origin.index));
                     copy(&e.path(), &to)?;
                 }
@@ -335,8 +330,7 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
             agents,
         });
     }
-    std::fs::write(out.join(CONFIG_FILE), sweep.to_toml_string())
-        .with_context(|| format!("writing {}", out.join(CONFIG_FILE).display()))?;
+    pepper_shared::rundir::write_config(out, &sweep)?;
     let mut manifest = first.manifest.clone();
     manifest.run_id = format!("{}-{sweep_hash}-merged", sweep.name);
     manifest.shard = None;
@@ -386,7 +380,7 @@ mod tests {
         std::fs::write(dir.join(CONFIG_FILE), cfg.to_toml_string()).unwrap();
         for a in cfg.agents() {
             std::fs::write(
-                PreferenceStore::records_path(&dir, a.id),
+                pepper_shared::rundir::records_file(&dir, a.id),
                 "{}\n".repeat(cfg.agent.episodes as usize),
             )
             .unwrap();

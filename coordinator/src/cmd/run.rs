@@ -18,7 +18,7 @@ use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::runtime::ModelKind;
 
 use super::sweep::SweepArgs;
-use crate::model::load_planning_model;
+use pepper_actor::model::load_planning_model;
 /// Arguments of `pepper run`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
@@ -119,9 +119,6 @@ pub fn read_snapshot(path: &Path) -> anyhow::Result<ModelSnapshot> {
         std::fs::read(path).with_context(|| format!("reading snapshot {}", path.display()))?;
     Ok(ModelSnapshot::new(1, Arc::<[u8]>::from(bytes)))
 }
-
-/// The marker file that stands for the snapshot of a tabular run.
-pub const TABULAR_SNAPSHOT: &str = "model.snapshot";
 
 /// `pepper run`.
 pub fn run(args: &RunArgs) -> anyhow::Result<PathBuf> {

@@ -19,16 +19,19 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use pepper_shared::config::{ExperimentConfig, Shard};
 use pepper_shared::protocol::ModelSnapshot;
-use pepper_shared::runtime::{ModelKind, RunManifest, load_config};
+use pepper_shared::rundir::read_config;
+use pepper_shared::runtime::{ModelKind, RunManifest};
 
-use super::run::{TABULAR_SNAPSHOT, check_actors, read_snapshot, resolve_snapshot};
-use crate::model::{load_planning_model, planning_model, pref_dims};
+use super::run::{check_actors, read_snapshot, resolve_snapshot};
 use crate::run::{
     InProcessOptions, RunStats, create_run_dir, default_actors, episode_bar, new_run_id,
     read_records, run_in_process, summary_table,
 };
 use crate::run::{RunLock, episodes_done};
 use crate::supervise::run_processes;
+use pepper_actor::model::{load_planning_model, planning_model};
+use pepper_learner::process::pref_dims;
+use pepper_shared::rundir::TABULAR_SNAPSHOT;
 /// Arguments of `pepper sweep`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SweepArgs {
@@ -107,7 +110,10 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         }
     };
     let _lock = RunLock::acquire(&dir)?;
-    pepper_shared::telemetry::init(Some(&dir.join("traces").join("coordinator.jsonl")))?;
+    pepper_shared::telemetry::init(Some(&pepper_shared::rundir::role_trace(
+        &dir,
+        pepper_shared::protocol::Role::Coordinator,
+    )))?;
     let agents = cfg.agents().len();
     let total = agents as u64 * u64::from(cfg.agent.episodes);
     let done = episodes_done(&dir, &cfg);
@@ -234,7 +240,7 @@ pub fn prepare_resume(
     if !dir.is_dir() {
         bail!("--resume {}: no such run directory", dir.display());
     }
-    let cfg = load_config(dir).with_context(|| format!("--resume {}", dir.display()))?;
+    let cfg = read_config(dir).with_context(|| format!("--resume {}", dir.display()))?;
     let mut manifest = RunManifest::read(dir).with_context(|| {
         format!(
             "--resume {}: not a run directory with a manifest",

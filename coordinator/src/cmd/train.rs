@@ -23,7 +23,7 @@ use pepper_learner::collect::Episode;
 use pepper_learner::quality::{self, QualityReport};
 use pepper_learner::train::{self, CurvePoint, Losses, Progress, TrainInputs};
 use pepper_shared::model::Snapshot;
-use pepper_shared::model::snapshot::write_atomic;
+use pepper_shared::rundir::write_atomic;
 use serde::{Deserialize, Serialize};
 
 use super::ConfigSource;
@@ -256,7 +256,7 @@ pub struct TrainArgs {
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.source.load()?;
     let inputs = crate::cmd::run::train_inputs(&cfg);
-    let dev = crate::model::device(cfg.runtime.backend).map_err(anyhow::Error::msg)?;
+    let dev = pepper_actor::model::device(cfg.runtime.backend).map_err(anyhow::Error::msg)?;
     let backend = cfg.runtime.backend.name();
     match args.actors {
         Some(actors) => {

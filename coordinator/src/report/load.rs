@@ -16,19 +16,10 @@ use pepper_shared::env::EnvKind;
 use pepper_shared::metrics;
 use pepper_shared::prefs::PrefKind;
 
+pub(crate) use pepper_shared::rundir::records_file as records_path;
+use pepper_shared::rundir::{AGENTS_DIR, CONFIG_FILE};
+
 use super::ReportError;
-
-/// The config file of a run directory.
-pub const CONFIG_FILE: &str = "config.toml";
-/// The folder of per-agent episode records.
-pub const AGENTS_DIR: &str = "agents";
-
-/// The records file of agent `id` under `run_dir` (`agents/agent-<id:05>.jsonl`).
-pub fn records_path(run_dir: &Path, id: u32) -> PathBuf {
-    run_dir
-        .join(AGENTS_DIR)
-        .join(format!("agent-{id:05}.jsonl"))
-}
 
 /// One agent: its spec, its resolved config and its checked records, one per episode in order.
 #[derive(Debug, Clone)]

@@ -52,7 +52,7 @@ use figures::{BUILDERS, Outcome};
 use load::RunData;
 
 /// The report folder inside a run directory.
-pub const REPORT_DIR: &str = "report";
+pub use pepper_shared::rundir::REPORT_DIR;
 
 /// Why a report could not be made.
 #[derive(Debug, thiserror::Error)]

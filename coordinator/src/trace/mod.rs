@@ -61,7 +61,7 @@ pub fn resolve_run_dir(run: &Path) -> PathBuf {
 
 /// Reads the traces and `runtime.json` of `run_dir`.
 pub fn load(run_dir: &Path) -> Result<(Trace, Restarts), TraceError> {
-    let trace = Trace::read_dir(&run_dir.join("traces"))?;
+    let trace = Trace::read_dir(&pepper_shared::rundir::traces_dir(run_dir))?;
     Ok((trace, Restarts::read(run_dir)))
 }
 

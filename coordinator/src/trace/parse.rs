@@ -430,7 +430,7 @@ pub enum Restarts {
 impl Restarts {
     /// Reads `run_dir/runtime.json`, tolerating its absence and formats it does not know.
     pub fn read(run_dir: &Path) -> Restarts {
-        let path = run_dir.join("runtime.json");
+        let path = pepper_shared::rundir::runtime_file(run_dir);
         match std::fs::read_to_string(&path) {
             Ok(text) => Restarts::from_json_text(&text),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Restarts::Absent,

@@ -16,7 +16,6 @@
 //! [`SnapshotError`]. Files are written atomically (temporary file, fsync, rename).
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
@@ -155,6 +154,14 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }
 
+/// The first 8 lower-case hex digits of the sha256 of `bytes`: the short hashes in run ids,
+/// snapshot names and cache keys.
+pub fn hash8(bytes: &[u8]) -> String {
+    let mut h = sha256_hex(bytes);
+    h.truncate(8);
+    h
+}
+
 /// Lower-case hex of bytes.
 pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
@@ -280,7 +287,7 @@ impl Snapshot {
     /// rename over `path`, fsync of the directory. A crash leaves the old file or the new one,
     /// never half a snapshot.
     pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), SnapshotError> {
-        write_atomic(path, bytes).map_err(|source| SnapshotError::Io {
+        crate::rundir::write_atomic(path, bytes).map_err(|source| SnapshotError::Io {
             path: path.to_path_buf(),
             source,
         })
@@ -299,36 +306,6 @@ impl Snapshot {
         })?;
         Self::decode(&bytes, cfg, dims, device)
     }
-}
-
-/// Writes a file atomically (temporary sibling, fsync, rename, directory fsync).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    fs::create_dir_all(&dir)?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)?;
-        // Make the rename durable; not every platform can open a directory, so best effort.
-        if let Ok(d) = fs::File::open(&dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result
 }
 
 #[cfg(test)]
