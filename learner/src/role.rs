@@ -18,7 +18,8 @@ use std::time::{Duration, Instant};
 
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::protocol::{
-    Counters, Heartbeat, Message, ModelSnapshot, Role, RoleState, Status, StatusEvent,
+    Counters, EpisodeHistory, Heartbeat, Message, ModelSnapshot, Role, RoleState, Status,
+    StatusEvent,
 };
 use pepper_shared::transport::{Endpoint, Incoming, TransportError};
 
@@ -64,6 +65,245 @@ pub struct LearnerOptions {
 /// Default [`LearnerOptions::republish_idle`].
 pub const REPUBLISH_IDLE: Duration = Duration::from_secs(30);
 
+/// What to do after a message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Next {
+    /// Go on.
+    Continue,
+    /// A Stop arrived: the loop ends.
+    Stop,
+}
+
+/// The learner's state between messages; the loop of [`run_learner`] calls one handler per
+/// event.
+pub struct LearnerState<'a> {
+    store: PreferenceStore,
+    snapshot: &'a ModelSnapshot,
+    opts: &'a LearnerOptions,
+    pid: u32,
+    counters: Counters,
+    seq: u64,
+    outcome: LearnerOutcome,
+    finished_sent: bool,
+    next_beat: Instant,
+    last_history: Instant,
+}
+
+impl<'a> LearnerState<'a> {
+    /// Opens the store (restoring every agent from `run_dir`'s checkpoints, if present).
+    pub fn open(
+        cfg: &ExperimentConfig,
+        dims: PrefDims,
+        run_dir: Option<&Path>,
+        snapshot: &'a ModelSnapshot,
+        opts: &'a LearnerOptions,
+    ) -> Result<Self, LearnerError> {
+        let store = PreferenceStore::open(cfg, dims, run_dir)?;
+        let counters = Counters {
+            episodes_done: store.episodes_applied(),
+            restarts: opts.restarts,
+            ..Counters::default()
+        };
+        let outcome = LearnerOutcome {
+            applied: 0,
+            rejected: 0,
+            duplicates: 0,
+            all_done: store.all_done(),
+        };
+        Ok(Self {
+            store,
+            snapshot,
+            opts,
+            pid: std::process::id(),
+            counters,
+            seq: 0,
+            outcome,
+            finished_sent: false,
+            next_beat: Instant::now(),
+            last_history: Instant::now(),
+        })
+    }
+
+    /// How the learner has done so far.
+    pub fn outcome(&self) -> LearnerOutcome {
+        self.outcome
+    }
+
+    /// The counters its heartbeats carry.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// When the next heartbeat is due (the loop's receive waits until then at most).
+    pub fn next_beat(&self) -> Instant {
+        self.next_beat
+    }
+
+    fn status(&self, event: StatusEvent) -> Message {
+        Message::Status(Status {
+            role: Role::Learner,
+            pid: self.pid,
+            event,
+            counters: self.counters,
+        })
+    }
+
+    fn heartbeat(&mut self, state: RoleState) -> Message {
+        self.seq += 1;
+        Message::Heartbeat(Heartbeat {
+            role: Role::Learner,
+            pid: self.pid,
+            seq: self.seq,
+            state,
+            counters: self.counters,
+        })
+    }
+
+    /// Start: the snapshot, every agent's current preferences, then `Ready`.
+    pub fn on_start(&mut self, endpoint: &mut dyn Endpoint) -> Result<(), LearnerError> {
+        endpoint.publish_snapshot(self.snapshot)?;
+        let ids: Vec<u32> = self.store.agent_ids().collect();
+        for &agent in &ids {
+            endpoint.send(&Message::Preferences(self.store.current(agent)?))?;
+        }
+        endpoint.send(&self.status(StatusEvent::Ready))?;
+        tracing::info!(
+            agents = ids.len(),
+            restored = self.counters.episodes_done,
+            "learner ready"
+        );
+        Ok(())
+    }
+
+    /// Between messages: the snapshot again after [`LearnerOptions::republish_idle`] without a
+    /// history (work left), a heartbeat when due, `Finished` once every agent is done.
+    pub fn on_tick(&mut self, endpoint: &mut dyn Endpoint) -> Result<(), LearnerError> {
+        if !self.outcome.all_done && self.last_history.elapsed() >= self.opts.republish_idle {
+            // Actors ignore a version they hold; one that has no model yet takes it.
+            endpoint.publish_snapshot(self.snapshot)?;
+            tracing::info!(
+                idle_s = self.last_history.elapsed().as_secs_f64(),
+                version = self.snapshot.version,
+                "no history for a while: snapshot published again"
+            );
+            self.last_history = Instant::now();
+        }
+        if Instant::now() >= self.next_beat {
+            let state = if self.outcome.all_done {
+                RoleState::Waiting
+            } else {
+                RoleState::Running
+            };
+            let beat = self.heartbeat(state);
+            endpoint.send(&beat)?;
+            self.next_beat = Instant::now() + self.opts.heartbeat;
+        }
+        if self.outcome.all_done && !self.finished_sent {
+            endpoint.send(&self.status(StatusEvent::Finished))?;
+            self.finished_sent = true;
+        }
+        Ok(())
+    }
+
+    /// A history: applied exactly once (answered with the next preferences, the
+    /// acknowledgement, and an `EpisodeDone` status); a duplicate is answered with the current
+    /// preferences again (its acknowledgement was lost); anything else invalid is rejected,
+    /// counted and never applied. Only a failure to write the run directory is an error.
+    pub fn on_history(
+        &mut self,
+        endpoint: &mut dyn Endpoint,
+        h: &EpisodeHistory,
+    ) -> Result<(), LearnerError> {
+        self.last_history = Instant::now();
+        let result = {
+            let _span =
+                tracing::info_span!("update", agent = h.agent, episode = h.episode).entered();
+            self.store.apply(h)
+        };
+        match result {
+            Ok((prefs, _record, timing)) => {
+                // The execution facts kept out of the records (also in `timings/`).
+                tracing::info!(
+                    agent = timing.agent,
+                    episode = timing.episode,
+                    actor = timing.actor,
+                    planning_ms = timing.planning_ms,
+                    "episode timing"
+                );
+                {
+                    let _span = tracing::info_span!("send", kind = "preferences").entered();
+                    endpoint.send(&Message::Preferences(prefs))?;
+                }
+                self.outcome.applied += 1;
+                self.counters.episodes_done += 1;
+                endpoint.send(&self.status(StatusEvent::EpisodeDone {
+                    agent: h.agent,
+                    episode: h.episode,
+                }))?;
+                self.outcome.all_done = self.store.all_done();
+            }
+            Err(StoreError::Duplicate { agent, .. } | StoreError::Finished { agent, .. }) => {
+                self.outcome.duplicates += 1;
+                tracing::info!(
+                    agent,
+                    episode = h.episode,
+                    "duplicate history, re-acknowledged"
+                );
+                endpoint.send(&Message::Preferences(self.store.current(agent)?))?;
+            }
+            Err(e @ (StoreError::Io { .. } | StoreError::RunDir(_))) => return Err(e.into()),
+            Err(e) => {
+                self.reject();
+                tracing::error!(error = %e, "history rejected");
+            }
+        }
+        Ok(())
+    }
+
+    fn reject(&mut self) {
+        self.outcome.rejected += 1;
+        self.counters.messages_rejected += 1;
+    }
+
+    /// One received message; `Stop` ends the loop (after a last heartbeat with the final
+    /// counters).
+    pub fn on_message(
+        &mut self,
+        endpoint: &mut dyn Endpoint,
+        msg: Incoming,
+    ) -> Result<Next, LearnerError> {
+        match msg {
+            Incoming::History(h) => self.on_history(endpoint, &h)?,
+            Incoming::Stop(stop) => {
+                tracing::info!(reason = ?stop.reason, "learner stopping");
+                let last = self.heartbeat(RoleState::Stopping);
+                if let Err(e) = endpoint.send(&last) {
+                    tracing::warn!(error = %e, "cannot send the last heartbeat");
+                }
+                return Ok(Next::Stop);
+            }
+            Incoming::Rejected(r) => {
+                self.reject();
+                tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
+            }
+            Incoming::Collected(c) => {
+                // Training data has no place in a planning run.
+                self.reject();
+                tracing::error!(
+                    index = c.index,
+                    actor = c.actor,
+                    "collected episode rejected: this run trains no model"
+                );
+            }
+            other => {
+                self.counters.messages_received += 1;
+                tracing::debug!(?other, "ignored message");
+            }
+        }
+        Ok(Next::Continue)
+    }
+}
+
 /// Runs the learner until a Stop arrives. `run_dir` holds the checkpoints and records (restored
 /// from, if present); `snapshot` is the frozen world model published to the actors.
 pub fn run_learner(
@@ -74,181 +314,142 @@ pub fn run_learner(
     endpoint: &mut dyn Endpoint,
     opts: &LearnerOptions,
 ) -> Result<LearnerOutcome, LearnerError> {
-    let mut store = PreferenceStore::open(cfg, dims, run_dir)?;
-    let pid = std::process::id();
-    let mut counters = Counters {
-        episodes_done: store.episodes_applied(),
-        restarts: opts.restarts,
-        ..Counters::default()
-    };
-    let mut seq = 0u64;
-    let mut outcome = LearnerOutcome {
-        applied: 0,
-        rejected: 0,
-        duplicates: 0,
-        all_done: store.all_done(),
-    };
-    endpoint.publish_snapshot(snapshot)?;
-    let ids: Vec<u32> = store.agent_ids().collect();
-    for &agent in &ids {
-        let prefs = store.current(agent)?;
-        endpoint.send(&Message::Preferences(prefs))?;
-    }
-    endpoint.send(&Message::Status(Status {
-        role: Role::Learner,
-        pid,
-        event: StatusEvent::Ready,
-        counters,
-    }))?;
-    tracing::info!(
-        agents = ids.len(),
-        restored = counters.episodes_done,
-        "learner ready"
-    );
-    let mut finished_sent = false;
-    let mut next_beat = Instant::now();
-    let mut last_history = Instant::now();
+    let mut state = LearnerState::open(cfg, dims, run_dir, snapshot, opts)?;
+    state.on_start(endpoint)?;
     loop {
-        if !outcome.all_done && last_history.elapsed() >= opts.republish_idle {
-            // Actors ignore a version they hold; one that has no model yet takes it.
-            endpoint.publish_snapshot(snapshot)?;
-            tracing::info!(
-                idle_s = last_history.elapsed().as_secs_f64(),
-                version = snapshot.version,
-                "no history for a while: snapshot published again"
-            );
-            last_history = Instant::now();
-        }
-        if Instant::now() >= next_beat {
-            seq += 1;
-            endpoint.send(&Message::Heartbeat(Heartbeat {
-                role: Role::Learner,
-                pid,
-                seq,
-                state: if outcome.all_done {
-                    RoleState::Waiting
-                } else {
-                    RoleState::Running
-                },
-                counters,
-            }))?;
-            next_beat = Instant::now() + opts.heartbeat;
-        }
-        if outcome.all_done && !finished_sent {
-            endpoint.send(&Message::Status(Status {
-                role: Role::Learner,
-                pid,
-                event: StatusEvent::Finished,
-                counters,
-            }))?;
-            finished_sent = true;
-        }
+        state.on_tick(endpoint)?;
         let incoming = {
             let _span = tracing::info_span!("receive").entered();
-            endpoint.recv_until(next_beat)?
+            endpoint.recv_until(state.next_beat())?
         };
-        let Some(incoming) = incoming else { continue };
-        match incoming {
-            Incoming::History(h) => {
-                last_history = Instant::now();
-                let result = {
-                    let _span = tracing::info_span!("update", agent = h.agent, episode = h.episode)
-                        .entered();
-                    store.apply(&h)
-                };
-                match result {
-                    Ok((prefs, _record, timing)) => {
-                        // The execution facts kept out of the records (also in `timings/`).
-                        tracing::info!(
-                            agent = timing.agent,
-                            episode = timing.episode,
-                            actor = timing.actor,
-                            planning_ms = timing.planning_ms,
-                            "episode timing"
-                        );
-                        {
-                            let _span = tracing::info_span!("send", kind = "preferences").entered();
-                            endpoint.send(&Message::Preferences(prefs))?;
-                        }
-                        outcome.applied += 1;
-                        counters.episodes_done += 1;
-                        endpoint.send(&Message::Status(Status {
-                            role: Role::Learner,
-                            pid,
-                            event: StatusEvent::EpisodeDone {
-                                agent: h.agent,
-                                episode: h.episode,
-                            },
-                            counters,
-                        }))?;
-                        outcome.all_done = store.all_done();
-                    }
-                    Err(
-                        StoreError::Duplicate { agent, .. } | StoreError::Finished { agent, .. },
-                    ) => {
-                        // The acknowledgement was lost: send the current preferences again.
-                        outcome.duplicates += 1;
-                        tracing::info!(
-                            agent,
-                            episode = h.episode,
-                            "duplicate history, re-acknowledged"
-                        );
-                        endpoint.send(&Message::Preferences(store.current(agent)?))?;
-                    }
-                    Err(e @ StoreError::Io { .. }) => return Err(e.into()),
-                    Err(e) => {
-                        outcome.rejected += 1;
-                        counters.messages_rejected += 1;
-                        tracing::error!(error = %e, "history rejected");
-                    }
-                }
-            }
-            Incoming::Stop(stop) => {
-                tracing::info!(reason = ?stop.reason, "learner stopping");
-                // A last heartbeat carries the final counters to the coordinator.
-                seq += 1;
-                let last = Message::Heartbeat(Heartbeat {
-                    role: Role::Learner,
-                    pid,
-                    seq,
-                    state: RoleState::Stopping,
-                    counters,
-                });
-                if let Err(e) = endpoint.send(&last) {
-                    tracing::warn!(error = %e, "cannot send the last heartbeat");
-                }
-                break;
-            }
-            Incoming::Rejected(r) => {
-                outcome.rejected += 1;
-                counters.messages_rejected += 1;
-                tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
-            }
-            Incoming::Collected(c) => {
-                // Training data has no place in a planning run.
-                outcome.rejected += 1;
-                counters.messages_rejected += 1;
-                tracing::error!(
-                    index = c.index,
-                    actor = c.actor,
-                    "collected episode rejected: this run trains no model"
-                );
-            }
-            other => {
-                counters.messages_received += 1;
-                tracing::debug!(?other, "ignored message");
-            }
+        if let Some(msg) = incoming
+            && state.on_message(endpoint, msg)? == Next::Stop
+        {
+            return Ok(state.outcome());
         }
     }
-    Ok(outcome)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pepper_shared::protocol::{Stop, StopReason};
+    use pepper_shared::protocol::{CollectedEpisode, EpisodeSummary, StepRecord, Stop, StopReason};
     use pepper_shared::transport::TransportSettings;
     use pepper_shared::transport::in_process::InProcessTransport;
+
+    fn history(episode: u32, steps: usize) -> EpisodeHistory {
+        let step = StepRecord {
+            action: 1,
+            position: [0.0, 1.0],
+            category: 2,
+            map_changed: false,
+            prior_sample: vec![0],
+            post_sample: vec![0],
+            prior_probs: None,
+            colour_shares: None,
+            efe: [0.0; 4],
+        };
+        EpisodeHistory {
+            agent: 0,
+            episode,
+            actor: 0,
+            steps: vec![step; steps],
+            summary: EpisodeSummary {
+                task_reward: 0.0,
+                decisions: steps as u32,
+                planning_ms: 0.0,
+            },
+        }
+    }
+
+    /// What the learner sent, as (preferences versions, statuses) in order.
+    fn sent(actor: &mut dyn Endpoint, coordinator: &mut dyn Endpoint) -> (Vec<u32>, Vec<String>) {
+        let mut prefs = Vec::new();
+        while let Ok(Some(m)) = actor.recv(Duration::from_millis(20)) {
+            if let Incoming::Preferences(p) = m {
+                prefs.push(p.version);
+            }
+        }
+        let mut statuses = Vec::new();
+        while let Ok(Some(m)) = coordinator.recv(Duration::from_millis(20)) {
+            if let Incoming::Status(s) = m {
+                statuses.push(format!("{:?}", s.event));
+            }
+        }
+        (prefs, statuses)
+    }
+
+    #[test]
+    fn histories_are_applied_once_acknowledged_and_the_rest_rejected_or_re_acknowledged() {
+        let cfg = ExperimentConfig::from_toml_str(
+            "name = \"t\"\n[agent]\nobjective = \"reward\"\nepisodes = 2\nsteps = 2\n",
+            "test",
+            &[],
+        )
+        .expect("config");
+        let dims = PrefDims {
+            reward_cats: 4,
+            latent_vars: 1,
+            latent_classes: 16,
+        };
+        let t = InProcessTransport::new(TransportSettings::new("learner-role", 1, 1)).unwrap();
+        let mut ep = t.open(Role::Learner).unwrap();
+        let mut actor = t.open(Role::Actor(0)).unwrap();
+        let mut coordinator = t.open(Role::Coordinator).unwrap();
+        let snapshot = ModelSnapshot::new(1, vec![7u8; 8]);
+        let opts = LearnerOptions {
+            heartbeat: Duration::from_secs(60),
+            restarts: 0,
+            republish_idle: Duration::from_secs(60),
+        };
+        let mut s = LearnerState::open(&cfg, dims, None, &snapshot, &opts).unwrap();
+        s.on_start(&mut ep).unwrap();
+        assert_eq!(
+            sent(&mut actor, &mut coordinator),
+            (vec![0], vec!["Ready".to_string()])
+        );
+        // Episode 0 applied: preferences version 1 acknowledge it.
+        s.on_history(&mut ep, &history(0, 2)).unwrap();
+        let (prefs, statuses) = sent(&mut actor, &mut coordinator);
+        assert_eq!(prefs, vec![1]);
+        assert!(statuses[0].starts_with("EpisodeDone"), "{statuses:?}");
+        // Its duplicate is answered with the current preferences, not applied again.
+        s.on_history(&mut ep, &history(0, 2)).unwrap();
+        assert_eq!(sent(&mut actor, &mut coordinator).0, vec![1]);
+        // A future episode and a malformed one (no steps) are rejected and counted.
+        s.on_history(&mut ep, &history(3, 2)).unwrap();
+        s.on_history(&mut ep, &history(1, 0)).unwrap();
+        let collected = Incoming::Collected(CollectedEpisode {
+            index: 0,
+            actor: 0,
+            obs_len: 1,
+            obs: vec![0],
+            actions: vec![],
+            categories: vec![0],
+            positions: vec![[0.0, 0.0]],
+            map_changed: vec![false],
+        });
+        assert_eq!(s.on_message(&mut ep, collected).unwrap(), Next::Continue);
+        let o = s.outcome();
+        assert_eq!((o.applied, o.duplicates, o.rejected), (1, 1, 3));
+        assert_eq!(s.counters().messages_rejected, 3);
+        assert!(!o.all_done);
+        // The last episode: all done, and the next tick says Finished (once).
+        s.on_history(&mut ep, &history(1, 2)).unwrap();
+        assert!(s.outcome().all_done);
+        s.on_tick(&mut ep).unwrap();
+        s.on_tick(&mut ep).unwrap();
+        let (_, statuses) = sent(&mut actor, &mut coordinator);
+        assert_eq!(
+            statuses.iter().filter(|s| *s == "Finished").count(),
+            1,
+            "{statuses:?}"
+        );
+        let stop = Incoming::Stop(Stop {
+            reason: StopReason::Finished,
+        });
+        assert_eq!(s.on_message(&mut ep, stop).unwrap(), Next::Stop);
+    }
 
     #[test]
     fn an_idle_learner_publishes_its_snapshot_again_for_actors_without_a_model() {
