@@ -333,33 +333,12 @@ pub fn run_learner(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pepper_shared::protocol::{CollectedEpisode, EpisodeSummary, StepRecord, Stop, StopReason};
+    use pepper_shared::protocol::{CollectedEpisode, Stop, StopReason};
     use pepper_shared::transport::TransportSettings;
     use pepper_shared::transport::in_process::InProcessTransport;
 
     fn history(episode: u32, steps: usize) -> EpisodeHistory {
-        let step = StepRecord {
-            action: 1,
-            position: [0.0, 1.0],
-            category: 2,
-            map_changed: false,
-            prior_sample: vec![0],
-            post_sample: vec![0],
-            prior_probs: None,
-            colour_shares: None,
-            efe: [0.0; 4],
-        };
-        EpisodeHistory {
-            agent: 0,
-            episode,
-            actor: 0,
-            steps: vec![step; steps],
-            summary: EpisodeSummary {
-                task_reward: 0.0,
-                decisions: steps as u32,
-                planning_ms: 0.0,
-            },
-        }
+        crate::store::test_history(episode, steps)
     }
 
     /// What the learner sent, as (preferences versions, statuses) in order.

@@ -671,10 +671,37 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreError> {
     })
 }
 
+/// A well-formed history of agent 0 (`steps` identical steps), for the tests of this crate.
+#[cfg(test)]
+pub(crate) fn test_history(episode: u32, steps: usize) -> EpisodeHistory {
+    use pepper_shared::protocol::{EpisodeSummary, StepRecord};
+    let step = StepRecord {
+        action: 1,
+        position: [0.0, 1.0],
+        category: 2,
+        map_changed: false,
+        prior_sample: vec![0],
+        post_sample: vec![0],
+        prior_probs: None,
+        colour_shares: None,
+        efe: [0.0; 4],
+    };
+    EpisodeHistory {
+        agent: 0,
+        episode,
+        actor: 0,
+        steps: vec![step; steps],
+        summary: EpisodeSummary {
+            task_reward: 0.0,
+            decisions: steps as u32,
+            planning_ms: 0.0,
+        },
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use pepper_shared::protocol::{EpisodeSummary, StepRecord};
 
     fn cfg() -> ExperimentConfig {
         let text = "name = \"s\"\n[agent]\nobjective = \"reward\"\nepisodes = 3\nsteps = 2\n";
@@ -688,28 +715,7 @@ mod tests {
     };
 
     fn history(episode: u32) -> EpisodeHistory {
-        let step = StepRecord {
-            action: 1,
-            position: [0.0, 1.0],
-            category: 2,
-            map_changed: false,
-            prior_sample: vec![0],
-            post_sample: vec![0],
-            prior_probs: None,
-            colour_shares: None,
-            efe: [0.0; 4],
-        };
-        EpisodeHistory {
-            agent: 0,
-            episode,
-            actor: 0,
-            steps: vec![step; 2],
-            summary: EpisodeSummary {
-                task_reward: 0.0,
-                decisions: 2,
-                planning_ms: 0.0,
-            },
-        }
+        test_history(episode, 2)
     }
 
     /// Lines of agent 0's records file and of its timings file.
