@@ -48,10 +48,10 @@ pub enum Command {
     Actor(pepper_actor::process::ActorArgs),
     /// The learner of a distributed training run (spawned by `pepper train --actors N`).
     #[command(name = "__train-learner", hide = true)]
-    TrainLearner(crate::train_dist::TrainRoleArgs),
+    TrainLearner(crate::training::dist::TrainRoleArgs),
     /// An actor of a distributed training run (spawned by `pepper train --actors N`).
     #[command(name = "__collector", hide = true)]
-    Collector(crate::train_dist::TrainRoleArgs),
+    Collector(crate::training::dist::TrainRoleArgs),
 }
 
 /// Parses the command line, runs the command and turns an error into one line and exit code 1.
@@ -77,8 +77,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Env(args) => crate::cmd::env::run(&args),
         Command::Train(args) => crate::cmd::train::run(&args),
-        Command::TrainLearner(args) => crate::train_dist::learner_main(&args),
-        Command::Collector(args) => crate::train_dist::collector_main(&args),
+        Command::TrainLearner(args) => crate::training::dist::learner_main(&args),
+        Command::Collector(args) => crate::training::dist::collector_main(&args),
         Command::Run(args) => crate::cmd::run::run(&args).map(|_| ()),
         Command::Sweep(args) => crate::cmd::sweep::run(&args).map(|_| ()),
         Command::Merge(args) => crate::cmd::merge::run(&args).map(|_| ()),

@@ -71,6 +71,14 @@ pub fn agents_of(cfg: &ExperimentConfig, actor: u32, actors: u32) -> Vec<u32> {
         .collect()
 }
 
+/// Checks `--actors`.
+pub fn check_actors(actors: u32) -> anyhow::Result<u32> {
+    if !(1..=64).contains(&actors) {
+        bail!("--actors {actors}: allowed 1 to 64");
+    }
+    Ok(actors)
+}
+
 /// Number of actors to use: the config's, else one per core.
 pub fn default_actors(cfg: &ExperimentConfig) -> u32 {
     cfg.runtime.actors.unwrap_or_else(|| {

@@ -92,7 +92,7 @@ impl TrainInputs {
         key.train.eval = Default::default();
         // Serialising plain config structs cannot fail; an empty key would only merge names.
         let text = serde_json::to_string(&key).unwrap_or_default();
-        pepper_shared::model::snapshot::hash8(text.as_bytes())
+        pepper_shared::digest::hash8(text.as_bytes())
     }
 
     /// The training environment: the configured one with `volatility_every =

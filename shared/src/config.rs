@@ -23,41 +23,7 @@ use crate::env::EnvConfig;
 use crate::model::{ModelConfig, TrainConfig};
 use crate::prefs::PrefConfig;
 
-/// A configuration error: which field, what value, what is allowed.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-pub struct ConfigError {
-    /// Dotted path of the field, e.g. `env.frozen_lake.size`.
-    pub field: String,
-    /// The offending value as written (or a description of it).
-    pub value: String,
-    /// What would have been accepted.
-    pub allowed: String,
-}
-
-impl ConfigError {
-    /// A new error for `field` with `value` and the `allowed` description.
-    pub fn new(
-        field: impl Into<String>,
-        value: impl fmt::Display,
-        allowed: impl Into<String>,
-    ) -> Self {
-        Self {
-            field: field.into(),
-            value: value.to_string(),
-            allowed: allowed.into(),
-        }
-    }
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "bad config field `{}`: got {}, allowed: {}",
-            self.field, self.value, self.allowed
-        )
-    }
-}
+pub use crate::field_error::ConfigError;
 
 /// Anything that can go wrong while loading a configuration.
 #[derive(Debug, thiserror::Error)]
@@ -583,7 +549,7 @@ impl ExperimentConfig {
 
     /// A short stable hash of the whole config (hex), for run ids and cache keys.
     pub fn hash8(&self) -> String {
-        crate::model::snapshot::hash8(self.to_toml_string().as_bytes())
+        crate::digest::hash8(self.to_toml_string().as_bytes())
     }
 }
 

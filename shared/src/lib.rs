@@ -3,6 +3,8 @@
 //! # Layout
 //! - [`config`]: the experiment configuration (TOML, serde, `extends` chains, `--set` overlays,
 //!   validation).
+//! - [`field_error`]: the error of one bad config field (shared by every section's checks).
+//! - [`digest`]: sha256 hex and the short 8-digit hashes.
 //! - [`rng`]: deterministic random streams derived from (run seed, agent, episode, purpose).
 //! - [`telemetry`]: tracing setup (JSON-lines trace file per process).
 //! - [`env`]: FrozenLake and TileWorld environments and their renderers.
@@ -19,8 +21,10 @@
 //! - [`runtime`]: what role processes share at start: run manifest, model kind, cancellation.
 
 pub mod config;
+pub mod digest;
 pub mod efe;
 pub mod env;
+pub mod field_error;
 pub mod infer;
 pub mod metrics;
 pub mod model;

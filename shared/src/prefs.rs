@@ -22,7 +22,7 @@ use rand_distr::{Distribution, Gamma};
 use serde::{Deserialize, Serialize};
 use statrs::function::gamma::{digamma, ln_gamma};
 
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 
 /// Smallest value a Thompson-sampled probability takes, so that `ln` of it stays finite.
 pub const SAMPLE_FLOOR: f32 = 1e-30;

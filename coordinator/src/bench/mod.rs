@@ -995,7 +995,7 @@ mod tests {
             let path = Path::new(env!("CARGO_MANIFEST_DIR"))
                 .join("../configs")
                 .join(name);
-            let inputs = crate::cmd::train::load_inputs(&path).unwrap();
+            let inputs = crate::training::load_inputs(&path).unwrap();
             assert_eq!(
                 inputs.model,
                 crate::bench::planner::chosen_frozen_lake_model(),

@@ -31,9 +31,9 @@ use pepper_shared::rundir::{CONFIG_FILE, MANIFEST_FILE, read_config};
 use pepper_shared::runtime::{RunManifest, ShardOrigin};
 use serde::{Deserialize, Serialize};
 
+use crate::cmd::sweep::shard::short;
 use crate::run::episodes_done;
 use crate::run::{read_records, summary_table};
-use crate::shard::short;
 
 /// Name of the merge record in a merged run directory.
 pub const MERGE_FILE: &str = "merge.json";

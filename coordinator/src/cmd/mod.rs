@@ -7,7 +7,9 @@
 //! - [`merge`]: `pepper merge` (join a sweep's shards into one run with its records and report).
 //! - [`report`]: `pepper report` (the figures and tables are in [`crate::report`]).
 //! - [`run`]: `pepper run`, and the model of a new run (snapshot, quality warning).
-//! - [`sweep`]: `pepper sweep` (new, resumed, sharded or on Slurm).
+//! - [`sweep`]: `pepper sweep` (new or resumed; [`sweep::shard`]: `--shard i/n`, one fixed part
+//!   of a sweep's agents, resumable; [`sweep::slurm`]: `--slurm`, batch scripts for a model job, a
+//!   shard array and a merge job, submitted with sbatch).
 //! - [`trace`]: `pepper trace` (the parsing and tables are in [`crate::trace`]).
 //! - [`train`]: `pepper train` (train or reuse a world-model snapshot, quality report).
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use super::load::RunData;
 use super::tables::{
-    CONDITIONS_COLUMNS, CONDITIONS_CSV, ConditionRow, EPISODES_COLUMNS, EPISODES_CSV, columns_html,
+    CONDITIONS_COLUMNS, CONDITIONS_CSV, ConditionRow, EPISODES_COLUMNS, EPISODES_CSV,
 };
 use super::{FigureFiles, SkippedFigure};
 
@@ -184,6 +184,21 @@ pub(crate) fn index_html(
     );
     h.push_str("</body>\n</html>\n");
     h
+}
+
+/// The column documentation as an HTML definition list (for the report's README section).
+pub(crate) fn columns_html(columns: &[(&str, &str)]) -> String {
+    let mut out = String::from("<dl class=\"columns\">\n");
+    for (name, meaning) in columns {
+        let _ = writeln!(
+            out,
+            "<dt><code>{}</code></dt><dd>{}</dd>",
+            escape(name),
+            escape(meaning)
+        );
+    }
+    out.push_str("</dl>\n");
+    out
 }
 
 #[cfg(test)]

@@ -61,7 +61,6 @@
 //! | `task_reward_ci_low` | lower 95 % bound |
 //! | `task_reward_ci_high` | upper 95 % bound |
 
-use std::fmt::Write as _;
 use std::fs;
 use std::path::{Path, PathBuf};
 
@@ -358,21 +357,6 @@ pub(crate) fn write_tables(
         paths.push(path);
     }
     Ok((paths, rows))
-}
-
-/// The column documentation as an HTML definition list (for the report's README section).
-pub(crate) fn columns_html(columns: &[(&str, &str)]) -> String {
-    let mut out = String::from("<dl class=\"columns\">\n");
-    for (name, meaning) in columns {
-        let _ = writeln!(
-            out,
-            "<dt><code>{}</code></dt><dd>{}</dd>",
-            super::html::escape(name),
-            super::html::escape(meaning)
-        );
-    }
-    out.push_str("</dl>\n");
-    out
 }
 
 #[cfg(test)]

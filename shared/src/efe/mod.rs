@@ -23,7 +23,7 @@ pub mod planner;
 
 pub use planner::{Decision, PlanError, Planner, PlannerConfig, ScoreSummary, TermMeans};
 
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 use crate::infer::kernels::ln;
 use crate::infer::simd;
 

@@ -12,7 +12,7 @@ use super::{
     Objective, PrefSample, TermSet, TermWeights, Terms, ambiguity, free_energy,
     parameter_info_gain, reward_utility, state_info_gain, state_risk,
 };
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 use crate::infer::{Belief, Imagination, ImaginedStep, Needs};
 
 /// Largest accepted `planner.candidates`.

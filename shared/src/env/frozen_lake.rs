@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use super::maps::{LakeMap, MAX_MAP_SIDE, Tile};
 use super::{BASE_MAP_EPISODE, EnvConfig, EnvError, Environment, Step};
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 use crate::rng::{Purpose, stream};
 
 /// Action LEFT (column - 1).

@@ -18,7 +18,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 
 pub use frozen_lake::{FrozenLake, FrozenLakeConfig};
 pub use maps::{LakeMap, MapError, Tile};

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use super::maps::{MAX_MAP_SIDE, MapError, parse_grid, read_map_file};
 use super::{BASE_MAP_EPISODE, EnvConfig, EnvError, Environment, Step};
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 use crate::rng::{Purpose, stream};
 
 /// Action: turn left by `turn_deg`.

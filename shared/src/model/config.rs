@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::ConfigError;
+use crate::field_error::ConfigError;
 
 /// Architecture sizes of the RSSM (TOML section `[model]`).
 ///

@@ -14,8 +14,8 @@ pub use config::{EvalConfig, ModelConfig, TrainConfig};
 pub use rssm::{EncoderKind, InputDims, Rssm, RssmShape};
 pub use snapshot::{Snapshot, SnapshotError};
 
-use crate::config::ConfigError;
 use crate::env::{EnvConfig, EnvError, EnvKind, make_env};
+use crate::field_error::ConfigError;
 
 /// The world model's input sizes for an environment: observation shape, actions, reward
 /// categories, and the encoder kind (`model.encoder`, or by default MLP for FrozenLake's binary

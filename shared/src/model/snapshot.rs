@@ -149,19 +149,6 @@ pub fn config_hash(cfg: &ModelConfig, dims: &InputDims) -> [u8; 32] {
     Sha256::digest(canonical_config(cfg, dims).as_bytes()).into()
 }
 
-/// Lower-case hex of the sha256 of `bytes`.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex(&Sha256::digest(bytes))
-}
-
-/// The first 8 lower-case hex digits of the sha256 of `bytes`: the short hashes in run ids,
-/// snapshot names and cache keys.
-pub fn hash8(bytes: &[u8]) -> String {
-    let mut h = sha256_hex(bytes);
-    h.truncate(8);
-    h
-}
-
 /// Lower-case hex of bytes.
 pub fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()

@@ -119,7 +119,7 @@ pub fn run_distributed(
     if !(1..=64).contains(&actors) {
         bail!("--actors {actors}: allowed 1 to 64");
     }
-    let snapshot = crate::cmd::train::snapshot_path(inputs);
+    let snapshot = crate::training::snapshot_path(inputs);
     let snapshot = std::path::absolute(&snapshot)
         .with_context(|| format!("resolving {}", snapshot.display()))?;
     let run_id = format!("{}-train", new_run_id(cfg))
@@ -384,7 +384,7 @@ fn open_role(
 )> {
     let cfg = read_config(dir)?;
     let manifest = RunManifest::read(dir)?;
-    let inputs = crate::cmd::run::train_inputs(&cfg);
+    let inputs = crate::training::train_inputs(&cfg);
     pepper_shared::telemetry::init(Some(&role_trace(dir, role)))?;
     pepper_shared::runtime::init_iceoryx2_logging();
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
@@ -558,12 +558,12 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
         );
         Ok(())
     };
-    let path = crate::cmd::train::run_with(
+    let path = crate::training::run_with(
         &inputs,
         true,
         &device,
         args.backend.name(),
-        crate::cmd::train::TrainHooks {
+        crate::training::TrainHooks {
             data: Some((episodes, collect_s)),
             on_snapshot: Some(&mut publish),
             resume: false,

@@ -14,6 +14,9 @@
 //! races a live run; two sweeps in different run directories never share resources (each run id
 //! is the prefix of its shared memory).
 
+pub mod shard;
+pub mod slurm;
+
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
@@ -22,13 +25,14 @@ use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::rundir::read_config;
 use pepper_shared::runtime::{ModelKind, RunManifest};
 
-use super::run::{check_actors, read_snapshot, resolve_snapshot};
+use crate::run::check_actors;
 use crate::run::{
     InProcessOptions, RunStats, create_run_dir, default_actors, episode_bar, new_run_id,
     read_records, run_in_process, summary_table,
 };
 use crate::run::{RunLock, episodes_done};
 use crate::supervise::run_processes;
+use crate::training::{read_snapshot, resolve_snapshot};
 use pepper_actor::model::{load_planning_model, planning_model};
 use pepper_learner::process::pref_dims;
 use pepper_shared::rundir::TABULAR_SNAPSHOT;
@@ -80,7 +84,7 @@ pub struct SweepArgs {
     pub slurm: bool,
     /// Slurm options (with `--slurm`).
     #[command(flatten)]
-    pub slurm_opts: crate::slurm::SlurmOptions,
+    pub slurm_opts: crate::cmd::sweep::slurm::SlurmOptions,
 }
 
 /// Parses `--shard i/n`.
@@ -91,7 +95,7 @@ fn parse_shard(s: &str) -> Result<Shard, String> {
 /// `pepper sweep` (and `pepper run`): returns the run directory.
 pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     if args.slurm {
-        return crate::slurm::run(args);
+        return crate::cmd::sweep::slurm::run(args);
     }
     if args.slurm_opts.given() {
         bail!(
@@ -103,7 +107,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
             let (cfg, dir, manifest) = prepare_resume(dir, args)?;
             (cfg, dir, manifest, true)
         }
-        (None, Some(shard)) => crate::shard::prepare(args, shard)?,
+        (None, Some(shard)) => crate::cmd::sweep::shard::prepare(args, shard)?,
         (None, None) => {
             let (cfg, dir, manifest) = prepare_new(args)?;
             (cfg, dir, manifest, false)

@@ -372,7 +372,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     if !(1..=1024).contains(&cpus) {
         bail!("--cpus-per-task {cpus}: allowed 1 to 1024");
     }
-    let actors = crate::cmd::run::check_actors(args.actors.unwrap_or(cpus.min(64)))?;
+    let actors = crate::run::check_actors(args.actors.unwrap_or(cpus.min(64)))?;
     if let Some(t) = &opts.time {
         check_time(t).map_err(anyhow::Error::msg)?;
     }

@@ -24,9 +24,10 @@ use pepper_shared::config::{ExperimentConfig, Shard};
 use pepper_shared::rundir::{CONFIG_FILE, read_config};
 use pepper_shared::runtime::{RunManifest, ShardOrigin};
 
-use crate::cmd::run::{check_actors, resolve_snapshot};
 use crate::cmd::sweep::{SweepArgs, new_sweep_manifest, prepare_resume, sweep_overlays};
+use crate::run::check_actors;
 use crate::run::{default_actors, new_run_id};
+use crate::training::resolve_snapshot;
 
 /// The default run directory of a shard: `<runs_dir>/<name>-<sweep hash>-shard-<i>-of-<n>`.
 pub fn default_dir(sweep: &ExperimentConfig, shard: Shard) -> PathBuf {
@@ -42,7 +43,7 @@ pub fn default_dir(sweep: &ExperimentConfig, shard: Shard) -> PathBuf {
 /// SHA-256 (hex) of a file's bytes.
 pub fn file_sha256(path: &Path) -> anyhow::Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(pepper_shared::model::snapshot::sha256_hex(&bytes))
+    Ok(pepper_shared::digest::sha256_hex(&bytes))
 }
 
 /// The config of shard `shard` of the sweep `args` describes (config file, `--set`, `--seeds`).
