@@ -10,14 +10,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use clap::Parser;
 use pepper_shared::protocol::{ModelSnapshot, Role};
-use pepper_shared::rundir::{read_config, role_trace};
-use pepper_shared::runtime::{Cancel, CancellableEndpoint, RunManifest};
-use pepper_shared::telemetry;
-use pepper_shared::transport::TransportSettings;
-use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
+use pepper_shared::runtime::RoleStart;
 
 use crate::model::planning_model;
 use crate::role::{ActorOptions, ActorOutcome, run_actor};
@@ -54,47 +50,26 @@ pub fn resend_interval(heartbeat: Duration) -> Duration {
 /// Runs one actor process to completion. Errors carry the reason; an interruption is the error
 /// `interrupted`.
 pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
-    let dir = &args.run_dir;
-    let cfg = read_config(dir)?;
-    let manifest = RunManifest::read(dir)?;
-    if args.index >= manifest.actors {
-        bail!(
-            "actor index {} out of range: the run has {} actors",
-            args.index,
-            manifest.actors
-        );
-    }
-    let role = Role::Actor(args.index);
-    telemetry::init(Some(&role_trace(dir, role)))?;
-    pepper_shared::runtime::init_iceoryx2_logging();
-    let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
-    let cancel = Cancel::on_signals()?;
-    cancel.watch_parent(heartbeat);
-    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
-    let transport = Iceoryx2Transport::new(TransportSettings::new(
-        manifest.run_id.clone(),
-        agents,
-        manifest.actors,
-    ))?;
-    let endpoint = transport.open(role)?;
-    let mut endpoint = CancellableEndpoint::new(endpoint, cancel.clone(), heartbeat);
+    let start = RoleStart::begin(&args.run_dir, Role::Actor(args.index))?;
+    let transport = start.planning_transport()?;
+    let mut endpoint = start.endpoint(&transport)?;
     tracing::info!(
         actor = args.index,
         restarts = args.restarts,
         pid = std::process::id(),
-        model = manifest.model.name(),
+        model = start.manifest.model.name(),
         "actor process started"
     );
-    let kind = manifest.model;
-    let factory = |snap: &ModelSnapshot| planning_model(kind, snap, &cfg);
+    let kind = start.manifest.model;
+    let factory = |snap: &ModelSnapshot| planning_model(kind, snap, &start.cfg);
     let outcome = run_actor(
-        &cfg,
+        &start.cfg,
         &mut endpoint,
         &factory,
         &ActorOptions {
             actor: args.index,
-            heartbeat,
-            resend_after: resend_interval(heartbeat),
+            heartbeat: start.heartbeat,
+            resend_after: resend_interval(start.heartbeat),
             restarts: args.restarts,
         },
     )?;
@@ -104,7 +79,7 @@ pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
         rejected = outcome.rejected,
         "actor process done"
     );
-    if cancel.is_cancelled() {
+    if start.cancel.is_cancelled() {
         bail!("interrupted");
     }
     Ok(outcome)

@@ -10,20 +10,17 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use clap::Parser;
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::env_spec;
 use pepper_shared::infer::Imagination;
 use pepper_shared::infer::tabular::TabularModel;
 use pepper_shared::protocol::Role;
-use pepper_shared::rundir::{read_config, role_trace};
-use pepper_shared::runtime::{Cancel, CancellableEndpoint, ModelKind, RunManifest};
-use pepper_shared::telemetry;
-use pepper_shared::transport::iceoryx2::{Iceoryx2Endpoint, Iceoryx2Transport};
-use pepper_shared::transport::{Endpoint, TransportSettings};
+use pepper_shared::runtime::{CancellableEndpoint, ModelKind, RoleStart};
+use pepper_shared::transport::Endpoint;
+use pepper_shared::transport::iceoryx2::Iceoryx2Endpoint;
 
 use crate::role::{LearnerOptions, LearnerOutcome, run_learner};
 use crate::store::PrefDims;
@@ -88,37 +85,25 @@ pub fn run_process_with<W: Endpoint>(
     wrap: impl FnOnce(LearnerEndpoint, &Path) -> W,
 ) -> anyhow::Result<LearnerOutcome> {
     let dir: &Path = &args.run_dir;
-    let cfg = read_config(dir)?;
-    let manifest = RunManifest::read(dir)?;
-    telemetry::init(Some(&role_trace(dir, Role::Learner)))?;
-    pepper_shared::runtime::init_iceoryx2_logging();
-    let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
-    let cancel = Cancel::on_signals()?;
-    cancel.watch_parent(heartbeat);
-    let dims = pref_dims(manifest.model, &cfg).map_err(anyhow::Error::msg)?;
-    let snapshot = manifest.read_snapshot(dir)?;
-    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
-    let transport = Iceoryx2Transport::new(TransportSettings::new(
-        manifest.run_id.clone(),
-        agents,
-        manifest.actors,
-    ))?;
-    let endpoint =
-        CancellableEndpoint::new(transport.open(Role::Learner)?, cancel.clone(), heartbeat);
+    let start = RoleStart::begin(dir, Role::Learner)?;
+    let dims = pref_dims(start.manifest.model, &start.cfg).map_err(anyhow::Error::msg)?;
+    let snapshot = start.manifest.read_snapshot(dir)?;
+    let transport = start.planning_transport()?;
+    let endpoint = start.endpoint(&transport)?;
     tracing::info!(
         restarts = args.restarts,
         pid = std::process::id(),
-        model = manifest.model.name(),
+        model = start.manifest.model.name(),
         snapshot_bytes = snapshot.bytes.len(),
         "learner process started"
     );
     let opts = LearnerOptions {
-        heartbeat,
+        heartbeat: start.heartbeat,
         restarts: args.restarts,
         republish_idle: crate::role::REPUBLISH_IDLE,
     };
     let mut endpoint = wrap(endpoint, dir);
-    let outcome = run_learner(&cfg, dims, Some(dir), &snapshot, &mut endpoint, &opts)?;
+    let outcome = run_learner(&start.cfg, dims, Some(dir), &snapshot, &mut endpoint, &opts)?;
     tracing::info!(
         applied = outcome.applied,
         rejected = outcome.rejected,
@@ -126,7 +111,7 @@ pub fn run_process_with<W: Endpoint>(
         all_done = outcome.all_done,
         "learner process done"
     );
-    if cancel.is_cancelled() {
+    if start.cancel.is_cancelled() {
         bail!("interrupted");
     }
     Ok(outcome)

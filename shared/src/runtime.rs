@@ -15,8 +15,9 @@ use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::LoadError;
+use crate::config::{ExperimentConfig, LoadError};
 use crate::protocol::{Message, ModelSnapshot, Role, Stop, StopReason, validate_run_id};
+use crate::transport::iceoryx2::{Iceoryx2Endpoint, Iceoryx2Transport};
 use crate::transport::{Endpoint, EndpointStats, Incoming, MAX_ACTORS, TransportError};
 
 /// Errors reading what a role process needs to start.
@@ -44,6 +45,26 @@ pub enum RuntimeError {
     /// Signal handlers could not be installed.
     #[error("cannot install signal handlers: {0}")]
     Signals(String),
+    /// The run directory's config does not load.
+    #[error(transparent)]
+    RunDir(Box<crate::rundir::RunDirError>),
+    /// The run's transport could not be set up.
+    #[error("transport: {0}")]
+    Transport(#[from] TransportError),
+    /// More agents than agent ids.
+    #[error("too many agents: {0}")]
+    TooManyAgents(usize),
+    /// An actor index the run does not have.
+    #[error("actor index {index} out of range: the run has {actors} actors")]
+    ActorIndex {
+        /// The index asked for.
+        index: u32,
+        /// The run's actors.
+        actors: u32,
+    },
+    /// The trace file could not be set up.
+    #[error("tracing: {0}")]
+    Telemetry(String),
 }
 
 /// Which planning model the actors build from the published snapshot.
@@ -161,6 +182,77 @@ impl RunManifest {
         let path = self.snapshot_path(run_dir);
         let bytes = std::fs::read(&path).map_err(|source| RuntimeError::Io { path, source })?;
         Ok(ModelSnapshot::new(1, bytes))
+    }
+}
+
+/// What every role process of a run does first, in one place: read `config.toml` and `run.json`
+/// of its run directory, send its trace to `traces/<role>.jsonl`, set iceoryx2's log level, stop
+/// cleanly on SIGINT/SIGTERM/SIGHUP and when its parent goes away, and open its endpoint
+/// ([`RoleStart::endpoint`]) on the run's transport.
+pub struct RoleStart {
+    /// The run's resolved config.
+    pub cfg: ExperimentConfig,
+    /// The run's manifest.
+    pub manifest: RunManifest,
+    /// The heartbeat period (`runtime.heartbeat_ms`).
+    pub heartbeat: Duration,
+    /// Set by a signal or the parent's death.
+    pub cancel: Cancel,
+    role: Role,
+}
+
+impl RoleStart {
+    /// Starts `role` in run directory `dir`; an actor index beyond the run's actors is refused
+    /// before anything is written.
+    pub fn begin(dir: &Path, role: Role) -> Result<Self, RuntimeError> {
+        let cfg = crate::rundir::read_config(dir).map_err(|e| RuntimeError::RunDir(Box::new(e)))?;
+        let manifest = RunManifest::read(dir)?;
+        if let Role::Actor(i) = role
+            && i >= manifest.actors
+        {
+            return Err(RuntimeError::ActorIndex {
+                index: i,
+                actors: manifest.actors,
+            });
+        }
+        crate::telemetry::init(Some(&crate::rundir::role_trace(dir, role)))
+            .map_err(|e| RuntimeError::Telemetry(e.to_string()))?;
+        init_iceoryx2_logging();
+        let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
+        let cancel = Cancel::on_signals()?;
+        cancel.watch_parent(heartbeat);
+        Ok(Self {
+            cfg,
+            manifest,
+            heartbeat,
+            cancel,
+            role,
+        })
+    }
+
+    /// The transport of a planning run (every agent of the config, the manifest's actors).
+    pub fn planning_transport(&self) -> Result<Iceoryx2Transport, RuntimeError> {
+        let bound = self.cfg.agent_id_bound();
+        let agents = u32::try_from(bound).map_err(|_| RuntimeError::TooManyAgents(bound))?;
+        Ok(Iceoryx2Transport::new(
+            crate::transport::TransportSettings::new(
+                self.manifest.run_id.clone(),
+                agents,
+                self.manifest.actors,
+            ),
+        )?)
+    }
+
+    /// This role's endpoint on `transport`, turning a cancellation into a local Stop.
+    pub fn endpoint(
+        &self,
+        transport: &Iceoryx2Transport,
+    ) -> Result<CancellableEndpoint<Iceoryx2Endpoint>, TransportError> {
+        Ok(CancellableEndpoint::new(
+            transport.open(self.role)?,
+            self.cancel.clone(),
+            self.heartbeat,
+        ))
     }
 }
 

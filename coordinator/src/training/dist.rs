@@ -40,7 +40,7 @@ use pepper_shared::protocol::{
     Assignment, CollectedEpisode, Counters, Message, ModelSnapshot, Role, Status, StatusEvent,
     Stop, StopReason,
 };
-use pepper_shared::rundir::{read_config, role_stderr, role_trace};
+use pepper_shared::rundir::{role_stderr, role_trace};
 use pepper_shared::runtime::{Cancel, CancellableEndpoint, ModelKind, RunManifest};
 use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
 use pepper_shared::transport::{Endpoint, Incoming, MAX_AGENTS, TransportSettings};
@@ -382,26 +382,15 @@ fn open_role(
     CancellableEndpoint<impl Endpoint>,
     Cancel,
 )> {
-    let cfg = read_config(dir)?;
-    let manifest = RunManifest::read(dir)?;
-    let inputs = crate::training::train_inputs(&cfg);
-    pepper_shared::telemetry::init(Some(&role_trace(dir, role)))?;
-    pepper_shared::runtime::init_iceoryx2_logging();
-    let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms.max(1));
-    let cancel = Cancel::on_signals()?;
-    cancel.watch_parent(heartbeat);
+    let start = pepper_shared::runtime::RoleStart::begin(dir, role)?;
+    let inputs = crate::training::train_inputs(&start.cfg);
     let transport = Iceoryx2Transport::new(transport_settings(
-        &manifest.run_id,
+        &start.manifest.run_id,
         &inputs,
-        manifest.actors,
+        start.manifest.actors,
     )?)?;
-    let endpoint = transport.open(role)?;
-    Ok((
-        cfg,
-        inputs,
-        CancellableEndpoint::new(endpoint, cancel.clone(), heartbeat),
-        cancel,
-    ))
+    let endpoint = start.endpoint(&transport)?;
+    Ok((start.cfg, inputs, endpoint, start.cancel))
 }
 
 fn status(role: Role, event: StatusEvent, counters: Counters) -> Message {
