@@ -282,46 +282,22 @@ pub fn run_with(
 ) -> anyhow::Result<PathBuf> {
     let TrainHooks {
         data,
-        mut on_snapshot,
+        on_snapshot,
         resume,
     } = hooks;
     inputs.validate()?;
     let prefix = prefix(inputs);
     let snap_path = snapshot_path(inputs);
-    let quality_path = quality::with_suffix(&prefix, ".quality.json");
     let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
 
     if snap_path.exists() && !force {
-        let model = Snapshot::read_file(&snap_path, &inputs.model, dims, device)
-            .with_context(|| format!("reusing {}", snap_path.display()))?;
-        println!(
-            "reusing world model {} (same config; --force retrains)",
-            snap_path.display()
-        );
-        if !quality_path.exists() {
-            let report = quality::report(&model, inputs, &prefix, device)?;
-            print_report(&report);
-            write_quality(&quality_path, inputs, &snap_path, None, report)?;
-        }
+        reuse(inputs, &prefix, &snap_path, device)?;
         return Ok(snap_path);
     }
 
     let tc = &inputs.train;
     let partial = PartialPaths::of(&prefix);
-    let resumed = if resume {
-        partial.load(&inputs.hash8())?
-    } else {
-        if partial.json.exists() {
-            println!(
-                "a stopped training of this config exists ({}); starting again (--resume continues it)",
-                partial.json.display()
-            );
-        }
-        None
-    };
-    if let Some((r, _)) = &resumed {
-        println!("resuming from update {} of {}", r.state.step, tc.steps);
-    }
+    let resumed = resume_point(&partial, inputs, resume)?;
     println!(
         "training world model {} ({} updates of {}x{}, data: {} episodes x {} steps, map change every {})",
         snap_path.display(),
@@ -332,10 +308,201 @@ pub fn run_with(
         tc.episode_len,
         tc.volatility_every
     );
-    let bar = ProgressBar::new(tc.steps);
-    if let Some((r, _)) = &resumed {
-        bar.set_position(r.state.step);
+    let bar = train_bar(tc.steps, resumed.as_ref().map_or(0, |(r, _)| r.state.step))?;
+    let started = Instant::now();
+    // Checkpoints: the latest snapshot (so a stopped run keeps its model) and the static-map
+    // quality numbers on a few held-out episodes.
+    let probe_eps = quality::eval_episodes(inputs)?.0;
+    let (resume_from, probes) = match resumed {
+        Some((r, p)) => (Some(r), p),
+        None => (None, Vec::new()),
+    };
+    let mut ckpts = Checkpoints {
+        inputs,
+        device,
+        dims,
+        bar: &bar,
+        partial: &partial,
+        hash8: inputs.hash8(),
+        probe_eps,
+        probes,
+        error: None,
+        on_snapshot,
+    };
+    let trained = train::train_world_model_on(
+        inputs,
+        data,
+        resume_from.as_ref(),
+        device,
+        &mut |p: &Progress| show_progress(&bar, p),
+        &mut |ck: &train::Checkpoint<'_>| ckpts.at(ck),
+    )?;
+    bar.finish_and_clear();
+    let Checkpoints {
+        probes,
+        error,
+        mut on_snapshot,
+        ..
+    } = ckpts;
+    if let Some(e) = error {
+        return Err(e.context("writing a training checkpoint"));
     }
+    partial.remove();
+    finish(
+        inputs,
+        trained,
+        probes,
+        backend,
+        device,
+        on_snapshot.as_mut(),
+        started,
+    )?;
+    Ok(snap_path)
+}
+
+/// What a checkpoint (every `train.log_every` updates) does: probe the model on held-out
+/// static maps, write the partial snapshot, optimiser state and progress, hand the snapshot to
+/// the hook. The first failure is kept (and stops training).
+struct Checkpoints<'a, 'h> {
+    inputs: &'a TrainInputs,
+    device: &'a Device,
+    dims: pepper_shared::model::InputDims,
+    bar: &'a ProgressBar,
+    partial: &'a PartialPaths,
+    hash8: String,
+    probe_eps: Vec<Episode>,
+    probes: Probes,
+    error: Option<anyhow::Error>,
+    #[allow(clippy::type_complexity)]
+    on_snapshot: Option<&'h mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
+}
+
+impl Checkpoints<'_, '_> {
+    /// One checkpoint; `true` stops training (targets met with `train.early_stop`, or an error).
+    fn at(&mut self, ck: &train::Checkpoint<'_>) -> bool {
+        let (step, model) = (ck.step, ck.model);
+        let tc = &self.inputs.train;
+        let spec = quality::SettingSpec {
+            name: "static",
+            volatility_every: 0,
+            frozen_lake: self.inputs.env.kind == EnvKind::FrozenLake,
+            context: tc.eval.context,
+            horizon: tc.eval.open_loop,
+            seed: self.inputs.seed,
+            probe: false,
+        };
+        let mut stop = false;
+        match quality::evaluate_setting(model, &self.probe_eps, spec, self.device) {
+            Ok(q) => {
+                stop = tc.early_stop && quality::meets_targets(&q);
+                say(self.bar, probe_line(step, &q));
+                self.probes.push((step, q));
+            }
+            Err(e) => self.error = Some(e.into()),
+        }
+        match Snapshot::encode(model, &self.inputs.model, self.dims) {
+            Ok(bytes) => {
+                let written = ck
+                    .trainer
+                    .optimiser_bytes()
+                    .map_err(anyhow::Error::from)
+                    .and_then(|adam| {
+                        self.partial.write(
+                            &self.hash8,
+                            &bytes,
+                            adam,
+                            ck.state.clone(),
+                            &self.probes,
+                        )
+                    });
+                if let Err(e) = written {
+                    self.error = Some(e);
+                }
+                if let Some(hook) = self.on_snapshot.as_mut()
+                    && let Err(e) = hook(step, &bytes, false)
+                {
+                    self.error = Some(e);
+                }
+            }
+            Err(e) => self.error = Some(e.into()),
+        }
+        stop || self.error.is_some()
+    }
+}
+
+/// The bar's position and losses; a line with the held-out losses when they were computed.
+fn show_progress(bar: &ProgressBar, p: &Progress) {
+    bar.set_position(p.step);
+    let mut msg = fmt_losses(&p.losses);
+    if let Some(h) = p.heldout {
+        msg.push_str(&format!(" | held-out {:.2}", h.total));
+        say(
+            bar,
+            format!(
+                "step {:>6}: train {} | held-out {}",
+                p.step,
+                fmt_losses(&p.losses),
+                fmt_losses(&h)
+            ),
+        );
+    }
+    bar.set_message(msg);
+}
+
+/// Reuses the snapshot at `snap_path`: checks that it loads for this config and writes its
+/// quality report if there is none yet.
+fn reuse(
+    inputs: &TrainInputs,
+    prefix: &Path,
+    snap_path: &Path,
+    device: &Device,
+) -> anyhow::Result<()> {
+    let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
+    let quality_path = quality::with_suffix(prefix, ".quality.json");
+    let model = Snapshot::read_file(snap_path, &inputs.model, dims, device)
+        .with_context(|| format!("reusing {}", snap_path.display()))?;
+    println!(
+        "reusing world model {} (same config; --force retrains)",
+        snap_path.display()
+    );
+    if !quality_path.exists() {
+        let report = quality::report(&model, inputs, prefix, device)?;
+        print_report(&report);
+        write_quality(&quality_path, inputs, snap_path, None, report)?;
+    }
+    Ok(())
+}
+
+/// Where training starts: the checkpoint with `--resume` (if one exists), else from the
+/// beginning (saying so when a stopped training is left behind).
+fn resume_point(
+    partial: &PartialPaths,
+    inputs: &TrainInputs,
+    resume: bool,
+) -> anyhow::Result<Option<(train::Resume, Probes)>> {
+    if !resume {
+        if partial.json.exists() {
+            println!(
+                "a stopped training of this config exists ({}); starting again (--resume continues it)",
+                partial.json.display()
+            );
+        }
+        return Ok(None);
+    }
+    let resumed = partial.load(&inputs.hash8())?;
+    if let Some((r, _)) = &resumed {
+        println!(
+            "resuming from update {} of {}",
+            r.state.step, inputs.train.steps
+        );
+    }
+    Ok(resumed)
+}
+
+/// The progress bar of `steps` updates, at `done`.
+fn train_bar(steps: u64, done: u64) -> anyhow::Result<ProgressBar> {
+    let bar = ProgressBar::new(steps);
+    bar.set_position(done);
     bar.set_style(
         ProgressStyle::with_template(
             "{elapsed_precise} [{bar:30}] {pos}/{len} ({per_sec}, eta {eta}) {msg}",
@@ -343,98 +510,38 @@ pub fn run_with(
         .context("progress template")?
         .progress_chars("=> "),
     );
-    let started = Instant::now();
-    // Checkpoints: the latest snapshot (so a stopped run keeps its model) and the static-map
-    // quality numbers on a few held-out episodes.
-    let probe_eps = quality::eval_episodes(inputs)?.0;
-    let (resume_from, mut probes) = match resumed {
-        Some((r, p)) => (Some(r), p),
-        None => (None, Vec::new()),
-    };
-    let hash8 = inputs.hash8();
-    let mut ckpt_error: Option<anyhow::Error> = None;
-    let mut on_checkpoint = |ck: &train::Checkpoint<'_>| {
-        let (step, model) = (ck.step, ck.model);
-        let spec = quality::SettingSpec {
-            name: "static",
-            volatility_every: 0,
-            frozen_lake: inputs.env.kind == pepper_shared::env::EnvKind::FrozenLake,
-            context: tc.eval.context,
-            horizon: tc.eval.open_loop,
-            seed: inputs.seed,
-            probe: false,
-        };
-        let mut stop = false;
-        match quality::evaluate_setting(model, &probe_eps, spec, device) {
-            Ok(q) => {
-                stop = tc.early_stop && quality::meets_targets(&q);
-                say(
-                    &bar,
-                    format!(
-                        "step {step:>6}: static probe: posterior reward {:.4}, 1-step prior {:.4}, {}-step {:.4}, position {}, image ll {:.1}",
-                        q.posterior_reward_acc,
-                        q.prior_1step_reward_acc,
-                        q.open_loop_reward_acc.len(),
-                        q.open_loop_final_reward_acc,
-                        q.position_acc.map_or("n/a".into(), |p| format!("{p:.4}")),
-                        q.image_log_lik
-                    ),
-                );
-                probes.push((step, q));
-            }
-            Err(e) => ckpt_error = Some(e.into()),
-        }
-        match Snapshot::encode(model, &inputs.model, dims) {
-            Ok(bytes) => {
-                let written = ck
-                    .trainer
-                    .optimiser_bytes()
-                    .map_err(anyhow::Error::from)
-                    .and_then(|adam| {
-                        partial.write(&hash8, &bytes, adam, ck.state.clone(), &probes)
-                    });
-                if let Err(e) = written {
-                    ckpt_error = Some(e);
-                }
-                if let Some(hook) = on_snapshot.as_mut()
-                    && let Err(e) = hook(step, &bytes, false)
-                {
-                    ckpt_error = Some(e);
-                }
-            }
-            Err(e) => ckpt_error = Some(e.into()),
-        }
-        stop || ckpt_error.is_some()
-    };
-    let trained = train::train_world_model_on(
-        inputs,
-        data,
-        resume_from.as_ref(),
-        device,
-        &mut |p: &Progress| {
-            bar.set_position(p.step);
-            let mut msg = fmt_losses(&p.losses);
-            if let Some(h) = p.heldout {
-                msg.push_str(&format!(" | held-out {:.2}", h.total));
-                say(
-                    &bar,
-                    format!(
-                        "step {:>6}: train {} | held-out {}",
-                        p.step,
-                        fmt_losses(&p.losses),
-                        fmt_losses(&h)
-                    ),
-                );
-            }
-            bar.set_message(msg);
-        },
-        &mut on_checkpoint,
-    )?;
-    bar.finish_and_clear();
-    if let Some(e) = ckpt_error {
-        return Err(e.context("writing a training checkpoint"));
-    }
-    partial.remove();
+    Ok(bar)
+}
+
+/// The log line of a checkpoint's static-map probe.
+fn probe_line(step: u64, q: &quality::SettingQuality) -> String {
+    format!(
+        "step {step:>6}: static probe: posterior reward {:.4}, 1-step prior {:.4}, {}-step {:.4}, position {}, image ll {:.1}",
+        q.posterior_reward_acc,
+        q.prior_1step_reward_acc,
+        q.open_loop_reward_acc.len(),
+        q.open_loop_final_reward_acc,
+        q.position_acc.map_or("n/a".into(), |p| format!("{p:.4}")),
+        q.image_log_lik
+    )
+}
+
+/// After the last update: the final snapshot (and its hook), the summary line, the quality
+/// report.
+#[allow(clippy::type_complexity)]
+fn finish(
+    inputs: &TrainInputs,
+    trained: train::Trained,
+    probes: Probes,
+    backend: &str,
+    device: &Device,
+    mut on_snapshot: Option<&mut &mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
+    started: Instant,
+) -> anyhow::Result<()> {
+    let tc = &inputs.train;
+    let prefix = prefix(inputs);
+    let snap_path = snapshot_path(inputs);
+    let quality_path = quality::with_suffix(&prefix, ".quality.json");
     let bytes = Snapshot::encode(&trained.model, &inputs.model, trained.dims)?;
     Snapshot::write_file(&snap_path, &bytes)?;
     if let Some(hook) = on_snapshot.as_mut() {
@@ -471,7 +578,7 @@ pub fn run_with(
         quality_path.display(),
         started.elapsed().as_secs_f64()
     );
-    Ok(snap_path)
+    Ok(())
 }
 
 fn print_report(r: &QualityReport) {
