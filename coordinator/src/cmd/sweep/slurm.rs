@@ -360,6 +360,66 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         );
     }
     let agents = cfg.agents().len() as u32;
+    let (shards, throttle, cpus, actors) = sizes(args, agents)?;
+    check_cluster(opts)?;
+    let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
+    pepper_shared::protocol::validate_run_id(&run_id).map_err(anyhow::Error::msg)?;
+    let workdir = std::env::current_dir().context("the current directory")?;
+    let dir = workdir.join(&cfg.runtime.runs_dir).join(&run_id);
+    let pepper = std::env::current_exe().context("locating the pepper binary")?;
+    let config_path = dir.join(CONFIG_FILE).to_string_lossy().into_owned();
+    let prepare = match (args.model, &cfg.runtime.snapshot) {
+        (ModelKind::Snapshot, None) => vec!["train".into(), config_path],
+        _ => vec!["config".into(), config_path],
+    };
+    let plan = Plan {
+        pepper,
+        workdir,
+        dir: dir.clone(),
+        run_id: run_id.clone(),
+        shards,
+        throttle,
+        actors,
+        cpus,
+        partition: opts.partition.clone(),
+        time: opts.time.clone(),
+        model: args.model,
+        prepare,
+    };
+    let scripts = scripts(&plan);
+    let slurm_dir = dir.join("slurm");
+    if opts.dry_run {
+        print_dry_run(&scripts, &dir);
+        return Ok(dir);
+    }
+    if dir.exists() {
+        bail!("run directory {} already exists", dir.display());
+    }
+    std::fs::create_dir_all(slurm_dir.join("logs"))
+        .with_context(|| format!("creating {}", slurm_dir.join("logs").display()))?;
+    std::fs::create_dir_all(dir.join("shards"))
+        .with_context(|| format!("creating {}", dir.join("shards").display()))?;
+    pepper_shared::rundir::create_folders(&dir)?;
+    pepper_shared::rundir::write_config(&dir, &cfg)?;
+    for s in &scripts {
+        let path = slurm_dir.join(s.name);
+        std::fs::write(&path, &s.text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    pepper_shared::telemetry::init(Some(&pepper_shared::rundir::trace_file(&dir, "submit")))?;
+    let jobs = submit_all(&slurm_dir, shards)?;
+    let text = serde_json::to_string_pretty(&jobs).context("encoding jobs.json")? + "\n";
+    std::fs::write(slurm_dir.join("jobs.json"), text)
+        .with_context(|| format!("writing {}", slurm_dir.join("jobs.json").display()))?;
+    tracing::info!(?jobs, dir = %dir.display(), "submitted");
+    print_submitted(&plan, &jobs, agents, cfg.agent.episodes);
+    println!("run directory: {}", dir.display());
+    Ok(dir)
+}
+
+/// `--shards`, `--throttle`, `--cpus-per-task` and the actors per shard, checked against the
+/// sweep's `agents`.
+fn sizes(args: &SweepArgs, agents: u32) -> anyhow::Result<(u32, u32, u32, u32)> {
+    let opts = &args.slurm_opts;
     let shards = opts.shards.unwrap_or(agents.min(DEFAULT_MAX_SHARDS));
     if !(1..=agents).contains(&shards) {
         bail!("--shards {shards}: the sweep has {agents} agents; allowed 1 to {agents}");
@@ -373,6 +433,12 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         bail!("--cpus-per-task {cpus}: allowed 1 to 1024");
     }
     let actors = crate::run::check_actors(args.actors.unwrap_or(cpus.min(64)))?;
+    Ok((shards, throttle, cpus, actors))
+}
+
+/// `--time` and `--partition` checked, and (unless `--dry-run`) the Slurm commands on PATH and
+/// the partition known to `sinfo`.
+fn check_cluster(opts: &SlurmOptions) -> anyhow::Result<()> {
     if let Some(t) = &opts.time {
         check_time(t).map_err(anyhow::Error::msg)?;
     }
@@ -404,70 +470,38 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
             );
         }
     }
-    let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
-    pepper_shared::protocol::validate_run_id(&run_id).map_err(anyhow::Error::msg)?;
-    let workdir = std::env::current_dir().context("the current directory")?;
-    let dir = workdir.join(&cfg.runtime.runs_dir).join(&run_id);
-    let pepper = std::env::current_exe().context("locating the pepper binary")?;
-    let config_path = dir.join(CONFIG_FILE).to_string_lossy().into_owned();
-    let prepare = match (args.model, &cfg.runtime.snapshot) {
-        (ModelKind::Snapshot, None) => vec!["train".into(), config_path],
-        _ => vec!["config".into(), config_path],
-    };
-    let plan = Plan {
-        pepper,
-        workdir,
-        dir: dir.clone(),
-        run_id: run_id.clone(),
-        shards,
-        throttle,
-        actors,
-        cpus,
-        partition: opts.partition.clone(),
-        time: opts.time.clone(),
-        model: args.model,
-        prepare,
-    };
-    let scripts = scripts(&plan);
+    Ok(())
+}
+
+/// `--dry-run`: the scripts and the commands that would run.
+fn print_dry_run(scripts: &[Script], dir: &Path) {
     let slurm_dir = dir.join("slurm");
-    if opts.dry_run {
-        for s in &scripts {
-            println!("# ==> {} <==", slurm_dir.join(s.name).display());
-            print!("{}", s.text);
-            println!();
-        }
-        println!(
-            "# would write {} (the resolved sweep) and run:",
-            dir.join(CONFIG_FILE).display()
-        );
-        println!(
-            "#   sbatch --parsable {}",
-            slurm_dir.join("prepare.sbatch").display()
-        );
-        println!(
-            "#   sbatch --parsable --dependency=afterok:<prepare> {}",
-            slurm_dir.join("shards.sbatch").display()
-        );
-        println!(
-            "#   sbatch --parsable --dependency=afterok:<shards> {}",
-            slurm_dir.join("merge.sbatch").display()
-        );
-        return Ok(dir);
+    for s in scripts {
+        println!("# ==> {} <==", slurm_dir.join(s.name).display());
+        print!("{}", s.text);
+        println!();
     }
-    if dir.exists() {
-        bail!("run directory {} already exists", dir.display());
-    }
-    std::fs::create_dir_all(slurm_dir.join("logs"))
-        .with_context(|| format!("creating {}", slurm_dir.join("logs").display()))?;
-    std::fs::create_dir_all(dir.join("shards"))
-        .with_context(|| format!("creating {}", dir.join("shards").display()))?;
-    pepper_shared::rundir::create_folders(&dir)?;
-    pepper_shared::rundir::write_config(&dir, &cfg)?;
-    for s in &scripts {
-        let path = slurm_dir.join(s.name);
-        std::fs::write(&path, &s.text).with_context(|| format!("writing {}", path.display()))?;
-    }
-    pepper_shared::telemetry::init(Some(&pepper_shared::rundir::trace_file(&dir, "submit")))?;
+    println!(
+        "# would write {} (the resolved sweep) and run:",
+        dir.join(CONFIG_FILE).display()
+    );
+    println!(
+        "#   sbatch --parsable {}",
+        slurm_dir.join("prepare.sbatch").display()
+    );
+    println!(
+        "#   sbatch --parsable --dependency=afterok:<prepare> {}",
+        slurm_dir.join("shards.sbatch").display()
+    );
+    println!(
+        "#   sbatch --parsable --dependency=afterok:<shards> {}",
+        slurm_dir.join("merge.sbatch").display()
+    );
+}
+
+/// Submits the model job, the shard array after it and the merge job after that; a failure
+/// cancels what was submitted before it.
+fn submit_all(slurm_dir: &Path, shards: u32) -> anyhow::Result<Jobs> {
     let mut submitted: Vec<String> = Vec::new();
     let result = (|| -> anyhow::Result<Jobs> {
         let prepare = submit(&slurm_dir.join("prepare.sbatch"), None)?;
@@ -483,8 +517,8 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
             shard_count: shards,
         })
     })();
-    let jobs = match result {
-        Ok(jobs) => jobs,
+    match result {
+        Ok(jobs) => Ok(jobs),
         Err(e) => {
             if submitted.is_empty() {
                 return Err(e);
@@ -502,14 +536,16 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
                 submitted.join(", ")
             );
         }
-    };
-    let text = serde_json::to_string_pretty(&jobs).context("encoding jobs.json")? + "\n";
-    std::fs::write(slurm_dir.join("jobs.json"), text)
-        .with_context(|| format!("writing {}", slurm_dir.join("jobs.json").display()))?;
-    tracing::info!(?jobs, dir = %dir.display(), "submitted");
+    }
+}
+
+/// What was submitted and how to follow it.
+fn print_submitted(plan: &Plan, jobs: &Jobs, agents: u32, episodes: u32) {
+    let (run_id, shards, throttle, dir) = (&plan.run_id, plan.shards, plan.throttle, &plan.dir);
+    let slurm_dir = dir.join("slurm");
     println!(
         "submitted sweep {run_id}: {agents} agents x {} episodes in {shards} shards (at most {throttle} at once)",
-        cfg.agent.episodes
+        episodes
     );
     println!(
         "  job {:<10} model ({})",
@@ -546,8 +582,6 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
             .display(),
         jobs.merge
     );
-    println!("run directory: {}", dir.display());
-    Ok(dir)
 }
 
 #[cfg(test)]
