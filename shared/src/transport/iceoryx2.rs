@@ -810,111 +810,21 @@ mod tests {
     #[test]
     fn two_nodes_exchange_every_message_kind() {
         let t = transport("kinds");
-        let mut coord = t.open(Role::Coordinator).unwrap();
-        let mut learner = t.open(Role::Learner).unwrap();
-        let mut actor = t.open(Role::Actor(1)).unwrap();
-        // Serve the joins now, so that the replays do not duplicate what is sent below.
-        assert_eq!(learner.recv(Duration::from_millis(50)).unwrap(), None);
-        assert_eq!(coord.recv(Duration::from_millis(50)).unwrap(), None);
-
-        let snap = snapshot(1, 100_000);
-        learner.publish_snapshot(&snap).unwrap();
-        assert_eq!(recv(&mut actor), Incoming::Snapshot(snap));
-
-        learner.send(&Message::Preferences(prefs(2, 0))).unwrap();
-        assert_eq!(recv(&mut actor), Incoming::Preferences(prefs(2, 0)));
-
-        actor.send(&Message::History(history(2, 0, 1))).unwrap();
-        assert_eq!(recv(&mut learner), Incoming::History(history(2, 0, 1)));
-
-        let assignment = Assignment {
-            actor: 1,
-            agents: vec![0, 2],
-            epoch: 1,
-        };
-        coord
-            .send(&Message::Assignment(assignment.clone()))
-            .unwrap();
-        assert_eq!(recv(&mut actor), Incoming::Assignment(assignment.clone()));
-        assert_eq!(recv(&mut learner), Incoming::Assignment(assignment));
-
-        actor
-            .send(&Message::Heartbeat(heartbeat(Role::Actor(1), 3)))
-            .unwrap();
-        assert_eq!(
-            recv(&mut coord),
-            Incoming::Heartbeat(heartbeat(Role::Actor(1), 3))
-        );
-        learner
-            .send(&Message::Status(status(Role::Learner)))
-            .unwrap();
-        assert_eq!(recv(&mut coord), Incoming::Status(status(Role::Learner)));
-
-        let stop = Stop {
-            reason: StopReason::Interrupted,
-        };
-        coord.send(&Message::Stop(stop.clone())).unwrap();
-        assert_eq!(recv(&mut actor), Incoming::Stop(stop.clone()));
-        assert_eq!(recv(&mut learner), Incoming::Stop(stop));
-
-        for ep in [&mut coord, &mut learner, &mut actor] {
-            assert_eq!(ep.recv(Duration::from_millis(20)).unwrap(), None);
-            assert_eq!(ep.stats().rejected, 0);
-        }
-        assert_eq!(t.nodes().unwrap().len(), 3);
-        drop((coord, learner, actor));
+        crate::transport::suite::every_message_kind_round_trips(&t);
         finish(&t);
     }
 
     #[test]
-    fn late_subscriber_gets_the_latest_snapshot_and_prefs() {
+    fn senders_are_checked() {
+        let t = transport("senders");
+        crate::transport::suite::senders_are_checked(&t);
+        finish(&t);
+    }
+
+    #[test]
+    fn a_late_joiner_gets_the_latest_snapshot_prefs_and_assignment() {
         let t = transport("late");
-        let mut learner = t.open(Role::Learner).unwrap();
-        let mut coord = t.open(Role::Coordinator).unwrap();
-        learner.publish_snapshot(&snapshot(1, 5000)).unwrap();
-        learner.publish_snapshot(&snapshot(2, 5000)).unwrap();
-        learner.send(&Message::Preferences(prefs(0, 0))).unwrap();
-        learner.send(&Message::Preferences(prefs(0, 1))).unwrap();
-        coord
-            .send(&Message::Assignment(Assignment {
-                actor: 0,
-                agents: vec![0, 1],
-                epoch: 4,
-            }))
-            .unwrap();
-
-        let mut actor = t.open(Role::Actor(0)).unwrap();
-        // The replays are served from inside the publishers' recv.
-        let own = Incoming::Assignment(Assignment {
-            actor: 0,
-            agents: vec![0, 1],
-            epoch: 4,
-        });
-        while let Some(m) = learner.recv(Duration::from_millis(200)).unwrap() {
-            assert_eq!(m, own, "the learner subscribes to control");
-        }
-        assert_eq!(coord.recv(Duration::from_millis(200)).unwrap(), None);
-        let mut got = Vec::new();
-        while let Some(m) = actor.recv(Duration::from_millis(200)).unwrap() {
-            got.push(m);
-        }
-        assert!(
-            got.contains(&Incoming::Snapshot(snapshot(2, 5000))),
-            "{got:?}"
-        );
-        assert!(!got.contains(&Incoming::Snapshot(snapshot(1, 5000))));
-        assert!(got.contains(&Incoming::Preferences(prefs(0, 1))));
-        assert!(!got.contains(&Incoming::Preferences(prefs(0, 0))));
-        assert!(got.contains(&Incoming::Assignment(Assignment {
-            actor: 0,
-            agents: vec![0, 1],
-            epoch: 4
-        })));
-
-        // A larger snapshot recreates the publisher and still arrives.
-        learner.publish_snapshot(&snapshot(3, 9000)).unwrap();
-        assert_eq!(recv(&mut actor), Incoming::Snapshot(snapshot(3, 9000)));
-        drop((learner, coord, actor));
+        crate::transport::suite::a_late_joiner_gets_the_latest_snapshot_prefs_and_assignment(&t);
         finish(&t);
     }
 
@@ -981,11 +891,7 @@ mod tests {
     #[test]
     fn recv_times_out_without_traffic() {
         let t = transport("timeout");
-        let mut actor = t.open(Role::Actor(0)).unwrap();
-        let start = Instant::now();
-        assert_eq!(actor.recv(Duration::from_millis(50)).unwrap(), None);
-        assert!(start.elapsed() >= Duration::from_millis(50));
-        drop(actor);
+        crate::transport::suite::recv_times_out_without_traffic(&t);
         finish(&t);
     }
 

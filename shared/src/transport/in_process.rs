@@ -325,112 +325,17 @@ mod tests {
 
     #[test]
     fn every_message_kind_round_trips() {
-        let t = hub();
-        let mut coord = t.endpoint(Role::Coordinator).unwrap();
-        let mut learner = t.endpoint(Role::Learner).unwrap();
-        let mut actor = t.endpoint(Role::Actor(1)).unwrap();
-
-        let snap = snapshot(1, 1000);
-        learner.publish_snapshot(&snap).unwrap();
-        assert_eq!(recv(actor.as_mut()), Incoming::Snapshot(snap));
-
-        learner.send(&Message::Preferences(prefs(2, 0))).unwrap();
-        assert_eq!(recv(actor.as_mut()), Incoming::Preferences(prefs(2, 0)));
-
-        actor.send(&Message::History(history(2, 0, 1))).unwrap();
-        assert_eq!(recv(learner.as_mut()), Incoming::History(history(2, 0, 1)));
-
-        let assignment = Assignment {
-            actor: 1,
-            agents: vec![0, 2],
-            epoch: 1,
-        };
-        coord
-            .send(&Message::Assignment(assignment.clone()))
-            .unwrap();
-        assert_eq!(
-            recv(actor.as_mut()),
-            Incoming::Assignment(assignment.clone())
-        );
-        assert_eq!(recv(learner.as_mut()), Incoming::Assignment(assignment));
-
-        actor
-            .send(&Message::Heartbeat(heartbeat(Role::Actor(1), 7)))
-            .unwrap();
-        assert_eq!(
-            recv(coord.as_mut()),
-            Incoming::Heartbeat(heartbeat(Role::Actor(1), 7))
-        );
-        learner
-            .send(&Message::Status(status(Role::Learner)))
-            .unwrap();
-        assert_eq!(
-            recv(coord.as_mut()),
-            Incoming::Status(status(Role::Learner))
-        );
-
-        let stop = Stop {
-            reason: StopReason::Finished,
-        };
-        coord.send(&Message::Stop(stop.clone())).unwrap();
-        assert_eq!(recv(actor.as_mut()), Incoming::Stop(stop.clone()));
-        assert_eq!(recv(learner.as_mut()), Incoming::Stop(stop));
-
-        for ep in [&mut coord, &mut learner, &mut actor] {
-            assert_eq!(
-                ep.recv(Duration::from_millis(10)).unwrap(),
-                None,
-                "{} has nothing left",
-                ep.role()
-            );
-            assert_eq!(ep.stats().rejected, 0);
-        }
-        assert_eq!(actor.stats().received, 4);
+        crate::transport::suite::every_message_kind_round_trips(&hub());
     }
 
     #[test]
-    fn late_joiner_gets_latest_snapshot_prefs_and_control() {
-        let t = hub();
-        let mut coord = t.endpoint(Role::Coordinator).unwrap();
-        let mut learner = t.endpoint(Role::Learner).unwrap();
-        learner.publish_snapshot(&snapshot(1, 64)).unwrap();
-        learner.publish_snapshot(&snapshot(2, 64)).unwrap();
-        learner.send(&Message::Preferences(prefs(0, 0))).unwrap();
-        learner.send(&Message::Preferences(prefs(0, 1))).unwrap();
-        learner.send(&Message::Preferences(prefs(1, 0))).unwrap();
-        coord
-            .send(&Message::Assignment(Assignment {
-                actor: 0,
-                agents: vec![0],
-                epoch: 0,
-            }))
-            .unwrap();
-        coord
-            .send(&Message::Assignment(Assignment {
-                actor: 0,
-                agents: vec![0, 1],
-                epoch: 1,
-            }))
-            .unwrap();
+    fn recv_times_out_without_traffic() {
+        crate::transport::suite::recv_times_out_without_traffic(&hub());
+    }
 
-        let mut actor = t.endpoint(Role::Actor(0)).unwrap();
-        let mut got = Vec::new();
-        while let Some(m) = actor.recv(Duration::from_millis(20)).unwrap() {
-            got.push(m);
-        }
-        assert_eq!(
-            got,
-            vec![
-                Incoming::Snapshot(snapshot(2, 64)),
-                Incoming::Preferences(prefs(0, 1)),
-                Incoming::Preferences(prefs(1, 0)),
-                Incoming::Assignment(Assignment {
-                    actor: 0,
-                    agents: vec![0, 1],
-                    epoch: 1
-                }),
-            ]
-        );
+    #[test]
+    fn a_late_joiner_gets_the_latest_snapshot_prefs_and_assignment() {
+        crate::transport::suite::a_late_joiner_gets_the_latest_snapshot_prefs_and_assignment(&hub());
     }
 
     #[test]
@@ -546,27 +451,7 @@ mod tests {
 
     #[test]
     fn senders_are_checked() {
-        let t = hub();
-        let mut actor = t.endpoint(Role::Actor(0)).unwrap();
-        assert!(matches!(
-            actor.send(&Message::Preferences(prefs(0, 0))),
-            Err(TransportError::NotPermitted {
-                channel: Channel::Prefs,
-                ..
-            })
-        ));
-        assert!(matches!(
-            actor.publish_snapshot(&snapshot(0, 4)),
-            Err(TransportError::NotPermitted { .. })
-        ));
-        assert!(matches!(
-            actor.send(&Message::History(history(0, 0, 1))),
-            Err(TransportError::Invalid(_))
-        ));
-        assert!(matches!(
-            t.endpoint(Role::Actor(2)),
-            Err(TransportError::Settings(_))
-        ));
+        crate::transport::suite::senders_are_checked(&hub());
     }
 
     #[test]

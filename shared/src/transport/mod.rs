@@ -451,6 +451,9 @@ impl Inbox {
 }
 
 #[cfg(test)]
+mod suite;
+
+#[cfg(test)]
 pub(crate) mod test_support {
     //! Sample messages for the transport tests.
 
