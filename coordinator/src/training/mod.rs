@@ -667,19 +667,19 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
     let s = &q.static_map;
     let mut parts = vec![
         format!(
-            "posterior reward accuracy {:.2} (target {})",
+            "posterior reward accuracy {:.3} (target {})",
             s.posterior_reward_acc,
             quality::TARGET_POSTERIOR_REWARD
         ),
         format!(
-            "1-step prior {:.2} (target {})",
+            "1-step prior {:.3} (target {})",
             s.prior_1step_reward_acc,
             quality::TARGET_PRIOR_REWARD
         ),
     ];
     if let Some(p) = s.position_acc {
         parts.push(format!(
-            "agent position {p:.2} (target {})",
+            "agent position {p:.3} (target {})",
             quality::TARGET_POSITION
         ));
     }
@@ -974,11 +974,11 @@ mod tests {
         let name = format!("{}-{}", inputs.name, inputs.hash8());
         assert!(w.contains(&format!("world model {name} misses")), "{w}");
         assert!(
-            w.contains("posterior reward accuracy 0.80 (target 0.98)"),
+            w.contains("posterior reward accuracy 0.803 (target 0.98)"),
             "{w}"
         );
-        assert!(w.contains("1-step prior 0.80 (target 0.95)"), "{w}");
-        assert!(w.contains("agent position 0.00 (target 0.95)"), "{w}");
+        assert!(w.contains("1-step prior 0.799 (target 0.95)"), "{w}");
+        assert!(w.contains("agent position 0.004 (target 0.95)"), "{w}");
         assert!(w.contains("--model tabular"), "{w}");
         // TileWorld reports have no position, and TileWorld has no perfect model.
         inputs.env.kind = EnvKind::TileWorld;
