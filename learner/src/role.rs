@@ -337,6 +337,18 @@ mod tests {
     use pepper_shared::transport::TransportSettings;
     use pepper_shared::transport::in_process::InProcessTransport;
 
+    /// A config whose `[agent]` section is `agent`.
+    fn cfg(agent: &str) -> ExperimentConfig {
+        ExperimentConfig::from_toml_str(&format!("name = \"t\"\n[agent]\n{agent}\n"), "test", &[])
+            .expect("config")
+    }
+
+    const DIMS: PrefDims = PrefDims {
+        reward_cats: 4,
+        latent_vars: 1,
+        latent_classes: 16,
+    };
+
     fn history(episode: u32, steps: usize) -> EpisodeHistory {
         crate::store::test_history(episode, steps)
     }
@@ -360,17 +372,8 @@ mod tests {
 
     #[test]
     fn histories_are_applied_once_acknowledged_and_the_rest_rejected_or_re_acknowledged() {
-        let cfg = ExperimentConfig::from_toml_str(
-            "name = \"t\"\n[agent]\nobjective = \"reward\"\nepisodes = 2\nsteps = 2\n",
-            "test",
-            &[],
-        )
-        .expect("config");
-        let dims = PrefDims {
-            reward_cats: 4,
-            latent_vars: 1,
-            latent_classes: 16,
-        };
+        let cfg = cfg("objective = \"reward\"\nepisodes = 2\nsteps = 2");
+        let dims = DIMS;
         let t = InProcessTransport::new(TransportSettings::new("learner-role", 1, 1)).unwrap();
         let mut ep = t.open(Role::Learner).unwrap();
         let mut actor = t.open(Role::Actor(0)).unwrap();
@@ -432,17 +435,8 @@ mod tests {
 
     #[test]
     fn an_idle_learner_publishes_its_snapshot_again_for_actors_without_a_model() {
-        let cfg = ExperimentConfig::from_toml_str(
-            "name = \"t\"\n[agent]\nepisodes = 2\nsteps = 3\n",
-            "test",
-            &[],
-        )
-        .expect("config");
-        let dims = PrefDims {
-            reward_cats: 4,
-            latent_vars: 1,
-            latent_classes: 16,
-        };
+        let cfg = cfg("episodes = 2\nsteps = 3");
+        let dims = DIMS;
         let transport = InProcessTransport::new(TransportSettings::new("t", 1, 1)).expect("t");
         let mut learner_ep = transport.open(Role::Learner).expect("learner");
         let mut actor = transport.open(Role::Actor(0)).expect("actor");

@@ -16,8 +16,7 @@ use pepper_shared::env::EnvKind;
 use pepper_shared::metrics;
 use pepper_shared::prefs::PrefKind;
 
-pub(crate) use pepper_shared::rundir::records_file as records_path;
-use pepper_shared::rundir::{AGENTS_DIR, CONFIG_FILE};
+use pepper_shared::rundir::{AGENTS_DIR, CONFIG_FILE, records_file};
 
 use super::ReportError;
 
@@ -287,7 +286,7 @@ fn check_no_foreign_files(run_dir: &Path, specs: &[AgentSpec]) -> Result<(), Rep
         if path.extension().and_then(|e| e.to_str()) != Some("jsonl") {
             continue;
         }
-        let known = specs.iter().any(|s| records_path(run_dir, s.id) == path);
+        let known = specs.iter().any(|s| records_file(run_dir, s.id) == path);
         if !known {
             return Err(ReportError::Records {
                 path,
@@ -308,7 +307,7 @@ fn load_agent(
     cfg: ExperimentConfig,
     latents: Option<(usize, usize)>,
 ) -> Result<AgentRun, ReportError> {
-    let path = records_path(run_dir, spec.id);
+    let path = records_file(run_dir, spec.id);
     if !path.is_file() {
         return Err(ReportError::MissingRecords {
             path,

@@ -51,9 +51,6 @@ use pepper_shared::metrics::MetricsError;
 use figures::{BUILDERS, Outcome};
 use load::RunData;
 
-/// The report folder inside a run directory.
-pub use pepper_shared::rundir::REPORT_DIR;
-
 /// Why a report could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -212,7 +209,7 @@ pub fn report(run_dir: &Path) -> Result<ReportSummary, ReportError> {
 /// `index.html` into `run_dir/report/`. Nothing is written when the run does not load.
 pub fn report_with(run_dir: &Path, opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     let run = RunData::load(run_dir)?;
-    let dir = run_dir.join(REPORT_DIR);
+    let dir = run_dir.join(pepper_shared::rundir::REPORT_DIR);
     fs::create_dir_all(&dir).map_err(|source| ReportError::Io {
         path: dir.clone(),
         source,

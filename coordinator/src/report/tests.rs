@@ -13,9 +13,9 @@ use pepper_shared::rng::{self, Purpose};
 use rand::Rng;
 use tempfile::TempDir;
 
-use super::load::records_path;
 use super::tables::{CONDITIONS_COLUMNS, EPISODES_COLUMNS};
 use super::*;
+use pepper_shared::rundir::{REPORT_DIR, records_file};
 
 /// Options that keep the tests quick and silent.
 fn opts() -> ReportOptions {
@@ -215,7 +215,7 @@ impl Synthetic {
     fn write_lines(&self, agent: u32, lines: &[String]) {
         let mut text = lines.join("\n");
         text.push('\n');
-        fs::write(records_path(self.path(), agent), text).unwrap();
+        fs::write(records_file(self.path(), agent), text).unwrap();
     }
 
     /// Replaces record `episode` of `agent` with `f(record)`.
@@ -429,7 +429,7 @@ fn reports_are_deterministic() {
 #[test]
 fn missing_records_file_is_named() {
     let run = Synthetic::new(FROZEN_LAKE);
-    fs::remove_file(records_path(run.path(), 5)).unwrap();
+    fs::remove_file(records_file(run.path(), 5)).unwrap();
     let msg = run.report_err();
     assert!(msg.contains("agent-00005.jsonl"), "{msg}");
     assert!(msg.contains("missing records file of agent 5"), "{msg}");

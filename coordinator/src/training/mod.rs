@@ -341,7 +341,7 @@ pub fn run_with(
     let Checkpoints {
         probes,
         error,
-        mut on_snapshot,
+        on_snapshot,
         ..
     } = ckpts;
     if let Some(e) = error {
@@ -354,7 +354,7 @@ pub fn run_with(
         probes,
         backend,
         device,
-        on_snapshot.as_mut(),
+        on_snapshot,
         started,
     )?;
     Ok(snap_path)
@@ -535,7 +535,7 @@ fn finish(
     probes: Probes,
     backend: &str,
     device: &Device,
-    mut on_snapshot: Option<&mut &mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
+    on_snapshot: Option<&mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
     started: Instant,
 ) -> anyhow::Result<()> {
     let tc = &inputs.train;
@@ -544,7 +544,7 @@ fn finish(
     let quality_path = quality::with_suffix(&prefix, ".quality.json");
     let bytes = Snapshot::encode(&trained.model, &inputs.model, trained.dims)?;
     Snapshot::write_file(&snap_path, &bytes)?;
-    if let Some(hook) = on_snapshot.as_mut() {
+    if let Some(hook) = on_snapshot {
         hook(trained.steps, &bytes, true)?;
     }
     println!(

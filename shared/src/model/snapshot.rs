@@ -149,11 +149,6 @@ pub fn config_hash(cfg: &ModelConfig, dims: &InputDims) -> [u8; 32] {
     Sha256::digest(canonical_config(cfg, dims).as_bytes()).into()
 }
 
-/// Lower-case hex of bytes.
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 fn crc(header56: &[u8], payload: &[u8]) -> u32 {
     let mut h = crc32fast::Hasher::new();
     h.update(header56);
@@ -258,8 +253,8 @@ impl Snapshot {
         let expected = config_hash(cfg, &dims);
         if header.config_hash != expected {
             return Err(SnapshotError::ConfigMismatch {
-                expected: hex(&expected),
-                found: hex(&header.config_hash),
+                expected: crate::digest::hex(&expected),
+                found: crate::digest::hex(&header.config_hash),
             });
         }
         let record = ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes[HEADER_LEN..].to_vec()))
