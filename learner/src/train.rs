@@ -12,7 +12,10 @@
 //! kl    = a max(mean KL(sg(q)||p), free) + (1-a) max(mean KL(q||sg(p)), free),  p = p(.|h_t)
 //! prew  = mean_{t,b} ln Cat(r_t | rew(h_t, s'_t)),  s'_t ~ p(.|h_t) straight-through
 //!         (only with `train.prior_reward_scale` w; 0 otherwise)
-//! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew
+//! orew  = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k)),  open loop from (h_0, s_0):
+//!         h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1}),  s'_k ~ p(.|h'_k) straight-through
+//!         (only with `train.open_loop_reward_scale` u; 0 otherwise)
+//! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew - u * orew
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -259,6 +262,7 @@ fn elbo(
     let mut posts = Vec::with_capacity(t);
     let mut probs = Vec::with_capacity(t);
     let mut classes = Vec::with_capacity(t * b * v);
+    let mut first: Option<(Tensor<2>, OneHotLatent)> = None;
     for step in 0..t {
         let a_prev = if step == 0 {
             Tensor::<2>::zeros([b, a_len], dev)
@@ -271,6 +275,9 @@ fn elbo(
         let idx = sample_indices(&post, noise);
         let p = softmax(post.clone(), 2).reshape([b, s_len]);
         prev = Some(OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev));
+        if step == 0 {
+            first = prev.clone().map(|s0| (h.clone(), s0));
+        }
         classes.extend_from_slice(&idx);
         hs.push(h.clone());
         posts.push(post);
@@ -305,12 +312,35 @@ fn elbo(
         let idx = sample_indices(&prior, noise);
         let p = softmax(prior.clone(), 2).reshape([t * b, s_len]);
         let prior_lat = OneHotLatent::new(&idx, t * b, v, k, Some(p), dev);
-        categorical_log_lik(model.reward_sparse(hs.clone(), &prior_lat), cats).mean() * w
+        categorical_log_lik(model.reward_sparse(hs.clone(), &prior_lat), cats.clone()).mean() * w
     });
+    // Auxiliary open-loop reward term from (h_0, s_0) along the window's actions:
+    //   h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1}), s'_k ~ p(s | h'_k),
+    //   open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k)).
+    let open_fit = match (cfg.open_loop_reward_scale, first) {
+        (Some(w), Some((h0, s0))) if t > 1 => {
+            let (mut hk, mut sk) = (h0, s0);
+            let mut sum = Tensor::<1>::zeros([1], dev);
+            for step in 1..t {
+                hk = model.img_step_sparse(hk, Some(&sk), act.clone().narrow(0, (step - 1) * b, b));
+                let pl = model.prior_logits(hk.clone());
+                let idx = sample_indices(&pl, noise);
+                let p = softmax(pl, 2).reshape([b, s_len]);
+                sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
+                let want = cats.clone().narrow(0, step * b, b);
+                sum = sum + categorical_log_lik(model.reward_sparse(hk.clone(), &sk), want).mean();
+            }
+            Some(sum * (w / (t - 1) as f64))
+        }
+        _ => None,
+    };
     let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);
     let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
     if let Some(pf) = prior_fit {
         total = total - pf;
+    }
+    if let Some(of) = open_fit {
+        total = total - of;
     }
 
     // Ensemble: from sg(h_t, s_t) and a_t predict sg(e_{t+1}), t = 0..T-2.
@@ -664,7 +694,9 @@ impl Trainer {
             }
         };
         let model = if apply {
-            let model = self.opt_model.step(self.cfg.lr, model, g_model);
+            let model = self
+                .opt_model
+                .step(self.cfg.lr_at(self.step), model, g_model);
             self.opt_ens.step(self.cfg.ensemble_lr, model, g_ens)
         } else {
             tracing::warn!(
@@ -1440,6 +1472,49 @@ mod tests {
                 .iter()
                 .all(|x| *x == 0.0)
         }));
+    }
+
+    #[test]
+    fn the_open_loop_reward_term_trains_the_prior_and_is_off_at_zero() {
+        // Without a KL term nothing but the open-loop term reaches the prior layers.
+        let dev = Device::flex().autodiff();
+        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let batch = replay
+            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        let run = |scale: Option<f64>| {
+            let cfg = TrainConfig {
+                kl_scale: 0.0,
+                open_loop_reward_scale: scale,
+                ..tiny_train()
+            };
+            let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
+            let total = scalar(l.model.clone());
+            let g = l.model.backward();
+            let prior_grad = m.prior2.weight.val().grad(&g).map_or(0.0, |t| {
+                pepper_shared::model::loss::tensor_values(t)
+                    .iter()
+                    .map(|x| x * x)
+                    .sum::<f32>()
+                    .sqrt()
+            });
+            (total, prior_grad)
+        };
+        let (off, off_grad) = run(None);
+        let (zero, zero_grad) = run(Some(0.0));
+        let (on, on_grad) = run(Some(10.0));
+        assert_eq!(off, zero, "scale 0 is the plain objective");
+        assert_eq!((off_grad, zero_grad), (0.0, 0.0));
+        // The term is a weighted negative log-likelihood: it adds to the loss.
+        assert!(on > off, "{on} vs {off}");
+        assert!(on_grad > 1e-4, "no gradient reaches the prior: {on_grad}");
+        let bad = TrainConfig {
+            open_loop_reward_scale: Some(-1.0),
+            ..tiny_train()
+        };
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("train.open_loop_reward_scale"), "{e}");
     }
 
     #[test]

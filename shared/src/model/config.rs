@@ -204,6 +204,12 @@ pub struct TrainConfig {
     pub steps: u64,
     /// Adam learning rate of the world model (everything but the ensemble).
     pub lr: f64,
+    /// Learning rate at the last update: with it the world model's rate falls linearly from
+    /// `lr` at update 0 to `lr_final` at update `steps`,
+    /// `lr_i = lr + (lr_final - lr) * i / steps`. `None` (absent from the serialised config, so
+    /// snapshot names hold): constant `lr`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lr_final: Option<f64>,
     /// Adam learning rate of the ensemble.
     pub ensemble_lr: f64,
     /// Adam epsilon.
@@ -229,6 +235,15 @@ pub struct TrainConfig {
     /// snapshot names hold): off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior_reward_scale: Option<f64>,
+    /// Weight of an auxiliary reward term on open-loop imagined samples: from the posterior
+    /// state at the first step of every window, the prior is rolled out along the window's
+    /// actions, `h'_k = f(h'_{k-1}, s'_{k-1}, a_{k-1})`, `s'_k ~ p(s | h'_k)` (straight-through),
+    /// and `open_loop_reward_scale * mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k))` is
+    /// added to the objective: it asks the dynamics to carry the map for T-1 steps, which the
+    /// 1-step terms never do. `None` (absent from the serialised config, so snapshot names
+    /// hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_reward_scale: Option<f64>,
     /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
     /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
     /// of the observation instead of near-uniform noise, so the decoder can use them from the
@@ -285,6 +300,8 @@ impl Default for TrainConfig {
             reward_scale: 1.0,
             agent_plane_scale: None,
             prior_reward_scale: None,
+            open_loop_reward_scale: None,
+            lr_final: None,
             post_init_gain: 1.0,
             free_nats: 1.0,
             collect_episodes: 1000,
@@ -301,6 +318,18 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The world model's learning rate of update `step` (0-based):
+    /// `lr + (lr_final - lr) * step / steps` with `lr_final`, else `lr`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        match self.lr_final {
+            Some(end) if self.steps > 0 => {
+                let f = step.min(self.steps) as f64 / self.steps as f64;
+                self.lr + (end - self.lr) * f
+            }
+            _ => self.lr,
+        }
+    }
+
     /// Checks every field; errors name the field as `train.<name>`.
     pub fn validate(&self) -> Result<(), ConfigError> {
         in_range("train.batch", self.batch, 1, 4096)?;
@@ -332,6 +361,12 @@ impl TrainConfig {
         }
         if let Some(w) = self.prior_reward_scale {
             float_in("train.prior_reward_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(lr) = self.lr_final {
+            float_in("train.lr_final", lr, 0.0, self.lr)?;
+        }
+        if let Some(w) = self.open_loop_reward_scale {
+            float_in("train.open_loop_reward_scale", w, 0.0, 1e6)?;
         }
         float_in("train.post_init_gain", self.post_init_gain, 1e-6, 1e6)?;
         float_in("train.free_nats", self.free_nats, 0.0, 1e6)?;
@@ -419,5 +454,40 @@ mod tests {
             ..TrainConfig::default()
         };
         assert_eq!(t.validate().unwrap_err().field, "train.eval.open_loop");
+    }
+
+    #[test]
+    fn the_learning_rate_falls_linearly_to_lr_final_and_is_constant_without_it() {
+        let t = TrainConfig {
+            lr: 3e-3,
+            steps: 100,
+            ..TrainConfig::default()
+        };
+        assert_eq!((t.lr_at(0), t.lr_at(99)), (3e-3, 3e-3));
+        let d = TrainConfig {
+            lr_final: Some(1e-3),
+            ..t.clone()
+        };
+        d.validate().unwrap();
+        assert_eq!(d.lr_at(0), 3e-3);
+        assert!((d.lr_at(50) - 2e-3).abs() < 1e-12);
+        assert!((d.lr_at(100) - 1e-3).abs() < 1e-12);
+        assert!(
+            (d.lr_at(500) - 1e-3).abs() < 1e-12,
+            "held past the end (resume)"
+        );
+        let up = TrainConfig {
+            lr_final: Some(1e-2),
+            ..t
+        };
+        assert_eq!(up.validate().unwrap_err().field, "train.lr_final");
+        // Unset, it is not serialised (snapshot names of older configs hold).
+        assert!(
+            serde_json::to_string(&d)
+                .unwrap()
+                .contains("\"lr_final\":0.001")
+        );
+        let plain = serde_json::to_string(&TrainConfig::default()).unwrap();
+        assert!(!plain.contains("lr_final") && !plain.contains("open_loop_reward_scale"));
     }
 }
