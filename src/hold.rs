@@ -7,13 +7,15 @@
 //! endpoint in a [`HoldGate`]: once `K` episodes (over all agents) are applied it keeps received
 //! histories back until the file [`HOLD_RELEASE_FILE`] exists in the run directory, and keeps
 //! doing everything else (heartbeats, replays to restarted actors, rejections); kept histories
-//! are applied in arrival order once released.
+//! are applied in arrival order once released. The learner of a distributed training run
+//! (`__train-learner`) is held the same way: once `K` collected episodes are held it keeps the
+//! collectors' further episodes back.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use pepper_shared::protocol::{EpisodeHistory, Message, ModelSnapshot, Role};
+use pepper_shared::protocol::{Message, ModelSnapshot, Role};
 use pepper_shared::transport::{Endpoint, EndpointStats, Incoming, TransportError};
 
 /// The environment variable that carries `--hold-after` to the learner role.
@@ -44,8 +46,9 @@ impl Hold {
 }
 
 /// An [`Endpoint`] that implements a [`Hold`]: once the learner has reported `after_episodes`
-/// applied episodes (in its status and heartbeat counters), received histories are kept back until
-/// the release file exists, then handed out in arrival order. Everything else passes through.
+/// applied episodes (in its status and heartbeat counters), received histories (and collected
+/// training episodes) are kept back until the release file exists, then handed out in arrival
+/// order. Everything else passes through.
 pub struct HoldGate<E> {
     inner: E,
     after: u64,
@@ -53,7 +56,7 @@ pub struct HoldGate<E> {
     applied: u64,
     released: bool,
     announced: bool,
-    deferred: VecDeque<EpisodeHistory>,
+    deferred: VecDeque<Incoming>,
 }
 
 impl<E: Endpoint> HoldGate<E> {
@@ -70,7 +73,7 @@ impl<E: Endpoint> HoldGate<E> {
         }
     }
 
-    /// Histories kept back so far.
+    /// Histories (or collected episodes) kept back so far.
     pub fn deferred(&self) -> usize {
         self.deferred.len()
     }
@@ -122,18 +125,30 @@ impl<E: Endpoint> Endpoint for HoldGate<E> {
         let deadline = Instant::now().checked_add(timeout);
         loop {
             if !self.holding()
-                && let Some(h) = self.deferred.pop_front()
+                && let Some(kept) = self.deferred.pop_front()
             {
-                return Ok(Some(Incoming::History(h)));
+                return Ok(Some(kept));
             }
             let remaining = match deadline {
                 Some(d) => d.saturating_duration_since(Instant::now()),
                 None => Duration::MAX,
             };
             match self.inner.recv(remaining)? {
-                Some(Incoming::History(h)) if self.holding() => {
-                    tracing::info!(agent = h.agent, episode = h.episode, "history kept back");
-                    self.deferred.push_back(h);
+                Some(kept @ (Incoming::History(_) | Incoming::Collected(_))) if self.holding() => {
+                    match &kept {
+                        Incoming::History(h) => {
+                            tracing::info!(
+                                agent = h.agent,
+                                episode = h.episode,
+                                "history kept back"
+                            )
+                        }
+                        Incoming::Collected(c) => {
+                            tracing::info!(index = c.index, "collected episode kept back")
+                        }
+                        _ => {}
+                    }
+                    self.deferred.push_back(kept);
                     if remaining.is_zero() {
                         return Ok(None);
                     }
@@ -152,7 +167,7 @@ impl<E: Endpoint> Endpoint for HoldGate<E> {
 mod tests {
     use super::*;
     use pepper_shared::protocol::{
-        Counters, EpisodeSummary, Heartbeat, RoleState, Status, StatusEvent,
+        Counters, EpisodeHistory, EpisodeSummary, Heartbeat, RoleState, Status, StatusEvent,
     };
     use pepper_shared::transport::TransportSettings;
     use pepper_shared::transport::in_process::InProcessTransport;

@@ -4,7 +4,8 @@
 //! # Layout
 //! - [`testing`]: small configs, a tabular planning model wired to FrozenLake observations, and
 //!   handles on runs of real processes.
-//! - [`hold`]: a hold of the learner (`--hold-after`) for a well-defined mid-point of a run.
+//! - [`hold`]: a hold of the learner (`--hold-after`; a planning or a training learner) for a
+//!   well-defined mid-point of a run.
 //! - [`rogue`]: a hostile process (forged and corrupt messages on a running run's services).
 //! - `src/bin/pepper-testkit.rs`: `processes`, `rogue`, the held learner role, and every
 //!   `pepper` command.

@@ -1,14 +1,17 @@
 //! `pepper train --actors N` end to end: actor processes collect the random-policy episodes, a
 //! learner process trains on them and publishes snapshot versions over iceoryx2; the saved
 //! snapshot is byte-identical to a single-process `pepper train` of the same config, and the run
-//! leaves no process and no shared memory behind.
+//! leaves no process and no shared memory behind. The run is supervised like a planning run: a
+//! collector killed mid-collection is restarted and the snapshot does not change.
 //!
-//! The binary must have been built (`cargo build --bins`).
+//! The binaries must have been built (`cargo build --bins`).
 
-use std::path::Path;
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
 
-use pepper::testing::{leftovers, pepper_bin};
+use pepper::hold::HOLD_RELEASE_FILE;
+use pepper::testing::{leftovers, pepper_bin, send_signal, testkit_bin, wait_for};
+use pepper_coordinator::supervise::{RunState, RuntimeReport};
 
 /// A world model small enough to train in a second.
 const CONFIG: &str = r#"
@@ -48,7 +51,9 @@ context = 3
 figures = false
 "#;
 
-fn train(dir: &Path, out: &str, extra: &[&str]) -> String {
+/// Writes the e2e config into `dir/<out>.toml`, its models in `dir/<out>`, its run directories
+/// in `dir/runs`.
+fn write_config(dir: &Path, out: &str) -> PathBuf {
     let config = dir.join(format!("{out}.toml"));
     let text = format!(
         "{CONFIG}\n[runtime]\nruns_dir = \"{}\"\n",
@@ -59,6 +64,11 @@ fn train(dir: &Path, out: &str, extra: &[&str]) -> String {
         &format!("log_every = 10\nout_dir = \"{}\"", dir.join(out).display()),
     );
     std::fs::write(&config, text).expect("config");
+    config
+}
+
+fn train(dir: &Path, out: &str, extra: &[&str]) -> String {
+    let config = write_config(dir, out);
     let output = Command::new(pepper_bin())
         .arg("train")
         .arg(&config)
@@ -236,4 +246,107 @@ fn a_training_killed_mid_run_resumes_to_the_uninterrupted_snapshot() {
         snapshot(&out),
         "the resumed training saved another model:\n{text}"
     );
+}
+
+/// Kills the coordinator if a test ends before it does (its children then stop by themselves).
+struct Reap(Child);
+
+impl Drop for Reap {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+#[test]
+fn a_collector_killed_mid_collection_is_restarted_and_the_snapshot_is_unchanged() {
+    let tmp = tempfile::tempdir().expect("tempdir");
+    train(tmp.path(), "single", &[]);
+
+    // Held: the learner keeps the collectors' episodes back once it holds 6 of the 40, so the
+    // kill lands mid-collection whatever the timing.
+    let config = write_config(tmp.path(), "killed");
+    let log = tmp.path().join("killed.log");
+    let out = std::fs::File::create(&log).expect("log");
+    let child = Command::new(testkit_bin())
+        .arg("train")
+        .arg(&config)
+        .args(["--actors", "2", "--hold-after", "6"])
+        .stdin(Stdio::null())
+        .stdout(out.try_clone().expect("log"))
+        .stderr(out)
+        .spawn()
+        .expect("pepper-testkit train");
+    let mut child = Reap(child);
+    let context = || std::fs::read_to_string(&log).unwrap_or_default();
+    let runs = tmp.path().join("runs");
+    let run_dir = || -> Option<PathBuf> {
+        std::fs::read_dir(&runs)
+            .ok()?
+            .filter_map(Result::ok)
+            .map(|e| e.path())
+            .next()
+    };
+    assert!(
+        wait_for(|| run_dir().is_some()),
+        "no run directory\n{}",
+        context()
+    );
+    let run = run_dir().expect("run directory");
+    let trace = run.join("traces/learner.jsonl");
+    assert!(
+        wait_for(|| std::fs::read_to_string(&trace).is_ok_and(|t| t.contains("holding"))),
+        "the learner never held\n{}",
+        context()
+    );
+    let report = || RuntimeReport::read(&run).ok();
+    let pids = |r: &RuntimeReport| r.roles["actor-0"].pids.clone();
+    assert!(
+        wait_for(|| report().is_some_and(|r| r.roles["actor-0"].reported)),
+        "actor-0 never reported\n{}",
+        context()
+    );
+    let before = pids(&report().expect("runtime.json"));
+    assert_eq!(before.len(), 1, "{before:?}");
+    send_signal(before[0], "KILL");
+    assert!(
+        wait_for(|| report().is_some_and(|r| {
+            r.roles["actor-0"].pids.len() == 2 && r.roles["actor-0"].reported
+        })),
+        "actor-0 was not restarted\n{}",
+        context()
+    );
+    std::fs::write(run.join(HOLD_RELEASE_FILE), b"").expect("release");
+    let status = child.0.wait().expect("pepper-testkit train");
+    assert!(status.success(), "the training failed\n{}", context());
+
+    assert_eq!(
+        snapshot(&tmp.path().join("single")),
+        snapshot(&tmp.path().join("killed")),
+        "the run with a killed collector trained a different model:\n{}",
+        context()
+    );
+    let r = report().expect("runtime.json");
+    assert_eq!(r.state, RunState::Finished, "{r:?}");
+    assert_eq!(r.error, None);
+    let a0 = &r.roles["actor-0"];
+    assert!(a0.restarts >= 1, "{a0:?}");
+    assert_eq!(
+        a0.exits.first().map(String::as_str),
+        Some("signal 9"),
+        "{a0:?}"
+    );
+    assert_eq!(r.roles["learner"].restarts, 0, "{r:?}");
+    assert_eq!(r.roles["actor-1"].restarts, 0, "{r:?}");
+    // The restarted collector was handed its missing episodes at once.
+    let coordinator = std::fs::read_to_string(run.join("traces/coordinator.jsonl")).expect("trace");
+    assert!(
+        coordinator.contains("collector restarted; reassigned"),
+        "{coordinator}"
+    );
+    let run_id = run.file_name().expect("name").to_string_lossy().to_string();
+    let left = leftovers(&run_id, &run, &[]);
+    assert!(left.is_empty(), "{left:#?}");
 }

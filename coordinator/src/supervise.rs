@@ -1,17 +1,26 @@
-//! The process runtime: the learner and `N` actors as child processes over iceoryx2, supervised
-//! by the coordinator.
+//! The process runtime: a run's learner and `N` actors as child processes over iceoryx2,
+//! supervised by the coordinator. Both kinds of run use it: planning runs (`pepper run`,
+//! [`run_processes`]) and distributed world-model training (`pepper train --actors N`,
+//! [`crate::training::dist`]); what differs is data of the run's [`RunKind`] (the role command
+//! lines, where a role's output goes, whether a role is restarted) and the driver that talks to
+//! the children.
 //!
 //! ```text
 //! write run.json; cleanup_stale (dead nodes of an earlier attempt of this run)
-//! spawn  <exe> __learner --run-dir DIR            stdout+stderr -> DIR/traces/learner.stderr
-//! spawn  <exe> __actor --run-dir DIR --index i    stdout+stderr -> DIR/traces/actor-i.stderr
-//! coordinate(): assignments, progress; after every receive:
-//!     heartbeat/status -> latest counters of that process (rejections, episodes)
-//!     child exited (try_wait reaps it) or silent past runtime.deadline_ms (SIGKILL, reap):
-//!         cleanup_stale; respawn with --restarts n+1 after a back-off of
-//!         restart_backoff * 2^n (at most MAX_BACKOFF); an actor also gets its Assignment again
-//!         with a higher epoch (the learner restores from its checkpoints and republishes the
-//!         snapshot and every agent's preferences); more than max_restarts -> fail
+//! spawn (own process group) per RunKind, with DIR = the run directory:
+//!   planning  <exe> __learner --run-dir DIR --restarts n            -> DIR/traces/learner.stderr
+//!             <exe> __actor --index i --run-dir DIR --restarts n    -> DIR/traces/actor-i.stderr
+//!   training  <exe> __train-learner --run-dir DIR --restarts 0 --backend B   -> the terminal
+//!             <exe> __collector --index i --run-dir DIR --restarts n  -> DIR/traces/actor-i.stderr
+//! the driver (planning: run::coordinate; training: dist::drive) receives; after every receive:
+//!     observe: heartbeat/status -> latest counters of that process (rejections, episodes)
+//!     check:   child exited (try_wait reaps it) or silent past runtime.deadline_ms (SIGKILL,
+//!              reap): cleanup_stale; respawn with --restarts n+1 after a back-off of
+//!              restart_backoff * 2^n (at most MAX_BACKOFF); the respawned roles go back to
+//!              the driver, which hands a respawned actor its work again (planning: its
+//!              Assignment with a higher epoch; training: the missing episodes of the round);
+//!              more than max_restarts, or any end of a role its kind does not restart (the
+//!              training learner) -> fail, naming the role and its last stderr line
 //!     SIGINT/SIGTERM/SIGHUP -> stop with "interrupted"
 //! Stop; wait for the children (stop_timeout, then SIGKILL), reap them all
 //! cleanup_stale; drop the coordinator's node; remove_run_residue -> no shared memory left
@@ -21,7 +30,8 @@
 //! Children run in their own process group, so a Ctrl-C in the terminal reaches only the
 //! coordinator, which stops them through the protocol (and reaps them) rather than leaving
 //! half-dead nodes behind. A child whose coordinator dies stops by itself
-//! ([`pepper_shared::runtime::Cancel::watch_parent`]).
+//! ([`pepper_shared::runtime::Cancel::watch_parent`]). Whatever ends the coordinator, dropping
+//! the [`Supervisor`] kills and reaps every child still running.
 //!
 //! Silence is measured on the coordinator's own clock of wake-ups: a gap between two wake-ups
 //! (the coordinator itself was descheduled) counts at most [`MAX_TICK`], so a stalled coordinator
@@ -64,7 +74,7 @@ pub struct Interrupted;
 /// How the process runtime starts and supervises its children.
 #[derive(Debug, Clone)]
 pub struct SuperviseOptions {
-    /// The executable with the hidden role subcommands `__learner` and `__actor` (the `pepper`
+    /// The executable with the hidden role subcommands of the [`RunKind`] (the `pepper`
     /// binary).
     pub program: PathBuf,
     /// Restarts allowed per role.
@@ -85,6 +95,96 @@ impl SuperviseOptions {
             restart_backoff: RESTART_BACKOFF,
             stop_timeout: Duration::from_secs(10),
         })
+    }
+}
+
+/// Where a child's stdout and stderr go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RoleOutput {
+    /// Appended to `traces/<role>.stderr` of the run directory.
+    TraceFile,
+    /// The coordinator's own stdout and stderr (the terminal): for a role whose progress bar
+    /// the user watches. Such a role writes its error line to `traces/<role>.stderr` itself, so
+    /// that the coordinator can name it.
+    Terminal,
+}
+
+/// Whether a role's process is started again when it ends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Restarts {
+    /// Up to [`SuperviseOptions::max_restarts`] times, after a back-off.
+    Supervised,
+    /// Never: its end fails the run; the text says why (it ends the error message).
+    Never(&'static str),
+}
+
+/// How the processes of one role are started.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RoleCommand {
+    /// The hidden subcommand of the executable, e.g. `__actor`.
+    pub subcommand: String,
+    /// Arguments after the common ones (`[--index i] --run-dir DIR --restarts n`).
+    pub args: Vec<String>,
+    /// Where its output goes.
+    pub output: RoleOutput,
+    /// Whether it is restarted.
+    pub restarts: Restarts,
+}
+
+/// What the children of one kind of run are: the learner's and every actor's command.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunKind {
+    /// The learner.
+    pub learner: RoleCommand,
+    /// Every actor (`--index i` names which).
+    pub actor: RoleCommand,
+}
+
+impl RunKind {
+    /// A planning run: `__learner` and `__actor`, output to the trace files, both restarted
+    /// (the learner restores from its checkpoints).
+    pub fn planning() -> Self {
+        let role = |subcommand: &str| RoleCommand {
+            subcommand: subcommand.into(),
+            args: Vec::new(),
+            output: RoleOutput::TraceFile,
+            restarts: Restarts::Supervised,
+        };
+        Self {
+            learner: role("__learner"),
+            actor: role("__actor"),
+        }
+    }
+
+    /// A distributed training run on burn backend `backend`: `__train-learner` (output to the
+    /// terminal, for its progress bar; never restarted: it holds the collected episodes only in
+    /// memory) and `__collector` (restarted; its missing episodes are collected again).
+    pub fn training(backend: &str) -> Self {
+        Self {
+            learner: RoleCommand {
+                subcommand: "__train-learner".into(),
+                args: vec!["--backend".into(), backend.into()],
+                output: RoleOutput::Terminal,
+                restarts: Restarts::Never(
+                    "a training learner is not restarted (it holds the collected episodes only \
+                     in memory)",
+                ),
+            },
+            actor: RoleCommand {
+                subcommand: "__collector".into(),
+                args: Vec::new(),
+                output: RoleOutput::TraceFile,
+                restarts: Restarts::Supervised,
+            },
+        }
+    }
+
+    /// The command of `role`.
+    pub fn command(&self, role: Role) -> &RoleCommand {
+        match role {
+            Role::Actor(_) => &self.actor,
+            _ => &self.learner,
+        }
     }
 }
 
@@ -257,14 +357,16 @@ fn last_line(path: &Path) -> Option<String> {
         .map(|l| l.trim().chars().take(300).collect())
 }
 
-struct Supervisor<'a> {
-    cfg: &'a ExperimentConfig,
+/// The children of one run: spawns, observes, reaps, kills the silent ones and restarts them,
+/// writes `runtime.json`; kills and reaps what is left when dropped. Built by [`supervise`],
+/// which hands it to the run's driver.
+pub struct Supervisor<'a> {
     run_dir: PathBuf,
     manifest: &'a RunManifest,
+    kind: &'a RunKind,
     opts: &'a SuperviseOptions,
     transport: Iceoryx2Transport,
     slots: Vec<Slot>,
-    epoch: u32,
     coordinator_rejected: u64,
     deadline: Duration,
     last_tick: Instant,
@@ -274,6 +376,11 @@ struct Supervisor<'a> {
 }
 
 impl Supervisor<'_> {
+    /// The run directory (canonical).
+    pub fn run_dir(&self) -> &Path {
+        &self.run_dir
+    }
+
     fn slot_index(&self, role: Role) -> Option<usize> {
         match role {
             Role::Learner => Some(0),
@@ -310,21 +417,13 @@ impl Supervisor<'_> {
     fn spawn(&mut self, idx: usize) -> anyhow::Result<()> {
         let slot = &mut self.slots[idx];
         let log_path = role_stderr(&self.run_dir, slot.role);
-        let log = OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&log_path)
-            .with_context(|| format!("opening {}", log_path.display()))?;
-        let log2 = log
-            .try_clone()
-            .with_context(|| format!("opening {}", log_path.display()))?;
+        let command = self.kind.command(slot.role);
         let mut cmd = Command::new(&self.opts.program);
+        cmd.arg(&command.subcommand);
         match slot.role {
-            Role::Learner => {
-                cmd.arg("__learner");
-            }
+            Role::Learner => {}
             Role::Actor(i) => {
-                cmd.args(["__actor", "--index", &i.to_string()]);
+                cmd.args(["--index", &i.to_string()]);
             }
             Role::Coordinator => bail!("the coordinator is not a child"),
         }
@@ -332,21 +431,32 @@ impl Supervisor<'_> {
             .arg(&self.run_dir)
             .arg("--restarts")
             .arg(slot.restarts.to_string())
+            .args(&command.args)
             .stdin(Stdio::null())
-            .stdout(Stdio::from(log))
-            .stderr(Stdio::from(log2))
             // Own process group: a terminal's Ctrl-C reaches only the coordinator.
             .process_group(0);
+        match command.output {
+            RoleOutput::TraceFile => {
+                let log = OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(&log_path)
+                    .with_context(|| format!("opening {}", log_path.display()))?;
+                let log2 = log
+                    .try_clone()
+                    .with_context(|| format!("opening {}", log_path.display()))?;
+                cmd.stdout(Stdio::from(log)).stderr(Stdio::from(log2));
+            }
+            RoleOutput::Terminal => {
+                cmd.stdout(Stdio::inherit()).stderr(Stdio::inherit());
+            }
+        }
         let child = cmd.spawn().with_context(|| {
             format!(
                 "starting {} ({} {})",
                 slot.role,
                 self.opts.program.display(),
-                if slot.role == Role::Learner {
-                    "__learner"
-                } else {
-                    "__actor"
-                }
+                command.subcommand
             )
         })?;
         tracing::info!(role = %slot.role, pid = child.id(), restarts = slot.restarts, "spawned");
@@ -361,8 +471,8 @@ impl Supervisor<'_> {
         Ok(())
     }
 
-    /// Takes what a received message says about the children.
-    fn observe(&mut self, msg: &Incoming) {
+    /// Takes what a received message says about the children (call it with every message).
+    pub fn observe(&mut self, msg: &Incoming) {
         let (role, pid, counters) = match msg {
             Incoming::Heartbeat(h) => (h.role, h.pid, h.counters),
             Incoming::Status(s) => (s.role, s.pid, s.counters),
@@ -390,18 +500,22 @@ impl Supervisor<'_> {
         }
     }
 
-    /// Reaps exited children, kills silent ones, restarts both. Called after every receive.
-    fn check(&mut self, endpoint: &mut dyn Endpoint) -> anyhow::Result<()> {
+    /// Reaps exited children, kills silent ones, restarts both; call it after every receive.
+    /// Returns the roles started again by this call (the driver hands them their work again).
+    /// An error ends the run: [`Interrupted`] on a signal, or a role that may not restart.
+    pub fn check(&mut self) -> anyhow::Result<Vec<Role>> {
         if self.cancel.is_cancelled() {
             return Err(Interrupted.into());
         }
         let now = Instant::now();
         let dt = now.saturating_duration_since(self.last_tick).min(MAX_TICK);
         self.last_tick = now;
+        let mut respawned = Vec::new();
         for idx in 0..self.slots.len() {
             let slot = &mut self.slots[idx];
             if slot.respawn_at.is_some_and(|at| at <= now) {
-                self.respawn(idx, endpoint)?;
+                self.respawn(idx)?;
+                respawned.push(self.slots[idx].role);
                 continue;
             }
             let Some(child) = slot.child.as_mut() else {
@@ -433,7 +547,7 @@ impl Supervisor<'_> {
         if self.dirty {
             self.write_report(RunState::Running, None)?;
         }
-        Ok(())
+        Ok(respawned)
     }
 
     /// Slot `idx`'s process has ended (and was reaped): clean its resources and schedule another
@@ -446,10 +560,16 @@ impl Supervisor<'_> {
         slot.exits.push(how.clone());
         self.dirty = true;
         tracing::warn!(%role, pid, how = %how, restarts = slot.restarts, "process ended");
-        if slot.restarts >= self.opts.max_restarts {
-            let last = last_line(&role_stderr(&self.run_dir, role))
+        let last = || {
+            last_line(&role_stderr(&self.run_dir, role))
                 .map(|l| format!("; its last words: {l}"))
-                .unwrap_or_default();
+                .unwrap_or_default()
+        };
+        if let Restarts::Never(why) = self.kind.command(role).restarts {
+            bail!("{role} ended ({how}){}; {why}", last());
+        }
+        if slot.restarts >= self.opts.max_restarts {
+            let last = last();
             bail!(
                 "{role} ended {} times (last: {how}){last}; giving up after {} restarts",
                 slot.restarts + 1,
@@ -471,21 +591,11 @@ impl Supervisor<'_> {
         Ok(())
     }
 
-    /// Starts slot `idx`'s process again (its back-off has passed); an actor gets its agents.
-    fn respawn(&mut self, idx: usize, endpoint: &mut dyn Endpoint) -> anyhow::Result<()> {
-        let role = self.slots[idx].role;
+    /// Starts slot `idx`'s process again (its back-off has passed).
+    fn respawn(&mut self, idx: usize) -> anyhow::Result<()> {
         self.slots[idx].respawn_at = None;
         self.slots[idx].restarts += 1;
-        self.spawn(idx)?;
-        if let Role::Actor(actor) = role {
-            self.epoch += 1;
-            endpoint.send(&Message::Assignment(Assignment {
-                actor,
-                agents: agents_of(self.cfg, actor, self.manifest.actors),
-                epoch: self.epoch,
-            }))?;
-        }
-        Ok(())
+        self.spawn(idx)
     }
 
     /// Waits for every child to exit (receiving meanwhile, so final heartbeats are counted and
@@ -587,18 +697,64 @@ pub fn run_processes_with(
         );
     }
     manifest.validate().map_err(anyhow::Error::msg)?;
-    pepper_shared::runtime::init_iceoryx2_logging();
     let run_dir = run_dir
         .canonicalize()
         .with_context(|| format!("run directory {}", run_dir.display()))?;
     pepper_shared::rundir::create_folders(&run_dir)?;
     manifest.write(&run_dir)?;
     let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
-    let transport = Iceoryx2Transport::new(TransportSettings::new(
-        manifest.run_id.clone(),
-        agents,
-        actors,
-    ))?;
+    let settings = TransportSettings::new(manifest.run_id.clone(), agents, actors);
+    let kind = RunKind::planning();
+    supervise(
+        cfg,
+        &run_dir,
+        manifest,
+        settings,
+        &kind,
+        opts,
+        |sup, endpoint| {
+            // coordinate() sent every actor its Assignment with epoch 1; a restarted actor gets its
+            // agents again with a higher one.
+            let mut epoch = 1;
+            let mut alive = |ep: &mut dyn Endpoint, seen: Option<&Incoming>| {
+                if let Some(msg) = seen {
+                    sup.observe(msg);
+                }
+                for role in sup.check()? {
+                    if let Role::Actor(actor) = role {
+                        epoch += 1;
+                        ep.send(&Message::Assignment(Assignment {
+                            actor,
+                            agents: agents_of(cfg, actor, actors),
+                            epoch,
+                        }))?;
+                    }
+                }
+                Ok(())
+            };
+            coordinate(cfg, endpoint, actors, bar, &mut alive)
+        },
+    )
+}
+
+/// Runs the children of a run of `kind` under a [`Supervisor`] while `drive` talks to them (see
+/// the module docs). `run_dir` is canonical and holds `config.toml` and `run.json`
+/// (`manifest`); the heartbeat deadline is `cfg.runtime.deadline_ms`. `drive` gets the
+/// supervisor and the coordinator's endpoint; it must call [`Supervisor::observe`] with every
+/// message and [`Supervisor::check`] after every receive, and send the Stop itself when it
+/// succeeds (on an error the Stop is sent here). Then the children are waited for and reaped, the
+/// run's shared memory removed and the final `runtime.json` written.
+pub fn supervise<T>(
+    cfg: &ExperimentConfig,
+    run_dir: &Path,
+    manifest: &RunManifest,
+    settings: TransportSettings,
+    kind: &RunKind,
+    opts: &SuperviseOptions,
+    drive: impl FnOnce(&mut Supervisor<'_>, &mut dyn Endpoint) -> anyhow::Result<T>,
+) -> anyhow::Result<T> {
+    pepper_shared::runtime::init_iceoryx2_logging();
+    let transport = Iceoryx2Transport::new(settings)?;
     let report = transport.cleanup_stale()?;
     if report.removed + report.failed > 0 {
         tracing::warn!(
@@ -617,32 +773,25 @@ pub fn run_processes_with(
             Cancel::new()
         }
     };
-    let mut slots = vec![Slot {
-        role: Role::Learner,
-        child: None,
-        restarts: 0,
-        lives: Vec::new(),
-        exits: Vec::new(),
-        silent_for: Duration::ZERO,
-        respawn_at: None,
-    }];
-    slots.extend((0..actors).map(|i| Slot {
-        role: Role::Actor(i),
-        child: None,
-        restarts: 0,
-        lives: Vec::new(),
-        exits: Vec::new(),
-        silent_for: Duration::ZERO,
-        respawn_at: None,
-    }));
+    let roles = std::iter::once(Role::Learner).chain((0..manifest.actors).map(Role::Actor));
+    let slots = roles
+        .map(|role| Slot {
+            role,
+            child: None,
+            restarts: 0,
+            lives: Vec::new(),
+            exits: Vec::new(),
+            silent_for: Duration::ZERO,
+            respawn_at: None,
+        })
+        .collect();
     let mut sup = Supervisor {
-        cfg,
-        run_dir: run_dir.clone(),
+        run_dir: run_dir.to_path_buf(),
         manifest,
+        kind,
         opts,
         transport: transport.clone(),
         slots,
-        epoch: 1,
         coordinator_rejected: 0,
         deadline: Duration::from_millis(cfg.runtime.deadline_ms.max(1)),
         last_tick: Instant::now(),
@@ -654,15 +803,9 @@ pub fn run_processes_with(
     let started = (0..sup.slots.len()).try_for_each(|idx| sup.spawn(idx));
     let result = started.and_then(|()| {
         sup.write_report(RunState::Running, None)?;
-        let mut alive = |ep: &mut dyn Endpoint, seen: Option<&Incoming>| {
-            if let Some(msg) = seen {
-                sup.observe(msg);
-            }
-            sup.check(ep)
-        };
-        coordinate(cfg, &mut endpoint, actors, bar, &mut alive)
+        drive(&mut sup, &mut endpoint)
     });
-    // coordinate() sent Stop when it finished; on an error the children still need one.
+    // The driver sent Stop when it finished; on an error the children still need one.
     let (state, error) = match &result {
         Ok(_) => (RunState::Finished, None),
         Err(e) if e.is::<Interrupted>() => (RunState::Interrupted, Some(e.to_string())),
@@ -851,6 +994,132 @@ mod tests {
                 .values()
                 .any(|r| r.restarts == 2 && r.exits.len() == 3),
             "{report:?}"
+        );
+    }
+
+    /// A run of `kind` whose roles are shell scripts (`sh SCRIPT --index i --run-dir DIR ...`),
+    /// driven by a loop that only observes and checks; returns its error and runtime.json.
+    fn scripted_run(name: &str, kind: impl Fn(&Path) -> RunKind) -> (String, RuntimeReport) {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = ExperimentConfig::from_toml_str(
+            "name = \"s\"\n[env]\nkind = \"frozen_lake\"\n[env.frozen_lake]\nsize = 4\n\
+             [runtime]\nheartbeat_ms = 50\ndeadline_ms = 300\n",
+            "test",
+            &[],
+        )
+        .unwrap();
+        let run_dir = dir.path().canonicalize().unwrap();
+        pepper_shared::rundir::create_folders(&run_dir).unwrap();
+        let manifest = RunManifest {
+            run_id: format!("{name}-{}", std::process::id()),
+            actors: 1,
+            snapshot: PathBuf::from("model.snapshot"),
+            model: ModelKind::Snapshot,
+            shard: None,
+        };
+        let opts = SuperviseOptions {
+            program: PathBuf::from("sh"),
+            max_restarts: 1,
+            restart_backoff: Duration::from_millis(10),
+            stop_timeout: Duration::from_millis(200),
+        };
+        let settings = TransportSettings::new(manifest.run_id.clone(), 4, 1);
+        let kind = kind(&run_dir);
+        let err = supervise(
+            &cfg,
+            &run_dir,
+            &manifest,
+            settings,
+            &kind,
+            &opts,
+            |sup, ep| -> anyhow::Result<()> {
+                loop {
+                    if let Some(msg) = ep.recv(Duration::from_millis(20))? {
+                        sup.observe(&msg);
+                    }
+                    sup.check()?;
+                }
+            },
+        )
+        .unwrap_err();
+        (format!("{err:#}"), RuntimeReport::read(&run_dir).unwrap())
+    }
+
+    /// A role whose process is `sh <dir>/<file>` running `script`.
+    fn script(dir: &Path, file: &str, script: &str, restarts: Restarts) -> RoleCommand {
+        let path = dir.join(file);
+        std::fs::write(&path, script).unwrap();
+        RoleCommand {
+            subcommand: path.display().to_string(),
+            args: Vec::new(),
+            output: RoleOutput::TraceFile,
+            restarts,
+        }
+    }
+
+    #[test]
+    fn a_collector_that_sends_no_heartbeat_is_killed_after_the_deadline_and_restarted() {
+        let (err, report) = scripted_run("silent", |dir| RunKind {
+            learner: script(dir, "learner.sh", "exec sleep 30\n", Restarts::Supervised),
+            actor: script(dir, "collector.sh", "exec sleep 30\n", Restarts::Supervised),
+        });
+        assert!(
+            err.contains("ended 2 times") && err.contains("without a heartbeat"),
+            "{err}"
+        );
+        assert_eq!(report.state, RunState::Failed);
+        let a0 = &report.roles["actor-0"];
+        assert_eq!(a0.restarts, 1, "{a0:?}");
+        assert_eq!(a0.pids.len(), 2, "{a0:?}");
+        assert!(
+            a0.exits[0].starts_with("killed after") && a0.exits[0].contains("(signal 9)"),
+            "{a0:?}"
+        );
+        // Every process was reaped: the last one at shutdown.
+        assert_eq!(a0.exits.len(), 2, "{a0:?}");
+    }
+
+    #[test]
+    fn a_role_that_is_never_restarted_fails_the_run_with_its_last_stderr_line() {
+        let (err, report) = scripted_run("never", |dir| RunKind {
+            learner: script(
+                dir,
+                "learner.sh",
+                "echo 'error: stuck in training' >&2\nexec sleep 30\n",
+                Restarts::Never("not restarted in this test"),
+            ),
+            actor: script(dir, "collector.sh", "exec sleep 30\n", Restarts::Supervised),
+        });
+        assert!(err.starts_with("learner ended (killed after"), "{err}");
+        assert!(
+            err.contains("its last words: error: stuck in training; not restarted in this test"),
+            "{err}"
+        );
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert_eq!(report.roles["learner"].restarts, 0);
+        assert_eq!(report.roles["learner"].pids.len(), 1);
+    }
+
+    #[test]
+    fn run_kinds_name_their_role_commands() {
+        let p = RunKind::planning();
+        assert_eq!(p.command(Role::Learner).subcommand, "__learner");
+        assert_eq!(p.command(Role::Actor(3)).subcommand, "__actor");
+        let t = RunKind::training("ndarray");
+        let l = t.command(Role::Learner);
+        assert_eq!(
+            (l.subcommand.as_str(), l.args.as_slice(), l.output),
+            (
+                "__train-learner",
+                ["--backend".to_string(), "ndarray".to_string()].as_slice(),
+                RoleOutput::Terminal
+            )
+        );
+        assert!(matches!(l.restarts, Restarts::Never(_)));
+        let c = t.command(Role::Actor(0));
+        assert_eq!(
+            (c.subcommand.as_str(), c.output, c.restarts),
+            ("__collector", RoleOutput::TraceFile, Restarts::Supervised)
         );
     }
 }

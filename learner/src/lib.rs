@@ -6,10 +6,13 @@
 //! - [`quality`]: the world model's quality report on held-out episodes, with figures.
 //! - [`store`]: every agent's Dirichlet preferences, applied exactly once per episode, with
 //!   per-agent records and atomic checkpoints in the run directory.
+//! - [`gather`]: the collection phase of a distributed training run's learner (collected
+//!   episodes in, acknowledgements and heartbeats out); the training itself is the coordinator's.
 //! - [`role`]: the learner's message loop (publish snapshot and preferences, apply histories).
 //! - [`process`]: the learner as a process of its own (arguments, tracing, transport, signals).
 
 pub mod collect;
+pub mod gather;
 pub mod process;
 pub mod quality;
 pub mod role;

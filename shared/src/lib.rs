@@ -18,7 +18,8 @@
 //! - [`wire`]: the one module that encodes and decodes messages (bincode 2).
 //! - [`transport`]: message transport over iceoryx2 or in-process crossbeam channels.
 //! - [`rundir`]: the run directory's paths and files (`config.toml`, traces, records, ...).
-//! - [`runtime`]: what role processes share at start: run manifest, model kind, cancellation.
+//! - [`runtime`]: what role processes share at start: run manifest, model kind, cancellation,
+//!   heartbeats ([`runtime::Pulse`]).
 
 pub mod config;
 pub mod digest;

@@ -7,6 +7,10 @@
 //! away: [`Cancel::on_signals`] and [`Cancel::watch_parent`] set a flag that a
 //! [`CancellableEndpoint`] turns into a local [`Stop`] message, so the role loop ends as if the
 //! coordinator had stopped it and the iceoryx2 node is dropped (no stale shared memory).
+//!
+//! # Heartbeats
+//! [`Pulse`] sends a role's [`Heartbeat`]s, at most one per period however often it is asked;
+//! the coordinator kills and restarts a role that stays silent past `runtime.deadline_ms`.
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -16,7 +20,9 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ExperimentConfig, LoadError};
-use crate::protocol::{Message, ModelSnapshot, Role, Stop, StopReason, validate_run_id};
+use crate::protocol::{
+    Counters, Heartbeat, Message, ModelSnapshot, Role, RoleState, Stop, StopReason, validate_run_id,
+};
 use crate::transport::iceoryx2::{Iceoryx2Endpoint, Iceoryx2Transport};
 use crate::transport::{Endpoint, EndpointStats, Incoming, MAX_ACTORS, TransportError};
 
@@ -329,6 +335,75 @@ impl Cancel {
     }
 }
 
+/// The heartbeats of one role process: [`Pulse::due`] sends one when the period has passed since
+/// the last (and does nothing otherwise), so it can be called as often as convenient, e.g. after
+/// every training update. Sending touches nothing but the endpoint.
+#[derive(Debug, Clone)]
+pub struct Pulse {
+    role: Role,
+    pid: u32,
+    seq: u64,
+    period: Duration,
+    next: Instant,
+    /// The cumulative counters every heartbeat carries.
+    pub counters: Counters,
+}
+
+impl Pulse {
+    /// Heartbeats of `role` (this process) every `period`; the first one is due at once.
+    /// `restarts` is reported in the counters.
+    pub fn new(role: Role, period: Duration, restarts: u32) -> Self {
+        Self {
+            role,
+            pid: std::process::id(),
+            seq: 0,
+            period,
+            next: Instant::now(),
+            counters: Counters {
+                restarts,
+                ..Counters::default()
+            },
+        }
+    }
+
+    /// Heartbeats sent so far.
+    pub fn sent(&self) -> u64 {
+        self.seq
+    }
+
+    /// Sends a heartbeat in `state` if one is due; returns whether it sent one.
+    pub fn due(
+        &mut self,
+        endpoint: &mut dyn Endpoint,
+        state: RoleState,
+    ) -> Result<bool, TransportError> {
+        if Instant::now() < self.next {
+            return Ok(false);
+        }
+        self.now(endpoint, state)?;
+        Ok(true)
+    }
+
+    /// Sends a heartbeat in `state` now (the last one, state `Stopping`, carries the final
+    /// counters).
+    pub fn now(
+        &mut self,
+        endpoint: &mut dyn Endpoint,
+        state: RoleState,
+    ) -> Result<(), TransportError> {
+        self.seq += 1;
+        endpoint.send(&Message::Heartbeat(Heartbeat {
+            role: self.role,
+            pid: self.pid,
+            seq: self.seq,
+            state,
+            counters: self.counters,
+        }))?;
+        self.next = Instant::now() + self.period;
+        Ok(())
+    }
+}
+
 /// An [`Endpoint`] that receives a local `Stop(Interrupted)` once its [`Cancel`] flag is set.
 ///
 /// Blocking receives are cut into slices of at most `slice` so that the flag is seen promptly.
@@ -452,6 +527,35 @@ mod tests {
         assert!(!text.contains("shard"), "{text}");
         let back: RunManifest = serde_json::from_str(&text).unwrap();
         assert_eq!(back, m);
+    }
+
+    #[test]
+    fn a_pulse_beats_at_most_once_per_period() {
+        let t = InProcessTransport::new(TransportSettings::new("pulse", 2, 1)).unwrap();
+        let mut actor = t.open(Role::Actor(0)).unwrap();
+        let mut coord = t.open(Role::Coordinator).unwrap();
+        let mut pulse = Pulse::new(Role::Actor(0), Duration::from_secs(3600), 2);
+        assert!(pulse.due(&mut actor, RoleState::Waiting).unwrap());
+        assert!(!pulse.due(&mut actor, RoleState::Waiting).unwrap());
+        pulse.counters.episodes_done = 3;
+        pulse.now(&mut actor, RoleState::Stopping).unwrap();
+        assert_eq!(pulse.sent(), 2);
+        let mut got = Vec::new();
+        while let Some(Incoming::Heartbeat(h)) = coord.recv(Duration::from_millis(20)).unwrap() {
+            got.push((
+                h.seq,
+                h.state,
+                h.counters.episodes_done,
+                h.counters.restarts,
+            ));
+        }
+        assert_eq!(
+            got,
+            vec![
+                (1, RoleState::Waiting, 0, 2),
+                (2, RoleState::Stopping, 3, 2)
+            ]
+        );
     }
 
     #[test]

@@ -9,9 +9,10 @@
 //! ... --hold-after K                               (any of the above) hold the learner once K
 //!                                                  episodes are applied, until DIR/hold.release
 //! ```
-//! The role processes a run starts are this executable's `__learner` and `__actor` (the
-//! supervisor starts its own executable); the learner wraps its endpoint in a
-//! [`HoldGate`](pepper::hold::HoldGate) when a hold is in its environment.
+//! The role processes a run starts are this executable's `__learner` and `__actor`, or
+//! `__train-learner` and `__collector` for `train --actors N` (the supervisor starts its own
+//! executable); either learner wraps its endpoint in a [`HoldGate`](pepper::hold::HoldGate) when
+//! a hold is in its environment.
 
 use std::ffi::OsString;
 use std::os::unix::process::CommandExt;
@@ -26,6 +27,7 @@ use pepper::rogue::{RogueCase, run_rogue};
 use pepper_coordinator::cmd::{ConfigSource, parse_model_kind};
 use pepper_coordinator::run::{default_actors, episode_bar, new_run_id};
 use pepper_coordinator::supervise::run_processes;
+use pepper_coordinator::training::dist::{TrainRoleArgs, learner_main, learner_main_with};
 use pepper_learner::process::{LearnerArgs, run_process, run_process_with};
 use pepper_shared::protocol::Role;
 use pepper_shared::rundir::{CONFIG_FILE, role_trace};
@@ -43,6 +45,10 @@ enum Tool {
     /// supervisor).
     #[command(name = "__learner", hide = true)]
     Learner(LearnerArgs),
+    /// The learner of a distributed training run, with the hold of the environment (spawned by
+    /// the supervisor).
+    #[command(name = "__train-learner", hide = true)]
+    TrainLearner(TrainRoleArgs),
 }
 
 /// Arguments of `pepper-testkit processes`.
@@ -90,7 +96,15 @@ fn main() -> ExitCode {
     if let Some(i) = args.iter().position(|a| a == "--hold-after") {
         return exec_with_hold(&args, i);
     }
-    let own = ["processes", "rogue", "__learner", "help", "--help", "-h"];
+    let own = [
+        "processes",
+        "rogue",
+        "__learner",
+        "__train-learner",
+        "help",
+        "--help",
+        "-h",
+    ];
     if !args
         .get(1)
         .and_then(|a| a.to_str())
@@ -100,6 +114,7 @@ fn main() -> ExitCode {
     }
     let result = match Tool::parse() {
         Tool::Learner(args) => return learner(&args),
+        Tool::TrainLearner(args) => train_learner(&args),
         Tool::Processes(args) => processes(&args),
         Tool::Rogue(args) => rogue(&args),
     };
@@ -152,6 +167,16 @@ fn learner(args: &LearnerArgs) -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// The training learner role, behind a [`HoldGate`] when the environment holds a hold.
+fn train_learner(args: &TrainRoleArgs) -> anyhow::Result<()> {
+    match Hold::from_env().map_err(anyhow::Error::msg)? {
+        None => learner_main(args),
+        Some(hold) => learner_main_with(args, |endpoint, dir| {
+            HoldGate::new(endpoint, hold, dir.join(HOLD_RELEASE_FILE))
+        }),
     }
 }
 

@@ -1,51 +1,71 @@
 //! `pepper train <config> --actors N`: world-model training as an actor-learner run over
 //! iceoryx2. Actor processes collect the random-policy episodes, a learner process trains on them
 //! and publishes a snapshot version at every checkpoint; the final snapshot is frozen and saved
-//! where `pepper train` saves it, so runs reuse it.
+//! where `pepper train` saves it, so runs reuse it. The children are supervised by the same
+//! [`Supervisor`] as a planning run's ([`crate::supervise`], run kind
+//! [`RunKind::training`]): own process groups, heartbeat deadline `runtime.deadline_ms`,
+//! restarts with back-off, reaping, kill on drop, `runtime.json` in the run directory.
 //!
 //! ```text
-//! coordinator: <runtime.runs_dir>/<name>-train-<time>-<pid>/ (config.toml, run.json, traces/)
-//!   spawn  pepper __train-learner --run-dir DIR          output: the terminal (progress bar)
-//!   spawn  pepper __collector --run-dir DIR --index i    output: traces/actor-i.stderr
-//!   once the learner reports Ready (its subscriber exists), rounds:
+//! coordinator: <runtime.runs_dir>/<name>-train-<time>-<pid>/ (config.toml, run.json, traces/,
+//!              runtime.json)
+//!   supervise(RunKind::training):
+//!     pepper __train-learner --run-dir DIR --restarts 0 --backend B  output: the terminal
+//!     pepper __collector --index i --run-dir DIR --restarts n        output: traces/actor-i.stderr
+//!   drive: once the learner reports Ready (its subscriber exists), rounds:
 //!           Assignment { actor i, agents = the next <= 16/N missing episode indices, epoch }
 //!           until the learner's status reports every index 0..train.collect_episodes
 //!           (a round that stalls for ROUND_TIMEOUT is assigned again: lost or rejected
 //!           episodes are collected again, duplicates are acknowledged and dropped)
-//! actor i:  for each assigned index e: episode e of the training environment (uniform random
-//!           actions, rng stream (seed, agent 0, e, Collect)) -> Collected; then follows the
-//!           learner's snapshot versions until Stop
-//! learner:  episodes in index order -> the same training as `pepper train` -> snapshot
-//!           versions 1, 2, ... (every train.log_every updates), the last one = the saved file
-//!           -> Status Finished
-//! coordinator: Stop; reaps every child; removes the run's shared memory
+//!     every receive: Supervisor::observe, Supervisor::check
+//!       a collector that died or stayed silent past the deadline is killed, reaped and
+//!       restarted after the back-off; at once it is assigned its missing episodes of the
+//!       current round again (higher epoch)
+//!       the training learner is never restarted: it holds the collected episodes only in
+//!       memory, so its end fails the run, naming it and its last stderr line
+//! collector i (pepper_actor::collect): for each assigned index e: episode e of the training
+//!           environment (uniform random actions, rng stream (seed, agent 0, e, Collect)) ->
+//!           Collected; heartbeats while idle and between episodes; snapshots until Stop
+//! learner:  pepper_learner::gather (episodes in index order, heartbeats while waiting) -> the
+//!           same training as `pepper train` (run_with; a heartbeat after every update, rate-
+//!           limited to the period, and between its phases) -> snapshot versions 1, 2, ...
+//!           (every train.log_every updates), the last one = the saved file -> Status Finished
+//! coordinator: Stop; reaps every child; removes the run's shared memory; runtime.json
 //! ```
 //!
 //! Rounds bound the episodes in flight by the history channel's buffer (16 frames), so a slow
 //! learner never loses one to the buffer's overflow. The episodes, and so the snapshot, are those
-//! of a single-process `pepper train` of the same config, byte for byte, for any N.
+//! of a single-process `pepper train` of the same config, byte for byte, for any N and whatever
+//! collector was restarted: episode `e` is a pure function of the seed and `e`, and heartbeats
+//! touch neither data nor random streams.
+//!
+//! The collector loop is [`pepper_actor::collect`], the learner's collection phase
+//! [`pepper_learner::gather`]; the learner's training phase stays here, since it is
+//! [`crate::training::run_with`] (the training library behind `pepper train`), which the learner
+//! crate cannot call without depending on the coordinator.
 
+use std::cell::RefCell;
 use std::collections::BTreeSet;
-use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use pepper_learner::collect::Episode;
-use pepper_learner::train::{self, TrainInputs};
+use pepper_actor::collect::{CollectorOptions, run_collector};
+use pepper_learner::gather::gather_episodes;
+use pepper_learner::train::TrainInputs;
 use pepper_shared::config::{Backend, ExperimentConfig};
 use pepper_shared::protocol::{
-    Assignment, CollectedEpisode, Counters, Message, ModelSnapshot, Role, Status, StatusEvent,
-    Stop, StopReason,
+    Assignment, Counters, Message, ModelSnapshot, Role, RoleState, Status, StatusEvent, Stop,
+    StopReason,
 };
 use pepper_shared::rundir::{role_stderr, role_trace};
-use pepper_shared::runtime::{Cancel, CancellableEndpoint, ModelKind, RunManifest};
-use pepper_shared::transport::iceoryx2::Iceoryx2Transport;
+use pepper_shared::runtime::{CancellableEndpoint, ModelKind, Pulse, RoleStart, RunManifest};
+use pepper_shared::transport::iceoryx2::{Iceoryx2Endpoint, Iceoryx2Transport};
 use pepper_shared::transport::{Endpoint, Incoming, MAX_AGENTS, TransportSettings};
 
 use crate::run::new_run_id;
+use crate::supervise::{RunKind, SuperviseOptions, Supervisor, supervise};
 
 /// A collection round that makes no progress for this long is assigned again.
 pub const ROUND_TIMEOUT: Duration = Duration::from_secs(10);
@@ -61,6 +81,9 @@ pub struct TrainRoleArgs {
     /// The actor's index (`__collector` only).
     #[arg(long, value_name = "I", default_value_t = 0)]
     pub index: u32,
+    /// How many times this role was restarted before (reported in its heartbeats).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub restarts: u32,
     /// burn backend of the learner: `flex` or `ndarray`.
     #[arg(long, default_value_t = Backend::Flex)]
     pub backend: Backend,
@@ -80,32 +103,6 @@ pub fn transport_settings(
         );
     }
     Ok(TransportSettings::new(run_id, episodes as u32, actors))
-}
-
-/// The message of episode `e` of a collection.
-pub fn to_message(e: &Episode, index: u32, actor: u32) -> CollectedEpisode {
-    CollectedEpisode {
-        index,
-        actor,
-        obs_len: e.obs_len as u32,
-        obs: e.obs.clone(),
-        actions: e.actions.clone(),
-        categories: e.categories.clone(),
-        positions: e.positions.clone(),
-        map_changed: e.map_changed.clone(),
-    }
-}
-
-/// The episode of a (validated) message.
-pub fn from_message(c: CollectedEpisode) -> Episode {
-    Episode {
-        obs_len: c.obs_len as usize,
-        obs: c.obs,
-        actions: c.actions,
-        categories: c.categories,
-        positions: c.positions,
-        map_changed: c.map_changed,
-    }
 }
 
 /// `pepper train --actors N` (the snapshot does not exist yet, or `force`): returns the
@@ -150,51 +147,17 @@ pub fn run_distributed(
         if actors == 1 { "" } else { "es" },
         dir.display()
     );
-    let transport = Iceoryx2Transport::new(settings)?;
-    transport.cleanup_stale()?;
-    let cancel = match Cancel::on_signals() {
-        Ok(c) => {
-            c.reset();
-            c
-        }
-        Err(e) => {
-            tracing::warn!(error = %e, "no signal handling");
-            Cancel::new()
-        }
-    };
-    let mut endpoint = transport.open(Role::Coordinator)?;
-    let opts = crate::supervise::SuperviseOptions::current_exe()?;
-    let program = opts.program;
-    let mut children: Vec<(Role, Child)> = Vec::new();
-    let result = (|| -> anyhow::Result<()> {
-        children.push((
-            Role::Learner,
-            spawn(&program, &dir, Role::Learner, backend)?,
-        ));
-        for i in 0..actors {
-            children.push((
-                Role::Actor(i),
-                spawn(&program, &dir, Role::Actor(i), backend)?,
-            ));
-        }
-        drive(&mut endpoint, inputs, actors, &mut children, &cancel)
-    })();
-    let reason = match &result {
-        Ok(()) => StopReason::Finished,
-        Err(_) if cancel.is_cancelled() => StopReason::Interrupted,
-        Err(e) => StopReason::Failed(format!("{e:#}").chars().take(512).collect()),
-    };
-    if let Err(e) = endpoint.send(&Message::Stop(Stop { reason })) {
-        tracing::warn!(error = %e, "cannot send stop");
-    }
-    let reaped = reap(&mut children, opts.stop_timeout);
-    drop(endpoint);
-    transport.cleanup_stale()?;
-    if !transport.remove_run_residue()? {
-        tracing::warn!("the run's iceoryx2 nodes could not all be removed");
-    }
-    result?;
-    reaped?;
+    let kind = RunKind::training(backend);
+    let opts = SuperviseOptions::current_exe()?;
+    supervise(
+        cfg,
+        &dir,
+        &manifest,
+        settings,
+        &kind,
+        &opts,
+        |sup, endpoint| drive(sup, endpoint, inputs, actors),
+    )?;
     if !snapshot.is_file() {
         bail!(
             "the learner finished without writing {}",
@@ -204,48 +167,14 @@ pub fn run_distributed(
     Ok(snapshot)
 }
 
-/// Starts one child process of the training run.
-fn spawn(program: &Path, dir: &Path, role: Role, backend: &str) -> anyhow::Result<Child> {
-    let mut cmd = Command::new(program);
-    match role {
-        Role::Learner => {
-            // The learner's progress bar and quality report go to the terminal.
-            cmd.arg("__train-learner")
-                .args(["--backend", backend])
-                .stdout(Stdio::inherit())
-                .stderr(Stdio::inherit());
-        }
-        Role::Actor(i) => {
-            let path = role_stderr(dir, role);
-            let log = std::fs::File::create(&path)
-                .with_context(|| format!("creating {}", path.display()))?;
-            let log2 = log.try_clone().context("duplicating a log file")?;
-            cmd.args(["__collector", "--index", &i.to_string()])
-                .stdout(Stdio::from(log))
-                .stderr(Stdio::from(log2));
-        }
-        Role::Coordinator => bail!("the coordinator is not a child"),
-    }
-    let child = cmd
-        .arg("--run-dir")
-        .arg(dir)
-        .stdin(Stdio::null())
-        // Own process group: a terminal's Ctrl-C reaches only the coordinator.
-        .process_group(0)
-        .spawn()
-        .with_context(|| format!("starting {role} ({})", program.display()))?;
-    tracing::info!(%role, pid = child.id(), "spawned");
-    Ok(child)
-}
-
 /// The coordinator's loop: collection rounds until the learner has every episode, then wait for
-/// the learner to finish training.
+/// the learner to finish training; Stop. A restarted collector is assigned its missing episodes
+/// of the current round at once.
 fn drive(
+    sup: &mut Supervisor<'_>,
     endpoint: &mut dyn Endpoint,
     inputs: &TrainInputs,
     actors: u32,
-    children: &mut [(Role, Child)],
-    cancel: &Cancel,
 ) -> anyhow::Result<()> {
     let total = inputs.train.collect_episodes as u32;
     let per_actor = (IN_FLIGHT / actors as usize).max(1);
@@ -257,16 +186,32 @@ fn drive(
     let mut collected_reported = false;
     // Episodes sent before the learner subscribes would be lost: no round before it is ready.
     let mut learner_ready = false;
+    // The episodes of `round` that actor `actor` collects and the learner does not have yet.
+    let share = |round: &[u32], have: &BTreeSet<u32>, actor: u32| -> Vec<u32> {
+        round
+            .iter()
+            .copied()
+            .filter(|e| e % actors == actor && !have.contains(e))
+            .collect()
+    };
     loop {
-        if cancel.is_cancelled() {
-            bail!("interrupted");
-        }
-        for (role, child) in children.iter_mut() {
-            if let Some(status) = child.try_wait().context("waiting for a child")? {
-                if *role == Role::Learner && status.success() {
-                    continue;
-                }
-                bail!("{role} exited early ({status})");
+        for role in sup.check()? {
+            if let Role::Actor(actor) = role
+                && learner_ready
+            {
+                epoch += 1;
+                let agents = share(&round, &have, actor);
+                tracing::info!(
+                    actor,
+                    epoch,
+                    missing = agents.len(),
+                    "collector restarted; reassigned"
+                );
+                endpoint.send(&Message::Assignment(Assignment {
+                    actor,
+                    agents,
+                    epoch,
+                }))?;
             }
         }
         // A new round once the last one is in (or has stalled).
@@ -287,14 +232,9 @@ fn drive(
                 .collect();
             epoch += 1;
             for actor in 0..actors {
-                let agents: Vec<u32> = round
-                    .iter()
-                    .copied()
-                    .filter(|e| e % actors == actor)
-                    .collect();
                 endpoint.send(&Message::Assignment(Assignment {
                     actor,
-                    agents,
+                    agents: share(&round, &have, actor),
                     epoch,
                 }))?;
             }
@@ -302,6 +242,7 @@ fn drive(
         }
         let msg = endpoint.recv(Duration::from_millis(200))?;
         let Some(msg) = msg else { continue };
+        sup.observe(&msg);
         match msg {
             Incoming::Status(s) if s.role == Role::Learner => match s.event {
                 StatusEvent::Ready => {
@@ -324,7 +265,12 @@ fn drive(
                         );
                     }
                 }
-                StatusEvent::Finished => return Ok(()),
+                StatusEvent::Finished => {
+                    endpoint.send(&Message::Stop(Stop {
+                        reason: StopReason::Finished,
+                    }))?;
+                    return Ok(());
+                }
                 StatusEvent::Failed(reason) => bail!("learner failed: {reason}"),
                 _ => {}
             },
@@ -341,48 +287,9 @@ fn drive(
     }
 }
 
-/// Waits up to `timeout` for every child, then kills what is left; reaps them all.
-fn reap(children: &mut Vec<(Role, Child)>, timeout: Duration) -> anyhow::Result<()> {
-    let until = Instant::now() + timeout;
-    let mut failed = Vec::new();
-    for (role, child) in children.iter_mut() {
-        loop {
-            match child.try_wait() {
-                Ok(Some(status)) => {
-                    if !status.success() {
-                        failed.push(format!("{role} exited with {status}"));
-                    }
-                    break;
-                }
-                Ok(None) if Instant::now() < until => std::thread::sleep(Duration::from_millis(10)),
-                _ => {
-                    let _ = child.kill();
-                    let _ = child.wait();
-                    failed.push(format!("{role} did not stop and was killed"));
-                    break;
-                }
-            }
-        }
-    }
-    children.clear();
-    if failed.is_empty() {
-        Ok(())
-    } else {
-        bail!("{}", failed.join("; "))
-    }
-}
-
 /// Opens a role's endpoint of a training run.
-fn open_role(
-    dir: &Path,
-    role: Role,
-) -> anyhow::Result<(
-    ExperimentConfig,
-    TrainInputs,
-    CancellableEndpoint<impl Endpoint>,
-    Cancel,
-)> {
-    let start = pepper_shared::runtime::RoleStart::begin(dir, role)?;
+fn open_role(dir: &Path, role: Role) -> anyhow::Result<(RoleStart, TrainInputs, TrainEndpoint)> {
+    let start = RoleStart::begin(dir, role)?;
     let inputs = crate::training::train_inputs(&start.cfg);
     let transport = Iceoryx2Transport::new(transport_settings(
         &start.manifest.run_id,
@@ -390,8 +297,12 @@ fn open_role(
         start.manifest.actors,
     )?)?;
     let endpoint = start.endpoint(&transport)?;
-    Ok((start.cfg, inputs, endpoint, start.cancel))
+    Ok((start, inputs, endpoint))
 }
+
+/// A training role's endpoint on the run's iceoryx2 transport, as [`learner_main_with`] hands it
+/// to its `wrap`.
+pub type TrainEndpoint = CancellableEndpoint<Iceoryx2Endpoint>;
 
 fn status(role: Role, event: StatusEvent, counters: Counters) -> Message {
     Message::Status(Status {
@@ -402,142 +313,90 @@ fn status(role: Role, event: StatusEvent, counters: Counters) -> Message {
     })
 }
 
-/// `pepper __collector`: an actor of a training run.
+/// `pepper __collector`: an actor of a training run ([`pepper_actor::collect::run_collector`]
+/// on the run's transport).
 pub fn collector_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
-    let dir = &args.run_dir;
     let role = Role::Actor(args.index);
-    let (_cfg, inputs, mut endpoint, cancel) = open_role(dir, role)?;
+    let (start, inputs, mut endpoint) = open_role(&args.run_dir, role)?;
     tracing::info!(
         actor = args.index,
+        restarts = args.restarts,
         pid = std::process::id(),
         "collector started"
     );
-    let mut counters = Counters::default();
-    let mut epoch = 0u32;
-    let mut snapshots = 0u64;
-    loop {
-        let Some(msg) = endpoint.recv(Duration::from_millis(500))? else {
-            continue;
-        };
-        counters.messages_received += 1;
-        match msg {
-            Incoming::Assignment(a) if a.actor == args.index && a.epoch > epoch => {
-                epoch = a.epoch;
-                for &index in &a.agents {
-                    let _span = tracing::info_span!("episode", index).entered();
-                    let ep = train::training_episode(&inputs, u64::from(index))?;
-                    let _send = tracing::info_span!("send", kind = "collected").entered();
-                    endpoint.send(&Message::Collected(to_message(&ep, index, args.index)))?;
-                    counters.episodes_done += 1;
-                }
-                tracing::info!(epoch, episodes = a.agents.len(), "round collected");
-            }
-            Incoming::Snapshot(s) => {
-                snapshots += 1;
-                tracing::info!(
-                    version = s.version,
-                    bytes = s.bytes.len(),
-                    "model snapshot received"
-                );
-            }
-            Incoming::Stop(stop) => {
-                tracing::info!(
-                    reason = ?stop.reason,
-                    episodes = counters.episodes_done,
-                    snapshots,
-                    "collector stopping"
-                );
-                if cancel.is_cancelled() {
-                    bail!("interrupted");
-                }
-                return Ok(());
-            }
-            Incoming::Rejected(r) => {
-                counters.messages_rejected += 1;
-                tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
-            }
-            _ => {}
-        }
+    let opts = CollectorOptions {
+        actor: args.index,
+        heartbeat: start.heartbeat,
+        restarts: args.restarts,
+    };
+    run_collector(&mut endpoint, &inputs, &opts)?;
+    if start.cancel.is_cancelled() {
+        bail!("interrupted");
     }
+    Ok(())
 }
 
-/// `pepper __train-learner`: the learner of a training run.
+/// `pepper __train-learner`: the learner of a training run. Its output goes to the terminal; an
+/// error line also goes to `traces/learner.stderr`, where the coordinator reads it.
 pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
-    let dir = &args.run_dir;
-    let role = Role::Learner;
-    let (_cfg, inputs, mut endpoint, cancel) = open_role(dir, role)?;
-    let device = pepper_actor::model::device(args.backend).map_err(anyhow::Error::msg)?;
-    tracing::info!(pid = std::process::id(), "training learner started");
-    // Its subscriber exists now: the coordinator starts the collection rounds.
-    endpoint.send(&status(role, StatusEvent::Ready, Counters::default()))?;
-    let total = inputs.train.collect_episodes;
-    let obs_len = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?.obs_len();
-    let mut slots: Vec<Option<Episode>> = vec![None; total];
-    let mut have = 0usize;
-    let mut counters = Counters::default();
-    let started = Instant::now();
-    while have < total {
-        let Some(msg) = endpoint.recv(Duration::from_millis(500))? else {
-            continue;
-        };
-        match msg {
-            Incoming::Collected(c) => {
-                let index = c.index as usize;
-                let expected = inputs.train.episode_len;
-                if c.actions.len() != expected || c.obs_len as usize != obs_len {
-                    counters.messages_rejected += 1;
-                    tracing::error!(
-                        index,
-                        actions = c.actions.len(),
-                        expected,
-                        obs_len = c.obs_len,
-                        expected_obs_len = obs_len,
-                        "collected episode rejected: wrong shape"
-                    );
-                    continue;
-                }
-                counters.messages_received += 1;
-                if slots[index].is_none() {
-                    slots[index] = Some(from_message(c));
-                    have += 1;
-                    counters.episodes_done += 1;
-                } else {
-                    tracing::info!(index, "duplicate collected episode, acknowledged again");
-                }
-                endpoint.send(&status(
-                    role,
-                    StatusEvent::EpisodeDone {
-                        agent: index as u32,
-                        episode: 0,
-                    },
-                    counters,
-                ))?;
-            }
-            Incoming::Stop(stop) => {
-                if cancel.is_cancelled() {
-                    bail!("interrupted");
-                }
-                bail!("stopped before training: {:?}", stop.reason);
-            }
-            Incoming::Rejected(r) => {
-                counters.messages_rejected += 1;
-                tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
-            }
-            _ => {}
+    learner_main_with(args, |endpoint, _dir| endpoint)
+}
+
+/// [`learner_main`] with the learner's endpoint wrapped by `wrap` (given the run directory): a
+/// test harness can put a gate in front of the transport.
+pub fn learner_main_with<W: Endpoint>(
+    args: &TrainRoleArgs,
+    wrap: impl FnOnce(TrainEndpoint, &Path) -> W,
+) -> anyhow::Result<()> {
+    let result = train_learner(args, wrap);
+    if let Err(e) = &result {
+        let path = role_stderr(&args.run_dir, Role::Learner);
+        let line = format!("error: {e:#}\n");
+        let written = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .and_then(|mut f| std::io::Write::write_all(&mut f, line.as_bytes()));
+        if let Err(w) = written {
+            tracing::warn!(error = %w, path = %path.display(), "cannot record the error line");
         }
     }
+    result
+}
+
+fn train_learner<W: Endpoint>(
+    args: &TrainRoleArgs,
+    wrap: impl FnOnce(TrainEndpoint, &Path) -> W,
+) -> anyhow::Result<()> {
+    let dir = &args.run_dir;
+    let role = Role::Learner;
+    let (start, inputs, endpoint) = open_role(dir, role)?;
+    let mut endpoint = wrap(endpoint, dir);
+    let device = pepper_actor::model::device(args.backend).map_err(anyhow::Error::msg)?;
+    tracing::info!(pid = std::process::id(), "training learner started");
+    let mut pulse = Pulse::new(role, start.heartbeat, args.restarts);
+    let started = Instant::now();
+    let episodes = match gather_episodes(&mut endpoint, &inputs, &mut pulse) {
+        Err(pepper_learner::gather::GatherError::Stopped(_)) if start.cancel.is_cancelled() => {
+            bail!("interrupted")
+        }
+        other => other?,
+    };
     let collect_s = started.elapsed().as_secs_f64();
     tracing::info!(
-        episodes = total,
+        episodes = episodes.len(),
         seconds = collect_s,
         "every episode collected"
     );
-    let episodes: Vec<Episode> = slots.into_iter().flatten().collect();
+    // Both hooks of the training talk to the coordinator through the one endpoint.
+    let link = RefCell::new((&mut endpoint, &mut pulse));
     let mut version = 0u64;
     let mut publish = |step: u64, bytes: &[u8], last: bool| -> anyhow::Result<()> {
         version += 1;
         let _span = tracing::info_span!("send", kind = "snapshot").entered();
-        endpoint.publish_snapshot(&ModelSnapshot::new(version, Arc::<[u8]>::from(bytes)))?;
+        let mut link = link.borrow_mut();
+        link.0
+            .publish_snapshot(&ModelSnapshot::new(version, Arc::<[u8]>::from(bytes)))?;
         tracing::info!(
             version,
             step,
@@ -546,6 +405,13 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
             "snapshot published"
         );
         Ok(())
+    };
+    let mut beat = || {
+        let mut link = link.borrow_mut();
+        let (endpoint, pulse) = &mut *link;
+        if let Err(e) = pulse.due(*endpoint, RoleState::Running) {
+            tracing::warn!(error = %e, "cannot send a heartbeat");
+        }
     };
     let path = crate::training::run_with(
         &inputs,
@@ -556,15 +422,20 @@ pub fn learner_main(args: &TrainRoleArgs) -> anyhow::Result<()> {
             data: Some((episodes, collect_s)),
             on_snapshot: Some(&mut publish),
             resume: false,
+            on_beat: Some(&mut beat),
         },
     )?;
     tracing::info!(snapshot = %path.display(), "training finished");
-    endpoint.send(&status(role, StatusEvent::Finished, counters))?;
+    endpoint.send(&status(role, StatusEvent::Finished, pulse.counters))?;
     // Wait for the coordinator's Stop so the actors can still read the last snapshot.
     loop {
-        if let Some(Incoming::Stop(_)) = endpoint.recv(Duration::from_millis(500))? {
-            if cancel.is_cancelled() {
+        pulse.due(&mut endpoint, RoleState::Waiting)?;
+        if let Some(Incoming::Stop(_)) = endpoint.recv(Duration::from_millis(100))? {
+            if start.cancel.is_cancelled() {
                 bail!("interrupted");
+            }
+            if let Err(e) = pulse.now(&mut endpoint, RoleState::Stopping) {
+                tracing::warn!(error = %e, "cannot send the last heartbeat");
             }
             return Ok(());
         }

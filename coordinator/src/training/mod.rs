@@ -260,6 +260,11 @@ pub struct TrainHooks<'a> {
     pub on_snapshot: Option<&'a mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
     /// Continue from the config's checkpoint files when they exist.
     pub resume: bool,
+    /// Called after every update and between the phases of the training (before the first
+    /// update, after the final snapshot, after the quality report): a distributed run's learner
+    /// sends its heartbeats from here, rate-limited to their period. It sees no model and no
+    /// data, so it cannot change what is trained.
+    pub on_beat: Option<&'a mut dyn FnMut()>,
 }
 
 /// [`train_or_reuse`] on `device` (`backend` names it in the summary).
@@ -284,7 +289,13 @@ pub fn run_with(
         data,
         on_snapshot,
         resume,
+        mut on_beat,
     } = hooks;
+    let mut beat = move || {
+        if let Some(b) = on_beat.as_mut() {
+            b();
+        }
+    };
     inputs.validate()?;
     let prefix = prefix(inputs);
     let snap_path = snapshot_path(inputs);
@@ -329,12 +340,16 @@ pub fn run_with(
         error: None,
         on_snapshot,
     };
+    beat();
     let trained = train::train_world_model_on(
         inputs,
         data,
         resume_from.as_ref(),
         device,
-        &mut |p: &Progress| show_progress(&bar, p),
+        &mut |p: &Progress| {
+            show_progress(&bar, p);
+            beat();
+        },
         &mut |ck: &train::Checkpoint<'_>| ckpts.at(ck),
     )?;
     bar.finish_and_clear();
@@ -356,6 +371,7 @@ pub fn run_with(
         device,
         on_snapshot,
         started,
+        &mut beat,
     )?;
     Ok(snap_path)
 }
@@ -527,8 +543,8 @@ fn probe_line(step: u64, q: &quality::SettingQuality) -> String {
 }
 
 /// After the last update: the final snapshot (and its hook), the summary line, the quality
-/// report.
-#[allow(clippy::type_complexity)]
+/// report; `beat` after the snapshot and after the report.
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn finish(
     inputs: &TrainInputs,
     trained: train::Trained,
@@ -537,6 +553,7 @@ fn finish(
     device: &Device,
     on_snapshot: Option<&mut dyn FnMut(u64, &[u8], bool) -> anyhow::Result<()>>,
     started: Instant,
+    beat: &mut dyn FnMut(),
 ) -> anyhow::Result<()> {
     let tc = &inputs.train;
     let prefix = prefix(inputs);
@@ -547,6 +564,7 @@ fn finish(
     if let Some(hook) = on_snapshot {
         hook(trained.steps, &bytes, true)?;
     }
+    beat();
     println!(
         "trained {} updates in {:.0} s (collect {:.1} s); W5: {:.3} ELBO updates/s at batch {}x{}; snapshot {} ({} bytes)",
         trained.steps,
@@ -571,6 +589,7 @@ fn finish(
         probes,
     };
     let report = quality::report(&trained.model, inputs, &prefix, device)?;
+    beat();
     print_report(&report);
     write_quality(&quality_path, inputs, &snap_path, Some(summary), report)?;
     println!(
@@ -779,9 +798,21 @@ mod tests {
             std::fs::metadata(&path).unwrap().modified().unwrap(),
             modified
         );
-        // Forced: retrained deterministically, the same bytes again.
-        train_or_reuse(&inputs, true).unwrap();
+        // Forced: retrained deterministically, the same bytes again, with a beat after every
+        // update and between the phases that does not change them.
+        let mut beats = 0u64;
+        let mut count = || beats += 1;
+        let hooks = TrainHooks {
+            on_beat: Some(&mut count),
+            ..TrainHooks::default()
+        };
+        run_with(&inputs, true, &Device::flex(), "flex", hooks).unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), before);
+        assert_eq!(
+            beats,
+            20 + 3,
+            "every update, before the first, after snapshot and report"
+        );
 
         // Another config gets another file; eval settings and out_dir do not change the name.
         let mut other = inputs.clone();
