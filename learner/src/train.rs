@@ -231,38 +231,45 @@ fn onehot_rows(idx: &[usize], n: usize, dev: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(data, [idx.len(), n]), dev)
 }
 
-/// The ELBO and ensemble losses of `batch` under `model` (see the module docs).
-///
-/// Latent samples stay sparse ([`OneHotLatent`]): every layer reading `s` gathers V weight
-/// rows instead of multiplying a one-hot [N, S] matrix; the straight-through gradient still
-/// reaches the posterior probabilities.
-fn elbo(
+/// The filtered window of one minibatch: the posterior pass over its T steps.
+struct Filtered {
+    /// h_t of every step, `[T*B, Hd]` (time-major).
+    hs: Tensor<2>,
+    /// Posterior logits of every step, `[T*B, V, K]`.
+    posts: Tensor<3>,
+    /// The posterior samples s_t of every step (straight-through to their probabilities).
+    lat: OneHotLatent,
+    /// Their classes `[T*B*V]`.
+    classes: Vec<u16>,
+    /// `(h_0, s_0)`: where the open-loop term starts.
+    first: Option<(Tensor<2>, OneHotLatent)>,
+}
+
+/// The posterior pass over a window: `h_t = gru(img_in(s_{t-1}, a_{t-1}), h_{t-1})` from
+/// `h_0`'s zero input, `s_t ~ q(s | h_t, e_t)` by Gumbel-max, straight-through to
+/// `softmax(post)`. embed: `[T*B, E]`, act: `[T*B, A]` (time-major, `b` windows).
+fn filter_window(
     model: &Rssm,
-    batch: &Batch,
-    cfg: &TrainConfig,
+    embed: &Tensor<2>,
+    act: &Tensor<2>,
+    (t, b): (usize, usize),
     noise: &mut ChaCha8Rng,
     dev: &Device,
-) -> LossTensors {
+) -> Filtered {
     let sh = model.shape();
-    let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
     let (v, k, s_len, a_len) = (
         sh.latent_vars,
         sh.latent_classes,
         sh.stoch(),
         sh.num_actions(),
     );
-    let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), dev);
-    let act = onehot_rows(&batch.actions, a_len, dev);
-    let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
-    let embed = model.encode(obs.clone());
-
     let mut h = Tensor::<2>::zeros([b, sh.deter], dev);
     let mut prev: Option<OneHotLatent> = None;
     let mut hs = Vec::with_capacity(t);
     let mut posts = Vec::with_capacity(t);
     let mut probs = Vec::with_capacity(t);
     let mut classes = Vec::with_capacity(t * b * v);
-    let mut first: Option<(Tensor<2>, OneHotLatent)> = None;
+    let mut first = None;
     for step in 0..t {
         let a_prev = if step == 0 {
             Tensor::<2>::zeros([b, a_len], dev)
@@ -274,86 +281,163 @@ fn elbo(
         // s_t ~ q(s | h_t, e_t) by Gumbel-max; straight-through to p = softmax(post).
         let idx = sample_indices(&post, noise);
         let p = softmax(post.clone(), 2).reshape([b, s_len]);
-        prev = Some(OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev));
+        let s = OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev);
         if step == 0 {
-            first = prev.clone().map(|s0| (h.clone(), s0));
+            first = Some((h.clone(), s.clone()));
         }
+        prev = Some(s);
         classes.extend_from_slice(&idx);
         hs.push(h.clone());
         posts.push(post);
         probs.push(p);
     }
-    let hs = Tensor::cat(hs, 0);
-    let posts = Tensor::cat(posts, 0);
     let lat = OneHotLatent::new(&classes, t * b, v, k, Some(Tensor::cat(probs, 0)), dev);
-    let prior = model.prior_logits(hs.clone());
+    Filtered {
+        hs: Tensor::cat(hs, 0),
+        posts: Tensor::cat(posts, 0),
+        lat,
+        classes,
+        first,
+    }
+}
 
-    let logits = model.decode_sparse(hs.clone(), &lat);
-    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
-    // The fitted image term: with `agent_plane_scale` w (FrozenLake), the last of the five
-    // planes (the agent's cell) counts w times:
-    //   fit = image + (w - 1) mean sum_{o in agent plane} ln Bernoulli(o | dec);
-    // `image` stays the plain log-likelihood for the reports.
-    let fit = match cfg.agent_plane_scale {
+/// The fitted image term: with `agent_plane_scale` w (FrozenLake), the last of the five
+/// planes (the agent's cell) counts w times,
+///   `fit = image + (w - 1) mean sum_{o in agent plane} ln Bernoulli(o | dec)`.
+/// logits, obs: `[N, O]`; `image` is the plain mean log-likelihood.
+fn fitted_image(
+    cfg: &TrainConfig,
+    logits: Tensor<2>,
+    obs: Tensor<2>,
+    image: Tensor<1>,
+) -> Tensor<1> {
+    let o = obs.dims()[1];
+    match cfg.agent_plane_scale {
         Some(w) => {
             let plane = o / pepper_shared::env::frozen_lake::NUM_PLANES;
             let agent = bernoulli_log_lik(
                 logits.narrow(1, o - plane, plane),
                 obs.narrow(1, o - plane, plane),
             );
-            image.clone() + agent.mean() * (w - 1.0)
+            image + agent.mean() * (w - 1.0)
         }
-        None => image.clone(),
-    };
-    let reward = categorical_log_lik(model.reward_sparse(hs.clone(), &lat), cats.clone()).mean();
-    // Auxiliary 1-step prior reward term: s'_t ~ p(s | h_t) straight-through,
-    //   prior_reward = mean ln Cat(r_t | rew(h_t, s'_t)).
-    let prior_fit = cfg.prior_reward_scale.map(|w| {
-        let idx = sample_indices(&prior, noise);
-        let p = softmax(prior.clone(), 2).reshape([t * b, s_len]);
-        let prior_lat = OneHotLatent::new(&idx, t * b, v, k, Some(p), dev);
-        categorical_log_lik(model.reward_sparse(hs.clone(), &prior_lat), cats.clone()).mean() * w
-    });
-    // Auxiliary open-loop reward term from (h_0, s_0) along the window's actions:
-    //   h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1}), s'_k ~ p(s | h'_k),
-    //   open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k)).
-    let open_fit = match (cfg.open_loop_reward_scale, first) {
-        (Some(w), Some((h0, s0))) if t > 1 => {
-            let (mut hk, mut sk) = (h0, s0);
-            let mut sum = Tensor::<1>::zeros([1], dev);
-            for step in 1..t {
-                hk = model.img_step_sparse(hk, Some(&sk), act.clone().narrow(0, (step - 1) * b, b));
-                let pl = model.prior_logits(hk.clone());
-                let idx = sample_indices(&pl, noise);
-                let p = softmax(pl, 2).reshape([b, s_len]);
-                sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
-                let want = cats.clone().narrow(0, step * b, b);
-                sum = sum + categorical_log_lik(model.reward_sparse(hk.clone(), &sk), want).mean();
-            }
-            Some(sum * (w / (t - 1) as f64))
-        }
-        _ => None,
-    };
-    let (kl_loss, kl) = balanced_kl(posts, prior, cfg.kl_balance, cfg.free_nats);
-    let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
-    if let Some(pf) = prior_fit {
-        total = total - pf;
+        None => image,
     }
-    if let Some(of) = open_fit {
-        total = total - of;
-    }
+}
 
-    // Ensemble: from sg(h_t, s_t) and a_t predict sg(e_{t+1}), t = 0..T-2.
+/// The 1-step prior reward term: `s'_t ~ p(s | h_t)` straight-through,
+///   `prior_reward = mean ln Cat(r_t | rew(h_t, s'_t))`.
+/// hs: `[N, Hd]`, prior: `[N, V, K]`, cats: `[N, C]` one-hot.
+fn prior_reward_term(
+    model: &Rssm,
+    hs: Tensor<2>,
+    prior: &Tensor<3>,
+    cats: Tensor<2>,
+    noise: &mut ChaCha8Rng,
+    dev: &Device,
+) -> Tensor<1> {
+    let [n, v, k] = prior.dims();
+    let idx = sample_indices(prior, noise);
+    let p = softmax(prior.clone(), 2).reshape([n, v * k]);
+    let prior_lat = OneHotLatent::new(&idx, n, v, k, Some(p), dev);
+    categorical_log_lik(model.reward_sparse(hs, &prior_lat), cats).mean()
+}
+
+/// The open-loop reward term from `(h_0, s_0)` along the window's actions:
+///   `h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1})`, `s'_k ~ p(s | h'_k)` straight-through,
+///   `open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k))`.
+/// act, cats: `[T*B, A]`, `[T*B, C]` one-hot (time-major, `b` windows).
+fn open_loop_reward_term(
+    model: &Rssm,
+    (h0, s0): (Tensor<2>, OneHotLatent),
+    act: &Tensor<2>,
+    cats: &Tensor<2>,
+    (t, b): (usize, usize),
+    noise: &mut ChaCha8Rng,
+    dev: &Device,
+) -> Tensor<1> {
+    let sh = model.shape();
+    let (v, k) = (sh.latent_vars, sh.latent_classes);
+    let (mut hk, mut sk) = (h0, s0);
+    let mut sum = Tensor::<1>::zeros([1], dev);
+    for step in 1..t {
+        hk = model.img_step_sparse(hk, Some(&sk), act.clone().narrow(0, (step - 1) * b, b));
+        let pl = model.prior_logits(hk.clone());
+        let idx = sample_indices(&pl, noise);
+        let p = softmax(pl, 2).reshape([b, v * k]);
+        sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
+        let want = cats.clone().narrow(0, step * b, b);
+        sum = sum + categorical_log_lik(model.reward_sparse(hk.clone(), &sk), want).mean();
+    }
+    sum / (t.max(2) - 1) as f64
+}
+
+/// The ensemble loss: from `sg(h_t, s_t)` and `a_t` predict `sg(e_{t+1})`, `t = 0..T-2`,
+/// summed over members of the mean squared error. embed: `[T*B, E]`, act: `[T*B, A]`.
+fn ensemble_loss(
+    model: &Rssm,
+    f: &Filtered,
+    embed: Tensor<2>,
+    act: Tensor<2>,
+    (t, b): (usize, usize),
+    dev: &Device,
+) -> Tensor<1> {
+    let sh = model.shape();
+    let (v, k) = (sh.latent_vars, sh.latent_classes);
     let n = (t - 1) * b;
-    let lat_in = OneHotLatent::new(&classes[..n * v], n, v, k, None, dev);
-    let h_in = hs.narrow(0, 0, n).detach();
+    let lat_in = OneHotLatent::new(&f.classes[..n * v], n, v, k, None, dev);
+    let h_in = f.hs.clone().narrow(0, 0, n).detach();
     let target = embed.narrow(0, b, n).detach();
-    let ensemble = model
+    model
         .ensemble_sparse(h_in, &lat_in, act.narrow(0, 0, n))
         .into_iter()
         .map(|p| (p - target.clone()).powi_scalar(2).mean())
         .reduce(|x, y| x + y)
-        .unwrap_or_else(|| Tensor::zeros([1], dev));
+        .unwrap_or_else(|| Tensor::zeros([1], dev))
+}
+
+/// The ELBO and ensemble losses of `batch` under `model` (see the module docs).
+///
+/// Latent samples stay sparse ([`OneHotLatent`]): every layer reading `s` gathers V weight
+/// rows instead of multiplying a one-hot [N, S] matrix; the straight-through gradient still
+/// reaches the posterior probabilities. Noise is drawn in a fixed order: the posterior pass,
+/// the 1-step prior term, the open-loop term.
+fn elbo(
+    model: &Rssm,
+    batch: &Batch,
+    cfg: &TrainConfig,
+    noise: &mut ChaCha8Rng,
+    dev: &Device,
+) -> LossTensors {
+    let sh = model.shape();
+    let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
+    let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), dev);
+    let act = onehot_rows(&batch.actions, sh.num_actions(), dev);
+    let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
+    let embed = model.encode(obs.clone());
+    let f = filter_window(model, &embed, &act, (t, b), noise, dev);
+    let prior = model.prior_logits(f.hs.clone());
+
+    let logits = model.decode_sparse(f.hs.clone(), &f.lat);
+    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
+    let fit = fitted_image(cfg, logits, obs, image.clone());
+    let reward =
+        categorical_log_lik(model.reward_sparse(f.hs.clone(), &f.lat), cats.clone()).mean();
+    let prior_fit = cfg
+        .prior_reward_scale
+        .map(|w| prior_reward_term(model, f.hs.clone(), &prior, cats.clone(), noise, dev) * w);
+    let open_fit = match (cfg.open_loop_reward_scale, f.first.clone()) {
+        (Some(w), Some(first)) if t > 1 => {
+            Some(open_loop_reward_term(model, first, &act, &cats, (t, b), noise, dev) * w)
+        }
+        _ => None,
+    };
+    let (kl_loss, kl) = balanced_kl(f.posts.clone(), prior, cfg.kl_balance, cfg.free_nats);
+    let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
+    for term in [prior_fit, open_fit].into_iter().flatten() {
+        total = total - term;
+    }
+    let ensemble = ensemble_loss(model, &f, embed, act, (t, b), dev);
     LossTensors {
         model: total,
         ensemble,
