@@ -467,6 +467,19 @@ pub fn evaluate_setting(
     spec: SettingSpec<'_>,
     dev: &Device,
 ) -> Result<SettingQuality, QualityError> {
+    evaluate_setting_with(model, eps, spec, dev, &mut || {})
+}
+
+/// [`evaluate_setting`], calling `beat` between its phases (after the filtering pass, after
+/// every open-loop start, after the probe): a distributed training's learner heartbeats from
+/// it. `beat` sees nothing of the model, so it cannot change the numbers.
+pub fn evaluate_setting_with(
+    model: &Rssm,
+    eps: &[Episode],
+    spec: SettingSpec<'_>,
+    dev: &Device,
+    beat: &mut dyn FnMut(),
+) -> Result<SettingQuality, QualityError> {
     let SettingSpec {
         name: setting,
         volatility_every,
@@ -494,6 +507,7 @@ pub fn evaluate_setting(
     );
     let mut tally = Tally::default();
     let filtered = filter(model, eps, frozen_lake, &mut rng, dev, &mut tally);
+    beat();
     // Open-loop roll-outs from every start t0 = context, context + 5, ... that fits.
     let mut reward_hits = vec![0usize; horizon];
     let mut pos_hits = vec![0usize; horizon];
@@ -509,6 +523,7 @@ pub fn evaluate_setting(
         }
         rollouts += eps.len();
         t0 += 5;
+        beat();
     }
     let per = |hits: &[usize]| {
         hits.iter()
@@ -527,6 +542,7 @@ pub fn evaluate_setting(
     } else {
         None
     };
+    beat();
     Ok(SettingQuality {
         setting: setting.to_string(),
         volatility_every,
@@ -653,6 +669,17 @@ pub fn report(
     prefix: &Path,
     dev: &Device,
 ) -> Result<QualityReport, QualityError> {
+    report_with(model, inputs, prefix, dev, &mut || {})
+}
+
+/// [`report`], calling `beat` between its phases (see [`evaluate_setting_with`]).
+pub fn report_with(
+    model: &Rssm,
+    inputs: &TrainInputs,
+    prefix: &Path,
+    dev: &Device,
+    beat: &mut dyn FnMut(),
+) -> Result<QualityReport, QualityError> {
     let ev = &inputs.train.eval;
     let frozen_lake = inputs.env.kind == EnvKind::FrozenLake;
     let (statics, volatile) = eval_episodes(inputs)?;
@@ -665,19 +692,20 @@ pub fn report(
         seed: inputs.seed,
         probe: true,
     };
-    let static_map = evaluate_setting(model, &statics, spec, dev)?;
+    let static_map = evaluate_setting_with(model, &statics, spec, dev, beat)?;
     let spec = SettingSpec {
         name: "volatile",
         volatility_every: inputs.train.volatility_every,
         ..spec
     };
-    let vol = evaluate_setting(model, &volatile, spec, dev)?;
+    let vol = evaluate_setting_with(model, &volatile, spec, dev, beat)?;
     let targets = targets_of(&static_map);
     let mut figures = Vec::new();
     if ev.figures {
         let recon_path = with_suffix(prefix, ".recon.png");
         reconstruction_figure(model, &volatile, frozen_lake, inputs.seed, dev, &recon_path)?;
         figures.push(recon_path);
+        beat();
         let roll_path = with_suffix(prefix, ".rollout.png");
         rollout_figure(
             model,
@@ -1088,6 +1116,13 @@ mod tests {
         assert_eq!(after.rollouts, 12);
         let again = evaluate_setting(&tr.model(), &eval, spec(), &dev).unwrap();
         assert_eq!(again, after, "the report is deterministic");
+        // With a beat: the same numbers, a beat after the filtering pass and after each of
+        // the two open-loop starts (no probe off FrozenLake).
+        let mut beats = 0;
+        let beaten =
+            evaluate_setting_with(&tr.model(), &eval, spec(), &dev, &mut || beats += 1).unwrap();
+        assert_eq!(beaten, after);
+        assert_eq!(beats, 1 + 2 + 1);
     }
 
     /// The 4x4 lake of the recipe test, with or without the input standardisation, the local

@@ -341,6 +341,9 @@ pub fn run_with(
         on_snapshot,
     };
     beat();
+    // Both hooks beat: the progress one after every update, the checkpoint one between the
+    // phases of its probe.
+    let beat = std::cell::RefCell::new(beat);
     let trained = train::train_world_model_on(
         inputs,
         data,
@@ -348,10 +351,11 @@ pub fn run_with(
         device,
         &mut |p: &Progress| {
             show_progress(&bar, p);
-            beat();
+            (beat.borrow_mut())();
         },
-        &mut |ck: &train::Checkpoint<'_>| ckpts.at(ck),
+        &mut |ck: &train::Checkpoint<'_>| ckpts.at(ck, &mut || (beat.borrow_mut())()),
     )?;
+    let mut beat = beat.into_inner();
     bar.finish_and_clear();
     let Checkpoints {
         probes,
@@ -395,7 +399,7 @@ struct Checkpoints<'a, 'h> {
 
 impl Checkpoints<'_, '_> {
     /// One checkpoint; `true` stops training (targets met with `train.early_stop`, or an error).
-    fn at(&mut self, ck: &train::Checkpoint<'_>) -> bool {
+    fn at(&mut self, ck: &train::Checkpoint<'_>, beat: &mut dyn FnMut()) -> bool {
         let (step, model) = (ck.step, ck.model);
         let tc = &self.inputs.train;
         let spec = quality::SettingSpec {
@@ -408,7 +412,7 @@ impl Checkpoints<'_, '_> {
             probe: false,
         };
         let mut stop = false;
-        match quality::evaluate_setting(model, &self.probe_eps, spec, self.device) {
+        match quality::evaluate_setting_with(model, &self.probe_eps, spec, self.device, beat) {
             Ok(q) => {
                 stop = tc.early_stop && quality::meets_targets(&q);
                 say(self.bar, probe_line(step, &q));
@@ -543,7 +547,7 @@ fn probe_line(step: u64, q: &quality::SettingQuality) -> String {
 }
 
 /// After the last update: the final snapshot (and its hook), the summary line, the quality
-/// report; `beat` after the snapshot and after the report.
+/// report; `beat` after the snapshot, between the report's phases and after it.
 #[allow(clippy::type_complexity, clippy::too_many_arguments)]
 fn finish(
     inputs: &TrainInputs,
@@ -588,7 +592,7 @@ fn finish(
         curve: trained.curve,
         probes,
     };
-    let report = quality::report(&trained.model, inputs, &prefix, device)?;
+    let report = quality::report_with(&trained.model, inputs, &prefix, device, beat)?;
     beat();
     print_report(&report);
     write_quality(&quality_path, inputs, &snap_path, Some(summary), report)?;
@@ -808,11 +812,9 @@ mod tests {
         };
         run_with(&inputs, true, &Device::flex(), "flex", hooks).unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), before);
-        assert_eq!(
-            beats,
-            20 + 3,
-            "every update, before the first, after snapshot and report"
-        );
+        // Every update, before the first, after the snapshot and the report, and within the
+        // two checkpoint probes and the report (at least once per evaluated setting).
+        assert!(beats >= 20 + 3 + 2 + 2, "{beats} beats");
 
         // Another config gets another file; eval settings and out_dir do not change the name.
         let mut other = inputs.clone();
