@@ -279,6 +279,96 @@ fn decoded_category(recon: &[f32], obs_shape: [usize; 3], rng: &mut ChaCha8Rng) 
     Some(argmax(&probs))
 }
 
+/// The reward heads' logits of one filtered step, `[B*C]` each (C categories), and the
+/// decoded 1-step prior `[B*O]` (FrozenLake only).
+struct StepHeads<'a> {
+    c: usize,
+    post: &'a [f32],
+    prior: &'a [f32],
+    mode: &'a [f32],
+    prior_recon: Option<&'a [f32]>,
+}
+
+impl Tally {
+    /// Episode `i`'s reward predictions at step `t`: the posterior's (and its confusion row),
+    /// and from `t = 1` the 1-step prior's (sample, mode, read off the decoder).
+    fn rewards(
+        &mut self,
+        heads: &StepHeads<'_>,
+        i: usize,
+        e: &Episode,
+        t: usize,
+        obs_shape: [usize; 3],
+        rng: &mut ChaCha8Rng,
+    ) {
+        let c = heads.c;
+        if self.confusion.len() != c {
+            self.confusion = vec![vec![0; c]; c];
+        }
+        let cat = e.categories[t] as usize;
+        let post_cat = argmax(&heads.post[i * c..(i + 1) * c]);
+        self.post_reward.0 += (post_cat == cat) as usize;
+        self.post_reward.1 += 1;
+        if let Some(row) = self.confusion.get_mut(cat) {
+            row[post_cat] += 1;
+        }
+        if t == 0 {
+            return;
+        }
+        self.map_changes += e.map_changed[t] as usize;
+        self.prior_reward.0 += (argmax(&heads.prior[i * c..(i + 1) * c]) == cat) as usize;
+        self.prior_reward.1 += 1;
+        self.prior_mode_reward.0 += (argmax(&heads.mode[i * c..(i + 1) * c]) == cat) as usize;
+        self.prior_mode_reward.1 += 1;
+        if let Some(pr) = heads.prior_recon {
+            let o = obs_shape.iter().product::<usize>();
+            let got = decoded_category(&pr[i * o..(i + 1) * o], obs_shape, rng);
+            self.prior_decoded.0 += (got == Some(cat)) as usize;
+            self.prior_decoded.1 += 1;
+        }
+    }
+
+    /// FrozenLake: the agent's cell read off the reconstruction `r` of observation `x` (both
+    /// `[O]`), the cell counts (for the most-frequent-cell baseline), and the tile planes
+    /// (every plane before the agent's) against their majority values.
+    fn cells_and_tiles(
+        &mut self,
+        r: &[f32],
+        x: &[f32],
+        pos: [f32; 2],
+        obs_shape: [usize; 3],
+        rng: &mut ChaCha8Rng,
+    ) {
+        let [_, hh, ww] = obs_shape;
+        let want = cell_index(pos, ww);
+        let got = predicted_cell(r, obs_shape, rng);
+        self.position.0 += (got == Some(want)) as usize;
+        self.position.1 += 1;
+        if self.cells.len() != hh * ww {
+            self.cells = vec![0; hh * ww];
+        }
+        if let Some(n) = self.cells.get_mut(want) {
+            *n += 1;
+        }
+        let plane = hh * ww;
+        let tiles = AGENT_PLANE * plane;
+        if self.tile_ones.len() != AGENT_PLANE {
+            self.tile_ones = vec![(0, 0); AGENT_PLANE];
+        }
+        for (p, ones) in self.tile_ones.iter_mut().enumerate() {
+            let xs = &x[p * plane..(p + 1) * plane];
+            ones.0 += xs.iter().filter(|v| **v > 0.5).count();
+            ones.1 += plane;
+        }
+        self.tiles.0 += r[..tiles]
+            .iter()
+            .zip(&x[..tiles])
+            .filter(|(p, v)| (**p > 0.5) == (**v > 0.5))
+            .count();
+        self.tiles.1 += tiles;
+    }
+}
+
 /// Filters `eps` (equal lengths) through `model`; tallies posterior and 1-step prior numbers.
 fn filter(
     model: &Rssm,
@@ -336,26 +426,16 @@ fn filter(
         if tally.confusion.len() != c {
             tally.confusion = vec![vec![0; c]; c];
         }
+        let heads = StepHeads {
+            c,
+            post: &post_r,
+            prior: &prior_r,
+            mode: &mode_r,
+            prior_recon: prior_recon.as_deref(),
+        };
         for (i, e) in eps.iter().enumerate() {
-            let cat = e.categories[t] as usize;
-            let post_cat = argmax(&post_r[i * c..(i + 1) * c]);
-            tally.post_reward.0 += (post_cat == cat) as usize;
-            tally.post_reward.1 += 1;
-            if let Some(row) = tally.confusion.get_mut(cat) {
-                row[post_cat] += 1;
-            }
-            if t > 0 {
-                tally.map_changes += e.map_changed[t] as usize;
-                tally.prior_reward.0 += (argmax(&prior_r[i * c..(i + 1) * c]) == cat) as usize;
-                tally.prior_reward.1 += 1;
-                tally.prior_mode_reward.0 += (argmax(&mode_r[i * c..(i + 1) * c]) == cat) as usize;
-                tally.prior_mode_reward.1 += 1;
-                if let Some(pr) = &prior_recon {
-                    let got = decoded_category(&pr[i * o..(i + 1) * o], sh.input.obs_shape, rng);
-                    tally.prior_decoded.0 += (got == Some(cat)) as usize;
-                    tally.prior_decoded.1 += 1;
-                }
-            }
+            // One episode at a time, in this order: the tie-breaking draws come from `rng`.
+            tally.rewards(&heads, i, e, t, sh.input.obs_shape, rng);
             let r = &recon[i * o..(i + 1) * o];
             let x = &obs[i * o..(i + 1) * o];
             tally.pixel.0 += r
@@ -365,34 +445,7 @@ fn filter(
                 .count();
             tally.pixel.1 += o;
             if frozen_lake {
-                let [_, hh, ww] = sh.input.obs_shape;
-                let want = cell_index(e.positions[t], ww);
-                let got = predicted_cell(r, sh.input.obs_shape, rng);
-                tally.position.0 += (got == Some(want)) as usize;
-                tally.position.1 += 1;
-                if tally.cells.len() != hh * ww {
-                    tally.cells = vec![0; hh * ww];
-                }
-                if let Some(n) = tally.cells.get_mut(want) {
-                    *n += 1;
-                }
-                // Tile planes: every plane before the agent's.
-                let plane = hh * ww;
-                let tiles = AGENT_PLANE * plane;
-                if tally.tile_ones.len() != AGENT_PLANE {
-                    tally.tile_ones = vec![(0, 0); AGENT_PLANE];
-                }
-                for (p, ones) in tally.tile_ones.iter_mut().enumerate() {
-                    let xs = &x[p * plane..(p + 1) * plane];
-                    ones.0 += xs.iter().filter(|v| **v > 0.5).count();
-                    ones.1 += plane;
-                }
-                tally.tiles.0 += r[..tiles]
-                    .iter()
-                    .zip(&x[..tiles])
-                    .filter(|(p, v)| (**p > 0.5) == (**v > 0.5))
-                    .count();
-                tally.tiles.1 += tiles;
+                tally.cells_and_tiles(r, x, e.positions[t], sh.input.obs_shape, rng);
             }
         }
         tally.steps += b;
