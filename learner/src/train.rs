@@ -1066,13 +1066,74 @@ pub fn train_world_model_on(
 ) -> Result<Trained, TrainError> {
     inputs.validate()?;
     let tc = &inputs.train;
-    let env = inputs.train_env();
-    let dims = input_dims(&env, &inputs.model)?;
+    let dims = input_dims(&inputs.train_env(), &inputs.model)?;
+    let (replay, heldout, collect_s) = training_data(inputs, data)?;
+    let mut trainer = Trainer::new(&inputs.model, dims, tc, inputs.seed, device)?;
+    if inputs.model.standardise {
+        let (shift, scale) = collect::plane_stats(replay.episodes(), dims.obs_shape[0]);
+        tracing::info!(
+            ?shift,
+            ?scale,
+            "input standardisation from the training data"
+        );
+        trainer.set_input_norm(&shift, &scale);
+    }
+    let mut run = LoopState::start(inputs, &mut trainer, resume)?;
+    let first = run.done + 1;
+    for step in first..=tc.steps {
+        let u0 = Instant::now();
+        let losses = trainer.step(&replay)?;
+        run.update_s += u0.elapsed().as_secs_f64();
+        add(&mut run.acc, &losses);
+        run.acc_n += 1;
+        let heldout_losses = if step.is_multiple_of(tc.log_every) || step == tc.steps {
+            let (h, stop) = run.checkpoint(inputs, step, &trainer, &heldout, on_checkpoint)?;
+            run.stop = stop;
+            Some(h)
+        } else {
+            None
+        };
+        on_progress(&Progress {
+            step,
+            total: tc.steps,
+            losses,
+            heldout: heldout_losses,
+            elapsed_s: run.elapsed_s(),
+        });
+        run.done = step;
+        if run.stop {
+            tracing::info!(step, "training stopped early");
+            break;
+        }
+    }
+    let (done, update_s) = (run.done, run.update_s);
+    Ok(Trained {
+        model: trainer.model(),
+        dims,
+        train_s: run.elapsed_s(),
+        curve: run.curve,
+        collect_s,
+        steps: done,
+        updates_per_s: if update_s > 0.0 {
+            done as f64 / update_s
+        } else {
+            0.0
+        },
+        data_steps: replay.steps(),
+    })
+}
+
+/// The training and held-out replays and the seconds their collection took (with the time
+/// of the episodes collected elsewhere).
+fn training_data(
+    inputs: &TrainInputs,
+    data: Option<(Vec<Episode>, f64)>,
+) -> Result<(Replay, Replay, f64), TrainError> {
     let t0 = Instant::now();
     let (episodes, collected_s) = match data {
         Some(d) => d,
         None => (
-            (0..tc.collect_episodes as u64)
+            (0..inputs.train.collect_episodes as u64)
                 .map(|i| training_episode(inputs, i))
                 .collect::<Result<Vec<_>, _>>()?,
             0.0,
@@ -1087,129 +1148,128 @@ pub fn train_world_model_on(
         seconds = collect_s,
         "collected random-policy episodes"
     );
+    Ok((replay, heldout, collect_s))
+}
 
-    let mut trainer = Trainer::new(&inputs.model, dims, tc, inputs.seed, device)?;
-    if inputs.model.standardise {
-        let (shift, scale) = collect::plane_stats(replay.episodes(), dims.obs_shape[0]);
-        tracing::info!(
-            ?shift,
-            ?scale,
-            "input standardisation from the training data"
-        );
-        trainer.set_input_norm(&shift, &scale);
-    }
-    let mut heldout_rng = rng::stream(inputs.seed, HELDOUT_AGENT, 0, Purpose::Train);
-    let mut curve = Vec::new();
-    let mut acc = Losses::default();
-    let mut acc_n = 0u32;
-    let mut update_s = 0f64;
-    let mut elapsed0 = 0f64;
-    let mut first = 1;
-    if let Some(r) = resume {
-        trainer.restore(
-            &inputs.model,
-            &r.snapshot,
-            (&r.opt_model, &r.opt_ens),
-            &r.state,
-        )?;
-        heldout_rng.set_word_pos(ResumeState::word("heldout_rng", &r.state.heldout_rng)?);
-        curve = r.state.curve.clone();
-        update_s = r.state.update_s;
-        elapsed0 = r.state.elapsed_s;
-        first = r.state.step + 1;
-        tracing::info!(step = r.state.step, "resumed from a checkpoint");
-    }
-    let start = Instant::now();
-    let mut stop = false;
-    let mut done = first - 1;
-    for step in first..=tc.steps {
-        let u0 = Instant::now();
-        let losses = trainer.step(&replay)?;
-        update_s += u0.elapsed().as_secs_f64();
-        add(&mut acc, &losses);
-        acc_n += 1;
-        let heldout_now = step.is_multiple_of(tc.log_every) || step == tc.steps;
-        let heldout_losses = if heldout_now {
-            let batch = heldout
-                .sample(tc.batch, tc.seq_len, &mut heldout_rng)
-                .ok_or(TrainError::NoData(tc.seq_len))?;
-            let mut noise = rng::stream(inputs.seed, HELDOUT_AGENT, step, Purpose::Train);
-            let h = trainer.evaluate(&batch, &mut noise);
-            let train = scaled(&acc, 1.0 / acc_n as f32);
-            let elapsed_s = elapsed0 + start.elapsed().as_secs_f64();
-            tracing::info!(
-                step,
-                elapsed_s,
-                loss = train.total,
-                image = train.image,
-                reward = train.reward,
-                kl = train.kl,
-                ensemble = train.ensemble,
-                grad_norm = train.grad_norm,
-                heldout_loss = h.total,
-                heldout_image = h.image,
-                heldout_reward = h.reward,
-                "world-model training"
-            );
-            curve.push(CurvePoint {
-                step,
-                elapsed_s,
-                train,
-                heldout: h,
-            });
-            let (batch_w, noise_w, guard) = trainer.stream_state();
-            let state = ResumeState {
-                step,
-                batch_rng: batch_w.to_string(),
-                noise_rng: noise_w.to_string(),
-                heldout_rng: heldout_rng.get_word_pos().to_string(),
-                guard_skipped: guard.skipped,
-                guard_in_a_row: guard.in_a_row,
-                curve: curve.clone(),
-                update_s,
-                elapsed_s,
-            };
-            let model = trainer.model();
-            stop = on_checkpoint(&Checkpoint {
-                step,
-                model: &model,
-                trainer: &trainer,
-                state,
-            });
-            acc = Losses::default();
-            acc_n = 0;
-            Some(h)
-        } else {
-            None
+/// What the training loop carries between updates (and, through [`ResumeState`], across a
+/// stop and `--resume`).
+struct LoopState {
+    heldout_rng: ChaCha8Rng,
+    curve: Vec<CurvePoint>,
+    /// Sum of the losses since the last checkpoint, and their count.
+    acc: Losses,
+    acc_n: u32,
+    /// Seconds in updates, and of training before this run (a resumed one).
+    update_s: f64,
+    elapsed0: f64,
+    started: Instant,
+    /// Updates done.
+    done: u64,
+    stop: bool,
+}
+
+impl LoopState {
+    /// A fresh loop, or the one of `resume` (restoring the trainer from it).
+    fn start(
+        inputs: &TrainInputs,
+        trainer: &mut Trainer,
+        resume: Option<&Resume>,
+    ) -> Result<Self, TrainError> {
+        let mut run = Self {
+            heldout_rng: rng::stream(inputs.seed, HELDOUT_AGENT, 0, Purpose::Train),
+            curve: Vec::new(),
+            acc: Losses::default(),
+            acc_n: 0,
+            update_s: 0.0,
+            elapsed0: 0.0,
+            started: Instant::now(),
+            done: 0,
+            stop: false,
         };
-        on_progress(&Progress {
-            step,
-            total: tc.steps,
-            losses,
-            heldout: heldout_losses,
-            elapsed_s: elapsed0 + start.elapsed().as_secs_f64(),
-        });
-        done = step;
-        if stop {
-            tracing::info!(step, "training stopped early");
-            break;
+        if let Some(r) = resume {
+            trainer.restore(
+                &inputs.model,
+                &r.snapshot,
+                (&r.opt_model, &r.opt_ens),
+                &r.state,
+            )?;
+            run.heldout_rng
+                .set_word_pos(ResumeState::word("heldout_rng", &r.state.heldout_rng)?);
+            run.curve = r.state.curve.clone();
+            run.update_s = r.state.update_s;
+            run.elapsed0 = r.state.elapsed_s;
+            run.done = r.state.step;
+            tracing::info!(step = r.state.step, "resumed from a checkpoint");
         }
+        Ok(run)
     }
-    let train_s = elapsed0 + start.elapsed().as_secs_f64();
-    Ok(Trained {
-        model: trainer.model(),
-        dims,
-        curve,
-        collect_s,
-        train_s,
-        steps: done,
-        updates_per_s: if update_s > 0.0 {
-            done as f64 / update_s
-        } else {
-            0.0
-        },
-        data_steps: replay.steps(),
-    })
+
+    /// Seconds of training, this run's and the earlier ones'.
+    fn elapsed_s(&self) -> f64 {
+        self.elapsed0 + self.started.elapsed().as_secs_f64()
+    }
+
+    /// The checkpoint after update `step`: a held-out minibatch's losses, a curve point, the
+    /// resume state and the hook (`true` from it stops training). Returns the held-out losses.
+    fn checkpoint(
+        &mut self,
+        inputs: &TrainInputs,
+        step: u64,
+        trainer: &Trainer,
+        heldout: &Replay,
+        on_checkpoint: &mut dyn FnMut(&Checkpoint<'_>) -> bool,
+    ) -> Result<(Losses, bool), TrainError> {
+        let tc = &inputs.train;
+        let batch = heldout
+            .sample(tc.batch, tc.seq_len, &mut self.heldout_rng)
+            .ok_or(TrainError::NoData(tc.seq_len))?;
+        let mut noise = rng::stream(inputs.seed, HELDOUT_AGENT, step, Purpose::Train);
+        let h = trainer.evaluate(&batch, &mut noise);
+        let train = scaled(&self.acc, 1.0 / self.acc_n as f32);
+        let elapsed_s = self.elapsed_s();
+        tracing::info!(
+            step,
+            elapsed_s,
+            loss = train.total,
+            image = train.image,
+            reward = train.reward,
+            kl = train.kl,
+            ensemble = train.ensemble,
+            grad_norm = train.grad_norm,
+            heldout_loss = h.total,
+            heldout_image = h.image,
+            heldout_reward = h.reward,
+            "world-model training"
+        );
+        self.curve.push(CurvePoint {
+            step,
+            elapsed_s,
+            train,
+            heldout: h,
+        });
+        let (batch_w, noise_w, guard) = trainer.stream_state();
+        let state = ResumeState {
+            step,
+            batch_rng: batch_w.to_string(),
+            noise_rng: noise_w.to_string(),
+            heldout_rng: self.heldout_rng.get_word_pos().to_string(),
+            guard_skipped: guard.skipped,
+            guard_in_a_row: guard.in_a_row,
+            curve: self.curve.clone(),
+            update_s: self.update_s,
+            elapsed_s,
+        };
+        let model = trainer.model();
+        let stop = on_checkpoint(&Checkpoint {
+            step,
+            model: &model,
+            trainer,
+            state,
+        });
+        self.acc = Losses::default();
+        self.acc_n = 0;
+        Ok((h, stop))
+    }
 }
 
 fn add(acc: &mut Losses, l: &Losses) {
