@@ -13,7 +13,7 @@ use super::{
     parameter_info_gain, reward_utility, state_info_gain, state_risk,
 };
 use crate::field_error::ConfigError;
-use crate::infer::{Belief, Imagination, ImaginedStep, Needs};
+use crate::infer::{Belief, Dims, Imagination, ImaginedStep, Needs};
 
 /// Largest accepted `planner.candidates`.
 pub const MAX_CANDIDATES: usize = 1 << 16;
@@ -215,6 +215,29 @@ impl Planner {
     ) -> Result<Decision, PlanError> {
         let dims = model.dims();
         let (n, horizon) = (self.candidates.max(1), self.horizon.max(1));
+        let (ln_c, ln_d) = self.check_inputs(&dims, belief, prefs)?;
+        let actions = draw_actions(rng, n, horizon, dims.num_actions);
+        let scoring = Scoring {
+            dims,
+            terms: self.terms(),
+            // H[p(o|h,s)] = 0 for a model whose observations are deterministic: no decoding
+            // needed.
+            amb_is_zero: model.observations_are_deterministic(),
+            ln_c,
+            ln_d,
+        };
+        let (g_sum, term_sum) = self.imagine(model, belief, &actions, &scoring, rng);
+        Ok(self.decide(&g_sum, &term_sum, &actions, horizon))
+    }
+
+    /// Checks the model, the belief and the preference sample against each other, and returns
+    /// the log preferences the objective reads: `(ln C~ [C], ln D~ [V*K])`, empty where unused.
+    fn check_inputs<'p>(
+        &self,
+        dims: &Dims,
+        belief: &Belief,
+        prefs: &'p PrefSample,
+    ) -> Result<(&'p [f32], &'p [f32]), PlanError> {
         if dims.num_actions == 0 {
             return Err(PlanError::NoActions);
         }
@@ -227,55 +250,44 @@ impl Planner {
             });
         }
         let empty: &[f32] = &[];
-        let (ln_c, ln_d) = match (self.objective, prefs) {
-            (Objective::Efe, _) => (empty, empty),
-            (Objective::Reward, PrefSample::Reward(l)) => (checked(l, dims.reward_cats)?, empty),
-            (Objective::State, PrefSample::State(l)) => (empty, checked(l, dims.stoch())?),
-            (Objective::Reward, _) => {
-                return Err(PlanError::MissingPrefs {
-                    objective: self.objective,
-                    needed: "reward",
-                });
+        match (self.objective, prefs) {
+            (Objective::Efe, _) => Ok((empty, empty)),
+            (Objective::Reward, PrefSample::Reward(l)) => {
+                Ok((checked(l, dims.reward_cats)?, empty))
             }
-            (Objective::State, _) => {
-                return Err(PlanError::MissingPrefs {
-                    objective: self.objective,
-                    needed: "state",
-                });
-            }
-        };
-
-        // Candidate-major draws, stored step-major for the batched steps: actions[tau*N + i].
-        let mut actions = vec![0usize; horizon * n];
-        for i in 0..n {
-            for tau in 0..horizon {
-                actions[tau * n + i] = rng.random_range(0..dims.num_actions);
-            }
+            (Objective::State, PrefSample::State(l)) => Ok((empty, checked(l, dims.stoch())?)),
+            (Objective::Reward, _) => Err(PlanError::MissingPrefs {
+                objective: self.objective,
+                needed: "reward",
+            }),
+            (Objective::State, _) => Err(PlanError::MissingPrefs {
+                objective: self.objective,
+                needed: "state",
+            }),
         }
+    }
 
-        let w = &self.weights;
-        let TermSet {
-            state_ig: want_sig,
-            param_ig: want_pig,
-            reward: want_rew,
-            ambiguity: want_amb,
-            risk: want_risk,
-        } = self.terms();
-
-        let (s_len, v, o, c) = (
-            dims.stoch(),
-            dims.latent_vars,
-            dims.obs_len,
-            dims.reward_cats,
-        );
+    /// Imagines all `N` candidates (`actions: [H*N]`, step-major) through the horizon as one
+    /// batch per step, and returns per candidate `sum_tau G` (`[N]`) and its raw terms summed
+    /// over the horizon (`[N]`).
+    fn imagine(
+        &self,
+        model: &dyn Imagination,
+        belief: &Belief,
+        actions: &[usize],
+        scoring: &Scoring<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> (Vec<f32>, Vec<Terms>) {
+        let dims = &scoring.dims;
+        let n = self.candidates.max(1);
+        let horizon = actions.len() / n;
+        let want = scoring.terms;
         let mut rollouts = model.begin(belief, n);
-        let mut out = ImaginedStep::new(&dims, n);
-        // H[p(o|h,s)] = 0 for a model whose observations are deterministic: no decoding needed.
-        let amb_is_zero = model.observations_are_deterministic();
+        let mut out = ImaginedStep::new(dims, n);
         out.needs = Needs {
-            posterior: want_sig,
-            observation: want_amb && !amb_is_zero,
-            reward: want_rew,
+            posterior: want.state_ig,
+            observation: want.ambiguity && !scoring.amb_is_zero,
+            reward: want.reward,
         };
         let mut g_sum = vec![0.0f32; n];
         let mut term_sum = vec![Terms::default(); n];
@@ -287,30 +299,8 @@ impl Planner {
                 &mut out,
             );
             for i in 0..n {
-                let mut t = Terms::default();
-                if want_sig {
-                    let sl = i * s_len..(i + 1) * s_len;
-                    t.state_info_gain =
-                        state_info_gain(&out.post_probs[sl.clone()], &out.prior_probs[sl]);
-                }
-                if want_pig {
-                    t.parameter_info_gain =
-                        parameter_info_gain(&out.ensemble_pred, dims.ensemble, n, i);
-                }
-                if want_rew {
-                    t.reward_utility = reward_utility(&out.reward_probs[i * c..(i + 1) * c], ln_c);
-                }
-                if want_amb && !amb_is_zero {
-                    t.ambiguity = ambiguity(&out.obs_probs[i * o..(i + 1) * o]);
-                }
-                if want_risk {
-                    t.risk = state_risk(
-                        &out.prior_probs[i * s_len..(i + 1) * s_len],
-                        &out.sample[i * v..(i + 1) * v],
-                        ln_d,
-                    );
-                }
-                g_sum[i] += free_energy(self.objective, w, &t);
+                let t = scoring.terms_of(&out, n, i);
+                g_sum[i] += free_energy(self.objective, &self.weights, &t);
                 let acc = &mut term_sum[i];
                 acc.state_info_gain += t.state_info_gain;
                 acc.parameter_info_gain += t.parameter_info_gain;
@@ -319,7 +309,19 @@ impl Planner {
                 acc.risk += t.risk;
             }
         }
+        (g_sum, term_sum)
+    }
 
+    /// The decision from each candidate's `sum_tau G` (`g_sum: [N]`) and summed raw terms
+    /// (`term_sum: [N]`), for `actions: [H*N]` (step-major).
+    fn decide(
+        &self,
+        g_sum: &[f32],
+        term_sum: &[Terms],
+        actions: &[usize],
+        horizon: usize,
+    ) -> Decision {
+        let n = g_sum.len();
         // score = -sum_tau G; NaN scores never win; ties go to the lowest index.
         let scores: Vec<f32> = g_sum
             .iter()
@@ -331,36 +333,103 @@ impl Planner {
                 best = i;
             }
         }
-        let finite: Vec<f32> = scores.iter().copied().filter(|s| s.is_finite()).collect();
-        let nf = finite.len().max(1) as f32;
-        let mean = finite.iter().sum::<f32>() / nf;
-        let var = finite.iter().map(|s| (s - mean) * (s - mean)).sum::<f32>() / nf;
-        let summary = ScoreSummary {
-            mean,
-            std: var.sqrt(),
-            min: finite.iter().copied().fold(f32::INFINITY, f32::min),
-            max: scores[best],
-        };
+        let want = self.terms();
         let denom = (n * horizon) as f32;
         let mean_of = |on: bool, f: fn(&Terms) -> f32| {
             on.then(|| term_sum.iter().map(f).sum::<f32>() / denom)
         };
         let term_means = TermMeans {
-            state_info_gain: mean_of(want_sig, |t| t.state_info_gain),
-            parameter_info_gain: mean_of(want_pig, |t| t.parameter_info_gain),
-            reward_utility: mean_of(want_rew, |t| t.reward_utility),
-            ambiguity: mean_of(want_amb, |t| t.ambiguity),
-            risk: mean_of(want_risk, |t| t.risk),
+            state_info_gain: mean_of(want.state_ig, |t| t.state_info_gain),
+            parameter_info_gain: mean_of(want.param_ig, |t| t.parameter_info_gain),
+            reward_utility: mean_of(want.reward, |t| t.reward_utility),
+            ambiguity: mean_of(want.ambiguity, |t| t.ambiguity),
+            risk: mean_of(want.risk, |t| t.risk),
         };
-        Ok(Decision {
+        Decision {
             action: actions[best],
             best_score: scores[best],
             best_candidate: best,
             best_plan: (0..horizon).map(|tau| actions[tau * n + best]).collect(),
-            scores: summary,
+            scores: summarise(&scores, best),
             term_means,
             best_terms: term_sum[best],
-        })
+        }
+    }
+}
+
+/// Everything scoring one imagined step reads besides the step itself.
+struct Scoring<'p> {
+    dims: Dims,
+    /// The terms computed.
+    terms: TermSet,
+    /// The model's observations are deterministic, so its ambiguity is zero (not computed).
+    amb_is_zero: bool,
+    /// `ln C~ [C]` (empty unless the objective is [`Objective::Reward`]).
+    ln_c: &'p [f32],
+    /// `ln D~ [V*K]` (empty unless the objective is [`Objective::State`]).
+    ln_d: &'p [f32],
+}
+
+impl Scoring<'_> {
+    /// The raw terms of candidate `i` of `n` at the imagined step `out` (terms not computed are
+    /// zero).
+    fn terms_of(&self, out: &ImaginedStep, n: usize, i: usize) -> Terms {
+        let dims = &self.dims;
+        let want = self.terms;
+        let (s_len, v, o, c) = (
+            dims.stoch(),
+            dims.latent_vars,
+            dims.obs_len,
+            dims.reward_cats,
+        );
+        let mut t = Terms::default();
+        if want.state_ig {
+            let sl = i * s_len..(i + 1) * s_len;
+            t.state_info_gain = state_info_gain(&out.post_probs[sl.clone()], &out.prior_probs[sl]);
+        }
+        if want.param_ig {
+            t.parameter_info_gain = parameter_info_gain(&out.ensemble_pred, dims.ensemble, n, i);
+        }
+        if want.reward {
+            t.reward_utility = reward_utility(&out.reward_probs[i * c..(i + 1) * c], self.ln_c);
+        }
+        if want.ambiguity && !self.amb_is_zero {
+            t.ambiguity = ambiguity(&out.obs_probs[i * o..(i + 1) * o]);
+        }
+        if want.risk {
+            t.risk = state_risk(
+                &out.prior_probs[i * s_len..(i + 1) * s_len],
+                &out.sample[i * v..(i + 1) * v],
+                self.ln_d,
+            );
+        }
+        t
+    }
+}
+
+/// Candidate-major draws, stored step-major for the batched steps: `actions[tau*N + i]`,
+/// `[H*N]`.
+fn draw_actions(rng: &mut ChaCha8Rng, n: usize, horizon: usize, num_actions: usize) -> Vec<usize> {
+    let mut actions = vec![0usize; horizon * n];
+    for i in 0..n {
+        for tau in 0..horizon {
+            actions[tau * n + i] = rng.random_range(0..num_actions);
+        }
+    }
+    actions
+}
+
+/// Mean, population spread and minimum of the finite `scores`; `max` is the best candidate's.
+fn summarise(scores: &[f32], best: usize) -> ScoreSummary {
+    let finite: Vec<f32> = scores.iter().copied().filter(|s| s.is_finite()).collect();
+    let nf = finite.len().max(1) as f32;
+    let mean = finite.iter().sum::<f32>() / nf;
+    let var = finite.iter().map(|s| (s - mean) * (s - mean)).sum::<f32>() / nf;
+    ScoreSummary {
+        mean,
+        std: var.sqrt(),
+        min: finite.iter().copied().fold(f32::INFINITY, f32::min),
+        max: scores[best],
     }
 }
 

@@ -280,147 +280,255 @@ fn chw_to_hwc(c: usize, h: usize, w: usize) -> Vec<usize> {
     perm
 }
 
+/// Checks the shapes of every layer outside the encoder and decoder (observation shape, image
+/// input, GRU and its norm, prior, posterior and reward heads, ensemble members) and returns the
+/// hidden sizes `(Hh, He)` read from the weights.
+fn check_core(w: &RssmWeights, dims: &Dims) -> Result<(usize, usize), FastError> {
+    let (hd, o, a, c, m, e) = (
+        dims.deter,
+        dims.obs_len,
+        dims.num_actions,
+        dims.reward_cats,
+        dims.ensemble,
+        dims.embed,
+    );
+    let s = dims.latent_vars * dims.latent_classes;
+    let hid = w.prior1.d_out;
+    let ens_hid = w.ensemble.first().map_or(0, |mw| mw.l1.d_out);
+    let [oc, oh, ow] = w.obs_shape;
+    if oc * oh * ow != o {
+        return Err(shape_err("obs_shape", o, oc * oh * ow));
+    }
+    w.img_in.check("img_in", s + a, hid)?;
+    w.gru.check("gru.lin", hid + hd, 3 * hd)?;
+    if w.gru_norm_gamma.len() != 3 * hd {
+        return Err(shape_err("gru.norm.gamma", 3 * hd, w.gru_norm_gamma.len()));
+    }
+    if let Some(b) = &w.gru_norm_beta
+        && b.len() != 3 * hd
+    {
+        return Err(shape_err("gru.norm.beta", 3 * hd, b.len()));
+    }
+    w.prior1.check("prior1", hd, hid)?;
+    w.prior2.check("prior2", hid, s)?;
+    w.post1.check("post1", hd + e, hid)?;
+    w.post2.check("post2", hid, s)?;
+    w.reward1.check("reward1", hd + s, hid)?;
+    w.reward2.check("reward2", hid, c)?;
+    if w.ensemble.len() != m {
+        return Err(shape_err("ensemble", m, w.ensemble.len()));
+    }
+    for (i, mw) in w.ensemble.iter().enumerate() {
+        mw.l1
+            .check(&format!("ensemble.{i}.l1"), hd + s + a, ens_hid)?;
+        mw.l2.check(&format!("ensemble.{i}.l2"), ens_hid, ens_hid)?;
+        mw.out.check(&format!("ensemble.{i}.out"), ens_hid, e)?;
+    }
+    Ok((hid, ens_hid))
+}
+
+/// Packs the observation encoder for `[C, H, W]` observations (`obs_shape`), `Hh = hid`.
+fn pack_encoder(
+    enc: &EncoderWeights,
+    obs_shape: [usize; 3],
+    dims: &Dims,
+    hid: usize,
+) -> Result<Encoder, FastError> {
+    let (o, e) = (dims.obs_len, dims.embed);
+    let [oc, oh, ow] = obs_shape;
+    match enc {
+        EncoderWeights::Mlp {
+            l1,
+            l2,
+            norm,
+            local,
+        } => {
+            if let Some((shift, scale)) = norm
+                && (shift.len() != oc || scale.len() != oc)
+            {
+                return Err(shape_err("enc_mlp.norm", oc, shift.len().min(scale.len())));
+            }
+            let local = match local {
+                Some(lc) => {
+                    let g1 = conv_geom("enc_mlp.local.c1", &lc[0], oc, oh, ow)?;
+                    let g2 = conv_geom("enc_mlp.local.c2", &lc[1], g1.c_out, g1.h_out, g1.w_out)?;
+                    Some(Box::new([
+                        pack_conv("enc_mlp.local.c1", &lc[0], g1)?,
+                        pack_conv("enc_mlp.local.c2", &lc[1], g2)?,
+                    ]))
+                }
+                None => None,
+            };
+            let feats = local.as_ref().map_or(0, |lc| lc[1].g.c_out);
+            l1.check("enc_mlp.l1", o + feats, hid)?;
+            l2.check("enc_mlp.l2", hid, e)?;
+            Ok(Encoder::Mlp {
+                l1: Layer::from(l1),
+                l2: Layer::from(l2),
+                norm: norm.clone(),
+                local,
+            })
+        }
+        EncoderWeights::Conv { convs, out } => {
+            let g1 = conv_geom("enc_conv.c1", &convs[0], oc, oh, ow)?;
+            let g2 = conv_geom("enc_conv.c2", &convs[1], g1.c_out, g1.h_out, g1.w_out)?;
+            let g3 = conv_geom("enc_conv.c3", &convs[2], g2.c_out, g2.h_out, g2.w_out)?;
+            out.check("enc_conv.out", g3.out_len(), e)?;
+            // Rows of `out` from channels-first to channels-last flattening.
+            let perm = chw_to_hwc(g3.c_out, g3.h_out, g3.w_out);
+            let mut packed = Layer::from(out);
+            for (j, &src) in perm.iter().enumerate() {
+                packed.w[j * e..(j + 1) * e].copy_from_slice(out.rows(src, src + 1));
+            }
+            Ok(Encoder::Conv {
+                convs: Box::new([
+                    pack_conv("enc_conv.c1", &convs[0], g1)?,
+                    pack_conv("enc_conv.c2", &convs[1], g2)?,
+                    pack_conv("enc_conv.c3", &convs[2], g3)?,
+                ]),
+                out: packed,
+            })
+        }
+    }
+}
+
+/// Packs the observation decoder after its first layer, and returns that first layer (fused
+/// into the heads) with the permutation of its columns (identity for the MLP decoder,
+/// channels-first to channels-last for the conv one).
+fn pack_decoder<'w>(
+    w: &'w RssmWeights,
+    dims: &Dims,
+    hid: usize,
+) -> Result<(&'w DenseWeights, Vec<usize>, Decoder), FastError> {
+    let (hd, o) = (dims.deter, dims.obs_len);
+    let s = dims.latent_vars * dims.latent_classes;
+    match &w.decoder {
+        DecoderWeights::Mlp { l1, l2, out } => {
+            l1.check("dec_mlp.l1", hd + s, hid)?;
+            l2.check("dec_mlp.l2", hid, hid)?;
+            out.check("dec_mlp.out", hid, o)?;
+            let perm: Vec<usize> = (0..hid).collect();
+            Ok((
+                l1,
+                perm,
+                Decoder::Mlp {
+                    l2: Layer::from(l2),
+                    l3: Layer::from(out),
+                },
+            ))
+        }
+        DecoderWeights::Conv { lin, deconvs } => {
+            let c0 = deconvs[0].shape[0];
+            let side = ((lin.d_out / c0.max(1)) as f64).sqrt().round() as usize;
+            lin.check("dec_conv.lin", hd + s, c0 * side * side)?;
+            let g1 = deconv_geom("dec_conv.d1", &deconvs[0], c0, side, side)?;
+            let g2 = deconv_geom("dec_conv.d2", &deconvs[1], g1.c_out, g1.h_out, g1.w_out)?;
+            let g3 = deconv_geom("dec_conv.d3", &deconvs[2], g2.c_out, g2.h_out, g2.w_out)?;
+            if [g3.c_out, g3.h_out, g3.w_out] != w.obs_shape {
+                return Err(FastError::Mismatch {
+                    model: format!("decoder output {:?}", [g3.c_out, g3.h_out, g3.w_out]),
+                    expected: format!("observation {:?}", w.obs_shape),
+                });
+            }
+            let decoder = Decoder::Conv {
+                deconvs: Box::new([
+                    pack_deconv("dec_conv.d1", &deconvs[0], g1)?,
+                    pack_deconv("dec_conv.d2", &deconvs[1], g2)?,
+                    pack_deconv("dec_conv.d3", &deconvs[2], g3)?,
+                ]),
+            };
+            Ok((lin, chw_to_hwc(c0, side, side), decoder))
+        }
+    }
+}
+
+/// The fused pre-step block `(pre_w [S + A, Hh + M*He], pre_b [Hh + M*He], ens1_h [Hd, M*He])`:
+/// columns `img_in | ens_1[0] | ...` over the latent then action rows, their biases, and the `h`
+/// rows of every member's first layer.
+fn pack_pre_step(
+    w: &RssmWeights,
+    dims: &Dims,
+    hid: usize,
+    ens_hid: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (hd, a, m) = (dims.deter, dims.num_actions, dims.ensemble);
+    let s = dims.latent_vars * dims.latent_classes;
+    // Pre-step block: columns img_in | ens_1[0] | ... over rows (latent rows, action rows).
+    let wpre = hid + m * ens_hid;
+    let mut pre_w = vec![0.0; (s + a) * wpre];
+    for r in 0..s + a {
+        let row = &mut pre_w[r * wpre..(r + 1) * wpre];
+        row[..hid].copy_from_slice(w.img_in.rows(r, r + 1));
+        for (j, mw) in w.ensemble.iter().enumerate() {
+            let col = hid + j * ens_hid;
+            row[col..col + ens_hid].copy_from_slice(mw.l1.rows(hd + r, hd + r + 1));
+        }
+    }
+    let mut pre_b = w.img_in.bias();
+    let mut ens1_h = vec![0.0; hd * m * ens_hid];
+    for (j, mw) in w.ensemble.iter().enumerate() {
+        pre_b.extend(mw.l1.bias());
+        for r in 0..hd {
+            let dst = r * m * ens_hid + j * ens_hid;
+            ens1_h[dst..dst + ens_hid].copy_from_slice(mw.l1.rows(r, r + 1));
+        }
+    }
+    (pre_w, pre_b, ens1_h)
+}
+
+/// The fused after-step heads `(heads_w [Hd, width], heads_b [width], heads_s [S, dec_w + Hh])`:
+/// the `h` rows of `prior1 | dec1 | reward1 | post1`, their biases, and the latent rows of
+/// `dec1 | reward1`; `dec1`'s columns are reordered by `dec_perm`.
+fn pack_heads(
+    w: &RssmWeights,
+    dims: &Dims,
+    heads: Heads,
+    dec1: &DenseWeights,
+    dec_perm: &[usize],
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let hd = dims.deter;
+    let s = dims.latent_vars * dims.latent_classes;
+    let (hid, dec_w) = (heads.dec, heads.dec_w);
+    // After-step heads: h rows of prior1 | dec1 | reward1 | post1, latent rows of
+    // dec1 | reward1.
+    let wh = heads.width;
+    let permuted = |row: &[f32], dst: &mut [f32]| {
+        for (d, &src) in dst.iter_mut().zip(dec_perm) {
+            *d = row[src];
+        }
+    };
+    let mut heads_w = vec![0.0; hd * wh];
+    for r in 0..hd {
+        let row = &mut heads_w[r * wh..(r + 1) * wh];
+        row[..hid].copy_from_slice(w.prior1.rows(r, r + 1));
+        permuted(dec1.rows(r, r + 1), &mut row[heads.dec..heads.reward]);
+        row[heads.reward..heads.post].copy_from_slice(w.reward1.rows(r, r + 1));
+        row[heads.post..].copy_from_slice(w.post1.rows(r, r + 1));
+    }
+    let mut heads_b = w.prior1.bias();
+    let mut db = vec![0.0; dec_w];
+    permuted(&dec1.bias(), &mut db);
+    heads_b.extend(db);
+    heads_b.extend(w.reward1.bias());
+    heads_b.extend(w.post1.bias());
+    let ws = dec_w + hid;
+    let mut heads_s = vec![0.0; s * ws];
+    for r in 0..s {
+        let row = &mut heads_s[r * ws..(r + 1) * ws];
+        permuted(dec1.rows(hd + r, hd + r + 1), &mut row[..dec_w]);
+        row[dec_w..].copy_from_slice(w.reward1.rows(hd + r, hd + r + 1));
+    }
+    (heads_w, heads_b, heads_s)
+}
+
 impl FastModel {
     /// Packs `w` for `dims`, checking every shape.
     pub fn new(w: &RssmWeights, dims: Dims) -> Result<Self, FastError> {
-        let (v, k, hd, o, a, c, m, e) = (
-            dims.latent_vars,
-            dims.latent_classes,
-            dims.deter,
-            dims.obs_len,
-            dims.num_actions,
-            dims.reward_cats,
-            dims.ensemble,
-            dims.embed,
-        );
-        let s = v * k;
-        let hid = w.prior1.d_out;
-        let ens_hid = w.ensemble.first().map_or(0, |mw| mw.l1.d_out);
-        let [oc, oh, ow] = w.obs_shape;
-        if oc * oh * ow != o {
-            return Err(shape_err("obs_shape", o, oc * oh * ow));
-        }
-        w.img_in.check("img_in", s + a, hid)?;
-        w.gru.check("gru.lin", hid + hd, 3 * hd)?;
-        if w.gru_norm_gamma.len() != 3 * hd {
-            return Err(shape_err("gru.norm.gamma", 3 * hd, w.gru_norm_gamma.len()));
-        }
-        if let Some(b) = &w.gru_norm_beta
-            && b.len() != 3 * hd
-        {
-            return Err(shape_err("gru.norm.beta", 3 * hd, b.len()));
-        }
-        w.prior1.check("prior1", hd, hid)?;
-        w.prior2.check("prior2", hid, s)?;
-        w.post1.check("post1", hd + e, hid)?;
-        w.post2.check("post2", hid, s)?;
-        w.reward1.check("reward1", hd + s, hid)?;
-        w.reward2.check("reward2", hid, c)?;
-        if w.ensemble.len() != m {
-            return Err(shape_err("ensemble", m, w.ensemble.len()));
-        }
-        for (i, mw) in w.ensemble.iter().enumerate() {
-            mw.l1
-                .check(&format!("ensemble.{i}.l1"), hd + s + a, ens_hid)?;
-            mw.l2.check(&format!("ensemble.{i}.l2"), ens_hid, ens_hid)?;
-            mw.out.check(&format!("ensemble.{i}.out"), ens_hid, e)?;
-        }
-
-        let encoder = match &w.encoder {
-            EncoderWeights::Mlp {
-                l1,
-                l2,
-                norm,
-                local,
-            } => {
-                if let Some((shift, scale)) = norm
-                    && (shift.len() != oc || scale.len() != oc)
-                {
-                    return Err(shape_err("enc_mlp.norm", oc, shift.len().min(scale.len())));
-                }
-                let local = match local {
-                    Some(lc) => {
-                        let g1 = conv_geom("enc_mlp.local.c1", &lc[0], oc, oh, ow)?;
-                        let g2 =
-                            conv_geom("enc_mlp.local.c2", &lc[1], g1.c_out, g1.h_out, g1.w_out)?;
-                        Some(Box::new([
-                            pack_conv("enc_mlp.local.c1", &lc[0], g1)?,
-                            pack_conv("enc_mlp.local.c2", &lc[1], g2)?,
-                        ]))
-                    }
-                    None => None,
-                };
-                let feats = local.as_ref().map_or(0, |lc| lc[1].g.c_out);
-                l1.check("enc_mlp.l1", o + feats, hid)?;
-                l2.check("enc_mlp.l2", hid, e)?;
-                Encoder::Mlp {
-                    l1: Layer::from(l1),
-                    l2: Layer::from(l2),
-                    norm: norm.clone(),
-                    local,
-                }
-            }
-            EncoderWeights::Conv { convs, out } => {
-                let g1 = conv_geom("enc_conv.c1", &convs[0], oc, oh, ow)?;
-                let g2 = conv_geom("enc_conv.c2", &convs[1], g1.c_out, g1.h_out, g1.w_out)?;
-                let g3 = conv_geom("enc_conv.c3", &convs[2], g2.c_out, g2.h_out, g2.w_out)?;
-                out.check("enc_conv.out", g3.out_len(), e)?;
-                // Rows of `out` from channels-first to channels-last flattening.
-                let perm = chw_to_hwc(g3.c_out, g3.h_out, g3.w_out);
-                let mut packed = Layer::from(out);
-                for (j, &src) in perm.iter().enumerate() {
-                    packed.w[j * e..(j + 1) * e].copy_from_slice(out.rows(src, src + 1));
-                }
-                Encoder::Conv {
-                    convs: Box::new([
-                        pack_conv("enc_conv.c1", &convs[0], g1)?,
-                        pack_conv("enc_conv.c2", &convs[1], g2)?,
-                        pack_conv("enc_conv.c3", &convs[2], g3)?,
-                    ]),
-                    out: packed,
-                }
-            }
-        };
-
+        let (hd, e) = (dims.deter, dims.embed);
+        let (hid, ens_hid) = check_core(w, &dims)?;
+        let encoder = pack_encoder(&w.encoder, w.obs_shape, &dims, hid)?;
         // The decoder's first layer (fused into the heads), with its columns permuted for conv.
-        let (dec1, dec_perm, decoder) = match &w.decoder {
-            DecoderWeights::Mlp { l1, l2, out } => {
-                l1.check("dec_mlp.l1", hd + s, hid)?;
-                l2.check("dec_mlp.l2", hid, hid)?;
-                out.check("dec_mlp.out", hid, o)?;
-                let perm: Vec<usize> = (0..hid).collect();
-                (
-                    l1,
-                    perm,
-                    Decoder::Mlp {
-                        l2: Layer::from(l2),
-                        l3: Layer::from(out),
-                    },
-                )
-            }
-            DecoderWeights::Conv { lin, deconvs } => {
-                let c0 = deconvs[0].shape[0];
-                let side = ((lin.d_out / c0.max(1)) as f64).sqrt().round() as usize;
-                lin.check("dec_conv.lin", hd + s, c0 * side * side)?;
-                let g1 = deconv_geom("dec_conv.d1", &deconvs[0], c0, side, side)?;
-                let g2 = deconv_geom("dec_conv.d2", &deconvs[1], g1.c_out, g1.h_out, g1.w_out)?;
-                let g3 = deconv_geom("dec_conv.d3", &deconvs[2], g2.c_out, g2.h_out, g2.w_out)?;
-                if [g3.c_out, g3.h_out, g3.w_out] != w.obs_shape {
-                    return Err(FastError::Mismatch {
-                        model: format!("decoder output {:?}", [g3.c_out, g3.h_out, g3.w_out]),
-                        expected: format!("observation {:?}", w.obs_shape),
-                    });
-                }
-                let decoder = Decoder::Conv {
-                    deconvs: Box::new([
-                        pack_deconv("dec_conv.d1", &deconvs[0], g1)?,
-                        pack_deconv("dec_conv.d2", &deconvs[1], g2)?,
-                        pack_deconv("dec_conv.d3", &deconvs[2], g3)?,
-                    ]),
-                };
-                (lin, chw_to_hwc(c0, side, side), decoder)
-            }
-        };
+        let (dec1, dec_perm, decoder) = pack_decoder(w, &dims, hid)?;
         let dec_w = dec1.d_out;
         let heads = Heads {
             dec: hid,
@@ -429,57 +537,8 @@ impl FastModel {
             post: 2 * hid + dec_w,
             width: 3 * hid + dec_w,
         };
-
-        // Pre-step block: columns img_in | ens_1[0] | ... over rows (latent rows, action rows).
-        let wpre = hid + m * ens_hid;
-        let mut pre_w = vec![0.0; (s + a) * wpre];
-        for r in 0..s + a {
-            let row = &mut pre_w[r * wpre..(r + 1) * wpre];
-            row[..hid].copy_from_slice(w.img_in.rows(r, r + 1));
-            for (j, mw) in w.ensemble.iter().enumerate() {
-                let col = hid + j * ens_hid;
-                row[col..col + ens_hid].copy_from_slice(mw.l1.rows(hd + r, hd + r + 1));
-            }
-        }
-        let mut pre_b = w.img_in.bias();
-        let mut ens1_h = vec![0.0; hd * m * ens_hid];
-        for (j, mw) in w.ensemble.iter().enumerate() {
-            pre_b.extend(mw.l1.bias());
-            for r in 0..hd {
-                let dst = r * m * ens_hid + j * ens_hid;
-                ens1_h[dst..dst + ens_hid].copy_from_slice(mw.l1.rows(r, r + 1));
-            }
-        }
-
-        // After-step heads: h rows of prior1 | dec1 | reward1 | post1, latent rows of
-        // dec1 | reward1.
-        let wh = heads.width;
-        let permuted = |row: &[f32], dst: &mut [f32]| {
-            for (d, &src) in dst.iter_mut().zip(&dec_perm) {
-                *d = row[src];
-            }
-        };
-        let mut heads_w = vec![0.0; hd * wh];
-        for r in 0..hd {
-            let row = &mut heads_w[r * wh..(r + 1) * wh];
-            row[..hid].copy_from_slice(w.prior1.rows(r, r + 1));
-            permuted(dec1.rows(r, r + 1), &mut row[heads.dec..heads.reward]);
-            row[heads.reward..heads.post].copy_from_slice(w.reward1.rows(r, r + 1));
-            row[heads.post..].copy_from_slice(w.post1.rows(r, r + 1));
-        }
-        let mut heads_b = w.prior1.bias();
-        let mut db = vec![0.0; dec_w];
-        permuted(&dec1.bias(), &mut db);
-        heads_b.extend(db);
-        heads_b.extend(w.reward1.bias());
-        heads_b.extend(w.post1.bias());
-        let ws = dec_w + hid;
-        let mut heads_s = vec![0.0; s * ws];
-        for r in 0..s {
-            let row = &mut heads_s[r * ws..(r + 1) * ws];
-            permuted(dec1.rows(hd + r, hd + r + 1), &mut row[..dec_w]);
-            row[dec_w..].copy_from_slice(w.reward1.rows(hd + r, hd + r + 1));
-        }
+        let (pre_w, pre_b, ens1_h) = pack_pre_step(w, &dims, hid, ens_hid);
+        let (heads_w, heads_b, heads_s) = pack_heads(w, &dims, heads, dec1, &dec_perm);
 
         Ok(Self {
             dims,
