@@ -392,6 +392,145 @@ fn drain_priority(channel: Channel) -> u8 {
     }
 }
 
+/// The ports of one role, opened channel by channel when its endpoint opens.
+#[derive(Default)]
+struct Ports {
+    snapshot_port: Option<SnapshotPort>,
+    snapshot_sub: Option<SnapshotSubscriber>,
+    publishers: Vec<(Channel, FramePublisher)>,
+    subscribers: Vec<(Channel, FrameSubscriber)>,
+    notifiers: Vec<(Channel, Notifier<Svc>)>,
+    listeners: Vec<(Channel, Listener<Svc>)>,
+}
+
+impl Ports {
+    /// Every port `role` needs: per channel it publishes on or subscribes to, the data ports
+    /// and the event ports; subscribers sorted by [`drain_priority`].
+    fn open(
+        node: &Node<Svc>,
+        settings: &TransportSettings,
+        role: Role,
+    ) -> Result<Self, TransportError> {
+        let mut ports = Self::default();
+        for channel in Channel::ALL {
+            let publishes = channel.published_by(role);
+            let subscribes = channel.subscribed_by(role);
+            if !publishes && !subscribes {
+                continue;
+            }
+            if channel == Channel::Model {
+                ports.open_snapshot(node, settings, publishes, subscribes)?;
+            } else {
+                ports.open_frames(node, settings, channel, publishes, subscribes)?;
+            }
+            ports.open_events(node, settings, channel, publishes, subscribes)?;
+        }
+        ports.subscribers.sort_by_key(|(c, _)| drain_priority(*c));
+        Ok(ports)
+    }
+
+    /// The snapshot subscriber and/or the snapshot port (whose publisher is created on the
+    /// first publish) of [`Channel::Model`].
+    fn open_snapshot(
+        &mut self,
+        node: &Node<Svc>,
+        settings: &TransportSettings,
+        publishes: bool,
+        subscribes: bool,
+    ) -> Result<(), TransportError> {
+        let channel = Channel::Model;
+        let buffer = sizing(channel, settings).buffer;
+        let factory = open_pubsub::<SnapshotHeader>(node, settings, channel)?;
+        if subscribes {
+            self.snapshot_sub = Some(
+                factory
+                    .subscriber_builder()
+                    .buffer_size(buffer)
+                    .create()
+                    .map_err(|e| {
+                        TransportError::iox(format!("creating {channel} subscriber"), e)
+                    })?,
+            );
+        }
+        if publishes {
+            self.snapshot_port = Some(SnapshotPort {
+                factory,
+                publisher: None,
+            });
+        }
+        Ok(())
+    }
+
+    /// The frame subscriber and/or publisher of a channel other than [`Channel::Model`].
+    fn open_frames(
+        &mut self,
+        node: &Node<Svc>,
+        settings: &TransportSettings,
+        channel: Channel,
+        publishes: bool,
+        subscribes: bool,
+    ) -> Result<(), TransportError> {
+        let buffer = sizing(channel, settings).buffer;
+        let factory = open_pubsub::<()>(node, settings, channel)?;
+        if subscribes {
+            self.subscribers.push((
+                channel,
+                factory
+                    .subscriber_builder()
+                    .buffer_size(buffer)
+                    .create()
+                    .map_err(|e| {
+                        TransportError::iox(format!("creating {channel} subscriber"), e)
+                    })?,
+            ));
+        }
+        if publishes {
+            let slots = buffer + 2;
+            let mut builder = factory
+                .publisher_builder()
+                .initial_max_slice_len(settings.max_frame(channel))
+                .allocation_strategy(AllocationStrategy::Static)
+                .max_loaned_samples(1);
+            if channel == Channel::History {
+                builder = builder.override_sample_preallocation(move |worst| worst.min(slots));
+            }
+            let publisher = builder
+                .create()
+                .map_err(|e| TransportError::iox(format!("creating {channel} publisher"), e))?;
+            self.publishers.push((channel, publisher));
+        }
+        Ok(())
+    }
+
+    /// The listener (if `subscribes`) and/or notifier (if `publishes`) of `channel`'s event
+    /// service.
+    fn open_events(
+        &mut self,
+        node: &Node<Svc>,
+        settings: &TransportSettings,
+        channel: Channel,
+        publishes: bool,
+        subscribes: bool,
+    ) -> Result<(), TransportError> {
+        let event = open_event(node, settings, channel)?;
+        if subscribes {
+            let l = event
+                .listener_builder()
+                .create()
+                .map_err(|e| TransportError::iox(format!("creating {channel} listener"), e))?;
+            self.listeners.push((channel, l));
+        }
+        if publishes {
+            let n = event
+                .notifier_builder()
+                .create()
+                .map_err(|e| TransportError::iox(format!("creating {channel} notifier"), e))?;
+            self.notifiers.push((channel, n));
+        }
+        Ok(())
+    }
+}
+
 impl Iceoryx2Endpoint {
     fn open(
         role: Role,
@@ -409,84 +548,14 @@ impl Iceoryx2Endpoint {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
             .map_err(|e| TransportError::iox(format!("creating node {node_name}"), e))?;
-
-        let mut snapshot_port = None;
-        let mut snapshot_sub = None;
-        let mut publishers = Vec::new();
-        let mut subscribers = Vec::new();
-        let mut notifiers = Vec::new();
-        let mut listeners = Vec::new();
-        for channel in Channel::ALL {
-            let publishes = channel.published_by(role);
-            let subscribes = channel.subscribed_by(role);
-            if !publishes && !subscribes {
-                continue;
-            }
-            let buffer = sizing(channel, settings).buffer;
-            let sub_err = |e| TransportError::iox(format!("creating {channel} subscriber"), e);
-            if channel == Channel::Model {
-                let factory = open_pubsub::<SnapshotHeader>(&node, settings, channel)?;
-                if subscribes {
-                    snapshot_sub = Some(
-                        factory
-                            .subscriber_builder()
-                            .buffer_size(buffer)
-                            .create()
-                            .map_err(sub_err)?,
-                    );
-                }
-                if publishes {
-                    snapshot_port = Some(SnapshotPort {
-                        factory,
-                        publisher: None,
-                    });
-                }
-            } else {
-                let factory = open_pubsub::<()>(&node, settings, channel)?;
-                if subscribes {
-                    subscribers.push((
-                        channel,
-                        factory
-                            .subscriber_builder()
-                            .buffer_size(buffer)
-                            .create()
-                            .map_err(sub_err)?,
-                    ));
-                }
-                if publishes {
-                    let slots = buffer + 2;
-                    let mut builder = factory
-                        .publisher_builder()
-                        .initial_max_slice_len(settings.max_frame(channel))
-                        .allocation_strategy(AllocationStrategy::Static)
-                        .max_loaned_samples(1);
-                    if channel == Channel::History {
-                        builder =
-                            builder.override_sample_preallocation(move |worst| worst.min(slots));
-                    }
-                    let publisher = builder.create().map_err(|e| {
-                        TransportError::iox(format!("creating {channel} publisher"), e)
-                    })?;
-                    publishers.push((channel, publisher));
-                }
-            }
-            let event = open_event(&node, settings, channel)?;
-            if subscribes {
-                let l = event
-                    .listener_builder()
-                    .create()
-                    .map_err(|e| TransportError::iox(format!("creating {channel} listener"), e))?;
-                listeners.push((channel, l));
-            }
-            if publishes {
-                let n = event
-                    .notifier_builder()
-                    .create()
-                    .map_err(|e| TransportError::iox(format!("creating {channel} notifier"), e))?;
-                notifiers.push((channel, n));
-            }
-        }
-        subscribers.sort_by_key(|(c, _)| drain_priority(*c));
+        let Ports {
+            snapshot_port,
+            snapshot_sub,
+            publishers,
+            subscribers,
+            notifiers,
+            listeners,
+        } = Ports::open(&node, settings, role)?;
         let waitset = WaitSetBuilder::new()
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Svc>()
