@@ -640,6 +640,94 @@ fn run_threads(
     run_in_process(cfg, &dir, name, snapshot.clone(), dims, &factory, opts)
 }
 
+/// Pushes the peak memory of a run's actor and learner processes and its `/dev/shm` use, as
+/// `"{prefix}: ..."` in MiB.
+fn push_memory(r: &mut Rep<'_>, prefix: &str, watch: &MemoryWatch) {
+    let (actor_hwm, learner_hwm) = watch.peaks();
+    r.push(
+        format!("{prefix}: actor peak memory"),
+        "MiB",
+        actor_hwm as f64 / f64::from(1 << 20),
+    );
+    r.push(
+        format!("{prefix}: learner peak memory"),
+        "MiB",
+        learner_hwm as f64 / f64::from(1 << 20),
+    );
+    r.push(
+        format!("{prefix}: /dev/shm of the run"),
+        "MiB",
+        watch.shm_used as f64 / f64::from(1 << 20),
+    );
+}
+
+/// Runs `cfg` with 1 and 2 actors, in-process and over iceoryx2, pushing each run's rate (and
+/// the iceoryx2 runs' memory); returns the agent-steps/s by (transport, actors).
+fn w4_scaling(
+    ctx: &Ctx<'_>,
+    r: &mut Rep<'_>,
+    cfg: &ExperimentConfig,
+    snapshot: &ModelSnapshot,
+    snap_path: &Path,
+) -> anyhow::Result<BTreeMap<(&'static str, u32), f64>> {
+    let rate = |s: &RunStats| s.agent_steps as f64 / s.wall.as_secs_f64().max(1e-9);
+    let mut rates = BTreeMap::new();
+    for actors in [1u32, 2] {
+        ctx.bar.set_message(format!(
+            "W4 rep {} in-process, {actors} actor(s)",
+            ctx.rep + 1
+        ));
+        let name = format!("w4-{}-threads-{actors}", ctx.rep);
+        let s = run_threads(cfg, ctx.work, &name, snapshot, actors)?;
+        r.push(
+            format!("in-process {actors} actor(s)"),
+            "agent-steps/s",
+            rate(&s),
+        );
+        rates.insert(("in-process", actors), rate(&s));
+        ctx.bar.set_message(format!(
+            "W4 rep {} iceoryx2, {actors} actor(s)",
+            ctx.rep + 1
+        ));
+        let name = format!("w4-{}-iox-{actors}", ctx.rep);
+        let (s, watch) = run_iceoryx2(cfg, ctx.work, &name, snap_path, actors)?;
+        r.push(
+            format!("iceoryx2 {actors} actor(s)"),
+            "agent-steps/s",
+            rate(&s),
+        );
+        rates.insert(("iceoryx2", actors), rate(&s));
+        push_memory(r, &format!("iceoryx2 {actors} actor(s)"), &watch);
+        r.push(
+            format!("iceoryx2 {actors} actor(s): threads per actor process"),
+            "",
+            watch.actor_threads() as f64,
+        );
+    }
+    Ok(rates)
+}
+
+/// Memory of a paper-scale run (FrozenLake 16x16, 50 x 64 latents, N = 256, H = 15) over
+/// iceoryx2 with one actor, and the size of its snapshot.
+fn w4_paper_memory(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    ctx.bar
+        .set_message(format!("W4 rep {} paper-scale memory probe", ctx.rep + 1));
+    let paper = ExperimentConfig::from_toml_str(W4_PAPER_CONFIG, "W4 paper", &[])?;
+    let bytes = w4_snapshot(&paper)?;
+    let paper_path = ctx.work.join(format!("w4-paper-{}.snapshot", ctx.rep));
+    std::fs::write(&paper_path, &bytes)
+        .with_context(|| format!("writing {}", paper_path.display()))?;
+    let name = format!("w4-{}-paper", ctx.rep);
+    let (_, watch) = run_iceoryx2(&paper, ctx.work, &name, &paper_path, 1)?;
+    push_memory(r, "paper scale", &watch);
+    r.push(
+        "paper scale: snapshot",
+        "MiB",
+        bytes.len() as f64 / f64::from(1 << 20),
+    );
+    Ok(())
+}
+
 pub(crate) fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     let overlays: Vec<String> = if ctx.quick {
         vec!["agent.episodes=2".into()]
@@ -652,55 +740,7 @@ pub(crate) fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     std::fs::write(&snap_path, &bytes)
         .with_context(|| format!("writing {}", snap_path.display()))?;
     let snapshot = ModelSnapshot::new(1, Arc::<[u8]>::from(bytes));
-    let rate = |s: &RunStats| s.agent_steps as f64 / s.wall.as_secs_f64().max(1e-9);
-    let mut rates = BTreeMap::new();
-    for actors in [1u32, 2] {
-        ctx.bar.set_message(format!(
-            "W4 rep {} in-process, {actors} actor(s)",
-            ctx.rep + 1
-        ));
-        let name = format!("w4-{}-threads-{actors}", ctx.rep);
-        let s = run_threads(&cfg, ctx.work, &name, &snapshot, actors)?;
-        r.push(
-            format!("in-process {actors} actor(s)"),
-            "agent-steps/s",
-            rate(&s),
-        );
-        rates.insert(("in-process", actors), rate(&s));
-        ctx.bar.set_message(format!(
-            "W4 rep {} iceoryx2, {actors} actor(s)",
-            ctx.rep + 1
-        ));
-        let name = format!("w4-{}-iox-{actors}", ctx.rep);
-        let (s, watch) = run_iceoryx2(&cfg, ctx.work, &name, &snap_path, actors)?;
-        r.push(
-            format!("iceoryx2 {actors} actor(s)"),
-            "agent-steps/s",
-            rate(&s),
-        );
-        rates.insert(("iceoryx2", actors), rate(&s));
-        let (actor_hwm, learner_hwm) = watch.peaks();
-        r.push(
-            format!("iceoryx2 {actors} actor(s): actor peak memory"),
-            "MiB",
-            actor_hwm as f64 / f64::from(1 << 20),
-        );
-        r.push(
-            format!("iceoryx2 {actors} actor(s): learner peak memory"),
-            "MiB",
-            learner_hwm as f64 / f64::from(1 << 20),
-        );
-        r.push(
-            format!("iceoryx2 {actors} actor(s): /dev/shm of the run"),
-            "MiB",
-            watch.shm_used as f64 / f64::from(1 << 20),
-        );
-        r.push(
-            format!("iceoryx2 {actors} actor(s): threads per actor process"),
-            "",
-            watch.actor_threads() as f64,
-        );
-    }
+    let rates = w4_scaling(ctx, r, &cfg, &snapshot, &snap_path)?;
     for t in ["in-process", "iceoryx2"] {
         r.push(
             format!("{t}: 2 actors / 1 actor"),
@@ -715,38 +755,7 @@ pub(crate) fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
             100.0 * rates[&("iceoryx2", a)] / rates[&("in-process", a)],
         );
     }
-    // Memory of a paper-scale run (FrozenLake 16x16, 50 x 64 latents, N = 256, H = 15).
-    ctx.bar
-        .set_message(format!("W4 rep {} paper-scale memory probe", ctx.rep + 1));
-    let paper = ExperimentConfig::from_toml_str(W4_PAPER_CONFIG, "W4 paper", &[])?;
-    let bytes = w4_snapshot(&paper)?;
-    let paper_path = ctx.work.join(format!("w4-paper-{}.snapshot", ctx.rep));
-    std::fs::write(&paper_path, &bytes)
-        .with_context(|| format!("writing {}", paper_path.display()))?;
-    let name = format!("w4-{}-paper", ctx.rep);
-    let (_, watch) = run_iceoryx2(&paper, ctx.work, &name, &paper_path, 1)?;
-    let (actor_hwm, learner_hwm) = watch.peaks();
-    r.push(
-        "paper scale: actor peak memory",
-        "MiB",
-        actor_hwm as f64 / f64::from(1 << 20),
-    );
-    r.push(
-        "paper scale: learner peak memory",
-        "MiB",
-        learner_hwm as f64 / f64::from(1 << 20),
-    );
-    r.push(
-        "paper scale: /dev/shm of the run",
-        "MiB",
-        watch.shm_used as f64 / f64::from(1 << 20),
-    );
-    r.push(
-        "paper scale: snapshot",
-        "MiB",
-        bytes.len() as f64 / f64::from(1 << 20),
-    );
-    Ok(())
+    w4_paper_memory(ctx, r)
 }
 
 pub(crate) fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {

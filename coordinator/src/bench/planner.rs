@@ -354,116 +354,141 @@ fn sgemm_rate(t: Threads, m: usize, n: usize, k: usize, reps: usize) -> (f64, f6
     (2.0 * (m * n * k) as f64 / secs / 1e9, secs)
 }
 
-/// Runs W1 and returns the report (takes tens of seconds at the default settings).
-pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
-    let (rssm, mcfg, _) = w1_model_of(&cfg.model)?;
-    let dims = Dims::of(&rssm.shape());
-    let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?;
-    let flops = |shapes: &[(usize, usize, usize)]| -> f64 {
-        shapes
-            .iter()
-            .map(|&(m, n, k)| 2.0 * (m * n * k) as f64)
-            .sum()
-    };
-    let shapes = fast.step_matmul_shapes(cfg.candidates, Needs::default());
-    let step_flops = flops(&shapes);
-    let burn = BurnModel::new(rssm, Device::flex());
-    let (belief, reward_prefs, state_prefs) = setup(&fast);
-    let prefs_for = |o: Objective| match o {
-        Objective::Efe => PrefSample::None,
-        Objective::Reward => reward_prefs.clone(),
-        Objective::State => state_prefs.clone(),
-    };
-    let transitions = (cfg.candidates * cfg.horizon) as f64;
-    let pcfg = PlannerConfig {
-        candidates: cfg.candidates,
-        horizon: cfg.horizon,
-        ..PlannerConfig::default()
-    };
-    let mut timings = Vec::new();
-    let timing =
-        |model: &str, threads: String, objective, reps, ms: f64, flops: f64, sg: f64| W1Timing {
+/// Flops of the products `(m, n, k)`: `2 m n k` each.
+fn flops_of(shapes: &[(usize, usize, usize)]) -> f64 {
+    shapes
+        .iter()
+        .map(|&(m, n, k)| 2.0 * (m * n * k) as f64)
+        .sum()
+}
+
+/// The timed decisions of one model at one thread setting, and the sgemm passes interleaved
+/// with them.
+struct Measured {
+    decisions: usize,
+    ms_per_decision: f64,
+    sgemm_step_gflops: f64,
+}
+
+/// What the timed rounds of W1 share: the config, both models, the belief planned from and the
+/// operands of one imagined step's products.
+struct W1Bench<'a> {
+    cfg: &'a W1Config,
+    fast: &'a FastModel,
+    burn: &'a BurnModel,
+    belief: &'a Belief,
+    /// Flops of one imagined step's products (every output).
+    step_flops: f64,
+    products: StepProducts,
+}
+
+impl W1Bench<'_> {
+    /// The row of one model's timings; `flops` are the fast model's product flops of one step
+    /// for the objective's outputs.
+    fn timing(
+        &self,
+        model: &str,
+        threads: String,
+        objective: Objective,
+        m: Measured,
+        flops: f64,
+    ) -> W1Timing {
+        let (cfg, ms) = (self.cfg, m.ms_per_decision);
+        let transitions = (cfg.candidates * cfg.horizon) as f64;
+        W1Timing {
             model: model.into(),
             threads,
             objective,
-            decisions: reps,
+            decisions: m.decisions,
             ms_per_decision: ms,
             transitions_per_s: transitions / (ms / 1e3),
             matmul_gflops: flops * cfg.horizon as f64 / (ms / 1e3) / 1e9,
-            sgemm_step_gflops: sg,
-        };
-    let mut products = StepProducts::new(&shapes);
-    // Decisions of the fast model, of burn and sgemm passes alternate, one of each per round, so
-    // that a change of machine load between them moves every side of the ratios alike.
-    for &objective in &cfg.objectives {
-        let planner = Planner::new(&pcfg, objective)?;
-        let obj_flops = flops(&fast.step_matmul_shapes(cfg.candidates, planner.needs()));
-        let prefs = prefs_for(objective);
-        for (ti, &t) in cfg.threads.iter().enumerate() {
-            let model = fast.clone().with_threads(t);
-            let with_burn = ti == 0 && cfg.burn_decisions > 0;
-            let mut rng_fast = stream(1, 0, 0, Purpose::Planner);
-            let mut rng_burn = stream(1, 0, 0, Purpose::Planner);
-            // Warm-up: one of each.
-            time_decision(&planner, &model, &belief, &prefs, &mut rng_fast)?;
-            if with_burn {
-                time_decision(&planner, &burn, &belief, &prefs, &mut rng_burn)?;
-            }
-            products.run(t);
-            let rounds = cfg
-                .decisions
-                .max(if with_burn { cfg.burn_decisions } else { 0 });
-            let (mut fast_s, mut burn_s, mut sg_s, mut sg_n) = (0.0, 0.0, 0.0, 0usize);
-            let (mut burn_sg_s, mut burn_sg_n) = (0.0, 0usize);
-            for round in 0..rounds.max(1) {
-                let mut sg = || {
-                    let mut s = 0.0;
-                    for _ in 0..cfg.horizon.max(1) {
-                        s += products.run(t);
-                    }
-                    (s, cfg.horizon.max(1))
-                };
-                if round < cfg.decisions.max(1) {
-                    fast_s += time_decision(&planner, &model, &belief, &prefs, &mut rng_fast)?;
-                }
-                let (s, n) = sg();
-                sg_s += s;
-                sg_n += n;
-                if with_burn && round < cfg.burn_decisions {
-                    burn_s += time_decision(&planner, &burn, &belief, &prefs, &mut rng_burn)?;
-                    burn_sg_s += s;
-                    burn_sg_n += n;
-                }
-            }
-            let sg_rate = |secs: f64, n: usize| step_flops * n as f64 / secs.max(1e-12) / 1e9;
-            let fast_n = cfg.decisions.max(1);
-            timings.push(timing(
-                "fast",
-                threads_name(t),
-                objective,
-                fast_n,
-                fast_s * 1e3 / fast_n as f64,
-                obj_flops,
-                sg_rate(sg_s, sg_n),
-            ));
-            if with_burn {
-                timings.push(timing(
-                    "burn",
-                    "burn".into(),
-                    objective,
-                    cfg.burn_decisions,
-                    burn_s * 1e3 / cfg.burn_decisions as f64,
-                    obj_flops,
-                    sg_rate(burn_sg_s, burn_sg_n),
-                ));
-            }
+            sgemm_step_gflops: m.sgemm_step_gflops,
         }
     }
+
+    /// Times `planner`'s decisions with `prefs` on the fast model using `t` threads, and on burn
+    /// too if `with_burn`; `obj_flops` as in [`W1Bench::timing`].
+    ///
+    /// Decisions of the fast model, of burn and sgemm passes alternate, one of each per round,
+    /// so that a change of machine load between them moves every side of the ratios alike.
+    fn time_threads(
+        &mut self,
+        planner: &Planner,
+        prefs: &PrefSample,
+        obj_flops: f64,
+        t: Threads,
+        with_burn: bool,
+    ) -> Result<Vec<W1Timing>, BenchError> {
+        let cfg = self.cfg;
+        let (belief, burn) = (self.belief, self.burn);
+        let model = self.fast.clone().with_threads(t);
+        let mut rng_fast = stream(1, 0, 0, Purpose::Planner);
+        let mut rng_burn = stream(1, 0, 0, Purpose::Planner);
+        // Warm-up: one of each.
+        time_decision(planner, &model, belief, prefs, &mut rng_fast)?;
+        if with_burn {
+            time_decision(planner, burn, belief, prefs, &mut rng_burn)?;
+        }
+        self.products.run(t);
+        let rounds = cfg
+            .decisions
+            .max(if with_burn { cfg.burn_decisions } else { 0 });
+        let (mut fast_s, mut burn_s, mut sg_s, mut sg_n) = (0.0, 0.0, 0.0, 0usize);
+        let (mut burn_sg_s, mut burn_sg_n) = (0.0, 0usize);
+        for round in 0..rounds.max(1) {
+            let mut sg = || {
+                let mut s = 0.0;
+                for _ in 0..cfg.horizon.max(1) {
+                    s += self.products.run(t);
+                }
+                (s, cfg.horizon.max(1))
+            };
+            if round < cfg.decisions.max(1) {
+                fast_s += time_decision(planner, &model, belief, prefs, &mut rng_fast)?;
+            }
+            let (s, n) = sg();
+            sg_s += s;
+            sg_n += n;
+            if with_burn && round < cfg.burn_decisions {
+                burn_s += time_decision(planner, burn, belief, prefs, &mut rng_burn)?;
+                burn_sg_s += s;
+                burn_sg_n += n;
+            }
+        }
+        let sg_rate = |secs: f64, n: usize| self.step_flops * n as f64 / secs.max(1e-12) / 1e9;
+        let fast_n = cfg.decisions.max(1);
+        let objective = planner.objective;
+        let fast = Measured {
+            decisions: fast_n,
+            ms_per_decision: fast_s * 1e3 / fast_n as f64,
+            sgemm_step_gflops: sg_rate(sg_s, sg_n),
+        };
+        let mut timings = vec![self.timing("fast", threads_name(t), objective, fast, obj_flops)];
+        if with_burn {
+            let burn = Measured {
+                decisions: cfg.burn_decisions,
+                ms_per_decision: burn_s * 1e3 / cfg.burn_decisions as f64,
+                sgemm_step_gflops: sg_rate(burn_sg_s, burn_sg_n),
+            };
+            timings.push(self.timing("burn", "burn".into(), objective, burn, obj_flops));
+        }
+        Ok(timings)
+    }
+}
+
+/// The sgemm rates at the products `shapes` of one imagined step (`step_flops` in all) and of a
+/// 1024-cube, per thread setting of `cfg`.
+fn sgemm_reports(
+    cfg: &W1Config,
+    shapes: &[(usize, usize, usize)],
+    step_flops: f64,
+) -> Vec<SgemmReport> {
     let mut sgemm = Vec::new();
     for &t in &cfg.threads {
         let mut rows = Vec::new();
         let mut secs = 0.0;
-        for &(m, n, k) in &shapes {
+        for &(m, n, k) in shapes {
             let (gflops, s) = sgemm_rate(t, m, n, k, cfg.sgemm_reps);
             secs += s;
             rows.push(SgemmShape { m, n, k, gflops });
@@ -477,12 +502,52 @@ pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
             square_gflops: square,
         });
     }
+    sgemm
+}
+
+/// Runs W1 and returns the report (takes tens of seconds at the default settings).
+pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
+    let (rssm, mcfg, _) = w1_model_of(&cfg.model)?;
+    let dims = Dims::of(&rssm.shape());
+    let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?;
+    let shapes = fast.step_matmul_shapes(cfg.candidates, Needs::default());
+    let step_flops = flops_of(&shapes);
+    let burn = BurnModel::new(rssm, Device::flex());
+    let (belief, reward_prefs, state_prefs) = setup(&fast);
+    let prefs_for = |o: Objective| match o {
+        Objective::Efe => PrefSample::None,
+        Objective::Reward => reward_prefs.clone(),
+        Objective::State => state_prefs.clone(),
+    };
+    let pcfg = PlannerConfig {
+        candidates: cfg.candidates,
+        horizon: cfg.horizon,
+        ..PlannerConfig::default()
+    };
+    let mut bench = W1Bench {
+        cfg,
+        fast: &fast,
+        burn: &burn,
+        belief: &belief,
+        step_flops,
+        products: StepProducts::new(&shapes),
+    };
+    let mut timings = Vec::new();
+    for &objective in &cfg.objectives {
+        let planner = Planner::new(&pcfg, objective)?;
+        let obj_flops = flops_of(&fast.step_matmul_shapes(cfg.candidates, planner.needs()));
+        let prefs = prefs_for(objective);
+        for (ti, &t) in cfg.threads.iter().enumerate() {
+            let with_burn = ti == 0 && cfg.burn_decisions > 0;
+            timings.extend(bench.time_threads(&planner, &prefs, obj_flops, t, with_burn)?);
+        }
+    }
     Ok(W1Report {
         config: cfg.clone(),
         dims,
         step_flops,
         timings,
-        sgemm,
+        sgemm: sgemm_reports(cfg, &shapes, step_flops),
     })
 }
 

@@ -263,8 +263,11 @@ fn mb_s(bytes: usize, d: Duration) -> f64 {
     bytes as f64 / d.as_secs_f64().max(1e-12) / 1e6
 }
 
-/// Runs W3 as described in the module docs and returns the numbers (printing nothing).
-pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
+/// The transport under test, and the iceoryx2 one again (to remove its run's residue at the
+/// end) when that is the one.
+fn open_transport(
+    opts: &W3Options,
+) -> Result<(Box<dyn Transport>, Option<Iceoryx2Transport>), TransportError> {
     let settings = TransportSettings {
         max_prefs_bytes: 1 << 20,
         max_history_bytes: 16 << 20,
@@ -279,6 +282,101 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
             Box::new(t)
         }
     };
+    Ok((transport, iceoryx2))
+}
+
+/// The learner's half of the ping-pong and of the snapshot rounds (the actor's is
+/// [`actor_side`]): its preference sends, history receipts and snapshot publications.
+fn learner_side(
+    learner: &mut dyn Endpoint,
+    opts: &W3Options,
+    snapshot_bytes: &Arc<[u8]>,
+) -> Result<Stamps, TransportError> {
+    let total = opts.warmup + opts.round_trips;
+    let (mut prefs_send, mut hist_recv, mut snap_send) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..total as u32 {
+        let p = Message::Preferences(bench_prefs(opts, i));
+        prefs_send.push(Instant::now());
+        learner.send(&p)?;
+        wait_for(learner, "history", |m| match m {
+            Incoming::History(h) if h.episode == i => Some(()),
+            _ => None,
+        })?;
+        hist_recv.push(Instant::now());
+    }
+    for j in 0..opts.snapshot_rounds as u64 {
+        let snap = ModelSnapshot {
+            version: j + 1,
+            bytes: Arc::clone(snapshot_bytes),
+        };
+        snap_send.push(Instant::now());
+        learner.publish_snapshot(&snap)?;
+        let ack = ACK_BASE + j as u32;
+        wait_for(learner, "snapshot acknowledgement", |m| match m {
+            Incoming::History(h) if h.episode == ack => Some(()),
+            _ => None,
+        })?;
+    }
+    Ok((prefs_send, hist_recv, snap_send))
+}
+
+/// Ascending one-way latencies in microseconds of the pairs `(send, recv)` after the first
+/// `skip`.
+fn one_way_us(send: &[Instant], recv: &[Instant], skip: usize) -> Vec<f64> {
+    sorted(
+        send.iter()
+            .zip(recv)
+            .skip(skip)
+            .map(|(s, r)| micros(r.saturating_duration_since(*s)))
+            .collect(),
+    )
+}
+
+/// Ascending MB/s of `rounds` plain copies of `bytes` into a preallocated buffer, and of
+/// `rounds` CRC-32 computations over them.
+fn memcpy_and_crc_mb_s(bytes: &[u8], rounds: usize) -> (Vec<f64>, Vec<f64>) {
+    let mut dst = vec![0u8; bytes.len()];
+    let memcpy = sorted(
+        (0..rounds)
+            .map(|_| {
+                let t = Instant::now();
+                dst.copy_from_slice(bytes);
+                black_box(&mut dst);
+                mb_s(bytes.len(), t.elapsed())
+            })
+            .collect(),
+    );
+    let crc = sorted(
+        (0..rounds)
+            .map(|_| {
+                let t = Instant::now();
+                black_box(wire::checksum(black_box(bytes)));
+                mb_s(bytes.len(), t.elapsed())
+            })
+            .collect(),
+    );
+    (memcpy, crc)
+}
+
+/// Median microseconds of `rounds` encode + validate + decode + validate cycles of `msg`.
+fn codec_us(msg: &Message, rounds: usize) -> Result<f64, TransportError> {
+    let ids = pepper_shared::protocol::KnownIds::new(1, 1);
+    let mut v = Vec::with_capacity(rounds);
+    for _ in 0..rounds {
+        let t = Instant::now();
+        msg.validate(&ids).map_err(TransportError::Invalid)?;
+        let frame = wire::encode(black_box(msg)).map_err(TransportError::Wire)?;
+        let back = wire::decode(black_box(&frame)).map_err(TransportError::Wire)?;
+        back.validate(&ids).map_err(TransportError::Invalid)?;
+        black_box(back);
+        v.push(micros(t.elapsed()));
+    }
+    Ok(quantile(&sorted(v), 0.5))
+}
+
+/// Runs W3 as described in the module docs and returns the numbers (printing nothing).
+pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
+    let (transport, iceoryx2) = open_transport(opts)?;
     let actor = transport.endpoint(Role::Actor(0))?;
     let mut learner = transport.endpoint(Role::Learner)?;
     let prefs_frame_bytes = wire::encode(&Message::Preferences(bench_prefs(opts, 0)))
@@ -297,35 +395,7 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
 
     let (learner_stamps, actor_stamps) = std::thread::scope(|s| {
         let actor_thread = s.spawn(|| actor_side(actor, opts));
-        let learner_run = (|| -> Result<Stamps, TransportError> {
-            let total = opts.warmup + opts.round_trips;
-            let (mut prefs_send, mut hist_recv, mut snap_send) =
-                (Vec::new(), Vec::new(), Vec::new());
-            for i in 0..total as u32 {
-                let p = Message::Preferences(bench_prefs(opts, i));
-                prefs_send.push(Instant::now());
-                learner.send(&p)?;
-                wait_for(learner.as_mut(), "history", |m| match m {
-                    Incoming::History(h) if h.episode == i => Some(()),
-                    _ => None,
-                })?;
-                hist_recv.push(Instant::now());
-            }
-            for j in 0..opts.snapshot_rounds as u64 {
-                let snap = ModelSnapshot {
-                    version: j + 1,
-                    bytes: Arc::clone(&snapshot_bytes),
-                };
-                snap_send.push(Instant::now());
-                learner.publish_snapshot(&snap)?;
-                let ack = ACK_BASE + j as u32;
-                wait_for(learner.as_mut(), "snapshot acknowledgement", |m| match m {
-                    Incoming::History(h) if h.episode == ack => Some(()),
-                    _ => None,
-                })?;
-            }
-            Ok((prefs_send, hist_recv, snap_send))
-        })();
+        let learner_run = learner_side(learner.as_mut(), opts, &snapshot_bytes);
         let actor_result = actor_thread.join().unwrap_or_else(|_| {
             Err(TransportError::Timeout {
                 waiting_for: "the actor thread (it panicked)".to_string(),
@@ -340,23 +410,8 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
     let (prefs_send, hist_recv, snap_send) = learner_stamps?;
     let (prefs_recv, hist_send, snap_recv) = actor_stamps?;
 
-    let skip = opts.warmup;
-    let prefs_lat = sorted(
-        prefs_send
-            .iter()
-            .zip(&prefs_recv)
-            .skip(skip)
-            .map(|(s, r)| micros(r.saturating_duration_since(*s)))
-            .collect(),
-    );
-    let hist_lat = sorted(
-        hist_send
-            .iter()
-            .zip(&hist_recv)
-            .skip(skip)
-            .map(|(s, r)| micros(r.saturating_duration_since(*s)))
-            .collect(),
-    );
+    let prefs_lat = one_way_us(&prefs_send, &prefs_recv, opts.warmup);
+    let hist_lat = one_way_us(&hist_send, &hist_recv, opts.warmup);
     let snap_rounds: Vec<f64> = snap_send
         .iter()
         .zip(&snap_recv)
@@ -364,49 +419,14 @@ pub fn bench_w3(opts: &W3Options) -> Result<W3Report, TransportError> {
         .collect();
     let snapshot_first_mb_s = snap_rounds.first().copied().unwrap_or(f64::NAN);
     let snap_mb = sorted(snap_rounds);
+    let (memcpy, crc) = memcpy_and_crc_mb_s(&snapshot_bytes, opts.snapshot_rounds.max(1));
 
-    let rounds = opts.snapshot_rounds.max(1);
-    let mut dst = vec![0u8; snapshot_bytes.len()];
-    let memcpy = sorted(
-        (0..rounds)
-            .map(|_| {
-                let t = Instant::now();
-                dst.copy_from_slice(&snapshot_bytes);
-                black_box(&mut dst);
-                mb_s(opts.snapshot_bytes, t.elapsed())
-            })
-            .collect(),
-    );
-    let crc = sorted(
-        (0..rounds)
-            .map(|_| {
-                let t = Instant::now();
-                black_box(wire::checksum(black_box(&snapshot_bytes)));
-                mb_s(opts.snapshot_bytes, t.elapsed())
-            })
-            .collect(),
-    );
-
-    let ids = pepper_shared::protocol::KnownIds::new(1, 1);
-    let codec = |msg: &Message| -> Result<f64, TransportError> {
-        let mut v = Vec::with_capacity(opts.round_trips.max(1));
-        for _ in 0..opts.round_trips.max(1) {
-            let t = Instant::now();
-            msg.validate(&ids).map_err(TransportError::Invalid)?;
-            let frame = wire::encode(black_box(msg)).map_err(TransportError::Wire)?;
-            let back = wire::decode(black_box(&frame)).map_err(TransportError::Wire)?;
-            back.validate(&ids).map_err(TransportError::Invalid)?;
-            black_box(back);
-            v.push(micros(t.elapsed()));
-        }
-        Ok(quantile(&sorted(v), 0.5))
-    };
-    let prefs_codec_us = codec(&Message::Preferences(bench_prefs(opts, 1)))?;
-    let history_codec_us = codec(&Message::History(bench_history(
-        opts,
-        1,
-        opts.history_steps,
-    )))?;
+    let codec_rounds = opts.round_trips.max(1);
+    let prefs_codec_us = codec_us(&Message::Preferences(bench_prefs(opts, 1)), codec_rounds)?;
+    let history_codec_us = codec_us(
+        &Message::History(bench_history(opts, 1, opts.history_steps)),
+        codec_rounds,
+    )?;
 
     Ok(W3Report {
         prefs_codec_us,
