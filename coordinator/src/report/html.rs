@@ -54,15 +54,28 @@ pub(crate) fn index_html(
     skipped: &[SkippedFigure],
     rows: &[ConditionRow],
 ) -> String {
-    let cfg = &run.cfg;
     let mut h = String::new();
     let _ = write!(
         h,
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n\
          <title>Pepper report: {name}</title>\n<style>{STYLE}</style>\n</head>\n<body>\n\
          <h1>Pepper report: {name}</h1>\n",
-        name = escape(&cfg.name)
+        name = escape(&run.cfg.name)
     );
+    write_meta(&mut h, run);
+    write_contents(&mut h, figures);
+    write_figures(&mut h, figures);
+    write_skipped(&mut h, skipped);
+    write_conditions(&mut h, rows);
+    write_columns(&mut h);
+    h.push_str("</body>\n</html>\n");
+    h
+}
+
+/// The table of the run's facts: directory, environment, objectives, volatility, agents,
+/// episodes, seed and config hash.
+fn write_meta(h: &mut String, run: &RunData) {
+    let cfg = &run.cfg;
     let levels: Vec<String> = run
         .levels
         .iter()
@@ -95,7 +108,10 @@ pub(crate) fn index_html(
         let _ = writeln!(h, "<tr><th>{}</th><td>{}</td></tr>", escape(k), escape(&v));
     }
     h.push_str("</table>\n");
+}
 
+/// The list of contents: every figure, then the page's other sections.
+fn write_contents(h: &mut String, figures: &[FigureFiles]) {
     h.push_str("<h2>Contents</h2>\n<ul>\n");
     for f in figures {
         let _ = writeln!(
@@ -110,7 +126,10 @@ pub(crate) fn index_html(
          <li><a href=\"#conditions\">Conditions</a></li>\n\
          <li><a href=\"#columns\">About the tables</a></li>\n</ul>\n",
     );
+}
 
+/// Every figure: title, PNG linking to the SVG, caption and links to both files.
+fn write_figures(h: &mut String, figures: &[FigureFiles]) {
     h.push_str("<h2>Figures</h2>\n");
     for f in figures {
         let _ = write!(
@@ -125,7 +144,10 @@ pub(crate) fn index_html(
             caption = escape(&f.caption),
         );
     }
+}
 
+/// The figures that do not apply, each with its reason.
+fn write_skipped(h: &mut String, skipped: &[SkippedFigure]) {
     h.push_str("<h2 id=\"skipped\">Figures that do not apply</h2>\n");
     if skipped.is_empty() {
         h.push_str("<p>None: every figure applies to this run.</p>\n");
@@ -141,7 +163,10 @@ pub(crate) fn index_html(
         }
         h.push_str("</ul>\n");
     }
+}
 
+/// The per-condition table.
+fn write_conditions(h: &mut String, rows: &[ConditionRow]) {
     let _ = writeln!(
         h,
         "<h2 id=\"conditions\">Conditions</h2>\n<p>From <a href=\"{c}\">{c}</a>; every \
@@ -167,7 +192,10 @@ pub(crate) fn index_html(
         h.push_str("</tr>\n");
     }
     h.push_str("</table>\n");
+}
 
+/// The column documentation of both CSV files.
+fn write_columns(h: &mut String) {
     let _ = write!(
         h,
         "<h2 id=\"columns\">About the tables</h2>\n<p>Both tables are comma-separated with one \
@@ -182,8 +210,6 @@ pub(crate) fn index_html(
         ecols = columns_html(EPISODES_COLUMNS),
         ccols = columns_html(CONDITIONS_COLUMNS),
     );
-    h.push_str("</body>\n</html>\n");
-    h
 }
 
 /// The column documentation as an HTML definition list (for the report's README section).

@@ -399,6 +399,33 @@ fn load_agent(
     })
 }
 
+/// The record's scalar metrics are finite, its Hausdorff distance is not negative, its EFE
+/// terms are finite and its colour shares lie in `[0, 1]`.
+fn check_values(r: &EpisodeRecord) -> Result<(), String> {
+    let finite = [
+        ("entropy", r.entropy),
+        ("log_marginal_likelihood", r.log_marginal_likelihood),
+        ("lml_per_step", r.lml_per_step),
+        ("task_reward", f64::from(r.task_reward)),
+        ("hausdorff_prev", r.hausdorff_prev.map_or(0.0, f64::from)),
+    ];
+    if let Some((name, v)) = finite.iter().find(|(_, v)| !v.is_finite()) {
+        return Err(format!("{name} is {v}"));
+    }
+    if r.hausdorff_prev.is_some_and(|h| h < 0.0) {
+        return Err("negative hausdorff_prev".into());
+    }
+    if r.efe_terms.iter().any(|v| !v.is_finite()) {
+        return Err("efe_terms are not finite".into());
+    }
+    if let Some(shares) = r.colour_shares
+        && shares.iter().any(|v| !(0.0..=1.0).contains(v))
+    {
+        return Err(format!("colour_shares {shares:?} outside [0, 1]"));
+    }
+    Ok(())
+}
+
 /// What every record of one agent must agree with.
 struct Expected<'a> {
     spec: &'a AgentSpec,
@@ -421,6 +448,15 @@ impl<'a> Expected<'a> {
 
     /// Checks one record; `first` is the agent's episode-0 record (shapes must not change).
     fn check(&self, r: &EpisodeRecord, first: Option<&EpisodeRecord>) -> Result<(), String> {
+        self.check_identity(r)?;
+        let steps = self.check_steps(r)?;
+        self.check_prefs(r, first)?;
+        self.check_post_samples(r, steps)?;
+        check_values(r)
+    }
+
+    /// The record names this agent, its condition, objective, volatility and seed index.
+    fn check_identity(&self, r: &EpisodeRecord) -> Result<(), String> {
         let s = self.spec;
         if r.agent != s.id {
             return Err(format!("agent {} in the file of agent {}", r.agent, s.id));
@@ -444,6 +480,12 @@ impl<'a> Expected<'a> {
                 r.volatility_every, r.seed_index, s.volatility_every, s.seed_index
             ));
         }
+        Ok(())
+    }
+
+    /// The per-step series: a non-empty finite trajectory, one category (in range) and one
+    /// action per point, map changes within the episode. Returns the number of steps.
+    fn check_steps(&self, r: &EpisodeRecord) -> Result<usize, String> {
         let steps = r.trajectory.len();
         if steps == 0 {
             return Err("empty trajectory".into());
@@ -472,53 +514,37 @@ impl<'a> Expected<'a> {
         if let Some(&t) = r.map_changes.iter().find(|&&t| t as usize >= steps) {
             return Err(format!("map change at step {t} of a {steps}-step episode"));
         }
-        self.check_prefs(r, first)?;
-        if !r.post_samples.is_empty() {
-            if r.post_samples.len() != steps {
+        Ok(steps)
+    }
+
+    /// The posterior samples, if any: one per step, each of `V` classes below `K`.
+    fn check_post_samples(&self, r: &EpisodeRecord, steps: usize) -> Result<(), String> {
+        if r.post_samples.is_empty() {
+            return Ok(());
+        }
+        if r.post_samples.len() != steps {
+            return Err(format!(
+                "{} posterior samples for {steps} steps",
+                r.post_samples.len()
+            ));
+        }
+        for (t, sample) in r.post_samples.iter().enumerate() {
+            if sample.len() != self.latent_vars {
                 return Err(format!(
-                    "{} posterior samples for {steps} steps",
-                    r.post_samples.len()
+                    "posterior sample {t} has {} latent variables, the model has {}",
+                    sample.len(),
+                    self.latent_vars
                 ));
             }
-            for (t, sample) in r.post_samples.iter().enumerate() {
-                if sample.len() != self.latent_vars {
-                    return Err(format!(
-                        "posterior sample {t} has {} latent variables, the model has {}",
-                        sample.len(),
-                        self.latent_vars
-                    ));
-                }
-                if let Some(&k) = sample
-                    .iter()
-                    .find(|&&k| usize::from(k) >= self.latent_classes)
-                {
-                    return Err(format!(
-                        "posterior sample {t} holds class {k}, the model has {} classes",
-                        self.latent_classes
-                    ));
-                }
+            if let Some(&k) = sample
+                .iter()
+                .find(|&&k| usize::from(k) >= self.latent_classes)
+            {
+                return Err(format!(
+                    "posterior sample {t} holds class {k}, the model has {} classes",
+                    self.latent_classes
+                ));
             }
-        }
-        let finite = [
-            ("entropy", r.entropy),
-            ("log_marginal_likelihood", r.log_marginal_likelihood),
-            ("lml_per_step", r.lml_per_step),
-            ("task_reward", f64::from(r.task_reward)),
-            ("hausdorff_prev", r.hausdorff_prev.map_or(0.0, f64::from)),
-        ];
-        if let Some((name, v)) = finite.iter().find(|(_, v)| !v.is_finite()) {
-            return Err(format!("{name} is {v}"));
-        }
-        if r.hausdorff_prev.is_some_and(|h| h < 0.0) {
-            return Err("negative hausdorff_prev".into());
-        }
-        if r.efe_terms.iter().any(|v| !v.is_finite()) {
-            return Err("efe_terms are not finite".into());
-        }
-        if let Some(shares) = r.colour_shares
-            && shares.iter().any(|v| !(0.0..=1.0).contains(v))
-        {
-            return Err(format!("colour_shares {shares:?} outside [0, 1]"));
         }
         Ok(())
     }

@@ -127,54 +127,81 @@ pub fn nested_starts(trace: &Trace) -> Vec<f64> {
     starts
 }
 
-/// Builds the Chrome trace of `trace`.
-pub fn chrome_trace(trace: &Trace) -> ChromeTrace {
-    let starts = nested_starts(trace);
+/// The time origin of the export: the earliest span start or event, floored to the microsecond
+/// (0 for an empty trace).
+fn trace_origin(trace: &Trace, starts: &[f64]) -> f64 {
     let origin = starts
         .iter()
         .copied()
         .chain(trace.events.iter().map(|e| e.ts_us as f64))
         .fold(f64::INFINITY, f64::min);
-    let origin = if origin.is_finite() {
+    if origin.is_finite() {
         origin.floor()
     } else {
         0.0
-    };
+    }
+}
 
-    // pid per role, tid per (role, thread) in order of appearance.
-    let roles = trace.roles();
-    let pids: BTreeMap<&str, u32> = roles
-        .iter()
-        .enumerate()
-        .map(|(i, r)| (r.as_str(), i as u32 + 1))
-        .collect();
-    let mut tids: BTreeMap<(&str, &str), u32> = BTreeMap::new();
-    let mut threads_per_role: BTreeMap<&str, u32> = BTreeMap::new();
-    let mut thread_order: Vec<(&str, &str)> = Vec::new();
-    let records = trace
-        .spans
-        .iter()
-        .map(|s| (s.role.as_str(), s.thread.as_str()))
-        .chain(
-            trace
-                .events
-                .iter()
-                .map(|e| (e.role.as_str(), e.thread.as_str())),
-        );
-    for key in records {
-        if let std::collections::btree_map::Entry::Vacant(slot) = tids.entry(key) {
-            let n = threads_per_role.entry(key.0).or_default();
-            *n += 1;
-            slot.insert(*n);
-            thread_order.push(key);
+/// The `pid` of every role and the `tid` of every (role, thread).
+struct Ids<'t> {
+    pids: BTreeMap<&'t str, u32>,
+    tids: BTreeMap<(&'t str, &'t str), u32>,
+    /// Every (role, thread) in order of appearance.
+    thread_order: Vec<(&'t str, &'t str)>,
+}
+
+impl<'t> Ids<'t> {
+    /// pid per role (in the order of `roles`, from 1), tid per (role, thread) in order of
+    /// appearance (spans first, then events; from 1 within each role).
+    fn of(trace: &'t Trace, roles: &'t [String]) -> Self {
+        let pids: BTreeMap<&str, u32> = roles
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (r.as_str(), i as u32 + 1))
+            .collect();
+        let mut tids: BTreeMap<(&str, &str), u32> = BTreeMap::new();
+        let mut threads_per_role: BTreeMap<&str, u32> = BTreeMap::new();
+        let mut thread_order: Vec<(&str, &str)> = Vec::new();
+        let records = trace
+            .spans
+            .iter()
+            .map(|s| (s.role.as_str(), s.thread.as_str()))
+            .chain(
+                trace
+                    .events
+                    .iter()
+                    .map(|e| (e.role.as_str(), e.thread.as_str())),
+            );
+        for key in records {
+            if let std::collections::btree_map::Entry::Vacant(slot) = tids.entry(key) {
+                let n = threads_per_role.entry(key.0).or_default();
+                *n += 1;
+                slot.insert(*n);
+                thread_order.push(key);
+            }
+        }
+        Self {
+            pids,
+            tids,
+            thread_order,
         }
     }
-    let pid_of = |role: &str| pids.get(role).copied().unwrap_or(0);
-    let tid_of = |role: &str, thread: &str| tids.get(&(role, thread)).copied().unwrap_or(0);
 
+    fn pid(&self, role: &str) -> u32 {
+        self.pids.get(role).copied().unwrap_or(0)
+    }
+
+    fn tid(&self, role: &str, thread: &str) -> u32 {
+        self.tids.get(&(role, thread)).copied().unwrap_or(0)
+    }
+}
+
+/// The metadata events: each role's `process_name` and `process_sort_index`, then each
+/// thread's `thread_name`.
+fn metadata_events(roles: &[String], ids: &Ids<'_>) -> Vec<ChromeEvent> {
     let mut meta = Vec::new();
-    for role in &roles {
-        let pid = pid_of(role);
+    for role in roles {
+        let pid = ids.pid(role);
         let mut name = Map::new();
         name.insert("name".into(), Value::from(role.as_str()));
         meta.push(metadata("process_name", pid, 0, name));
@@ -185,20 +212,25 @@ pub fn chrome_trace(trace: &Trace) -> ChromeTrace {
         sort.insert("index".into(), Value::from(index));
         meta.push(metadata("process_sort_index", pid, 0, sort));
     }
-    for (role, thread) in &thread_order {
+    for (role, thread) in &ids.thread_order {
         let mut name = Map::new();
         let label = if thread.is_empty() { "unnamed" } else { thread };
         name.insert("name".into(), Value::from(label));
         meta.push(metadata(
             "thread_name",
-            pid_of(role),
-            tid_of(role, thread),
+            ids.pid(role),
+            ids.tid(role, thread),
             name,
         ));
     }
+    meta
+}
 
+/// The complete events of the spans (starting at `starts`) and the instant events of the
+/// events, timed from `origin`: by start, at equal starts the longer (enclosing) span first.
+fn timed_events(trace: &Trace, starts: &[f64], origin: f64, ids: &Ids<'_>) -> Vec<ChromeEvent> {
     let mut timed = Vec::with_capacity(trace.spans.len() + trace.events.len());
-    for (span, &start) in trace.spans.iter().zip(&starts) {
+    for (span, &start) in trace.spans.iter().zip(starts) {
         let mut args = span.fields.clone();
         args.insert(
             "busy_us".into(),
@@ -214,8 +246,8 @@ pub fn chrome_trace(trace: &Trace) -> ChromeTrace {
             ph: "X".into(),
             ts: round_us(start - origin),
             dur: Some(round_us(span.end_us as f64 - start)),
-            pid: pid_of(&span.role),
-            tid: tid_of(&span.role, &span.thread),
+            pid: ids.pid(&span.role),
+            tid: ids.tid(&span.role, &span.thread),
             s: None,
             args,
         });
@@ -235,8 +267,8 @@ pub fn chrome_trace(trace: &Trace) -> ChromeTrace {
             ph: "i".into(),
             ts: round_us(event.ts_us as f64 - origin),
             dur: None,
-            pid: pid_of(&event.role),
-            tid: tid_of(&event.role, &event.thread),
+            pid: ids.pid(&event.role),
+            tid: ids.tid(&event.role, &event.thread),
             s: Some("t".into()),
             args,
         });
@@ -246,7 +278,18 @@ pub fn chrome_trace(trace: &Trace) -> ChromeTrace {
         a.ts.total_cmp(&b.ts)
             .then_with(|| b.dur.unwrap_or(0.0).total_cmp(&a.dur.unwrap_or(0.0)))
     });
-    meta.extend(timed);
+    timed
+}
+
+/// Builds the Chrome trace of `trace`.
+pub fn chrome_trace(trace: &Trace) -> ChromeTrace {
+    let starts = nested_starts(trace);
+    let origin = trace_origin(trace, &starts);
+    // pid per role, tid per (role, thread) in order of appearance.
+    let roles = trace.roles();
+    let ids = Ids::of(trace, &roles);
+    let mut meta = metadata_events(&roles, &ids);
+    meta.extend(timed_events(trace, &starts, origin, &ids));
 
     let mut other = Map::new();
     other.insert("origin_unix_us".into(), Value::from(origin as i64));

@@ -159,20 +159,13 @@ struct Point {
     sample: Vec<u16>,
 }
 
-/// The PCA figure (skipped when the records hold no posterior samples).
-pub(crate) fn build(
-    run: &RunData,
-    opts: &ReportOptions,
-    dir: &Path,
-) -> Result<Vec<Outcome>, ReportError> {
-    let name = "latent_pca";
-    let mut group_of = vec![0; run.agents.len()];
-    for c in &run.conditions {
-        for &i in &c.agents {
-            group_of[i] = c.group;
-        }
-    }
-    // (agent, episode, step) of every recorded posterior sample.
+/// (agent, episode, step) of one recorded posterior sample.
+type StepIndex = (usize, usize, usize);
+
+/// [`StepIndex`] of every recorded posterior sample, with the latent sizes `(V, K)`
+/// all of them share; `Err` with the reason to skip the figure when they differ or there are
+/// none.
+fn recorded_steps(run: &RunData) -> Result<(Vec<StepIndex>, (usize, usize)), &'static str> {
     let mut steps = Vec::new();
     let mut dims = None;
     for (i, a) in run.agents.iter().enumerate() {
@@ -183,22 +176,28 @@ pub(crate) fn build(
             if !r.post_samples.is_empty() {
                 let d = (a.cfg.model.latent_vars, a.cfg.model.latent_classes);
                 if dims.is_some_and(|x| x != d) {
-                    return Ok(vec![skipped(
-                        name,
-                        "agents have different latent sizes; one PCA cannot hold them",
-                    )]);
+                    return Err("agents have different latent sizes; one PCA cannot hold them");
                 }
                 dims = Some(d);
             }
         }
     }
-    let Some((vars, classes)) = dims else {
-        return Ok(vec![skipped(
-            name,
-            "the records hold no posterior latent samples",
-        )]);
-    };
-    let points: Vec<Point> = strided(steps.len(), opts.pca_max_points)
+    match dims {
+        Some(d) => Ok((steps, d)),
+        None => Err("the records hold no posterior latent samples"),
+    }
+}
+
+/// The evenly strided subsample of at most `max` of the recorded `steps`, each with its agent's
+/// objective group and observed category.
+fn subsample(run: &RunData, steps: &[StepIndex], max: usize) -> Vec<Point> {
+    let mut group_of = vec![0; run.agents.len()];
+    for c in &run.conditions {
+        for &i in &c.agents {
+            group_of[i] = c.group;
+        }
+    }
+    strided(steps.len(), max)
         .map(|j| {
             let (i, e, t) = steps[j];
             let r = &run.agents[i].records[e];
@@ -208,27 +207,30 @@ pub(crate) fn build(
                 sample: r.post_samples[t].clone(),
             }
         })
-        .collect();
-    let n = points.len();
-    let d = vars * classes;
-    if n < 2 || d < 2 {
-        return Ok(vec![skipped(
-            name,
-            format!("{n} latent points of dimension {d} are too few for a PCA"),
-        )]);
-    }
+        .collect()
+}
+
+/// The points' samples one-hot encoded, `[n, V*K]` row-major.
+fn one_hot(points: &[Point], classes: usize, d: usize) -> Vec<f32> {
     // One-hot rows: x[v * K + s_v] = 1.
-    let mut data = vec![0f32; n * d];
-    for (row, p) in data.chunks_exact_mut(d).zip(&points) {
+    let mut data = vec![0f32; points.len() * d];
+    for (row, p) in data.chunks_exact_mut(d).zip(points) {
         for (v, &s) in p.sample.iter().enumerate() {
             row[v * classes + usize::from(s)] = 1.0;
         }
     }
-    let metric = |source| ReportError::Metrics {
-        what: name.to_string(),
-        source,
-    };
-    let pca = metrics::pca2(&data, n, d).map_err(metric)?;
+    data
+}
+
+/// One panel per objective group with points: its projected points and the k-means centroids
+/// of them (k = `opts.pca_clusters`, at most the panel's points; seeded per group).
+fn panels(
+    run: &RunData,
+    opts: &ReportOptions,
+    points: &[Point],
+    pca: &metrics::Pca,
+    metric: impl Fn(metrics::MetricsError) -> ReportError,
+) -> Result<Vec<PcaPanel>, ReportError> {
     let mut panels = Vec::new();
     for (g, group) in run.groups.iter().enumerate() {
         let pts: Vec<(f64, f64, usize)> = points
@@ -243,7 +245,7 @@ pub(crate) fn build(
         let xy: Vec<[f32; 2]> = pts.iter().map(|p| [p.0 as f32, p.1 as f32]).collect();
         let k = opts.pca_clusters.clamp(1, xy.len());
         let mut stream = rng::stream(run.cfg.seed, g as u64, 0, Purpose::Misc);
-        let km = metrics::kmeans(&xy, k, &mut stream, 100).map_err(metric)?;
+        let km = metrics::kmeans(&xy, k, &mut stream, 100).map_err(&metric)?;
         panels.push(PcaPanel {
             title: format!("{} ({} points)", group.label, pts.len()),
             points: pts,
@@ -254,6 +256,36 @@ pub(crate) fn build(
                 .collect(),
         });
     }
+    Ok(panels)
+}
+
+/// The PCA figure (skipped when the records hold no posterior samples).
+pub(crate) fn build(
+    run: &RunData,
+    opts: &ReportOptions,
+    dir: &Path,
+) -> Result<Vec<Outcome>, ReportError> {
+    let name = "latent_pca";
+    let (steps, (vars, classes)) = match recorded_steps(run) {
+        Ok(found) => found,
+        Err(reason) => return Ok(vec![skipped(name, reason)]),
+    };
+    let points = subsample(run, &steps, opts.pca_max_points);
+    let n = points.len();
+    let d = vars * classes;
+    if n < 2 || d < 2 {
+        return Ok(vec![skipped(
+            name,
+            format!("{n} latent points of dimension {d} are too few for a PCA"),
+        )]);
+    }
+    let data = one_hot(&points, classes, d);
+    let metric = |source| ReportError::Metrics {
+        what: name.to_string(),
+        source,
+    };
+    let pca = metrics::pca2(&data, n, d).map_err(metric)?;
+    let panels = panels(run, opts, &points, &pca, metric)?;
     let share = |i: usize| {
         if pca.total_variance > 0.0 {
             100.0 * f64::from(pca.explained_variance[i]) / f64::from(pca.total_variance)
