@@ -176,101 +176,128 @@ fn drive(
     inputs: &TrainInputs,
     actors: u32,
 ) -> anyhow::Result<()> {
-    let total = inputs.train.collect_episodes as u32;
-    let per_actor = (IN_FLIGHT / actors as usize).max(1);
-    let mut have: BTreeSet<u32> = BTreeSet::new();
-    let mut epoch = 0u32;
-    let mut round: Vec<u32> = Vec::new();
-    let mut last_progress = Instant::now();
-    let started = Instant::now();
-    let mut collected_reported = false;
-    // Episodes sent before the learner subscribes would be lost: no round before it is ready.
-    let mut learner_ready = false;
-    // The episodes of `round` that actor `actor` collects and the learner does not have yet.
-    let share = |round: &[u32], have: &BTreeSet<u32>, actor: u32| -> Vec<u32> {
-        round
-            .iter()
-            .copied()
-            .filter(|e| e % actors == actor && !have.contains(e))
-            .collect()
-    };
+    let mut c = Collection::new(inputs.train.collect_episodes as u32, actors);
     loop {
         for role in sup.check()? {
             if let Role::Actor(actor) = role
-                && learner_ready
+                && c.learner_ready
             {
-                epoch += 1;
-                let agents = share(&round, &have, actor);
-                tracing::info!(
-                    actor,
-                    epoch,
-                    missing = agents.len(),
-                    "collector restarted; reassigned"
-                );
-                endpoint.send(&Message::Assignment(Assignment {
-                    actor,
-                    agents,
-                    epoch,
-                }))?;
+                c.reassign(endpoint, actor)?;
             }
         }
-        // A new round once the last one is in (or has stalled).
-        let round_done = round.iter().all(|e| have.contains(e));
-        let stalled = last_progress.elapsed() >= ROUND_TIMEOUT;
-        if learner_ready && (round_done || stalled) && (have.len() as u32) < total {
-            if stalled && !round_done {
-                tracing::warn!(
-                    epoch,
-                    missing = round.len(),
-                    "collection round stalled; reassigned"
-                );
-            }
-            let missing: Vec<u32> = (0..total).filter(|e| !have.contains(e)).collect();
-            round = missing
-                .into_iter()
-                .take(per_actor * actors as usize)
-                .collect();
-            epoch += 1;
-            for actor in 0..actors {
-                endpoint.send(&Message::Assignment(Assignment {
-                    actor,
-                    agents: share(&round, &have, actor),
-                    epoch,
-                }))?;
-            }
-            last_progress = Instant::now();
-        }
+        c.maybe_next_round(endpoint)?;
         let msg = endpoint.recv(Duration::from_millis(200))?;
         let Some(msg) = msg else { continue };
         sup.observe(&msg);
+        if c.on_message(msg)? {
+            endpoint.send(&Message::Stop(Stop {
+                reason: StopReason::Finished,
+            }))?;
+            return Ok(());
+        }
+    }
+}
+
+/// The coordinator's view of a collection: which episodes the learner has, the current round
+/// and its epoch.
+struct Collection {
+    total: u32,
+    actors: u32,
+    per_actor: usize,
+    have: BTreeSet<u32>,
+    epoch: u32,
+    round: Vec<u32>,
+    last_progress: Instant,
+    started: Instant,
+    collected_reported: bool,
+    /// Episodes sent before the learner subscribes would be lost: no round before it is ready.
+    learner_ready: bool,
+}
+
+impl Collection {
+    fn new(total: u32, actors: u32) -> Self {
+        Self {
+            total,
+            actors,
+            per_actor: (IN_FLIGHT / actors as usize).max(1),
+            have: BTreeSet::new(),
+            epoch: 0,
+            round: Vec::new(),
+            last_progress: Instant::now(),
+            started: Instant::now(),
+            collected_reported: false,
+            learner_ready: false,
+        }
+    }
+
+    /// The episodes of the current round that `actor` collects and the learner does not have.
+    fn share(&self, actor: u32) -> Vec<u32> {
+        (self.round.iter().copied())
+            .filter(|e| e % self.actors == actor && !self.have.contains(e))
+            .collect()
+    }
+
+    /// A restarted collector gets its missing episodes of the round at once.
+    fn reassign(&mut self, endpoint: &mut dyn Endpoint, actor: u32) -> anyhow::Result<()> {
+        self.epoch += 1;
+        let agents = self.share(actor);
+        tracing::info!(
+            actor,
+            epoch = self.epoch,
+            missing = agents.len(),
+            "collector restarted; reassigned"
+        );
+        endpoint.send(&Message::Assignment(Assignment {
+            actor,
+            agents,
+            epoch: self.epoch,
+        }))?;
+        Ok(())
+    }
+
+    /// A new round once the last one is in (or has stalled for [`ROUND_TIMEOUT`]).
+    fn maybe_next_round(&mut self, endpoint: &mut dyn Endpoint) -> anyhow::Result<()> {
+        let round_done = self.round.iter().all(|e| self.have.contains(e));
+        let stalled = self.last_progress.elapsed() >= ROUND_TIMEOUT;
+        if !self.learner_ready || !(round_done || stalled) || self.have.len() as u32 >= self.total {
+            return Ok(());
+        }
+        if stalled && !round_done {
+            tracing::warn!(
+                epoch = self.epoch,
+                missing = self.round.len(),
+                "collection round stalled; reassigned"
+            );
+        }
+        self.round = (0..self.total)
+            .filter(|e| !self.have.contains(e))
+            .take(self.per_actor * self.actors as usize)
+            .collect();
+        self.epoch += 1;
+        for actor in 0..self.actors {
+            endpoint.send(&Message::Assignment(Assignment {
+                actor,
+                agents: self.share(actor),
+                epoch: self.epoch,
+            }))?;
+        }
+        self.last_progress = Instant::now();
+        Ok(())
+    }
+
+    /// One received message; `true` once the learner has finished training.
+    fn on_message(&mut self, msg: Incoming) -> anyhow::Result<bool> {
         match msg {
             Incoming::Status(s) if s.role == Role::Learner => match s.event {
                 StatusEvent::Ready => {
-                    if !learner_ready {
+                    if !self.learner_ready {
                         tracing::info!("learner ready; collection starts");
                     }
-                    learner_ready = true;
-                    last_progress = Instant::now();
+                    self.learner_ready = true;
+                    self.last_progress = Instant::now();
                 }
-                StatusEvent::EpisodeDone { agent, .. } => {
-                    if have.insert(agent) {
-                        last_progress = Instant::now();
-                    }
-                    if have.len() as u32 == total && !collected_reported {
-                        collected_reported = true;
-                        tracing::info!(
-                            episodes = total,
-                            seconds = started.elapsed().as_secs_f64(),
-                            "collection complete"
-                        );
-                    }
-                }
-                StatusEvent::Finished => {
-                    endpoint.send(&Message::Stop(Stop {
-                        reason: StopReason::Finished,
-                    }))?;
-                    return Ok(());
-                }
+                StatusEvent::EpisodeDone { agent, .. } => self.on_episode(agent),
+                StatusEvent::Finished => return Ok(true),
                 StatusEvent::Failed(reason) => bail!("learner failed: {reason}"),
                 _ => {}
             },
@@ -283,6 +310,22 @@ fn drive(
                 tracing::error!(channel = ?r.channel, reason = %r.reason, "message rejected");
             }
             _ => {}
+        }
+        Ok(false)
+    }
+
+    /// The learner has episode `agent`.
+    fn on_episode(&mut self, agent: u32) {
+        if self.have.insert(agent) {
+            self.last_progress = Instant::now();
+        }
+        if self.have.len() as u32 == self.total && !self.collected_reported {
+            self.collected_reported = true;
+            tracing::info!(
+                episodes = self.total,
+                seconds = self.started.elapsed().as_secs_f64(),
+                "collection complete"
+            );
         }
     }
 }

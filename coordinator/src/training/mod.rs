@@ -309,16 +309,7 @@ pub fn run_with(
     let tc = &inputs.train;
     let partial = PartialPaths::of(&prefix);
     let resumed = resume_point(&partial, inputs, resume)?;
-    println!(
-        "training world model {} ({} updates of {}x{}, data: {} episodes x {} steps, map change every {})",
-        snap_path.display(),
-        tc.steps,
-        tc.batch,
-        tc.seq_len,
-        tc.collect_episodes,
-        tc.episode_len,
-        tc.volatility_every
-    );
+    print_start(&snap_path, tc);
     let bar = train_bar(tc.steps, resumed.as_ref().map_or(0, |(r, _)| r.state.step))?;
     let started = Instant::now();
     // Checkpoints: the latest snapshot (so a stopped run keeps its model) and the static-map
@@ -378,6 +369,20 @@ pub fn run_with(
         &mut beat,
     )?;
     Ok(snap_path)
+}
+
+/// The first line of a training: what is trained on what.
+fn print_start(snap_path: &Path, tc: &pepper_shared::model::TrainConfig) {
+    println!(
+        "training world model {} ({} updates of {}x{}, data: {} episodes x {} steps, map change every {})",
+        snap_path.display(),
+        tc.steps,
+        tc.batch,
+        tc.seq_len,
+        tc.collect_episodes,
+        tc.episode_len,
+        tc.volatility_every
+    );
 }
 
 /// What a checkpoint (every `train.log_every` updates) does: probe the model on held-out
