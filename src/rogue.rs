@@ -348,28 +348,14 @@ fn applied_agent(run_dir: &Path, agents: u32) -> Option<u32> {
     })
 }
 
-/// Runs one case against the run in `run_dir`; see the module docs.
-pub fn run_rogue(
+/// Waits for the learner's and every actor's heartbeat with a run episode, then for an agent
+/// with an applied episode (the target of the forged messages).
+fn wait_for_an_applied_episode(
+    watch: &mut Watch,
     run_dir: &Path,
-    case: RogueCase,
-    timeout: Duration,
-) -> anyhow::Result<RogueReport> {
-    let deadline = Instant::now() + timeout;
-    let cfg = read_config(run_dir)?;
-    let manifest = RunManifest::read(run_dir)?;
-    let run_id = manifest.run_id.as_str();
-    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
-    let actors = manifest.actors;
-    // Only for the run's iceoryx2 configuration (prefix, port limits).
-    let transport =
-        Iceoryx2Transport::new(TransportSettings::new(run_id.to_string(), agents, actors))?;
-    let node = NodeBuilder::new()
-        .name(&NodeName::new("rogue").map_err(|e| anyhow::anyhow!("node name: {e:?}"))?)
-        .config(transport.config())
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Svc>()
-        .map_err(|e| anyhow::anyhow!("creating the rogue node: {e:?}"))?;
-    let mut watch = Watch::open(&node, run_id)?;
+    (agents, actors): (u32, u32),
+    deadline: Instant,
+) -> anyhow::Result<u32> {
     watch.wait_until(
         deadline,
         "heartbeats of the learner and of every actor that has run an episode",
@@ -389,16 +375,18 @@ pub fn run_rogue(
         }
     }
     let target = target.unwrap_or(0);
-    let before = watch.latest.clone();
-    let steps = cfg.agent.steps as usize;
-    // Every port stays open until the rejections are reported: samples of a publisher that is
-    // gone may never be delivered.
-    let mut ports = Ports {
-        node: &node,
-        run_id,
-        open: BTreeMap::new(),
-        snapshot: None,
-    };
+    Ok(target)
+}
+
+/// Sends the forged messages of `case` (at agent `target`) on `ports`; returns what was sent,
+/// one line per message or group.
+fn send_case(
+    ports: &mut Ports<'_>,
+    case: RogueCase,
+    target: u32,
+    (agents, actors): (u32, u32),
+    steps: usize,
+) -> anyhow::Result<Vec<String>> {
     let mut sent = Vec::new();
     let mut note = |s: &str| sent.push(s.to_string());
     match case {
@@ -484,6 +472,43 @@ pub fn run_rogue(
             note("snapshot version 1000 with a wrong checksum");
         }
     }
+    Ok(sent)
+}
+
+/// Runs one case against the run in `run_dir`; see the module docs.
+pub fn run_rogue(
+    run_dir: &Path,
+    case: RogueCase,
+    timeout: Duration,
+) -> anyhow::Result<RogueReport> {
+    let deadline = Instant::now() + timeout;
+    let cfg = read_config(run_dir)?;
+    let manifest = RunManifest::read(run_dir)?;
+    let run_id = manifest.run_id.as_str();
+    let agents = u32::try_from(cfg.agent_id_bound()).context("too many agents")?;
+    let actors = manifest.actors;
+    // Only for the run's iceoryx2 configuration (prefix, port limits).
+    let transport =
+        Iceoryx2Transport::new(TransportSettings::new(run_id.to_string(), agents, actors))?;
+    let node = NodeBuilder::new()
+        .name(&NodeName::new("rogue").map_err(|e| anyhow::anyhow!("node name: {e:?}"))?)
+        .config(transport.config())
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| anyhow::anyhow!("creating the rogue node: {e:?}"))?;
+    let mut watch = Watch::open(&node, run_id)?;
+    let target = wait_for_an_applied_episode(&mut watch, run_dir, (agents, actors), deadline)?;
+    let before = watch.latest.clone();
+    let steps = cfg.agent.steps as usize;
+    // Every port stays open until the rejections are reported: samples of a publisher that is
+    // gone may never be delivered.
+    let mut ports = Ports {
+        node: &node,
+        run_id,
+        open: BTreeMap::new(),
+        snapshot: None,
+    };
+    let sent = send_case(&mut ports, case, target, (agents, actors), steps)?;
     let expected = case.expected();
     let rejected =
         |l: &BTreeMap<Role, Counters>, role: Role| l.get(&role).map_or(0, |c| c.messages_rejected);
