@@ -15,12 +15,11 @@
 //! Each on static-map episodes (volatility 0, fixed start, each episode its own base map) and on
 //! volatile ones (the training volatility, random starts).
 
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
+use pepper_shared::env::render::RgbImage;
 use pepper_shared::env::{EnvError, EnvKind};
 use pepper_shared::model::Rssm;
 use pepper_shared::model::loss::{one_hot, sample_indices, tensor_values};
@@ -805,49 +804,22 @@ pub fn with_suffix(prefix: &Path, suffix: &str) -> PathBuf {
     PathBuf::from(s)
 }
 
-/// An RGB image under construction.
-struct Canvas {
-    w: usize,
-    h: usize,
-    px: Vec<u8>,
+/// Writes `img` as a PNG at `path` (creating its folder).
+fn save_png(img: &RgbImage, path: &Path) -> Result<(), QualityError> {
+    let err = |m: String| QualityError::Figure {
+        path: path.to_path_buf(),
+        message: m,
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
+    }
+    img.write_png(path).map_err(|e| err(e.to_string()))
 }
 
-impl Canvas {
-    fn new(w: usize, h: usize) -> Self {
-        Self {
-            w,
-            h,
-            px: vec![255; w * h * 3],
-        }
-    }
-
-    fn rect(&mut self, x: usize, y: usize, w: usize, h: usize, rgb: [u8; 3]) {
-        for yy in y..(y + h).min(self.h) {
-            for xx in x..(x + w).min(self.w) {
-                let i = (yy * self.w + xx) * 3;
-                self.px[i..i + 3].copy_from_slice(&rgb);
-            }
-        }
-    }
-
-    fn save(&self, path: &Path) -> Result<(), QualityError> {
-        let err = |m: String| QualityError::Figure {
-            path: path.to_path_buf(),
-            message: m,
-        };
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|e| err(e.to_string()))?;
-        }
-        let file = File::create(path).map_err(|e| err(e.to_string()))?;
-        let mut enc = png::Encoder::new(BufWriter::new(file), self.w as u32, self.h as u32);
-        enc.set_color(png::ColorType::Rgb);
-        enc.set_depth(png::BitDepth::Eight);
-        let mut writer = enc.write_header().map_err(|e| err(e.to_string()))?;
-        writer
-            .write_image_data(&self.px)
-            .map_err(|e| err(e.to_string()))?;
-        writer.finish().map_err(|e| err(e.to_string()))
-    }
+/// Fills the `w x h` rectangle at (`x`, `y`) of `img` (clipped).
+fn rect(img: &mut RgbImage, x: usize, y: usize, w: usize, h: usize, rgb: [u8; 3]) {
+    let (x, y) = (x as i64, y as i64);
+    img.fill_rect(x, y, x + w as i64, y + h as i64, rgb);
 }
 
 /// Tile colours of the FrozenLake planes: frozen, hole, sub-goal, goal; the agent is drawn on
@@ -862,7 +834,7 @@ const AGENT_RGB: [f32; 3] = [220.0, 20.0, 20.0];
 
 /// Draws one observation (values or probabilities) with its top-left corner at (x, y).
 fn draw_obs(
-    c: &mut Canvas,
+    c: &mut RgbImage,
     obs: &[f32],
     shape: [usize; 3],
     frozen_lake: bool,
@@ -894,7 +866,7 @@ fn draw_obs(
             } else {
                 [0, 1, 2].map(|j| (obs[(j % ch) * plane + i].clamp(0.0, 1.0) * 255.0) as u8)
             };
-            c.rect(x + col * cell, y + r * cell, cell, cell, rgb);
+            rect(c, x + col * cell, y + r * cell, cell, cell, rgb);
         }
     }
 }
@@ -911,19 +883,24 @@ fn two_rows(
     let cell = if frozen_lake { 8 } else { 4 };
     let (w, h) = (shape[2] * cell, shape[1] * cell);
     let gap = 6;
-    let mut c = Canvas::new(top.len() * (w + gap) + gap, 2 * (h + gap) + gap + 4);
+    let (cw, ch) = (top.len() * (w + gap) + gap, 2 * (h + gap) + gap + 4);
+    let mut c =
+        RgbImage::new(cw as u64, ch as u64, 1, [255; 3]).map_err(|e| QualityError::Figure {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     for (j, obs) in top.iter().enumerate() {
         let x = gap + j * (w + gap);
         if marks.get(j).copied().unwrap_or(false) {
             // A map change at this step: a black bar above the column.
-            c.rect(x, 0, w, 4, [0, 0, 0]);
+            rect(&mut c, x, 0, w, 4, [0, 0, 0]);
         }
         draw_obs(&mut c, obs, shape, frozen_lake, x, gap + 4, cell);
         if let Some(b) = bottom.get(j) {
             draw_obs(&mut c, b, shape, frozen_lake, x, 2 * gap + 4 + h, cell);
         }
     }
-    c.save(path)
+    save_png(&c, path)
 }
 
 /// True observations (top) and posterior reconstructions (bottom) of the first 10 steps of the
