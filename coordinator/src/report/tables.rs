@@ -61,8 +61,11 @@
 //! | `task_reward_ci_low` | lower 95 % bound |
 //! | `task_reward_ci_high` | upper 95 % bound |
 
-use std::fs;
+use std::fs::File;
+use std::io::Write;
 use std::path::{Path, PathBuf};
+
+use csv::{QuoteStyle, Terminator};
 
 use pepper_shared::metrics::{self, Summary};
 use pepper_shared::prefs::PrefKind;
@@ -186,23 +189,23 @@ pub(crate) struct ConditionRow {
     pub cells: Vec<String>,
 }
 
-/// Quotes a CSV field when it holds a comma, a quote or a line break (RFC 4180).
-pub(crate) fn csv_field(s: &str) -> String {
-    if s.contains([',', '"', '\n', '\r']) {
-        format!("\"{}\"", s.replace('"', "\"\""))
-    } else {
-        s.to_string()
+/// Writes `columns` (their names) as the header line and then `rows` as CSV into `out`:
+/// comma-separated, `\n` line ends, a field quoted (`"` doubled) only when it holds a comma, a
+/// quote or a line break (RFC 4180); every row must have as many cells as there are columns.
+fn write_csv<W: Write>(
+    out: W,
+    columns: &[(&str, &str)],
+    rows: impl IntoIterator<Item = Vec<String>>,
+) -> csv::Result<W> {
+    let mut w = csv::WriterBuilder::new()
+        .quote_style(QuoteStyle::Necessary)
+        .terminator(Terminator::Any(b'\n'))
+        .from_writer(out);
+    w.write_record(columns.iter().map(|(c, _)| c))?;
+    for row in rows {
+        w.write_record(&row)?;
     }
-}
-
-fn csv_line(out: &mut String, cells: &[String]) {
-    let line: Vec<String> = cells.iter().map(|c| csv_field(c)).collect();
-    out.push_str(&line.join(","));
-    out.push('\n');
-}
-
-fn header(columns: &[(&str, &str)]) -> Vec<String> {
-    columns.iter().map(|(c, _)| c.to_string()).collect()
+    w.into_inner().map_err(|e| e.into_error().into())
 }
 
 fn opt<T: ToString>(v: Option<T>) -> String {
@@ -216,10 +219,9 @@ fn pref_kind_name(k: PrefKind) -> &'static str {
     }
 }
 
-/// The text of `episodes.csv`.
-pub(crate) fn episodes_csv(run: &RunData) -> String {
-    let mut out = String::new();
-    csv_line(&mut out, &header(EPISODES_COLUMNS));
+/// The rows of `episodes.csv` (without the header).
+fn episode_rows(run: &RunData) -> Vec<Vec<String>> {
+    let mut rows = Vec::new();
     for a in &run.agents {
         for (r, h) in a.records.iter().zip(&a.hausdorff) {
             let shares = r.colour_shares;
@@ -247,10 +249,10 @@ pub(crate) fn episodes_csv(run: &RunData) -> String {
                 r.efe_terms[3].to_string(),
             ];
             debug_assert_eq!(cells.len(), EPISODES_COLUMNS.len());
-            csv_line(&mut out, &cells);
+            rows.push(cells);
         }
     }
-    out
+    rows
 }
 
 fn mean(xs: &[f64]) -> Option<f64> {
@@ -328,16 +330,6 @@ pub(crate) fn condition_rows(run: &RunData) -> Result<Vec<ConditionRow>, ReportE
     Ok(rows)
 }
 
-/// The text of `conditions.csv`.
-pub(crate) fn conditions_csv(rows: &[ConditionRow]) -> String {
-    let mut out = String::new();
-    csv_line(&mut out, &header(CONDITIONS_COLUMNS));
-    for r in rows {
-        csv_line(&mut out, &r.cells);
-    }
-    out
-}
-
 /// Writes both tables into `dir`; returns their paths and the condition rows.
 pub(crate) fn write_tables(
     run: &RunData,
@@ -345,15 +337,21 @@ pub(crate) fn write_tables(
 ) -> Result<(Vec<PathBuf>, Vec<ConditionRow>), ReportError> {
     let rows = condition_rows(run)?;
     let mut paths = Vec::new();
-    for (name, text) in [
-        (EPISODES_CSV, episodes_csv(run)),
-        (CONDITIONS_CSV, conditions_csv(&rows)),
+    for (name, columns, cells) in [
+        (EPISODES_CSV, EPISODES_COLUMNS, episode_rows(run)),
+        (
+            CONDITIONS_CSV,
+            CONDITIONS_COLUMNS,
+            rows.iter().map(|r| r.cells.clone()).collect(),
+        ),
     ] {
         let path = dir.join(name);
-        fs::write(&path, text).map_err(|source| ReportError::Io {
+        let io = |source| ReportError::Io {
             path: path.clone(),
             source,
-        })?;
+        };
+        let file = File::create(&path).map_err(io)?;
+        write_csv(file, columns, cells).map_err(|e| io(e.into()))?;
         paths.push(path);
     }
     Ok((paths, rows))
@@ -363,12 +361,43 @@ pub(crate) fn write_tables(
 mod tests {
     use super::*;
 
+    fn written(rows: &[&[&str]]) -> String {
+        let rows = rows
+            .iter()
+            .map(|r| r.iter().map(|c| c.to_string()).collect());
+        String::from_utf8(write_csv(Vec::new(), &[("a", ""), ("b", "")], rows).unwrap()).unwrap()
+    }
+
     #[test]
     fn fields_are_quoted_only_when_needed() {
-        assert_eq!(csv_field("state/K=20"), "state/K=20");
-        assert_eq!(csv_field("a,b"), "\"a,b\"");
-        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
-        assert_eq!(csv_field("two\nlines"), "\"two\nlines\"");
+        assert_eq!(
+            written(&[&["state/K=20", "K=never (0 %)"], &["", "-1.5"]]),
+            "a,b\nstate/K=20,K=never (0 %)\n,-1.5\n"
+        );
+        assert_eq!(
+            written(&[&["a,b", "say \"hi\""], &["two\nlines", "cr\r"]]),
+            "a,b\n\"a,b\",\"say \"\"hi\"\"\"\n\"two\nlines\",\"cr\r\"\n"
+        );
+    }
+
+    #[test]
+    fn a_field_with_a_comma_a_quote_and_a_line_break_reads_back_the_same() {
+        let fields = ["x", "a,b \"c\"\nd\r\ne", ""];
+        let text = written(&[&fields[..2], &fields[1..]]);
+        let mut reader = csv::Reader::from_reader(text.as_bytes());
+        let header = reader.headers().unwrap().clone();
+        assert_eq!(header.iter().collect::<Vec<_>>(), ["a", "b"]);
+        let rows: Vec<Vec<String>> = reader
+            .records()
+            .map(|r| r.unwrap().iter().map(String::from).collect())
+            .collect();
+        assert_eq!(rows, [&fields[..2], &fields[1..]]);
+    }
+
+    #[test]
+    fn a_row_of_the_wrong_length_is_an_error() {
+        let rows = [vec!["1".to_string()]];
+        assert!(write_csv(Vec::new(), &[("a", ""), ("b", "")], rows).is_err());
     }
 
     #[test]

@@ -255,12 +255,16 @@ fn names(summary: &ReportSummary) -> BTreeSet<String> {
 }
 
 fn csv_header(path: &Path) -> Vec<String> {
-    let text = fs::read_to_string(path).unwrap();
-    text.lines()
-        .next()
-        .unwrap()
-        .split(',')
-        .map(String::from)
+    let mut reader = csv::Reader::from_path(path).unwrap();
+    reader.headers().unwrap().iter().map(String::from).collect()
+}
+
+/// The rows of a CSV file, without its header.
+fn csv_rows(path: &Path) -> Vec<Vec<String>> {
+    let mut reader = csv::Reader::from_path(path).unwrap();
+    reader
+        .records()
+        .map(|r| r.unwrap().iter().map(String::from).collect())
         .collect()
 }
 
@@ -316,9 +320,9 @@ fn frozen_lake_run_produces_every_applicable_file() {
     };
     assert_eq!(csv_header(episodes), documented(EPISODES_COLUMNS));
     assert_eq!(csv_header(conditions), documented(CONDITIONS_COLUMNS));
-    let text = fs::read_to_string(episodes).unwrap();
-    assert_eq!(text.lines().count(), 1 + 8 * 4);
-    let row: Vec<&str> = text.lines().nth(2).unwrap().split(',').collect();
+    let rows = csv_rows(episodes);
+    assert_eq!(rows.len(), 8 * 4);
+    let row = &rows[1];
     assert_eq!(row.len(), EPISODES_COLUMNS.len());
     // Agent 0, episode 1: the recorded Hausdorff distance and entropy.
     let r = &run.records[0][1];
@@ -326,13 +330,8 @@ fn frozen_lake_run_produces_every_applicable_file() {
     assert_eq!(row[5], "1");
     assert_eq!(row[11], r.hausdorff_prev.unwrap().to_string());
     assert_eq!(row[8], r.entropy.to_string());
-    assert_eq!(text.lines().nth(1).unwrap().split(',').nth(11), Some(""));
-    let text = fs::read_to_string(conditions).unwrap();
-    let rows: Vec<Vec<&str>> = text
-        .lines()
-        .skip(1)
-        .map(|l| l.split(',').collect())
-        .collect();
+    assert_eq!(rows[0][11], "");
+    let rows = csv_rows(conditions);
     assert_eq!(rows.len(), 4);
     assert_eq!(rows[0][0], "reward/K=0");
     assert_eq!(rows[0][4], "2");
@@ -407,8 +406,7 @@ fn tile_world_run_draws_colour_bars_and_a_three_category_simplex() {
     }
     let header = csv_header(&s.tables[0]);
     let red = header.iter().position(|c| c == "red_share").unwrap();
-    let text = fs::read_to_string(&s.tables[0]).unwrap();
-    let first: Vec<&str> = text.lines().nth(1).unwrap().split(',').collect();
+    let first = &csv_rows(&s.tables[0])[0];
     assert_eq!(
         first[red],
         run.records[0][0].colour_shares.unwrap()[0].to_string()
