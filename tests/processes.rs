@@ -15,8 +15,8 @@ use std::sync::OnceLock;
 
 use pepper::rogue::RogueCase;
 use pepper::testing::{
-    ProcessRun, compare_runs, in_process_run, run_files, same_files, send_signal, tiny_config,
-    tiny_config_with,
+    ProcessRun, compare_runs, in_process_run, leftovers, run_files, same_files, send_signal,
+    tiny_config, tiny_config_with, wait_for,
 };
 use pepper_coordinator::supervise::{RunState, RuntimeReport};
 use pepper_shared::config::ExperimentConfig;
@@ -216,6 +216,44 @@ fn sigterm_stops_the_run_cleanly_and_reports_the_interruption() {
     assert!(left.is_empty(), "the run left: {left:#?}");
     // What was applied before the interruption is intact.
     assert_eq!(run.applied() as u64, HOLD);
+}
+
+#[test]
+fn the_children_of_a_killed_coordinator_stop_at_once_not_after_a_heartbeat_period() {
+    // Heartbeats every 10 minutes: a child that only polled its parent once a period would
+    // outlive the test's wait (2 minutes); the parent-death signal stops it at once.
+    let cfg = tiny_config_with(&["runtime.heartbeat_ms=600000", "runtime.deadline_ms=1200000"]);
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let mut run = ProcessRun::start(tmp.path(), "orphans", &cfg, 2, Some(HOLD));
+    run.wait_applied(HOLD as usize);
+    let children: Vec<u32> = ["learner", "actor-0", "actor-1"]
+        .iter()
+        .map(|r| run.pid(r))
+        .collect();
+    send_signal(run.coordinator_pid(), "KILL");
+    let alive = |pid: &u32| {
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .is_ok_and(|s| s.split_whitespace().nth(2) != Some("Z"))
+    };
+    assert!(
+        wait_for(|| !children.iter().any(alive)),
+        "children still running after the coordinator's death: {:?}\n{}",
+        children.iter().filter(|p| alive(p)).collect::<Vec<_>>(),
+        run.context()
+    );
+    // They stopped by themselves (their traces say why), not by a kill.
+    for role in ["learner", "actor-0", "actor-1"] {
+        let t = trace(&run.dir, role);
+        assert!(
+            t.contains("interrupted") || t.contains("stopping") || t.contains("cancel"),
+            "{role}: {t}"
+        );
+    }
+    let left: Vec<String> = leftovers(&run.run_id, &run.dir, &children)
+        .into_iter()
+        .filter(|l| l.starts_with("process"))
+        .collect();
+    assert!(left.is_empty(), "{left:#?}");
 }
 
 fn rogue(dir: &Path, case: RogueCase) -> String {

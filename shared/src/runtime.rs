@@ -257,7 +257,7 @@ impl RoleStart {
         Ok(CancellableEndpoint::new(
             transport.open(self.role)?,
             self.cancel.clone(),
-            self.heartbeat,
+            self.heartbeat.min(CANCEL_SLICE),
         ))
     }
 }
@@ -311,11 +311,30 @@ impl Cancel {
         self.0.load(Ordering::SeqCst)
     }
 
-    /// Sets the flag when this process's parent exits (the process is re-parented), checking every
-    /// `period` from a background thread. A role process uses it so that it never outlives its
-    /// coordinator.
+    /// Sets the flag when this process's parent exits. A role process uses it so that it never
+    /// outlives its coordinator: the kernel sends it SIGTERM when the parent dies
+    /// (`PR_SET_PDEATHSIG`, Linux), which the signal handler of [`Cancel::on_signals`] turns into
+    /// this flag, so call that first (without a handler, SIGTERM ends the process). The parent
+    /// is checked once after the request, for a parent that died before it. Where the request
+    /// fails (not Linux), the parent is checked every `period` from a background thread.
     pub fn watch_parent(&self, period: Duration) {
         let parent = std::os::unix::process::parent_id();
+        match nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGTERM) {
+            Ok(()) => {
+                if std::os::unix::process::parent_id() != parent {
+                    tracing::warn!(parent, "parent process is gone; stopping");
+                    self.cancel();
+                }
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "no parent-death signal; polling the parent");
+                self.poll_parent(parent, period);
+            }
+        }
+    }
+
+    /// Sets the flag once `parent` is no longer this process's parent, checking every `period`.
+    fn poll_parent(&self, parent: u32, period: Duration) {
         let flag = self.clone();
         let spawned = std::thread::Builder::new()
             .name("parent-watch".into())
@@ -406,6 +425,11 @@ impl Pulse {
 
 /// An [`Endpoint`] that receives a local `Stop(Interrupted)` once its [`Cancel`] flag is set.
 ///
+/// Longest wait of a role's blocking receive before it looks at its cancellation flag again
+/// (a signal, or the parent's death): a role stops within this of being told, whatever its
+/// heartbeat period.
+pub const CANCEL_SLICE: Duration = Duration::from_millis(100);
+
 /// Blocking receives are cut into slices of at most `slice` so that the flag is seen promptly.
 pub struct CancellableEndpoint<E> {
     inner: E,
