@@ -117,9 +117,7 @@ pub fn run_collector(
                     snapshots = outcome.snapshots,
                     "collector stopping"
                 );
-                if let Err(e) = pulse.now(endpoint, RoleState::Stopping) {
-                    tracing::warn!(error = %e, "cannot send the last heartbeat");
-                }
+                pulse.last(endpoint);
                 return Ok(outcome);
             }
             Incoming::Rejected(r) => {
@@ -149,13 +147,7 @@ mod tests {
             &[],
         )
         .unwrap();
-        TrainInputs {
-            name: "c".into(),
-            seed: cfg.seed,
-            env: cfg.env,
-            model: cfg.model,
-            train: cfg.train,
-        }
+        TrainInputs::of(&cfg)
     }
 
     /// The coordinator's next heartbeat of actor 0, within `within`.

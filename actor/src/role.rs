@@ -22,9 +22,10 @@ use std::time::{Duration, Instant};
 use pepper_shared::config::{AgentSpec, ExperimentConfig};
 use pepper_shared::infer::Imagination;
 use pepper_shared::protocol::{
-    Assignment, Counters, EpisodeHistory, Heartbeat, Message, ModelSnapshot, Preferences, Role,
-    RoleState, Status, StatusEvent,
+    Assignment, EpisodeHistory, Message, ModelSnapshot, Preferences, Role, RoleState, Status,
+    StatusEvent,
 };
+use pepper_shared::runtime::Pulse;
 use pepper_shared::transport::{Endpoint, Incoming, Rejection, TransportError};
 
 use crate::episode::{AgentPlan, EpisodeError, run_episode};
@@ -91,41 +92,6 @@ impl AgentSlot {
     }
 }
 
-struct Beat {
-    pid: u32,
-    seq: u64,
-    next: Instant,
-    period: Duration,
-    counters: Counters,
-    actor: u32,
-}
-
-impl Beat {
-    fn due(&mut self, endpoint: &mut dyn Endpoint, state: RoleState) -> Result<(), TransportError> {
-        if Instant::now() < self.next {
-            return Ok(());
-        }
-        self.seq += 1;
-        endpoint.send(&Message::Heartbeat(Heartbeat {
-            role: Role::Actor(self.actor),
-            pid: self.pid,
-            seq: self.seq,
-            state,
-            counters: self.counters,
-        }))?;
-        self.next = Instant::now() + self.period;
-        Ok(())
-    }
-
-    /// The last heartbeat (state `Stopping`): carries the final counters to the coordinator.
-    fn last(&mut self, endpoint: &mut dyn Endpoint) {
-        self.next = Instant::now();
-        if let Err(e) = self.due(endpoint, RoleState::Stopping) {
-            tracing::warn!(error = %e, "cannot send the last heartbeat");
-        }
-    }
-}
-
 /// The actor's state between messages; the loop of [`run_actor`] calls one handler per event.
 pub struct ActorState<'a> {
     cfg: &'a ExperimentConfig,
@@ -133,7 +99,7 @@ pub struct ActorState<'a> {
     make_model: &'a ModelFactory<'a>,
     specs: BTreeMap<u32, AgentSpec>,
     outcome: ActorOutcome,
-    beat: Beat,
+    beat: Pulse,
     model: Option<Box<dyn Imagination>>,
     model_version: u64,
     epoch: Option<u32>,
@@ -166,17 +132,7 @@ impl<'a> ActorState<'a> {
             make_model,
             specs: cfg.agents().into_iter().map(|s| (s.id, s)).collect(),
             outcome: ActorOutcome::default(),
-            beat: Beat {
-                pid: std::process::id(),
-                seq: 0,
-                next: Instant::now(),
-                period: opts.heartbeat,
-                counters: Counters {
-                    restarts: opts.restarts,
-                    ..Counters::default()
-                },
-                actor: opts.actor,
-            },
+            beat: Pulse::new(Role::Actor(opts.actor), opts.heartbeat, opts.restarts),
             model: None,
             model_version: 0,
             epoch: None,
@@ -321,7 +277,7 @@ impl<'a> ActorState<'a> {
         if self.model.is_some() && self.epoch.is_some() && !self.ready_sent {
             endpoint.send(&Message::Status(Status {
                 role: Role::Actor(self.opts.actor),
-                pid: self.beat.pid,
+                pid: self.beat.pid(),
                 event: StatusEvent::Ready,
                 counters: self.beat.counters,
             }))?;

@@ -141,13 +141,7 @@ mod tests {
             &[],
         )
         .unwrap();
-        TrainInputs {
-            name: "g".into(),
-            seed: cfg.seed,
-            env: cfg.env,
-            model: cfg.model,
-            train: cfg.train,
-        }
+        TrainInputs::of(&cfg)
     }
 
     fn message(inputs: &TrainInputs, index: u32) -> CollectedEpisode {

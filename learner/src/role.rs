@@ -18,9 +18,9 @@ use std::time::{Duration, Instant};
 
 use pepper_shared::config::ExperimentConfig;
 use pepper_shared::protocol::{
-    Counters, EpisodeHistory, Heartbeat, Message, ModelSnapshot, Role, RoleState, Status,
-    StatusEvent,
+    Counters, EpisodeHistory, Message, ModelSnapshot, Role, RoleState, Status, StatusEvent,
 };
+use pepper_shared::runtime::Pulse;
 use pepper_shared::transport::{Endpoint, Incoming, TransportError};
 
 use crate::store::{PrefDims, PreferenceStore, StoreError};
@@ -80,12 +80,10 @@ pub struct LearnerState<'a> {
     store: PreferenceStore,
     snapshot: &'a ModelSnapshot,
     opts: &'a LearnerOptions,
-    pid: u32,
-    counters: Counters,
-    seq: u64,
+    /// Heartbeats, and the counters they and the statuses carry.
+    pulse: Pulse,
     outcome: LearnerOutcome,
     finished_sent: bool,
-    next_beat: Instant,
     last_history: Instant,
 }
 
@@ -99,11 +97,8 @@ impl<'a> LearnerState<'a> {
         opts: &'a LearnerOptions,
     ) -> Result<Self, LearnerError> {
         let store = PreferenceStore::open(cfg, dims, run_dir)?;
-        let counters = Counters {
-            episodes_done: store.episodes_applied(),
-            restarts: opts.restarts,
-            ..Counters::default()
-        };
+        let mut pulse = Pulse::new(Role::Learner, opts.heartbeat, opts.restarts);
+        pulse.counters.episodes_done = store.episodes_applied();
         let outcome = LearnerOutcome {
             applied: 0,
             rejected: 0,
@@ -114,12 +109,9 @@ impl<'a> LearnerState<'a> {
             store,
             snapshot,
             opts,
-            pid: std::process::id(),
-            counters,
-            seq: 0,
+            pulse,
             outcome,
             finished_sent: false,
-            next_beat: Instant::now(),
             last_history: Instant::now(),
         })
     }
@@ -131,31 +123,20 @@ impl<'a> LearnerState<'a> {
 
     /// The counters its heartbeats carry.
     pub fn counters(&self) -> Counters {
-        self.counters
+        self.pulse.counters
     }
 
     /// When the next heartbeat is due (the loop's receive waits until then at most).
     pub fn next_beat(&self) -> Instant {
-        self.next_beat
+        self.pulse.next_due()
     }
 
     fn status(&self, event: StatusEvent) -> Message {
         Message::Status(Status {
             role: Role::Learner,
-            pid: self.pid,
+            pid: self.pulse.pid(),
             event,
-            counters: self.counters,
-        })
-    }
-
-    fn heartbeat(&mut self, state: RoleState) -> Message {
-        self.seq += 1;
-        Message::Heartbeat(Heartbeat {
-            role: Role::Learner,
-            pid: self.pid,
-            seq: self.seq,
-            state,
-            counters: self.counters,
+            counters: self.pulse.counters,
         })
     }
 
@@ -169,7 +150,7 @@ impl<'a> LearnerState<'a> {
         endpoint.send(&self.status(StatusEvent::Ready))?;
         tracing::info!(
             agents = ids.len(),
-            restored = self.counters.episodes_done,
+            restored = self.pulse.counters.episodes_done,
             "learner ready"
         );
         Ok(())
@@ -188,16 +169,12 @@ impl<'a> LearnerState<'a> {
             );
             self.last_history = Instant::now();
         }
-        if Instant::now() >= self.next_beat {
-            let state = if self.outcome.all_done {
-                RoleState::Waiting
-            } else {
-                RoleState::Running
-            };
-            let beat = self.heartbeat(state);
-            endpoint.send(&beat)?;
-            self.next_beat = Instant::now() + self.opts.heartbeat;
-        }
+        let state = if self.outcome.all_done {
+            RoleState::Waiting
+        } else {
+            RoleState::Running
+        };
+        self.pulse.due(endpoint, state)?;
         if self.outcome.all_done && !self.finished_sent {
             endpoint.send(&self.status(StatusEvent::Finished))?;
             self.finished_sent = true;
@@ -235,7 +212,7 @@ impl<'a> LearnerState<'a> {
                     endpoint.send(&Message::Preferences(prefs))?;
                 }
                 self.outcome.applied += 1;
-                self.counters.episodes_done += 1;
+                self.pulse.counters.episodes_done += 1;
                 endpoint.send(&self.status(StatusEvent::EpisodeDone {
                     agent: h.agent,
                     episode: h.episode,
@@ -262,7 +239,7 @@ impl<'a> LearnerState<'a> {
 
     fn reject(&mut self) {
         self.outcome.rejected += 1;
-        self.counters.messages_rejected += 1;
+        self.pulse.counters.messages_rejected += 1;
     }
 
     /// One received message; `Stop` ends the loop (after a last heartbeat with the final
@@ -276,10 +253,7 @@ impl<'a> LearnerState<'a> {
             Incoming::History(h) => self.on_history(endpoint, &h)?,
             Incoming::Stop(stop) => {
                 tracing::info!(reason = ?stop.reason, "learner stopping");
-                let last = self.heartbeat(RoleState::Stopping);
-                if let Err(e) = endpoint.send(&last) {
-                    tracing::warn!(error = %e, "cannot send the last heartbeat");
-                }
+                self.pulse.last(endpoint);
                 return Ok(Next::Stop);
             }
             Incoming::Rejected(r) => {
@@ -296,7 +270,7 @@ impl<'a> LearnerState<'a> {
                 );
             }
             other => {
-                self.counters.messages_received += 1;
+                self.pulse.counters.messages_received += 1;
                 tracing::debug!(?other, "ignored message");
             }
         }

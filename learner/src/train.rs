@@ -68,6 +68,22 @@ pub struct TrainInputs {
 }
 
 impl TrainInputs {
+    /// The training inputs of an experiment config: its seed, environment, model and training
+    /// sections, named after the environment (`frozen-lake`, `tile-world`), so experiments that
+    /// share environment, model and training settings share one snapshot.
+    pub fn of(cfg: &pepper_shared::config::ExperimentConfig) -> Self {
+        Self {
+            name: match cfg.env.kind {
+                pepper_shared::env::EnvKind::FrozenLake => "frozen-lake".into(),
+                pepper_shared::env::EnvKind::TileWorld => "tile-world".into(),
+            },
+            seed: cfg.seed,
+            env: cfg.env.clone(),
+            model: cfg.model.clone(),
+            train: cfg.train.clone(),
+        }
+    }
+
     /// Validates every section.
     pub fn validate(&self) -> Result<(), TrainError> {
         self.env.validate().map_err(EnvError::from)?;
@@ -1325,6 +1341,15 @@ mod tests {
         }
     }
 
+    /// The L2 norm of a tensor's values (of a gradient, in these tests).
+    fn l2(t: Tensor<2>) -> f32 {
+        pepper_shared::model::loss::tensor_values(t)
+            .iter()
+            .map(|x| x * x)
+            .sum::<f32>()
+            .sqrt()
+    }
+
     fn tiny_train() -> TrainConfig {
         TrainConfig {
             batch: 8,
@@ -1594,13 +1619,7 @@ mod tests {
             .unwrap();
         let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
         let g = l.model.backward();
-        let norm = |w: &Param<Tensor<2>>| {
-            pepper_shared::model::loss::tensor_values(w.val().grad(&g).unwrap())
-                .iter()
-                .map(|x| x * x)
-                .sum::<f32>()
-                .sqrt()
-        };
+        let norm = |w: &Param<Tensor<2>>| l2(w.val().grad(&g).unwrap());
         let enc = m.enc_mlp.as_ref().unwrap();
         for (name, w) in [
             ("enc.l1", &enc.l1.weight),
@@ -1636,13 +1655,7 @@ mod tests {
             let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
             let total = scalar(l.model.clone());
             let g = l.model.backward();
-            let prior_grad = m.prior2.weight.val().grad(&g).map_or(0.0, |t| {
-                pepper_shared::model::loss::tensor_values(t)
-                    .iter()
-                    .map(|x| x * x)
-                    .sum::<f32>()
-                    .sqrt()
-            });
+            let prior_grad = m.prior2.weight.val().grad(&g).map_or(0.0, l2);
             (total, prior_grad)
         };
         let (off, off_grad) = run(None);

@@ -390,6 +390,23 @@ impl Pulse {
         self.seq
     }
 
+    /// This process's id, as the heartbeats carry it.
+    pub fn pid(&self) -> u32 {
+        self.pid
+    }
+
+    /// When the next heartbeat is due (a loop's receive waits until then at most).
+    pub fn next_due(&self) -> Instant {
+        self.next
+    }
+
+    /// The last heartbeat (state `Stopping`, the final counters), a failure only logged.
+    pub fn last(&mut self, endpoint: &mut dyn Endpoint) {
+        if let Err(e) = self.now(endpoint, RoleState::Stopping) {
+            tracing::warn!(error = %e, "cannot send the last heartbeat");
+        }
+    }
+
     /// Sends a heartbeat in `state` if one is due; returns whether it sent one.
     pub fn due(
         &mut self,

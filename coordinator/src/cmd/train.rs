@@ -3,8 +3,10 @@
 
 use clap::Args;
 
+use pepper_learner::train::TrainInputs;
+
 use super::ConfigSource;
-use crate::training::{TrainHooks, run_on, run_with, snapshot_path, train_inputs};
+use crate::training::{TrainHooks, run_on, run_with, snapshot_path};
 
 /// Arguments of `pepper train`.
 #[derive(Debug, Args)]
@@ -31,7 +33,7 @@ pub struct TrainArgs {
 /// quality report.
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let cfg = args.source.load()?;
-    let inputs = train_inputs(&cfg);
+    let inputs = TrainInputs::of(&cfg);
     let dev = pepper_actor::model::device(cfg.runtime.backend).map_err(anyhow::Error::msg)?;
     let backend = cfg.runtime.backend.name();
     match args.actors {

@@ -333,7 +333,7 @@ impl Collection {
 /// Opens a role's endpoint of a training run.
 fn open_role(dir: &Path, role: Role) -> anyhow::Result<(RoleStart, TrainInputs, TrainEndpoint)> {
     let start = RoleStart::begin(dir, role)?;
-    let inputs = crate::training::train_inputs(&start.cfg);
+    let inputs = TrainInputs::of(&start.cfg);
     let transport = Iceoryx2Transport::new(transport_settings(
         &start.manifest.run_id,
         &inputs,
@@ -477,9 +477,7 @@ fn train_learner<W: Endpoint>(
             if start.cancel.is_cancelled() {
                 bail!("interrupted");
             }
-            if let Err(e) = pulse.now(&mut endpoint, RoleState::Stopping) {
-                tracing::warn!(error = %e, "cannot send the last heartbeat");
-            }
+            pulse.last(&mut endpoint);
             return Ok(());
         }
     }

@@ -656,27 +656,12 @@ pub(crate) fn write_quality(
     write_atomic(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
-/// The training inputs of an experiment config. The model is named after the environment, so
-/// experiments that share environment, model and training settings share one snapshot.
-pub fn train_inputs(cfg: &ExperimentConfig) -> TrainInputs {
-    TrainInputs {
-        name: match cfg.env.kind {
-            EnvKind::FrozenLake => "frozen-lake".into(),
-            EnvKind::TileWorld => "tile-world".into(),
-        },
-        seed: cfg.seed,
-        env: cfg.env.clone(),
-        model: cfg.model.clone(),
-        train: cfg.train.clone(),
-    }
-}
-
 /// The snapshot a run uses: `runtime.snapshot` if set, else the one `pepper train` makes for this
 /// config (trained now if it does not exist yet).
 pub fn ensure_snapshot(cfg: &ExperimentConfig) -> anyhow::Result<PathBuf> {
     match &cfg.runtime.snapshot {
         Some(p) => Ok(p.clone()),
-        None => crate::training::train_or_reuse(&train_inputs(cfg), false),
+        None => crate::training::train_or_reuse(&TrainInputs::of(cfg), false),
     }
 }
 
