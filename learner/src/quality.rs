@@ -1020,6 +1020,7 @@ mod tests {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1176,6 +1177,7 @@ mod tests {
                 encoder: None,
                 standardise: recipe,
                 local_channels: recipe.then_some([16, 8]),
+                skips: false,
             },
             train: TrainConfig {
                 batch: 8,

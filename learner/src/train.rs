@@ -1329,6 +1329,7 @@ mod tests {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         }
     }
 

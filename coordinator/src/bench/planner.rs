@@ -234,6 +234,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         encoder: None,
         standardise: true,
         local_channels: Some([32, 16]),
+        skips: false,
     }
 }
 

@@ -382,6 +382,7 @@ mod tests {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -465,6 +466,7 @@ mod tests {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -482,6 +484,7 @@ mod tests {
             encoder,
             standardise: false,
             local_channels: None,
+            skips: false,
         }
     }
 
@@ -506,6 +509,29 @@ mod tests {
         compare(
             ModelConfig {
                 standardise: false,
+                ..cfg
+            },
+            [5, 3, 3],
+            5,
+            2,
+        );
+    }
+
+    #[test]
+    fn fast_equals_burn_with_skip_connections() {
+        // With the whole input transform, and on raw planes (the encoder skip then reads the
+        // observation itself).
+        let cfg = ModelConfig {
+            standardise: true,
+            local_channels: Some([6, 4]),
+            skips: true,
+            ..small_conv(Some(EncoderKind::Mlp))
+        };
+        compare(cfg.clone(), [5, 4, 4], 7, 3);
+        compare(
+            ModelConfig {
+                standardise: false,
+                local_channels: None,
                 ..cfg
             },
             [5, 3, 3],

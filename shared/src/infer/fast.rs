@@ -20,7 +20,7 @@
 use rand_chacha::ChaCha8Rng;
 
 use super::conv::{Conv, ConvT, Geom, Layout};
-use super::kernels::{Threads, fill_rows, gather_rows_add, matmul, sample_categorical};
+use super::kernels::{Threads, add_rows, fill_rows, gather_rows_add, matmul, sample_categorical};
 use super::simd::{
     elu, elu_rows, gather_add, gru_gates, layer_norm_rows, sigmoid, softmax_groups_inplace,
 };
@@ -52,9 +52,10 @@ impl Layer {
     }
 
     /// `dst = x @ W + b`: `x: [n, d_in]` (row stride `x_rs`) -> `dst: [n, d_out]` (row stride
-    /// `dst_rs`).
+    /// `dst_rs`); with `add`, `dst += x @ W + b` (a skip connection added to what `dst` holds).
+    #[allow(clippy::too_many_arguments)]
     #[inline]
-    fn forward(
+    fn apply(
         &self,
         t: Threads,
         n: usize,
@@ -62,11 +63,22 @@ impl Layer {
         x_rs: usize,
         dst: &mut [f32],
         dst_rs: usize,
+        add: bool,
     ) {
-        fill_rows(dst, dst_rs, n, &self.b);
+        if add {
+            add_rows(dst, dst_rs, n, &self.b);
+        } else {
+            fill_rows(dst, dst_rs, n, &self.b);
+        }
         matmul(
             t, n, self.d_out, self.d_in, dst, dst_rs, true, x, x_rs, &self.w, self.d_out,
         );
+    }
+
+    /// `dst = x @ W + b` ([`Layer::apply`] without `add`).
+    #[inline]
+    fn forward(&self, t: Threads, n: usize, x: &[f32], x_rs: usize, dst: &mut [f32], rs: usize) {
+        self.apply(t, n, x, x_rs, dst, rs, false);
     }
 }
 
@@ -74,12 +86,13 @@ impl Layer {
 #[derive(Debug, Clone)]
 enum Encoder {
     /// `x' = (o - shift) * scale` per plane (if `norm`), `f = max_cells ELU(c2(ELU(c1(x'))))`
-    /// (if `local`), `emb = ELU(ELU(cat(x', f) l1) l2)`.
+    /// (if `local`), `emb = ELU(ELU(cat(x', f) l1) l2) (+ cat(x', f) skip)`.
     Mlp {
         l1: Layer,
         l2: Layer,
         norm: Option<(Vec<f32>, Vec<f32>)>,
         local: Option<Box<[Conv; 2]>>,
+        skip: Option<Layer>,
     },
     /// Three convolutions (ELU), HWC flatten, `out` (ELU; rows permuted to HWC order).
     Conv { convs: Box<[Conv; 3]>, out: Layer },
@@ -88,8 +101,13 @@ enum Encoder {
 /// The packed observation decoder after its first layer (which is fused into the heads).
 #[derive(Debug, Clone)]
 enum Decoder {
-    /// `logits = ELU(ELU(x1) l2) l3`.
-    Mlp { l2: Layer, l3: Layer },
+    /// `logits = ELU(ELU(x1) l2) l3 (+ cat(h, s) skip)`; `skip: [Hd + S, O]`, its `h` rows
+    /// first.
+    Mlp {
+        l2: Layer,
+        l3: Layer,
+        skip: Option<Layer>,
+    },
     /// `x1` (no activation; columns permuted to HWC) -> two transposed convolutions (ELU) -> the
     /// last one (CHW logits).
     Conv { deconvs: Box<[ConvT; 3]> },
@@ -141,7 +159,11 @@ pub struct FastModel {
     /// `[E, Hh]`: the embedding rows of `post1`.
     post1_e: Vec<f32>,
     prior2: Layer,
+    /// `[Hd, S]` skip from `h` to the prior logits (`model.skips`).
+    prior_skip: Option<Layer>,
     post2: Layer,
+    /// `[E, S]` skip from the embedding to the posterior logits (`model.skips`).
+    post_skip: Option<Layer>,
     reward2: Layer,
     encoder: Encoder,
     decoder: Decoder,
@@ -342,6 +364,7 @@ fn pack_encoder(
             l2,
             norm,
             local,
+            skip,
         } => {
             if let Some((shift, scale)) = norm
                 && (shift.len() != oc || scale.len() != oc)
@@ -362,11 +385,15 @@ fn pack_encoder(
             let feats = local.as_ref().map_or(0, |lc| lc[1].g.c_out);
             l1.check("enc_mlp.l1", o + feats, hid)?;
             l2.check("enc_mlp.l2", hid, e)?;
+            if let Some(sk) = skip {
+                sk.check("enc_mlp.skip", o + feats, e)?;
+            }
             Ok(Encoder::Mlp {
                 l1: Layer::from(l1),
                 l2: Layer::from(l2),
                 norm: norm.clone(),
                 local,
+                skip: skip.as_ref().map(Layer::from),
             })
         }
         EncoderWeights::Conv { convs, out } => {
@@ -403,10 +430,13 @@ fn pack_decoder<'w>(
     let (hd, o) = (dims.deter, dims.obs_len);
     let s = dims.latent_vars * dims.latent_classes;
     match &w.decoder {
-        DecoderWeights::Mlp { l1, l2, out } => {
+        DecoderWeights::Mlp { l1, l2, out, skip } => {
             l1.check("dec_mlp.l1", hd + s, hid)?;
             l2.check("dec_mlp.l2", hid, hid)?;
             out.check("dec_mlp.out", hid, o)?;
+            if let Some(sk) = skip {
+                sk.check("dec_mlp.skip", hd + s, o)?;
+            }
             let perm: Vec<usize> = (0..hid).collect();
             Ok((
                 l1,
@@ -414,6 +444,7 @@ fn pack_decoder<'w>(
                 Decoder::Mlp {
                     l2: Layer::from(l2),
                     l3: Layer::from(out),
+                    skip: skip.as_ref().map(Layer::from),
                 },
             ))
         }
@@ -539,6 +570,12 @@ impl FastModel {
         };
         let (pre_w, pre_b, ens1_h) = pack_pre_step(w, &dims, hid, ens_hid);
         let (heads_w, heads_b, heads_s) = pack_heads(w, &dims, heads, dec1, &dec_perm);
+        if let Some(ps) = &w.post_skip {
+            ps.check("post_skip", e, dims.stoch())?;
+        }
+        if let Some(ps) = &w.prior_skip {
+            ps.check("prior_skip", hd, dims.stoch())?;
+        }
 
         Ok(Self {
             dims,
@@ -558,7 +595,9 @@ impl FastModel {
             heads_s,
             post1_e: w.post1.rows(hd, hd + e).to_vec(),
             prior2: Layer::from(&w.prior2),
+            prior_skip: w.prior_skip.as_ref().map(Layer::from),
             post2: Layer::from(&w.post2),
+            post_skip: w.post_skip.as_ref().map(Layer::from),
             reward2: Layer::from(&w.reward2),
             encoder,
             decoder,
@@ -631,11 +670,17 @@ impl FastModel {
             (n, self.heads.width, hd), // heads
             (n, d.stoch(), hid),       // prior logits
         ];
+        if self.prior_skip.is_some() {
+            v.push((n, d.stoch(), hd));
+        }
         if needs.observation || needs.posterior {
             match &self.decoder {
-                Decoder::Mlp { .. } => {
+                Decoder::Mlp { skip, .. } => {
                     v.push((n, hid, hid));
                     v.push((n, d.obs_len, hid));
+                    if skip.is_some() {
+                        v.push((n, d.obs_len, hd)); // skip, h rows (latent rows: gathers)
+                    }
                 }
                 Decoder::Conv { deconvs } => {
                     for ct in deconvs.iter() {
@@ -650,13 +695,18 @@ impl FastModel {
         }
         if needs.posterior {
             match &self.encoder {
-                Encoder::Mlp { l1, local, .. } => {
+                Encoder::Mlp {
+                    l1, local, skip, ..
+                } => {
                     for cv in local.iter().flat_map(|lc| lc.iter()) {
                         let g = cv.g;
                         v.push((n * g.h_out * g.w_out, g.c_out, g.kh * g.kw * g.c_in));
                     }
                     v.push((n, hid, l1.d_in));
                     v.push((n, d.embed, hid));
+                    if skip.is_some() {
+                        v.push((n, d.embed, l1.d_in));
+                    }
                 }
                 Encoder::Conv { convs, out } => {
                     for cv in convs.iter() {
@@ -668,6 +718,9 @@ impl FastModel {
             }
             v.push((n, hid, d.embed)); // post1, embedding rows
             v.push((n, d.stoch(), hid)); // posterior logits
+            if self.post_skip.is_some() {
+                v.push((n, d.stoch(), d.embed));
+            }
         }
         for _ in 0..d.ensemble {
             v.push((n, he, he));
@@ -819,7 +872,8 @@ impl FastModel {
     }
 
     /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, width]`; then the prior:
-    /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b)`, `[n, V*K]`.
+    /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b (+ h @ prior_skip + b_skip))`,
+    /// `[n, V*K]`.
     fn heads_and_prior(&self, f: &mut FastScratch, n: usize, h: &[f32], prior: &mut [f32]) {
         let (hid, hd) = (self.hid, self.dims.deter);
         let wh = self.heads.width;
@@ -840,6 +894,9 @@ impl FastModel {
         elu_rows(&mut f.heads, wh, n, hid);
         self.prior2
             .forward(self.threads, n, &f.heads, wh, prior, self.dims.stoch());
+        if let Some(ps) = &self.prior_skip {
+            ps.apply(self.threads, n, h, hd, prior, self.dims.stoch(), true);
+        }
         softmax_groups_inplace(
             &mut prior[..n * self.dims.stoch()],
             self.dims.latent_classes,
@@ -847,15 +904,32 @@ impl FastModel {
     }
 
     /// Decoder after its first layer (`heads[:, dec..]`, activated for the MLP decoder) ->
-    /// Bernoulli means `obs: [n, O]` (CHW).
-    fn decode(&self, f: &mut FastScratch, n: usize, obs: &mut [f32]) {
+    /// Bernoulli means `obs: [n, O]` (CHW). `hs: [n, Hd]` and `s: [n*V]` are the decoder's
+    /// input `cat(h, s)`, read by the skip connection only.
+    fn decode(&self, f: &mut FastScratch, n: usize, hs: &[f32], s: &[u16], obs: &mut [f32]) {
         let (t, hid, o) = (self.threads, self.hid, self.dims.obs_len);
         let (wh, h) = (self.heads.width, self.heads);
         match &self.decoder {
-            Decoder::Mlp { l2, l3 } => {
+            Decoder::Mlp { l2, l3, skip } => {
                 l2.forward(t, n, &f.heads[h.dec..], wh, &mut f.tmp, hid);
                 elu(&mut f.tmp[..n * hid]);
                 l3.forward(t, n, &f.tmp, hid, obs, o);
+                if let Some(sk) = skip {
+                    // logits += b + h W_h + sum_v W_s[v*K + s_v].
+                    let (hd, d) = (self.dims.deter, &self.dims);
+                    add_rows(obs, o, n, &sk.b);
+                    matmul(t, n, o, hd, obs, o, true, hs, hd, &sk.w[..hd * o], o);
+                    gather_add(
+                        obs,
+                        o,
+                        &s[..n * d.latent_vars],
+                        d.latent_vars,
+                        d.latent_classes,
+                        &sk.w[hd * o..],
+                        o,
+                        o,
+                    );
+                }
             }
             Decoder::Conv { deconvs } => {
                 let [d1, d2, d3] = &**deconvs;
@@ -885,6 +959,7 @@ impl FastModel {
                 l2,
                 norm: None,
                 local: None,
+                ..
             } => {
                 l1.forward(t, n, obs, d.obs_len, &mut f.tmp, hid);
                 elu(&mut f.tmp[..n * hid]);
@@ -895,6 +970,7 @@ impl FastModel {
                 l2,
                 norm,
                 local,
+                ..
             } => {
                 let (o, w) = (d.obs_len, l1.d_in);
                 let x = &mut f.norm_obs[..n * o];
@@ -948,6 +1024,22 @@ impl FastModel {
             }
         }
         elu(&mut f.emb[..n * d.embed]);
+        if let Encoder::Mlp {
+            l1,
+            norm,
+            local,
+            skip: Some(sk),
+            ..
+        } = &self.encoder
+        {
+            // emb += cat(x', f) skip + b, over the dense encoder's input.
+            let (x, rs) = if norm.is_none() && local.is_none() {
+                (obs, d.obs_len)
+            } else {
+                (&f.enc_in[..], l1.d_in)
+            };
+            sk.apply(t, n, x, rs, &mut f.emb, d.embed, true);
+        }
         let wh = self.heads.width;
         let heads = &mut f.heads[self.heads.post..];
         matmul(
@@ -965,6 +1057,9 @@ impl FastModel {
         );
         elu_rows(heads, wh, n, hid);
         self.post2.forward(t, n, heads, wh, post, d.stoch());
+        if let Some(ps) = &self.post_skip {
+            ps.apply(t, n, &f.emb, d.embed, post, d.stoch(), true);
+        }
         softmax_groups_inplace(&mut post[..n * d.stoch()], d.latent_classes);
     }
 }
@@ -1104,7 +1199,7 @@ impl Imagination for FastModel {
             softmax_groups_inplace(&mut out.reward_probs[..n * d.reward_cats], d.reward_cats);
         }
         if decode {
-            self.decode(f, n, &mut out.obs_probs);
+            self.decode(f, n, &r.h, &r.s, &mut out.obs_probs);
         }
         // Posterior from re-encoding the decoder mean.
         if needs.posterior {

@@ -145,6 +145,8 @@ pub enum EncoderWeights {
         norm: Option<(Vec<f32>, Vec<f32>)>,
         /// The local front-end's two convolutions, if any.
         local: Option<Box<[ConvWeights; 2]>>,
+        /// `skip [O + c2, E]` (no activation) added to the embedding (`model.skips`), if any.
+        skip: Option<DenseWeights>,
     },
     /// Three `Conv2d` ELU over the `[3, R, R]` image, flatten (CHW order), `out [64 (R/8)^2, E]`
     /// ELU.
@@ -159,7 +161,8 @@ pub enum EncoderWeights {
 /// The observation decoder's weights.
 #[derive(Debug, Clone, PartialEq)]
 pub enum DecoderWeights {
-    /// `l1 [Hd+S, Hh]` ELU, `l2 [Hh, Hh]` ELU, `out [Hh, O]` (Bernoulli logits).
+    /// `l1 [Hd+S, Hh]` ELU, `l2 [Hh, Hh]` ELU, `out [Hh, O]` (Bernoulli logits), plus
+    /// `skip [Hd+S, O]` over `cat(h, s_flat)` if any (`model.skips`).
     Mlp {
         /// First layer over `cat(h, s_flat)`.
         l1: DenseWeights,
@@ -167,6 +170,8 @@ pub enum DecoderWeights {
         l2: DenseWeights,
         /// Output layer.
         out: DenseWeights,
+        /// Linear skip over `cat(h, s_flat)` added to the logits, if any.
+        skip: Option<DenseWeights>,
     },
     /// `lin [Hd+S, 64 (R/8)^2]` (no activation) reshaped to `[64, R/8, R/8]`, two
     /// `ConvTranspose2d` ELU and a last one giving `[3, R, R]` logits.
@@ -206,10 +211,14 @@ pub struct RssmWeights {
     pub prior1: DenseWeights,
     /// Prior logits.
     pub prior2: DenseWeights,
+    /// `[Hd, S]` linear skip from `h` added to the prior logits, if any.
+    pub prior_skip: Option<DenseWeights>,
     /// Posterior layer 1 over `cat(h, embed)`, ELU.
     pub post1: DenseWeights,
     /// Posterior logits.
     pub post2: DenseWeights,
+    /// `[E, S]` linear skip from the embedding added to the posterior logits, if any.
+    pub post_skip: Option<DenseWeights>,
     /// Reward layer 1 over `cat(h, s_flat)`, ELU.
     pub reward1: DenseWeights,
     /// Reward logits.
@@ -242,6 +251,7 @@ impl RssmWeights {
             l2: d(hidden, e, true),
             norm: None,
             local: None,
+            skip: None,
         };
         let img_in = d(s + a, hidden, true);
         let gru = d(hidden + hd, 3 * hd, false);
@@ -253,6 +263,7 @@ impl RssmWeights {
             l1: d(hd + s, hidden, true),
             l2: d(hidden, hidden, true),
             out: d(hidden, o, true),
+            skip: None,
         };
         let reward1 = d(hd + s, hidden, true);
         let reward2 = d(hidden, dims.reward_cats, true);
@@ -278,8 +289,10 @@ impl RssmWeights {
             gru_norm_eps: 1e-5,
             prior1,
             prior2,
+            prior_skip: None,
             post1,
             post2,
+            post_skip: None,
             reward1,
             reward2,
             ensemble,
@@ -317,6 +330,11 @@ impl RssmWeights {
                     ])),
                     None => None,
                 },
+                skip: enc
+                    .skip
+                    .as_ref()
+                    .map(|l| read_linear("enc_mlp.skip", l))
+                    .transpose()?,
             },
             (None, Some(enc)) => EncoderWeights::Conv {
                 convs: Box::new([
@@ -337,6 +355,11 @@ impl RssmWeights {
                 l1: read_linear("dec_mlp.l1", &dec.l1)?,
                 l2: read_linear("dec_mlp.l2", &dec.l2)?,
                 out: read_linear("dec_mlp.out", &dec.out)?,
+                skip: dec
+                    .skip
+                    .as_ref()
+                    .map(|l| read_linear("dec_mlp.skip", l))
+                    .transpose()?,
             },
             (None, Some(dec)) => DecoderWeights::Conv {
                 lin: read_linear("dec_conv.lin", &dec.lin)?,
@@ -379,8 +402,18 @@ impl RssmWeights {
             gru_norm_eps: GRU_NORM_EPS as f32,
             prior1: read_linear("prior1", &m.prior1)?,
             prior2: read_linear("prior2", &m.prior2)?,
+            prior_skip: m
+                .prior_skip
+                .as_ref()
+                .map(|l| read_linear("prior_skip", l))
+                .transpose()?,
             post1: read_linear("post1", &m.post1)?,
             post2: read_linear("post2", &m.post2)?,
+            post_skip: m
+                .post_skip
+                .as_ref()
+                .map(|l| read_linear("post_skip", l))
+                .transpose()?,
             reward1: read_linear("reward1", &m.reward1)?,
             reward2: read_linear("reward2", &m.reward2)?,
             ensemble,

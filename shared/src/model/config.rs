@@ -47,6 +47,16 @@ pub struct ModelConfig {
     /// dense encoder. Absent: no front-end (left out of the serialised form).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_channels: Option<[usize; 2]>,
+    /// MLP encoder and decoder only: linear skip connections beside the hidden layers, so a
+    /// plane cell reaches the posterior logits and a latent class reaches the decoded planes
+    /// through linear maps: `embed = elu(l2(elu(l1(x)))) + skip(x)`, `post = post2(elu(post1(
+    /// cat(h, e)))) + post_skip(e)`, `prior = prior2(elu(prior1(h))) + prior_skip(h)`,
+    /// `logits = out(elu(l2(elu(l1(f))))) + skip(f)`. Without them
+    /// every path from the map to the latent and back runs through `hidden`-wide ELU layers
+    /// narrower than the map (an 8x8 lake has 64 cells x 4 tile planes). Left out of the
+    /// serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub skips: bool,
 }
 
 impl Default for ModelConfig {
@@ -62,6 +72,7 @@ impl Default for ModelConfig {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         }
     }
 }
@@ -125,6 +136,13 @@ impl ModelConfig {
                 "model.standardise",
                 true,
                 "false with the conv encoder (it standardises the MLP encoder's input)",
+            ));
+        }
+        if self.skips {
+            return Err(ConfigError::new(
+                "model.skips",
+                true,
+                "false with the conv encoder (it skips over the MLP encoder's and decoder's layers)",
             ));
         }
         if let Some([c1, c2]) = self.local_channels {
@@ -427,6 +445,23 @@ mod tests {
         let t: TrainConfig = toml::from_str("steps = 3\n[eval]\nepisodes = 2\n").unwrap();
         assert_eq!((t.steps, t.eval.episodes), (3, 2));
         assert!(toml::from_str::<TrainConfig>("[eval]\nepisode = 2\n").is_err());
+    }
+
+    #[test]
+    fn skips_belong_to_the_mlp_encoder_and_leave_the_serialised_form_when_off() {
+        let on = ModelConfig {
+            skips: true,
+            ..ModelConfig::default()
+        };
+        on.validate_for(super::super::EncoderKind::Mlp).unwrap();
+        let e = on
+            .validate_for(super::super::EncoderKind::Conv)
+            .unwrap_err();
+        assert_eq!(e.field, "model.skips");
+        let text = toml::to_string(&ModelConfig::default()).unwrap();
+        assert!(!text.contains("skips"), "{text}");
+        let back: ModelConfig = toml::from_str(&toml::to_string(&on).unwrap()).unwrap();
+        assert!(back.skips);
     }
 
     #[test]

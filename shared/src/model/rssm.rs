@@ -255,6 +255,8 @@ pub struct MlpEncoder {
     pub norm: Option<InputNorm>,
     /// Local front-end (`model.local_channels`).
     pub local: Option<LocalFeatures>,
+    /// Linear(O + c2, E), no activation, added to the embedding (`model.skips`).
+    pub skip: Option<Linear>,
 }
 
 impl MlpEncoder {
@@ -276,10 +278,14 @@ impl MlpEncoder {
         }
     }
 
-    /// x: [B, O] -> [B, E].
+    /// x: [B, O] -> [B, E]: `elu(l2(elu(l1(x')))) (+ skip(x'))`, `x'` the dense input.
     pub fn forward(&self, x: Tensor<2>, obs_shape: [usize; 3]) -> Tensor<2> {
         let x = self.input(x, obs_shape);
-        elu(self.l2.forward(elu(self.l1.forward(x), 1.0)), 1.0)
+        let e = elu(self.l2.forward(elu(self.l1.forward(x.clone()), 1.0)), 1.0);
+        match &self.skip {
+            Some(skip) => e + skip.forward(x),
+            None => e,
+        }
     }
 }
 
@@ -310,7 +316,7 @@ impl ConvEncoder {
     }
 }
 
-/// MLP observation decoder giving Bernoulli logits: `out(elu(l2(elu(l1(feat)))))`.
+/// MLP observation decoder giving Bernoulli logits: `out(elu(l2(elu(l1(feat))))) (+ skip(feat))`.
 #[derive(Module, Debug)]
 pub struct MlpDecoder {
     /// Linear(Hd + S, Hh).
@@ -319,14 +325,20 @@ pub struct MlpDecoder {
     pub l2: Linear,
     /// Linear(Hh, O), no activation (logits).
     pub out: Linear,
+    /// Linear(Hd + S, O), no activation, added to the logits (`model.skips`).
+    pub skip: Option<Linear>,
 }
 
 impl MlpDecoder {
     /// feat: [B, Hd+S] -> logits [B, O].
     pub fn forward(&self, feat: Tensor<2>) -> Tensor<2> {
-        let x = elu(self.l1.forward(feat), 1.0);
+        let x = elu(self.l1.forward(feat.clone()), 1.0);
         let x = elu(self.l2.forward(x), 1.0);
-        self.out.forward(x)
+        let y = self.out.forward(x);
+        match &self.skip {
+            Some(skip) => y + skip.forward(feat),
+            None => y,
+        }
     }
 }
 
@@ -428,10 +440,14 @@ pub struct Rssm {
     pub prior1: Linear,
     /// Linear(Hh, S): prior logits, reshaped to [B, V, K].
     pub prior2: Linear,
+    /// Linear(Hd, S), no activation, added to the prior logits (`model.skips`).
+    pub prior_skip: Option<Linear>,
     /// Linear(Hd + E, Hh) ELU over cat(h, embed).
     pub post1: Linear,
     /// Linear(Hh, S): posterior logits, reshaped to [B, V, K].
     pub post2: Linear,
+    /// Linear(E, S), no activation, added to the posterior logits (`model.skips`).
+    pub post_skip: Option<Linear>,
     /// MLP decoder (FrozenLake): Bernoulli logits of every plane cell.
     pub dec_mlp: Option<MlpDecoder>,
     /// Conv decoder (TileWorld): Bernoulli logits of every pixel channel.
@@ -510,12 +526,16 @@ impl Rssm {
                             .init(dev),
                         c2: Conv2dConfig::new([c1, c2], [1, 1]).init(dev),
                     }),
+                    skip: cfg
+                        .skips
+                        .then(|| linear(o + cfg.local_channels.map_or(0, |c| c[1]), e, dev)),
                 }),
                 None,
                 Some(MlpDecoder {
                     l1: linear(hd + s, hh, dev),
                     l2: linear(hh, hh, dev),
                     out: linear(hh, o, dev),
+                    skip: cfg.skips.then(|| linear(hd + s, o, dev)),
                 }),
                 None,
             ),
@@ -557,8 +577,11 @@ impl Rssm {
             },
             prior1: linear(hd, hh, dev),
             prior2: linear(hh, s, dev),
+            prior_skip: (cfg.skips && input.encoder == EncoderKind::Mlp)
+                .then(|| linear(hd, s, dev)),
             post1: linear(hd + e, hh, dev),
             post2: linear(hh, s, dev),
+            post_skip: (cfg.skips && input.encoder == EncoderKind::Mlp).then(|| linear(e, s, dev)),
             dec_mlp,
             dec_conv,
             reward1: linear(hd + s, hh, dev),
@@ -625,16 +648,28 @@ impl Rssm {
         self.gru.forward(self.img_input(s_flat, a), h)
     }
 
-    /// h: [B, Hd] -> prior logits [B, V, K] of p(s | h).
+    /// h: [B, Hd] -> prior logits [B, V, K] of p(s | h): `prior2(elu(prior1(h))) (+
+    /// prior_skip(h))`.
     pub fn prior_logits(&self, h: Tensor<2>) -> Tensor<3> {
-        let x = elu(self.prior1.forward(h), 1.0);
-        self.to_vk(self.prior2.forward(x))
+        let x = elu(self.prior1.forward(h.clone()), 1.0);
+        let y = self.prior2.forward(x);
+        let y = match &self.prior_skip {
+            Some(skip) => y + skip.forward(h),
+            None => y,
+        };
+        self.to_vk(y)
     }
 
-    /// h: [B, Hd], e: [B, E] -> posterior logits [B, V, K] of q(s | h, o) over cat(h, e).
+    /// h: [B, Hd], e: [B, E] -> posterior logits [B, V, K] of q(s | h, o) over cat(h, e):
+    /// `post2(elu(post1(cat(h, e)))) (+ post_skip(e))`.
     pub fn post_logits(&self, h: Tensor<2>, e: Tensor<2>) -> Tensor<3> {
-        let x = elu(self.post1.forward(Tensor::cat(vec![h, e], 1)), 1.0);
-        self.to_vk(self.post2.forward(x))
+        let x = elu(self.post1.forward(Tensor::cat(vec![h, e.clone()], 1)), 1.0);
+        let y = self.post2.forward(x);
+        let y = match &self.post_skip {
+            Some(skip) => y + skip.forward(e),
+            None => y,
+        };
+        self.to_vk(y)
     }
 
     /// h: [B, Hd], s_flat: [B, S] -> cat(h, s): [B, Hd+S].
@@ -825,9 +860,16 @@ impl Rssm {
             let [b, c, hh, w] = x.dims();
             x.reshape([b, c * hh * w])
         } else if let Some(dec) = &self.dec_mlp {
-            let x = elu(linear_sparse(&dec.l1, Some(h), Some(s), stoch, None), 1.0);
+            let x = elu(
+                linear_sparse(&dec.l1, Some(h.clone()), Some(s), stoch, None),
+                1.0,
+            );
             let x = elu(dec.l2.forward(x), 1.0);
-            dec.out.forward(x)
+            let y = dec.out.forward(x);
+            match &dec.skip {
+                Some(skip) => y + linear_sparse(skip, Some(h), Some(s), stoch, None),
+                None => y,
+            }
         } else {
             unreachable!("a model is built with exactly one decoder")
         }
@@ -923,6 +965,7 @@ mod tests {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         }
     }
 
@@ -1109,8 +1152,16 @@ mod tests {
 
     #[test]
     fn the_sparse_path_equals_the_dense_one_in_values_and_gradients() {
+        sparse_equals_dense(&tiny_cfg());
+        sparse_equals_dense(&ModelConfig {
+            skips: true,
+            ..tiny_cfg()
+        });
+    }
+
+    fn sparse_equals_dense(cfg: &ModelConfig) {
         let dev = Device::flex().autodiff();
-        let m = Rssm::with_seed(&tiny_cfg(), mlp_dims(), &dev, 5).unwrap();
+        let m = Rssm::with_seed(cfg, mlp_dims(), &dev, 5).unwrap();
         let (n, v, k) = (3, 3, 4);
         let classes: Vec<u16> = vec![0, 3, 1, 2, 2, 0, 3, 1, 1];
         let raw: Vec<f32> = (0..n * v * k)

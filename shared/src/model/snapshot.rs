@@ -111,7 +111,7 @@ pub struct SnapshotHeader {
 pub struct Snapshot;
 
 /// The canonical text hashed into a snapshot: every field of the model configuration and the
-/// input sizes, in a fixed order. The input transform (`standardise`, `local_channels`) is
+/// input sizes, in a fixed order. The input transform (`standardise`, `local_channels`) and the `skips` are
 /// appended only when set, so the hashes of models without it are unchanged.
 pub fn canonical_config(cfg: &ModelConfig, dims: &InputDims) -> String {
     let enc = match dims.encoder {
@@ -124,6 +124,9 @@ pub fn canonical_config(cfg: &ModelConfig, dims: &InputDims) -> String {
     }
     if let Some([c1, c2]) = cfg.local_channels {
         extra.push_str(&format!(";local={c1}x{c2}"));
+    }
+    if cfg.skips {
+        extra.push_str(";skips=1");
     }
     let base = format!(
         "pepper-rssm/1;latent_vars={};latent_classes={};deter={};hidden={};embed={};ensemble={};\
@@ -308,6 +311,7 @@ mod tests {
             encoder: None,
             standardise: false,
             local_channels: None,
+            skips: false,
         }
     }
 
