@@ -105,6 +105,18 @@ pub fn matmul(
     }
 }
 
+/// Fewest rows `m` from which [`matmul`] computes every row of an `[m, k] x [k, n]` product bit
+/// for bit as it would in a product of more rows (so splitting the rows into blocks of at
+/// least this many changes no value).
+///
+/// `gemm` 0.19 accumulates each output element over `k` in blocks whose size depends on `k`
+/// (and the caches) only, whatever `m`, with two exceptions: one row goes through its
+/// matrix-vector path, and a product of at most 64 rows and 64 columns blocks `k` by 512 while
+/// larger ones may not, which changes the order of the sums when `k > 512`.
+pub fn min_row_block(n: usize, k: usize) -> usize {
+    if n <= 64 && k > 512 { 65 } else { 2 }
+}
+
 /// Sets every row of `dst: [m, b.len()]` (row stride `dst_rs`) to `b`.
 #[inline]
 pub fn fill_rows(dst: &mut [f32], dst_rs: usize, m: usize, b: &[f32]) {

@@ -208,6 +208,21 @@ impl ImaginedStep {
     }
 }
 
+/// How an [`Imagination`] lets a batch of `N` rollouts be stepped as separate blocks.
+///
+/// A step of rollouts `i0..i1` on their own, with the random stream positioned at the word
+/// where rollout `i0`'s draws of the whole batch's step begin, gives those rollouts' outputs bit
+/// for bit as the step of the whole batch, and leaves the stream where rollout `i1`'s draws
+/// would begin, provided the block has at least `min_block` rollouts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Separable {
+    /// 32-bit words of the random stream one rollout's step draws: the same for every rollout
+    /// and step, rollout `i`'s draws being words `i*w..(i+1)*w` of the step's.
+    pub words_per_rollout: usize,
+    /// Fewest rollouts in a block for which the outputs do not depend on the block's size.
+    pub min_block: usize,
+}
+
 /// Batched imagination over a frozen world model.
 ///
 /// Shapes use the names of the module documentation. Implementations are deterministic: the
@@ -246,6 +261,13 @@ pub trait Imagination: Send + Sync {
         rng: &mut ChaCha8Rng,
         out: &mut ImaginedStep,
     );
+
+    /// Whether a batch of rollouts may be split into blocks that are stepped apart (on other
+    /// threads) with results bit-identical to stepping the whole batch, and how: see
+    /// [`Separable`]. `None` (the default): never split.
+    fn separable(&self) -> Option<Separable> {
+        None
+    }
 
     /// Whether `p(o | h, s)` puts all its mass on one observation, so that the ambiguity
     /// `H[p(o | h, s)]` of every imagined state is exactly 0 and `obs_probs` need not be

@@ -393,6 +393,14 @@ impl Imagination for TabularModel {
     fn observations_are_deterministic(&self) -> bool {
         true
     }
+
+    /// Each rollout steps on its own and draws nothing.
+    fn separable(&self) -> Option<super::Separable> {
+        Some(super::Separable {
+            words_per_rollout: 0,
+            min_block: 1,
+        })
+    }
 }
 
 #[cfg(test)]
