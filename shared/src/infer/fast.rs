@@ -20,7 +20,9 @@
 use rand_chacha::ChaCha8Rng;
 
 use super::conv::{Conv, ConvT, Geom, Layout};
-use super::kernels::{Threads, fill_rows, gather_rows_add, matmul, sample_categorical};
+use super::kernels::{
+    Threads, fill_rows, gather_rows_add, matmul, min_row_block, sample_categorical,
+};
 use super::simd::{
     elu, elu_rows, gather_add, gru_gates, layer_norm_rows, sigmoid, softmax_groups_inplace,
 };
@@ -1111,5 +1113,21 @@ impl Imagination for FastModel {
             self.posterior(f, n, &out.obs_probs[..n * d.obs_len], &mut out.post_probs);
         }
         r.scratch = scratch;
+    }
+
+    /// Rows of every step are computed row by row (element-wise kernels, gathers, per-row
+    /// softmax and layer norm) except in the products, which are row-stable from
+    /// [`min_row_block`] rows; a step draws one uniform (one word) per latent variable.
+    fn separable(&self) -> Option<super::Separable> {
+        let min_block = self
+            .step_matmul_shapes(1, Needs::default())
+            .iter()
+            .map(|&(rows, n, k)| min_row_block(n, k).div_ceil(rows.max(1)))
+            .max()
+            .unwrap_or(1);
+        Some(super::Separable {
+            words_per_rollout: self.dims.latent_vars,
+            min_block,
+        })
     }
 }
