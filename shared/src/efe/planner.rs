@@ -13,7 +13,7 @@ use super::{
     parameter_info_gain, reward_utility, state_info_gain, state_risk,
 };
 use crate::field_error::ConfigError;
-use crate::infer::{Belief, Dims, Imagination, ImaginedStep, Needs};
+use crate::infer::{Belief, Dims, Imagination, ImaginedStep, Needs, Separable};
 
 /// Largest accepted `planner.candidates`.
 pub const MAX_CANDIDATES: usize = 1 << 16;
@@ -161,10 +161,26 @@ pub struct Planner {
     pub objective: Objective,
     /// Term weights.
     pub weights: TermWeights,
+    /// Threads one decision may use (1: the calling thread only); see [`Planner::plan`].
+    pub threads: usize,
+}
+
+/// Threads for each actor's decisions when `actors` actors plan for `agents` agents on
+/// `cores` cores: the cores left over by the actors that have agents to plan for,
+/// `max(1, cores / min(actors, agents))`. One actor on two cores plans on both; two actors
+/// on two cores plan on one each.
+pub fn threads_per_actor(cores: usize, actors: usize, agents: usize) -> usize {
+    let busy = actors.min(agents).max(1);
+    (cores / busy).max(1)
+}
+
+/// The cores this process may run on (its affinity; 1 if unknown).
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 impl Planner {
-    /// A planner from a validated config.
+    /// A planner from a validated config (one thread; see [`Planner::with_threads`]).
     pub fn new(cfg: &PlannerConfig, objective: Objective) -> Result<Self, ConfigError> {
         cfg.validate()?;
         Ok(Self {
@@ -172,7 +188,35 @@ impl Planner {
             horizon: cfg.horizon,
             objective,
             weights: cfg.weights,
+            threads: 1,
         })
+    }
+
+    /// The same planner splitting its candidates over `threads` threads (at least 1). The
+    /// decisions do not change: see [`Planner::plan`].
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
+    }
+
+    /// The contiguous candidate blocks `[start, end)` one decision is split into: one per
+    /// thread, sizes differing by at most one (larger first), none below the model's
+    /// `min_block`; a single block when the model is not [`Separable`] or `threads` is 1.
+    pub fn blocks(&self, separable: Option<Separable>) -> Vec<(usize, usize)> {
+        let n = self.candidates.max(1);
+        let parts = match separable {
+            Some(sep) => self.threads.min(n / sep.min_block.max(1)).max(1),
+            None => 1,
+        };
+        let (base, extra) = (n / parts, n % parts);
+        let mut out = Vec::with_capacity(parts);
+        let mut start = 0;
+        for b in 0..parts {
+            let len = base + usize::from(b < extra);
+            out.push((start, start + len));
+            start += len;
+        }
+        out
     }
 
     /// The terms this planner computes: those its objective uses with a non-zero weight.
@@ -206,6 +250,14 @@ impl Planner {
     /// objective: [`PrefSample::Reward`] (`[C]`) for [`Objective::Reward`],
     /// [`PrefSample::State`] (`[V*K]`) for [`Objective::State`]; it is ignored for
     /// [`Objective::Efe`].
+    ///
+    /// With more than one thread and a [`Separable`] model, the candidates are split into
+    /// contiguous blocks ([`Planner::blocks`]), one per thread; each thread imagines its block
+    /// through all `H` steps with its own rollouts and scratch, and draws its latent samples from
+    /// a copy of `rng` moved to the word where its first candidate's draws of that step lie in
+    /// the one-thread order; afterwards `rng` is moved past all of the decision's draws. So the
+    /// decision (action, every score and term, and the state of `rng`) is bit-identical whatever
+    /// the thread count.
     pub fn plan(
         &self,
         model: &dyn Imagination,
@@ -226,8 +278,64 @@ impl Planner {
             ln_c,
             ln_d,
         };
-        let (g_sum, term_sum) = self.imagine(model, belief, &actions, &scoring, rng);
+        let blocks = self.blocks(model.separable());
+        let (g_sum, term_sum) = match (model.separable(), blocks.len()) {
+            (Some(sep), parts) if parts > 1 => {
+                self.imagine_split(model, belief, &actions, &scoring, rng, sep, &blocks)
+            }
+            _ => self.imagine(model, belief, &actions, &scoring, (0, n), rng, None),
+        };
         Ok(self.decide(&g_sum, &term_sum, &actions, horizon))
+    }
+
+    /// [`Planner::imagine`] of each block on its own thread (the first on the calling one),
+    /// each from a copy of `rng` positioned by the model's [`Separable::words_per_rollout`];
+    /// the blocks' sums in block order, and `rng` moved past every draw of the decision.
+    #[allow(clippy::too_many_arguments)]
+    fn imagine_split(
+        &self,
+        model: &dyn Imagination,
+        belief: &Belief,
+        actions: &[usize],
+        scoring: &Scoring<'_>,
+        rng: &mut ChaCha8Rng,
+        sep: Separable,
+        blocks: &[(usize, usize)],
+    ) -> (Vec<f32>, Vec<Terms>) {
+        let n = self.candidates.max(1);
+        let horizon = actions.len() / n;
+        let start = rng.get_word_pos();
+        let words = sep.words_per_rollout as u128;
+        let seek = Some((start, words));
+        let base: &ChaCha8Rng = rng;
+        let parts: Vec<(Vec<f32>, Vec<Terms>)> = std::thread::scope(|scope| {
+            let handles: Vec<_> = blocks[1..]
+                .iter()
+                .map(|&block| {
+                    let mut own = base.clone();
+                    scope.spawn(move || {
+                        self.imagine(model, belief, actions, scoring, block, &mut own, seek)
+                    })
+                })
+                .collect();
+            let mut own = base.clone();
+            let first = self.imagine(model, belief, actions, scoring, blocks[0], &mut own, seek);
+            std::iter::once(first)
+                .chain(
+                    handles
+                        .into_iter()
+                        .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))),
+                )
+                .collect()
+        });
+        rng.set_word_pos(start + (horizon * n) as u128 * words);
+        let mut g_sum = Vec::with_capacity(n);
+        let mut term_sum = Vec::with_capacity(n);
+        for (g, t) in parts {
+            g_sum.extend(g);
+            term_sum.extend(t);
+        }
+        (g_sum, term_sum)
     }
 
     /// Checks the model, the belief and the preference sample against each other, and returns
@@ -267,39 +375,59 @@ impl Planner {
         }
     }
 
-    /// Imagines all `N` candidates (`actions: [H*N]`, step-major) through the horizon as one
-    /// batch per step, and returns per candidate `sum_tau G` (`[N]`) and its raw terms summed
-    /// over the horizon (`[N]`).
+    /// Imagines the candidates `block = [i0, i1)` of `N` (`actions: [H*N]`, step-major) through
+    /// the horizon as one batch per step, and returns per candidate `sum_tau G` (`[i1 - i0]`)
+    /// and its raw terms summed over the horizon.
+    ///
+    /// `seek = Some((start, w))`: before step `tau`, `rng` is moved to word
+    /// `start + (tau*N + i0) * w` (where candidate `i0`'s draws of that step lie when all `N`
+    /// step as one batch from word `start`), and the step must leave it at
+    /// `start + (tau*N + i1) * w`; `None`: `rng` is drawn from as it is.
+    #[allow(clippy::too_many_arguments)]
     fn imagine(
         &self,
         model: &dyn Imagination,
         belief: &Belief,
         actions: &[usize],
         scoring: &Scoring<'_>,
+        (i0, i1): (usize, usize),
         rng: &mut ChaCha8Rng,
+        seek: Option<(u128, u128)>,
     ) -> (Vec<f32>, Vec<Terms>) {
         let dims = &scoring.dims;
         let n = self.candidates.max(1);
         let horizon = actions.len() / n;
+        let nb = i1 - i0;
         let want = scoring.terms;
-        let mut rollouts = model.begin(belief, n);
-        let mut out = ImaginedStep::new(dims, n);
+        let mut rollouts = model.begin(belief, nb);
+        let mut out = ImaginedStep::new(dims, nb);
         out.needs = Needs {
             posterior: want.state_ig,
             observation: want.ambiguity && !scoring.amb_is_zero,
             reward: want.reward,
         };
-        let mut g_sum = vec![0.0f32; n];
-        let mut term_sum = vec![Terms::default(); n];
+        let mut g_sum = vec![0.0f32; nb];
+        let mut term_sum = vec![Terms::default(); nb];
+        let word = |tau: usize, i: usize| seek.map(|(start, w)| start + (tau * n + i) as u128 * w);
         for tau in 0..horizon {
+            if let Some(at) = word(tau, i0) {
+                rng.set_word_pos(at);
+            }
             model.step(
                 &mut rollouts,
-                &actions[tau * n..(tau + 1) * n],
+                &actions[tau * n + i0..tau * n + i1],
                 rng,
                 &mut out,
             );
-            for i in 0..n {
-                let t = scoring.terms_of(&out, n, i);
+            if let Some(end) = word(tau, i1) {
+                assert_eq!(
+                    rng.get_word_pos(),
+                    end,
+                    "the model's step drew other than Separable::words_per_rollout per rollout"
+                );
+            }
+            for i in 0..nb {
+                let t = scoring.terms_of(&out, nb, i);
                 g_sum[i] += free_energy(self.objective, &self.weights, &t);
                 let acc = &mut term_sum[i];
                 acc.state_info_gain += t.state_info_gain;
@@ -764,6 +892,223 @@ mod tests {
                 got: 3
             })
         ));
+    }
+
+    /// A seeded FastModel of small sizes on `obs_shape` planes (MLP encoder; with the
+    /// standardisation and local front-end if `local`).
+    fn fast_model(obs_shape: [usize; 3], local: bool) -> crate::infer::fast::FastModel {
+        use crate::model::{EncoderKind, InputDims, ModelConfig, Rssm};
+        let cfg = ModelConfig {
+            latent_vars: 6,
+            latent_classes: 8,
+            deter: 24,
+            hidden: 20,
+            embed: 18,
+            ensemble: 3,
+            ensemble_hidden: 10,
+            encoder: None,
+            standardise: local,
+            local_channels: local.then_some([6, 4]),
+        };
+        let input = InputDims {
+            obs_shape,
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        };
+        let rssm = Rssm::with_seed(&cfg, input, &burn::tensor::Device::flex(), 7).unwrap();
+        let dims = Dims::of(&rssm.shape());
+        crate::infer::fast::FastModel::from_rssm(&rssm, &cfg, dims).unwrap()
+    }
+
+    /// A belief after three filtered random observations.
+    fn filtered_belief(model: &dyn Imagination) -> Belief {
+        use rand::Rng;
+        let d = model.dims();
+        let mut rng = stream(5, 0, 0, Purpose::Misc);
+        let mut belief = Belief::initial(&d);
+        for t in 0..3 {
+            let obs: Vec<f32> = (0..d.obs_len)
+                .map(|_| f32::from(rng.random_bool(0.3)))
+                .collect();
+            model.observe(&mut belief, (t > 0).then_some(t % 4), &obs, &mut rng);
+        }
+        belief
+    }
+
+    fn prefs_for(objective: Objective, d: &Dims) -> PrefSample {
+        match objective {
+            Objective::Efe => PrefSample::None,
+            Objective::Reward => PrefSample::reward_from_probs(&[0.1, 0.2, 0.6, 0.1]),
+            Objective::State => {
+                let p: Vec<f32> = (0..d.stoch())
+                    .map(|i| {
+                        if i % d.latent_classes == 2 {
+                            0.5
+                        } else {
+                            0.5 / 7.0
+                        }
+                    })
+                    .collect();
+                PrefSample::state_from_probs(&p)
+            }
+        }
+    }
+
+    /// Every candidate's summed G and terms, the decision and the stream position after it,
+    /// planned with `threads` threads.
+    fn plan_with(
+        p: &Planner,
+        model: &dyn Imagination,
+        belief: &Belief,
+        prefs: &PrefSample,
+        threads: usize,
+    ) -> (Vec<u32>, Vec<Terms>, Decision, u128) {
+        let p = p.clone().with_threads(threads);
+        let dims = model.dims();
+        let mut rng = stream(3, 1, 4, Purpose::Planner);
+        let (ln_c, ln_d) = p.check_inputs(&dims, belief, prefs).unwrap();
+        let n = p.candidates;
+        let actions = draw_actions(&mut rng, n, p.horizon, dims.num_actions);
+        let scoring = Scoring {
+            dims,
+            terms: p.terms(),
+            amb_is_zero: model.observations_are_deterministic(),
+            ln_c,
+            ln_d,
+        };
+        let blocks = p.blocks(model.separable());
+        let (g, t) = match model.separable() {
+            Some(sep) if blocks.len() > 1 => {
+                p.imagine_split(model, belief, &actions, &scoring, &mut rng, sep, &blocks)
+            }
+            _ => p.imagine(model, belief, &actions, &scoring, (0, n), &mut rng, None),
+        };
+        let after = rng.get_word_pos();
+        let mut again = stream(3, 1, 4, Purpose::Planner);
+        let decision = p.plan(model, belief, prefs, &mut again).unwrap();
+        assert_eq!(again.get_word_pos(), after, "plan draws what imagine draws");
+        (g.iter().map(|x| x.to_bits()).collect(), t, decision, after)
+    }
+
+    #[test]
+    fn decisions_are_bit_identical_whatever_the_thread_count() {
+        let models = [fast_model([5, 4, 4], false), fast_model([5, 5, 5], true)];
+        for (mi, model) in models.iter().enumerate() {
+            let belief = filtered_belief(model);
+            for objective in [Objective::Efe, Objective::Reward, Objective::State] {
+                let cfg = PlannerConfig {
+                    candidates: 37,
+                    horizon: 4,
+                    ..PlannerConfig::default()
+                };
+                let p = Planner::new(&cfg, objective).unwrap();
+                let prefs = prefs_for(objective, &model.dims());
+                let one = plan_with(&p, model, &belief, &prefs, 1);
+                assert_eq!(p.clone().with_threads(1).blocks(model.separable()).len(), 1);
+                for threads in [2, 3, 5] {
+                    assert_eq!(
+                        p.clone()
+                            .with_threads(threads)
+                            .blocks(model.separable())
+                            .len(),
+                        threads,
+                        "model {mi}: split in {threads}"
+                    );
+                    let many = plan_with(&p, model, &belief, &prefs, threads);
+                    assert_eq!(one.0, many.0, "model {mi} {objective:?} {threads}: G sums");
+                    let bits = |t: &[Terms]| -> Vec<[u32; 5]> {
+                        t.iter()
+                            .map(|x| {
+                                [
+                                    x.state_info_gain.to_bits(),
+                                    x.parameter_info_gain.to_bits(),
+                                    x.reward_utility.to_bits(),
+                                    x.ambiguity.to_bits(),
+                                    x.risk.to_bits(),
+                                ]
+                            })
+                            .collect()
+                    };
+                    assert_eq!(bits(&one.1), bits(&many.1), "model {mi} {objective:?}");
+                    assert_eq!(
+                        one.2, many.2,
+                        "model {mi} {objective:?} {threads}: decision"
+                    );
+                    assert_eq!(one.3, many.3, "stream position after the decision");
+                }
+                // The scores differ between candidates, so equality above is not trivial.
+                assert!(one.0.windows(2).any(|w| w[0] != w[1]));
+            }
+        }
+    }
+
+    #[test]
+    fn the_tabular_model_plans_the_same_on_several_threads() {
+        let model = TabularModel::from_map(&MAP).unwrap();
+        let prefs = PrefSample::reward_from_probs(&[0.25, 0.25, 0.4, 0.1]);
+        let p = planner(Objective::Reward, 64);
+        let belief = Belief {
+            h: vec![],
+            s: vec![model.start() as u16],
+        };
+        let one = plan_with(&p, &model, &belief, &prefs, 1);
+        let two = plan_with(&p, &model, &belief, &prefs, 2);
+        assert_eq!(one.0, two.0);
+        assert_eq!(one.2, two.2);
+        assert_eq!(one.3, two.3);
+    }
+
+    #[test]
+    fn blocks_are_even_contiguous_and_no_smaller_than_the_models_minimum() {
+        let p = planner(Objective::Efe, 10).with_threads(3);
+        let sep = |min_block| {
+            Some(Separable {
+                words_per_rollout: 1,
+                min_block,
+            })
+        };
+        assert_eq!(p.blocks(sep(1)), vec![(0, 4), (4, 7), (7, 10)]);
+        assert_eq!(p.blocks(sep(4)), vec![(0, 5), (5, 10)]);
+        assert_eq!(p.blocks(sep(6)), vec![(0, 10)]);
+        assert_eq!(p.blocks(None), vec![(0, 10)]);
+        assert_eq!(
+            planner(Objective::Efe, 2)
+                .with_threads(8)
+                .blocks(sep(1))
+                .len(),
+            2
+        );
+        // A product with at most 64 columns over more than 512 inputs (the encoder's first
+        // layer over 5 x 11 x 11 planes into 20 units) needs blocks of 65 rows.
+        let wide = fast_model([5, 11, 11], false);
+        assert_eq!(wide.separable().unwrap().min_block, 65);
+        assert_eq!(
+            planner(Objective::Efe, 130)
+                .with_threads(2)
+                .blocks(wide.separable()),
+            vec![(0, 65), (65, 130)]
+        );
+        assert_eq!(
+            planner(Objective::Efe, 129)
+                .with_threads(2)
+                .blocks(wide.separable())
+                .len(),
+            1
+        );
+        let small = fast_model([5, 4, 4], false).separable().unwrap();
+        assert_eq!((small.min_block, small.words_per_rollout), (2, 6));
+    }
+
+    #[test]
+    fn threads_per_actor_share_the_cores() {
+        assert_eq!(threads_per_actor(2, 1, 4), 2);
+        assert_eq!(threads_per_actor(2, 2, 4), 1);
+        assert_eq!(threads_per_actor(2, 2, 1), 2, "one actor has no agent");
+        assert_eq!(threads_per_actor(8, 3, 9), 2);
+        assert_eq!(threads_per_actor(1, 4, 4), 1);
+        assert_eq!(threads_per_actor(0, 0, 0), 1);
+        assert!(available_cores() >= 1);
     }
 
     #[test]
