@@ -78,6 +78,12 @@ impl AgentPlan {
             planner,
         })
     }
+
+    /// The same agent planning on `threads` threads (its decisions do not change).
+    pub fn with_planner_threads(mut self, threads: usize) -> Self {
+        self.planner = self.planner.with_threads(threads);
+        self
+    }
 }
 
 /// Runs episode `prefs.version` of agent `plan` and returns its history.

@@ -17,6 +17,7 @@ use pepper_shared::runtime::RoleStart;
 
 use crate::model::planning_model;
 use crate::role::{ActorOptions, ActorOutcome, run_actor};
+use pepper_shared::efe::planner::{available_cores, threads_per_actor};
 
 /// Arguments of an actor process.
 #[derive(Debug, Clone, clap::Args)]
@@ -71,6 +72,11 @@ pub fn run_process(args: &ActorArgs) -> anyhow::Result<ActorOutcome> {
             heartbeat: start.heartbeat,
             resend_after: resend_interval(start.heartbeat),
             restarts: args.restarts,
+            planner_threads: threads_per_actor(
+                available_cores(),
+                start.manifest.actors as usize,
+                start.cfg.agents().len(),
+            ),
         },
     )?;
     tracing::info!(

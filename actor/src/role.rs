@@ -59,6 +59,10 @@ pub struct ActorOptions {
     pub resend_after: Duration,
     /// Restarts of this actor so far (reported in counters).
     pub restarts: u32,
+    /// Threads of each decision ([`pepper_shared::efe::Planner::with_threads`]): the callers
+    /// give [`pepper_shared::efe::planner::threads_per_actor`] of the run, so an actor alone on
+    /// two cores splits its candidates over both. Decisions do not depend on it.
+    pub planner_threads: usize,
 }
 
 /// How the actor loop ended.
@@ -202,7 +206,8 @@ impl<'a> ActorState<'a> {
                 Some(slot) => slot,
                 // Resolved once per assignment, not per episode.
                 None => AgentSlot {
-                    plan: AgentPlan::new(self.cfg, spec)?,
+                    plan: AgentPlan::new(self.cfg, spec)?
+                        .with_planner_threads(self.opts.planner_threads),
                     prefs: self.early.remove(&id),
                     unacked: None,
                 },
@@ -418,6 +423,7 @@ mod tests {
             heartbeat: Duration::from_secs(60),
             resend_after,
             restarts: 0,
+            planner_threads: 1,
         }
     }
 

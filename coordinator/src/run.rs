@@ -235,6 +235,12 @@ pub fn run_in_process(
     let transport = InProcessTransport::new(TransportSettings::new(run_id, agents, actors))?;
     let heartbeat = Duration::from_millis(cfg.runtime.heartbeat_ms);
     let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
+    // The cores the actors leave free split each decision's candidates (same decisions).
+    let planner_threads = pepper_shared::efe::planner::threads_per_actor(
+        pepper_shared::efe::planner::available_cores(),
+        actors as usize,
+        cfg.agents().len(),
+    );
     let bar = episode_bar(total, done, quiet);
     let mut coordinator = transport.open(Role::Coordinator)?;
     let snapshot = &snapshot;
@@ -273,6 +279,7 @@ pub fn run_in_process(
                                 heartbeat,
                                 resend_after: Duration::from_secs(5),
                                 restarts: 0,
+                                planner_threads,
                             },
                         )
                     })?,
