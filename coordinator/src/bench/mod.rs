@@ -20,8 +20,15 @@
 //!   actors, in-process ([`run_in_process`]) and over iceoryx2 ([`run_processes`]), plus peak
 //!   memory (`VmHWM`) per child process and the run's `/dev/shm` usage; and a memory probe of a
 //!   paper-scale FrozenLake run over iceoryx2 (one short episode);
-//! - W5 ELBO updates/s at batch 16 x 50 on the paper-scale FrozenLake model.
+//! - W5 ELBO updates/s at batch 16 x 50 on the paper-scale FrozenLake model and at batch
+//!   16 x 16 on the quickstart model (`configs/quickstart.toml`), on 1 thread and, where the
+//!   process may use two cores, on 2 (`train.threads`).
+//!
+//! W1 and W5 also run the PyTorch eager peer ([`peer`]) when Python with torch is there, and
+//! report the Rust side over it (speed-ups: torch time over Rust time); W1 on two cores also
+//! times the planner with its candidates split over 2 threads and reports 1 thread over 2.
 
+pub mod peer;
 pub mod planner;
 pub mod transport;
 
@@ -148,11 +155,39 @@ pub struct MachineInfo {
     pub load_end: String,
 }
 
+/// Whether the PyTorch peer ran.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PeerStatus {
+    /// It ran with this interpreter and torch version.
+    Ran(peer::Peer),
+    /// It was skipped, for this reason.
+    Skipped(String),
+    /// No workload of this run has a peer.
+    NotNeeded,
+}
+
+impl PeerStatus {
+    /// The one line the bench prints about the peer (`None` when no workload needs it).
+    pub fn line(&self) -> Option<String> {
+        match self {
+            PeerStatus::Ran(p) => Some(format!(
+                "PyTorch peer: {} (torch {}), same cores as the Rust side",
+                p.python, p.torch
+            )),
+            PeerStatus::Skipped(why) => Some(format!("PyTorch peer skipped: {why}")),
+            PeerStatus::NotNeeded => None,
+        }
+    }
+}
+
 /// Everything `pepper bench` measured.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct BenchReport {
     /// The machine.
     pub machine: MachineInfo,
+    /// The PyTorch peer of W1 and W5.
+    pub peer: PeerStatus,
     /// Repetitions.
     pub reps: usize,
     /// Whether the quick sizes were used.
@@ -192,22 +227,29 @@ pub(crate) struct Ctx<'a> {
     pub(crate) rep: usize,
     pub(crate) work: &'a Path,
     pub(crate) bar: &'a ProgressBar,
+    /// The PyTorch peer, if Python with torch is there.
+    pub(crate) peer: Option<&'a peer::Peer>,
 }
 
 pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    let cores = pepper_shared::efe::planner::available_cores();
+    let threads = peer::thread_counts(cores);
     let cfg = W1Config {
         decisions: if ctx.quick { 2 } else { 5 },
         burn_decisions: if ctx.quick { 1 } else { 2 },
         threads: vec![Threads::One],
+        split: threads.iter().copied().filter(|&t| t > 1).collect(),
         sgemm_reps: if ctx.quick { 5 } else { 20 },
         ..W1Config::default()
     };
     let report = bench_w1(&cfg)?;
+    w1_split_and_peer(ctx, r, &cfg, &report, &threads)?;
     // The shipped 16x16 model's sizes, right after the paper's: its decision time over the
     // paper dims' (target <= 1/4).
     let chosen = bench_w1(&W1Config {
         model: crate::bench::planner::chosen_frozen_lake_model(),
         burn_decisions: 0,
+        split: Vec::new(),
         ..cfg.clone()
     })?;
     for t in chosen.timings.iter().filter(|t| t.model == "fast") {
@@ -236,7 +278,7 @@ pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
         .clone();
     r.push("sgemm at the step's shapes", "GFLOP/s", sgemm.step_gflops);
     r.push("sgemm 1024^3", "GFLOP/s", sgemm.square_gflops);
-    for t in &report.timings {
+    for t in report.timings.iter().filter(|t| t.threads != "split(2)") {
         let obj = t.objective.name();
         r.push(
             format!("{obj}: {} ms/decision", t.model),
@@ -266,8 +308,93 @@ pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
             );
         }
     }
-    for (obj, _, x) in report.speedups() {
+    for (obj, _, x) in report.speedups().into_iter().filter(|s| s.1 == "one") {
         r.push(format!("{}: fast / burn speed-up", obj.name()), "x", x);
+    }
+    Ok(())
+}
+
+/// The fast planner's ms per decision of `objective` in `report` with the thread label `label`
+/// (`one`, `split(2)`).
+fn fast_ms(
+    report: &crate::bench::planner::W1Report,
+    objective: pepper_shared::efe::Objective,
+    label: &str,
+) -> Option<f64> {
+    report
+        .timings
+        .iter()
+        .find(|t| t.model == "fast" && t.objective == objective && t.threads == label)
+        .map(|t| t.ms_per_decision)
+}
+
+/// W1's 2-thread rows (the candidates split over two threads: ms per decision and 1 thread
+/// over 2) and the PyTorch peer of the same decisions on the same thread counts, run right
+/// after the Rust side: its ms per decision and the speed-up torch ms / fast ms.
+fn w1_split_and_peer(
+    ctx: &Ctx<'_>,
+    r: &mut Rep<'_>,
+    cfg: &W1Config,
+    report: &crate::bench::planner::W1Report,
+    threads: &[usize],
+) -> anyhow::Result<()> {
+    for &objective in &cfg.objectives {
+        let obj = objective.name();
+        if let (Some(one), Some(two)) = (
+            fast_ms(report, objective, "one"),
+            fast_ms(report, objective, "split(2)"),
+        ) {
+            r.push(format!("{obj}: fast ms/decision, 2 threads"), "ms", two);
+            r.push(format!("{obj}: fast 2 threads / 1 thread"), "x", one / two);
+        }
+    }
+    if threads.len() < 2 && ctx.rep == 0 {
+        println!("W1: one core available, so no 2-thread rows (run without taskset for them)");
+    }
+    let Some(peer) = ctx.peer else {
+        return Ok(());
+    };
+    ctx.bar
+        .set_message(format!("W1 rep {} PyTorch peer", ctx.rep + 1));
+    let objectives: Vec<&str> = cfg.objectives.iter().map(|o| o.name()).collect();
+    let args = vec![
+        "--workload".into(),
+        "w1".into(),
+        "--threads".into(),
+        peer::threads_arg(threads),
+        "--objectives".into(),
+        objectives.join(","),
+        "--decisions".into(),
+        cfg.decisions.to_string(),
+        "--candidates".into(),
+        cfg.candidates.to_string(),
+        "--horizon".into(),
+        cfg.horizon.to_string(),
+    ];
+    let got = peer
+        .run(ctx.work, &args)
+        .context("the PyTorch peer of W1")?;
+    for &objective in &cfg.objectives {
+        let obj = objective.name();
+        for &t in threads {
+            let (Some(p), Some(fast)) = (
+                got.decision(t, obj),
+                fast_ms(report, objective, if t == 1 { "one" } else { "split(2)" }),
+            ) else {
+                continue;
+            };
+            let th = if t == 1 { "1 thread" } else { "2 threads" };
+            r.push(
+                format!("{obj}: torch ms/decision, {th}"),
+                "ms",
+                p.ms_per_decision,
+            );
+            r.push(
+                format!("{obj}: fast / torch speed-up, {th}"),
+                "x",
+                p.ms_per_decision / fast,
+            );
+        }
     }
     Ok(())
 }
@@ -758,38 +885,124 @@ pub(crate) fn w4(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     w4_paper_memory(ctx, r)
 }
 
-pub(crate) fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+/// The quickstart config (`configs/quickstart.toml`), whose `[model]` and `[train]` are W5's
+/// second set of dims.
+pub const QUICKSTART_CONFIG: &str = include_str!("../../../configs/quickstart.toml");
+
+/// The model, training settings and environment of one set of W5 dims: `paper` (the defaults,
+/// FrozenLake 16x16, batch 16 x 50) or `quickstart` ([`QUICKSTART_CONFIG`], 8x8, batch 16 x 16).
+pub fn w5_setting(
+    dims: &str,
+) -> anyhow::Result<(
+    pepper_shared::model::ModelConfig,
+    pepper_shared::model::TrainConfig,
+    EnvConfig,
+)> {
+    use pepper_shared::model::{ModelConfig, TrainConfig};
+    match dims {
+        "paper" => Ok((
+            ModelConfig::default(),
+            TrainConfig::default(),
+            EnvConfig {
+                volatility_every: 5,
+                random_start: Some(true),
+                ..EnvConfig::default()
+            },
+        )),
+        "quickstart" => {
+            let cfg = ExperimentConfig::from_toml_str(QUICKSTART_CONFIG, "quickstart", &[])?;
+            let inputs = pepper_learner::train::TrainInputs::of(&cfg);
+            let env = inputs.train_env();
+            Ok((inputs.model, inputs.train, env))
+        }
+        other => anyhow::bail!("unknown W5 dims {other}"),
+    }
+}
+
+/// Seconds per ELBO update at `dims` with `train.threads = threads` (after one warm-up update),
+/// over `updates` updates on 40 collected random episodes.
+fn w5_rust(
+    dims: &str,
+    threads: usize,
+    updates: u32,
+    seed: u64,
+) -> anyhow::Result<(f64, [usize; 2])> {
     use pepper_learner::collect::{Replay, collect};
     use pepper_learner::train::Trainer;
-    use pepper_shared::model::{ModelConfig, TrainConfig};
-    let env = EnvConfig {
-        volatility_every: 5,
-        random_start: Some(true),
-        ..EnvConfig::default()
-    };
-    let dims = input_dims(&env, &ModelConfig::default())?;
-    let replay = Replay::new(collect(&env, 0, 0, 0, 40, 100)?);
-    let train = TrainConfig::default();
-    let mut trainer = Trainer::new(
-        &ModelConfig::default(),
-        dims,
-        &train,
-        ctx.rep as u64,
-        &Device::flex(),
-    )?;
+    let (model, mut train, env) = w5_setting(dims)?;
+    train.threads = threads;
+    let input = input_dims(&env, &model)?;
+    let len = train.seq_len.max(train.episode_len.min(100));
+    let replay = Replay::new(collect(&env, 0, 0, 0, 40, len)?);
+    let mut trainer = Trainer::new(&model, input, &train, seed, &Device::flex())?;
     trainer.step(&replay)?;
-    let updates = if ctx.quick { 1 } else { 3 };
     let t = Instant::now();
     for _ in 0..updates {
         std::hint::black_box(trainer.step(&replay)?);
     }
-    let secs = t.elapsed().as_secs_f64();
-    r.push(
-        format!("ELBO updates/s, batch {}x{}", train.batch, train.seq_len),
-        "1/s",
-        f64::from(updates) / secs,
-    );
-    r.push("time per update", "ms", secs * 1e3 / f64::from(updates));
+    Ok((
+        t.elapsed().as_secs_f64() / f64::from(updates.max(1)),
+        [train.batch, train.seq_len],
+    ))
+}
+
+pub(crate) fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
+    let updates = if ctx.quick { 1 } else { 3 };
+    let threads = peer::thread_counts(pepper_shared::efe::planner::available_cores());
+    let dims = ["paper", "quickstart"];
+    let mut rust = BTreeMap::new();
+    for d in dims {
+        for &t in &threads {
+            ctx.bar
+                .set_message(format!("W5 rep {} {d} dims, {t} thread(s)", ctx.rep + 1));
+            let (secs, [b, len]) = w5_rust(d, t, updates, ctx.rep as u64)?;
+            let th = if t == 1 { "1 thread" } else { "2 threads" };
+            r.push(
+                format!("{d} dims, {th}: ELBO updates/s, batch {b}x{len}"),
+                "1/s",
+                1.0 / secs,
+            );
+            r.push(format!("{d} dims, {th}: time per update"), "ms", secs * 1e3);
+            rust.insert((d, t), 1.0 / secs);
+        }
+    }
+    if threads.len() < 2 && ctx.rep == 0 {
+        println!("W5: one core available, so no 2-thread rows (run without taskset for them)");
+    }
+    let Some(peer) = ctx.peer else {
+        return Ok(());
+    };
+    ctx.bar
+        .set_message(format!("W5 rep {} PyTorch peer", ctx.rep + 1));
+    let args = vec![
+        "--workload".into(),
+        "w5".into(),
+        "--threads".into(),
+        peer::threads_arg(&threads),
+        "--dims".into(),
+        dims.join(","),
+        "--updates".into(),
+        updates.to_string(),
+    ];
+    let got = peer
+        .run(ctx.work, &args)
+        .context("the PyTorch peer of W5")?;
+    for ((d, t), ups) in rust {
+        let Some(p) = got.update(d, t) else {
+            continue;
+        };
+        let th = if t == 1 { "1 thread" } else { "2 threads" };
+        r.push(
+            format!("{d} dims, {th}: torch updates/s"),
+            "1/s",
+            p.updates_per_s,
+        );
+        r.push(
+            format!("{d} dims, {th}: Rust / torch updates/s"),
+            "x",
+            ups / p.updates_per_s,
+        );
+    }
     Ok(())
 }
 
@@ -864,6 +1077,33 @@ pub fn targets(summaries: &[Summary]) -> Vec<TargetCheck> {
             ">=",
             50.0,
         );
+    }
+    for obj in ["efe", "reward", "state"] {
+        check(
+            &format!("W1 {obj}: planner vs the PyTorch eager peer, 1 thread"),
+            Workload::W1,
+            &format!("{obj}: fast / torch speed-up, 1 thread"),
+            ">=",
+            5.0,
+        );
+        check(
+            &format!("W1 {obj}: planner on 2 threads vs 1"),
+            Workload::W1,
+            &format!("{obj}: fast 2 threads / 1 thread"),
+            ">=",
+            1.8,
+        );
+    }
+    for d in ["paper", "quickstart"] {
+        for th in ["1 thread", "2 threads"] {
+            check(
+                &format!("W5 {d} dims, {th}: ELBO updates vs the PyTorch eager peer"),
+                Workload::W5,
+                &format!("{d} dims, {th}: Rust / torch updates/s"),
+                ">=",
+                1.0,
+            );
+        }
     }
     check(
         "W3 preference broadcast p99 over iceoryx2",
@@ -940,6 +1180,10 @@ pub fn table(report: &BenchReport) -> String {
         report.machine.load_start,
         report.machine.load_end
     );
+    if let Some(line) = report.peer.line() {
+        s.push_str(&line);
+        s.push('\n');
+    }
     let width = report
         .summaries
         .iter()
@@ -1059,6 +1303,7 @@ mod tests {
                 load_start: "0".into(),
                 load_end: "0".into(),
             },
+            peer: PeerStatus::Skipped("python3 cannot import torch".into()),
             reps: 1,
             quick: true,
             samples: s,
@@ -1066,6 +1311,7 @@ mod tests {
             targets: t,
         });
         assert!(text.contains("[NOT met] W3 snapshot publication"));
+        assert!(text.contains("PyTorch peer skipped: python3 cannot import torch"));
         assert!(text.contains("[met] W3 preference broadcast p99"));
     }
 

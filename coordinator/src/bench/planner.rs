@@ -35,6 +35,9 @@ pub struct W1Config {
     pub burn_decisions: usize,
     /// Thread settings of the fast model's `gemm`.
     pub threads: Vec<Threads>,
+    /// Candidate-split thread counts above 1 ([`Planner::with_threads`]; `gemm` on one thread
+    /// each), timed after the `threads` settings, labelled `split(n)`.
+    pub split: Vec<usize>,
     /// Objectives timed.
     pub objectives: Vec<Objective>,
     /// Repetitions of each product when measuring sgemm.
@@ -52,6 +55,7 @@ impl Default for W1Config {
             decisions: 5,
             burn_decisions: 2,
             threads: vec![Threads::One, Threads::Rayon(2)],
+            split: vec![2],
             objectives: vec![Objective::Efe, Objective::Reward, Objective::State],
             sgemm_reps: 20,
             model: ModelConfig::default(),
@@ -81,7 +85,8 @@ pub enum BenchError {
 pub struct W1Timing {
     /// `fast` or `burn`.
     pub model: String,
-    /// Thread setting of the products (`one`, `rayon(2)`; burn: its own).
+    /// Thread setting of the products (`one`, `rayon(2)`; burn: its own), or `split(n)`: the
+    /// candidates split over `n` threads.
     pub threads: String,
     /// The objective.
     pub objective: Objective,
@@ -423,6 +428,11 @@ impl W1Bench<'_> {
         let cfg = self.cfg;
         let (belief, burn) = (self.belief, self.burn);
         let model = self.fast.clone().with_threads(t);
+        let label = if planner.threads > 1 {
+            format!("split({})", planner.threads)
+        } else {
+            threads_name(t)
+        };
         let mut rng_fast = stream(1, 0, 0, Purpose::Planner);
         let mut rng_burn = stream(1, 0, 0, Purpose::Planner);
         // Warm-up: one of each.
@@ -464,7 +474,7 @@ impl W1Bench<'_> {
             ms_per_decision: fast_s * 1e3 / fast_n as f64,
             sgemm_step_gflops: sg_rate(sg_s, sg_n),
         };
-        let mut timings = vec![self.timing("fast", threads_name(t), objective, fast, obj_flops)];
+        let mut timings = vec![self.timing("fast", label, objective, fast, obj_flops)];
         if with_burn {
             let burn = Measured {
                 decisions: cfg.burn_decisions,
@@ -541,6 +551,10 @@ pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
             let with_burn = ti == 0 && cfg.burn_decisions > 0;
             timings.extend(bench.time_threads(&planner, &prefs, obj_flops, t, with_burn)?);
         }
+        for &n in cfg.split.iter().filter(|&&n| n > 1) {
+            let split = planner.clone().with_threads(n);
+            timings.extend(bench.time_threads(&split, &prefs, obj_flops, Threads::One, false)?);
+        }
     }
     Ok(W1Report {
         config: cfg.clone(),
@@ -598,12 +612,14 @@ mod tests {
             decisions: 1,
             burn_decisions: 1,
             threads: vec![Threads::One],
+            split: vec![2],
             objectives: vec![Objective::State],
             sgemm_reps: 1,
             model: ModelConfig::default(),
         };
         let r = bench_w1(&cfg).unwrap();
-        assert_eq!(r.timings.len(), 2);
+        assert_eq!(r.timings.len(), 3);
+        assert_eq!(r.timings[2].threads, "split(2)");
         assert_eq!(r.sgemm.len(), 1);
         assert_eq!(r.sgemm[0].shapes.len(), 11 + 2 * 5);
         assert!(r.step_flops > 0.0);

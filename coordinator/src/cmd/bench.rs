@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::bench::peer::Peer;
 use crate::bench::{
-    BenchReport, Ctx, MachineInfo, Rep, Workload, cpu_model, loadavg, summarise, table, targets,
-    w1, w2, w3, w4, w5,
+    BenchReport, Ctx, MachineInfo, PeerStatus, Rep, Workload, cpu_model, loadavg, summarise, table,
+    targets, w1, w2, w3, w4, w5,
 };
 
 /// Arguments of `pepper bench`.
@@ -48,6 +49,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     workloads.sort();
     workloads.dedup();
     let work = WorkDir::create(args.keep.as_deref())?;
+    let peer = peer_status(&workloads);
+    if let Some(line) = peer.line() {
+        println!("{line}");
+    }
+    let peer_ref = match &peer {
+        PeerStatus::Ran(p) => Some(p),
+        _ => None,
+    };
     let load_start = loadavg();
     let bar = if args.quiet {
         ProgressBar::hidden()
@@ -73,6 +82,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
                 rep,
                 work: &work.path,
                 bar: &bar,
+                peer: peer_ref,
             };
             match w {
                 Workload::W1 => w1(&ctx, &mut r),
@@ -95,6 +105,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             load_start,
             load_end: loadavg(),
         },
+        peer,
         reps: args.reps,
         quick: args.quick,
         samples,
@@ -108,6 +119,24 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         println!("json: {}", path.display());
     }
     Ok(())
+}
+
+/// Whether the PyTorch peer runs: only W1 and W5 have one, and only when
+/// `PEPPER_TORCH_PYTHON` (default `python3`) imports torch.
+fn peer_status(workloads: &[Workload]) -> PeerStatus {
+    if !workloads
+        .iter()
+        .any(|w| matches!(w, Workload::W1 | Workload::W5))
+    {
+        return PeerStatus::NotNeeded;
+    }
+    match Peer::from_env() {
+        Ok(p) => PeerStatus::Ran(p),
+        Err(e) => PeerStatus::Skipped(format!(
+            "{e} (set {} to a Python with torch to run it)",
+            crate::bench::peer::PYTHON_VAR
+        )),
+    }
 }
 
 /// The scratch directory of this run: a temporary one removed at the end, or a kept one.
