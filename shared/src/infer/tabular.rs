@@ -394,10 +394,10 @@ impl Imagination for TabularModel {
         true
     }
 
-    /// Each rollout steps on its own and draws nothing.
+    /// Each rollout steps on its own and draws one uniform (the sample of its one variable).
     fn separable(&self) -> Option<super::Separable> {
         Some(super::Separable {
-            words_per_rollout: 0,
+            words_per_rollout: 1,
             min_block: 1,
         })
     }
