@@ -605,6 +605,37 @@ mod tests {
     }
 
     #[test]
+    fn a_paper_scale_decision_is_the_same_on_one_and_two_threads() {
+        let (rssm, mcfg, _) = w1_model().unwrap();
+        let dims = Dims::of(&rssm.shape());
+        let fast = FastModel::from_rssm(&rssm, &mcfg, dims).unwrap();
+        let (belief, reward_prefs, state_prefs) = setup(&fast);
+        let pcfg = PlannerConfig {
+            candidates: 12,
+            horizon: 3,
+            ..PlannerConfig::default()
+        };
+        for (objective, prefs) in [
+            (Objective::Efe, PrefSample::None),
+            (Objective::Reward, reward_prefs),
+            (Objective::State, state_prefs),
+        ] {
+            let p = Planner::new(&pcfg, objective).unwrap();
+            let plan = |threads: usize| {
+                let mut rng = stream(1, 0, 0, Purpose::Planner);
+                let d = p
+                    .clone()
+                    .with_threads(threads)
+                    .plan(&fast, &belief, &prefs, &mut rng)
+                    .unwrap();
+                (d, rng.get_word_pos())
+            };
+            assert_eq!(p.clone().with_threads(2).blocks(fast.separable()).len(), 2);
+            assert_eq!(plan(1), plan(2), "{objective:?}");
+        }
+    }
+
+    #[test]
     fn w1_runs_at_tiny_settings() {
         let cfg = W1Config {
             candidates: 4,
