@@ -736,6 +736,9 @@ pub struct OneHotLatent {
     /// Probabilities `[N, S]` that the straight-through estimator passes gradients to
     /// (`s = onehot + p - sg(p)`); `None` for a sample without gradient.
     pub probs: Option<Tensor<2>>,
+    /// The one-hot rows `[N, S]` themselves, for products whose dense form is cheaper than
+    /// the gather's scatter-add backward (wide outputs over small `S`).
+    pub hot: Tensor<2>,
 }
 
 impl OneHotLatent {
@@ -753,12 +756,18 @@ impl OneHotLatent {
             .enumerate()
             .map(|(i, &c)| ((i % vars) * k + c as usize) as i64)
             .collect();
+        let mut hot = vec![0f32; n * vars * k];
+        for (row, &f) in flat.iter().enumerate() {
+            hot[(row / vars) * vars * k + f as usize] = 1.0;
+        }
+        let hot = Tensor::<2>::from_data(TensorData::new(hot, [n, vars * k]), dev);
         let idx = Tensor::<1, Int>::from_data(TensorData::new(flat, [n * vars]), dev);
         Self {
             n,
             vars,
             idx,
             probs,
+            hot,
         }
     }
 
@@ -867,7 +876,15 @@ impl Rssm {
             let x = elu(dec.l2.forward(x), 1.0);
             let y = dec.out.forward(x);
             match &dec.skip {
-                Some(skip) => y + linear_sparse(skip, Some(h), Some(s), stoch, None),
+                // Dense: `cat(h, onehot + p - sg(p)) W + b`; at O outputs the gather's
+                // scatter-add backward costs more than the product.
+                Some(skip) => {
+                    let st = match &s.probs {
+                        Some(p) => s.hot.clone() + p.clone() - p.clone().detach(),
+                        None => s.hot.clone(),
+                    };
+                    y + skip.forward(Self::features(h, st))
+                }
                 None => y,
             }
         } else {
