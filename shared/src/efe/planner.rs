@@ -909,6 +909,7 @@ mod tests {
             encoder: None,
             standardise: local,
             local_channels: local.then_some([6, 4]),
+            skips: false,
         };
         let input = InputDims {
             obs_shape,
