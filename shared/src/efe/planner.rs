@@ -278,8 +278,9 @@ impl Planner {
             ln_c,
             ln_d,
         };
-        let blocks = self.blocks(model.separable());
-        let (g_sum, term_sum) = match (model.separable(), blocks.len()) {
+        let separable = model.separable();
+        let blocks = self.blocks(separable);
+        let (g_sum, term_sum) = match (separable, blocks.len()) {
             (Some(sep), parts) if parts > 1 => {
                 self.imagine_split(model, belief, &actions, &scoring, rng, sep, &blocks)
             }
