@@ -12,10 +12,14 @@
 //! kl    = a max(mean KL(sg(q)||p), free) + (1-a) max(mean KL(q||sg(p)), free),  p = p(.|h_t)
 //! prew  = mean_{t,b} ln Cat(r_t | rew(h_t, s'_t)),  s'_t ~ p(.|h_t) straight-through
 //!         (only with `train.prior_reward_scale` w; 0 otherwise)
+//! pimg  = mean_{t,b} sum_o w_o ln Bernoulli(o_t | dec(h_t, s'_t)),  the same s'_t
+//!         (only with `train.prior_image_scale` x; 0 otherwise)
 //! orew  = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k)),  open loop from (h_0, s_0):
 //!         h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1}),  s'_k ~ p(.|h'_k) straight-through
 //!         (only with `train.open_loop_reward_scale` u; 0 otherwise)
-//! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew - u * orew
+//! oimg  = mean_{k=1..T-1} mean_b sum_o w_o ln Bernoulli(o_k | dec(h'_k, s'_k)),  the same roll-out
+//!         (only with `train.open_loop_image_scale` y; 0 otherwise)
+//! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew - x * pimg - u * orew - y * oimg
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -120,6 +124,17 @@ impl TrainInputs {
         let mut env = self.env.clone();
         env.volatility_every = self.train.volatility_every;
         env.random_start = Some(self.train.volatility_every > 0);
+        env
+    }
+
+    /// The environment of collected episode `index` (training or held-out): the training
+    /// environment, without its map changes when `train.static_share` makes the episode static
+    /// (it keeps the random start, so static episodes visit the cells the volatile ones do).
+    pub fn episode_env(&self, index: u64) -> EnvConfig {
+        let mut env = self.train_env();
+        if self.train.is_static_episode(index) {
+            env.volatility_every = 0;
+        }
         env
     }
 
@@ -341,33 +356,66 @@ fn fitted_image(
     }
 }
 
-/// The 1-step prior reward term: `s'_t ~ p(s | h_t)` straight-through,
-///   `prior_reward = mean ln Cat(r_t | rew(h_t, s'_t))`.
-/// hs: `[N, Hd]`, prior: `[N, V, K]`, cats: `[N, C]` one-hot.
-fn prior_reward_term(
+/// The 1-step prior terms: `s'_t ~ p(s | h_t)` straight-through (one draw for both),
+///   `prior_reward = mean ln Cat(r_t | rew(h_t, s'_t))` (with `prior_reward_scale` w),
+///   `prior_image = fit of dec(h_t, s'_t) to o_t` (with `prior_image_scale` x, fitted as
+///   [`fitted_image`]); returns `w * prior_reward + x * prior_image`, `None` when both are off.
+/// hs: `[N, Hd]`, prior: `[N, V, K]`, cats: `[N, C]` one-hot, obs: `[N, O]`.
+fn prior_terms(
     model: &Rssm,
+    cfg: &TrainConfig,
     hs: Tensor<2>,
     prior: &Tensor<3>,
-    cats: Tensor<2>,
+    (cats, obs): (Tensor<2>, Tensor<2>),
     noise: &mut ChaCha8Rng,
     dev: &Device,
-) -> Tensor<1> {
+) -> Option<Tensor<1>> {
+    if cfg.prior_reward_scale.is_none() && cfg.prior_image_scale.is_none() {
+        return None;
+    }
     let [n, v, k] = prior.dims();
     let idx = sample_indices(prior, noise);
     let p = softmax(prior.clone(), 2).reshape([n, v * k]);
     let prior_lat = OneHotLatent::new(&idx, n, v, k, Some(p), dev);
-    categorical_log_lik(model.reward_sparse(hs, &prior_lat), cats).mean()
+    let mut sum = Tensor::<1>::zeros([1], dev);
+    if let Some(w) = cfg.prior_reward_scale {
+        sum =
+            sum + categorical_log_lik(model.reward_sparse(hs.clone(), &prior_lat), cats).mean() * w;
+    }
+    if let Some(x) = cfg.prior_image_scale {
+        sum = sum + image_fit(model, cfg, hs, &prior_lat, obs) * x;
+    }
+    Some(sum)
 }
 
-/// The open-loop reward term from `(h_0, s_0)` along the window's actions:
-///   `h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1})`, `s'_k ~ p(s | h'_k)` straight-through,
-///   `open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k))`.
-/// act, cats: `[T*B, A]`, `[T*B, C]` one-hot (time-major, `b` windows).
-fn open_loop_reward_term(
+/// The fitted image term of `dec(h, s)` against `obs` ([`fitted_image`]).
+/// hs: `[N, Hd]`, lat: N samples, obs: `[N, O]`.
+fn image_fit(
     model: &Rssm,
+    cfg: &TrainConfig,
+    hs: Tensor<2>,
+    lat: &OneHotLatent,
+    obs: Tensor<2>,
+) -> Tensor<1> {
+    let logits = model.decode_sparse(hs, lat);
+    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
+    fitted_image(cfg, logits, obs, image)
+}
+
+/// The open-loop terms from `(h_0, s_0)` along the window's actions:
+///   `h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1})`, `s'_k ~ p(s | h'_k)` straight-through,
+///   `open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k))` (weight u =
+///   `open_loop_reward_scale`) and `open_image = mean_{k=1..T-1}` of the fitted image term of
+///   `dec(h'_k, s'_k)` against `o_k` (weight y = `open_loop_image_scale`); returns
+///   `u * open_reward + y * open_image` (an unset scale is 0).
+/// act, cats, obs: `[T*B, A]`, `[T*B, C]` one-hot, `[T*B, O]` (time-major, `b` windows).
+#[allow(clippy::too_many_arguments)]
+fn open_loop_terms(
+    model: &Rssm,
+    cfg: &TrainConfig,
     (h0, s0): (Tensor<2>, OneHotLatent),
     act: &Tensor<2>,
-    cats: &Tensor<2>,
+    (cats, obs): (&Tensor<2>, &Tensor<2>),
     (t, b): (usize, usize),
     noise: &mut ChaCha8Rng,
     dev: &Device,
@@ -382,8 +430,14 @@ fn open_loop_reward_term(
         let idx = sample_indices(&pl, noise);
         let p = softmax(pl, 2).reshape([b, v * k]);
         sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
-        let want = cats.clone().narrow(0, step * b, b);
-        sum = sum + categorical_log_lik(model.reward_sparse(hk.clone(), &sk), want).mean();
+        if let Some(u) = cfg.open_loop_reward_scale {
+            let want = cats.clone().narrow(0, step * b, b);
+            sum = sum + categorical_log_lik(model.reward_sparse(hk.clone(), &sk), want).mean() * u;
+        }
+        if let Some(y) = cfg.open_loop_image_scale {
+            let want = obs.clone().narrow(0, step * b, b);
+            sum = sum + image_fit(model, cfg, hk.clone(), &sk, want) * y;
+        }
     }
     sum / (t.max(2) - 1) as f64
 }
@@ -436,16 +490,30 @@ fn elbo(
 
     let logits = model.decode_sparse(f.hs.clone(), &f.lat);
     let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
-    let fit = fitted_image(cfg, logits, obs, image.clone());
+    let fit = fitted_image(cfg, logits, obs.clone(), image.clone());
     let reward =
         categorical_log_lik(model.reward_sparse(f.hs.clone(), &f.lat), cats.clone()).mean();
-    let prior_fit = cfg
-        .prior_reward_scale
-        .map(|w| prior_reward_term(model, f.hs.clone(), &prior, cats.clone(), noise, dev) * w);
-    let open_fit = match (cfg.open_loop_reward_scale, f.first.clone()) {
-        (Some(w), Some(first)) if t > 1 => {
-            Some(open_loop_reward_term(model, first, &act, &cats, (t, b), noise, dev) * w)
-        }
+    let prior_fit = prior_terms(
+        model,
+        cfg,
+        f.hs.clone(),
+        &prior,
+        (cats.clone(), obs.clone()),
+        noise,
+        dev,
+    );
+    let open_on = cfg.open_loop_reward_scale.is_some() || cfg.open_loop_image_scale.is_some();
+    let open_fit = match f.first.clone() {
+        Some(first) if open_on && t > 1 => Some(open_loop_terms(
+            model,
+            cfg,
+            first,
+            &act,
+            (&cats, &obs),
+            (t, b),
+            noise,
+            dev,
+        )),
         _ => None,
     };
     let (kl_loss, kl) = balanced_kl(f.posts.clone(), prior, cfg.kl_balance, cfg.free_nats);
@@ -1026,14 +1094,29 @@ pub struct Trained {
 
 /// The held-out episodes (never trained on) of `inputs`, from the training environment.
 /// Each from its own agent index (so its own base map), as the training episodes.
+/// With `train.static_share`, held-out episode `i` is static as training episode `i` is.
 pub fn heldout_episodes(inputs: &TrainInputs) -> Result<Vec<Episode>, TrainError> {
-    Ok(collect::collect_spread(
-        &inputs.train_env(),
-        inputs.seed,
-        HELDOUT_AGENT,
-        inputs.train.heldout_episodes,
-        inputs.train.episode_len,
-    )?)
+    if inputs.train.static_share.is_none() {
+        return Ok(collect::collect_spread(
+            &inputs.train_env(),
+            inputs.seed,
+            HELDOUT_AGENT,
+            inputs.train.heldout_episodes,
+            inputs.train.episode_len,
+        )?);
+    }
+    let mut out = Vec::with_capacity(inputs.train.heldout_episodes);
+    for i in 0..inputs.train.heldout_episodes as u64 {
+        out.extend(collect::collect(
+            &inputs.episode_env(i),
+            inputs.seed,
+            HELDOUT_AGENT + i,
+            0,
+            1,
+            inputs.train.episode_len,
+        )?);
+    }
+    Ok(out)
 }
 
 /// Collects random-policy data, trains for `train.steps` updates and returns the model and its
@@ -1059,7 +1142,7 @@ pub fn train_world_model(
 pub fn training_episode(inputs: &TrainInputs, index: u64) -> Result<Episode, TrainError> {
     let tc = &inputs.train;
     let mut eps = collect::collect(
-        &inputs.train_env(),
+        &inputs.episode_env(index),
         inputs.seed,
         index,
         index,
@@ -1331,6 +1414,36 @@ mod tests {
             local_channels: None,
             skips: false,
         }
+    }
+
+    #[test]
+    fn static_share_makes_every_other_episode_static_and_keeps_the_rest_volatile() {
+        let toml = "name = \"s\"\nseed = 4\n[env]\nkind = \"frozen_lake\"\n\
+                    [env.frozen_lake]\nsize = 4\n[train]\nepisode_len = 30\nseq_len = 10\n\
+                    volatility_every = 5\nheldout_episodes = 4\n";
+        let cfg =
+            pepper_shared::config::ExperimentConfig::from_toml_str(toml, "test", &[]).unwrap();
+        let plain = TrainInputs::of(&cfg);
+        let mut mixed = plain.clone();
+        mixed.train.static_share = Some(0.5);
+        let changes = |e: &Episode| e.map_changed.iter().filter(|&&c| c).count();
+        for i in 0..4 {
+            let ep = training_episode(&mixed, i).unwrap();
+            let want = if i % 2 == 1 { 0 } else { 6 };
+            assert_eq!(changes(&ep), want, "episode {i}");
+            // The volatile ones are the episodes of the unmixed config, bit for bit.
+            if i % 2 == 0 {
+                assert_eq!(ep, training_episode(&plain, i).unwrap());
+            }
+        }
+        let held = heldout_episodes(&mixed).unwrap();
+        let held_changes: Vec<usize> = held.iter().map(changes).collect();
+        assert_eq!(held_changes, [6, 0, 6, 0]);
+        assert_ne!(
+            plain.hash8(),
+            mixed.hash8(),
+            "the share names a new snapshot"
+        );
     }
 
     fn corridor_dims() -> InputDims {
@@ -1639,40 +1752,53 @@ mod tests {
     }
 
     #[test]
-    fn the_open_loop_reward_term_trains_the_prior_and_is_off_at_zero() {
-        // Without a KL term nothing but the open-loop term reaches the prior layers.
+    fn the_open_loop_and_prior_sample_terms_train_the_prior_and_are_off_at_zero() {
+        // Without a KL term nothing but these terms reaches the prior layers.
         let dev = Device::flex().autodiff();
         let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
         let replay = Replay::new(corridor_episodes(8, 16));
         let batch = replay
             .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
             .unwrap();
-        let run = |scale: Option<f64>| {
-            let cfg = TrainConfig {
-                kl_scale: 0.0,
-                open_loop_reward_scale: scale,
-                ..tiny_train()
+        type Set = fn(&mut TrainConfig, Option<f64>);
+        let terms: [(&str, Set); 3] = [
+            ("train.open_loop_reward_scale", |c, w| {
+                c.open_loop_reward_scale = w
+            }),
+            ("train.open_loop_image_scale", |c, w| {
+                c.open_loop_image_scale = w
+            }),
+            ("train.prior_image_scale", |c, w| c.prior_image_scale = w),
+        ];
+        for (field, set) in terms {
+            let run = |scale: Option<f64>| {
+                let mut cfg = TrainConfig {
+                    kl_scale: 0.0,
+                    ..tiny_train()
+                };
+                set(&mut cfg, scale);
+                let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
+                let total = scalar(l.model.clone());
+                let g = l.model.backward();
+                let prior_grad = m.prior2.weight.val().grad(&g).map_or(0.0, l2);
+                (total, prior_grad)
             };
-            let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
-            let total = scalar(l.model.clone());
-            let g = l.model.backward();
-            let prior_grad = m.prior2.weight.val().grad(&g).map_or(0.0, l2);
-            (total, prior_grad)
-        };
-        let (off, off_grad) = run(None);
-        let (zero, zero_grad) = run(Some(0.0));
-        let (on, on_grad) = run(Some(10.0));
-        assert_eq!(off, zero, "scale 0 is the plain objective");
-        assert_eq!((off_grad, zero_grad), (0.0, 0.0));
-        // The term is a weighted negative log-likelihood: it adds to the loss.
-        assert!(on > off, "{on} vs {off}");
-        assert!(on_grad > 1e-4, "no gradient reaches the prior: {on_grad}");
-        let bad = TrainConfig {
-            open_loop_reward_scale: Some(-1.0),
-            ..tiny_train()
-        };
-        let e = bad.validate().unwrap_err().to_string();
-        assert!(e.contains("train.open_loop_reward_scale"), "{e}");
+            let (off, off_grad) = run(None);
+            let (zero, zero_grad) = run(Some(0.0));
+            let (on, on_grad) = run(Some(10.0));
+            assert_eq!(off, zero, "{field}: scale 0 is the plain objective");
+            assert_eq!((off_grad, zero_grad), (0.0, 0.0), "{field}");
+            // The term is a weighted negative log-likelihood: it adds to the loss.
+            assert!(on > off, "{field}: {on} vs {off}");
+            assert!(
+                on_grad > 1e-4,
+                "{field}: no gradient reaches the prior: {on_grad}"
+            );
+            let mut bad = tiny_train();
+            set(&mut bad, Some(-1.0));
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
     }
 
     #[test]

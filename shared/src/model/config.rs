@@ -262,6 +262,20 @@ pub struct TrainConfig {
     /// hold): off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub open_loop_reward_scale: Option<f64>,
+    /// Weight of an auxiliary image term on the 1-step prior samples of the reward term above
+    /// (the same `s'_t ~ p(s | h_t)`, straight-through), fitted as the posterior's image term
+    /// (with `agent_plane_scale`): `prior_image_scale * mean_{t,b} sum_o w_o ln Bernoulli(o_t |
+    /// dec(h_t, s'_t))`. It asks a prior sample to decode to the observation, the agent's cell
+    /// and the map included, as imagination needs. `None` (absent from the serialised config,
+    /// so snapshot names hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_image_scale: Option<f64>,
+    /// Weight of an auxiliary image term on the open-loop samples of `open_loop_reward_scale`
+    /// (the same roll-out; either scale turns it on):
+    /// `open_loop_image_scale * mean_{k=1..T-1} mean_b sum_o w_o ln Bernoulli(o_k | dec(h'_k,
+    /// s'_k))`. `None` (absent from the serialised config, so snapshot names hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_image_scale: Option<f64>,
     /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
     /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
     /// of the observation instead of near-uniform noise, so the decoder can use them from the
@@ -275,6 +289,15 @@ pub struct TrainConfig {
     pub episode_len: usize,
     /// Map-change period of the training environment (0 = static).
     pub volatility_every: u32,
+    /// Share of the collected episodes (training and held-out) played on a static map with a
+    /// random start, the rest with a map change every `volatility_every` steps: episode `i` is
+    /// static when `floor((i + 1) p) > floor(i p)`, so the first `n` episodes hold `floor(n p)`
+    /// static ones, evenly interleaved. With changes every few steps only, no training window
+    /// shows a map that lasts longer than `volatility_every` steps, so the dynamics cannot learn
+    /// that a map persists. `None` (absent from the serialised config, so snapshot names hold)
+    /// is 0: every episode volatile (when `volatility_every > 0`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub static_share: Option<f64>,
     /// Held-out episodes collected (never trained on) for the loss curve on unseen data.
     pub heldout_episodes: usize,
     /// Directory of snapshots and quality reports.
@@ -319,12 +342,15 @@ impl Default for TrainConfig {
             agent_plane_scale: None,
             prior_reward_scale: None,
             open_loop_reward_scale: None,
+            prior_image_scale: None,
+            open_loop_image_scale: None,
             lr_final: None,
             post_init_gain: 1.0,
             free_nats: 1.0,
             collect_episodes: 1000,
             episode_len: 100,
             volatility_every: 5,
+            static_share: None,
             heldout_episodes: 50,
             out_dir: "models".to_string(),
             log_every: 100,
@@ -345,6 +371,19 @@ impl TrainConfig {
                 self.lr + (end - self.lr) * f
             }
             _ => self.lr,
+        }
+    }
+
+    /// Whether collected episode `index` is played on a static map (`static_share = p`):
+    /// `floor((index + 1) p) > floor(index p)`, so the first `n` episodes hold `floor(n p)`
+    /// static ones, spread evenly. Always `false` without `static_share`.
+    pub fn is_static_episode(&self, index: u64) -> bool {
+        match self.static_share {
+            Some(p) if p > 0.0 => {
+                let count = |n: u64| (n as f64 * p).floor();
+                count(index + 1) > count(index)
+            }
+            _ => false,
         }
     }
 
@@ -377,8 +416,17 @@ impl TrainConfig {
         if let Some(w) = self.agent_plane_scale {
             float_in("train.agent_plane_scale", w, 0.0, 1e6)?;
         }
+        if let Some(p) = self.static_share {
+            float_in("train.static_share", p, 0.0, 1.0)?;
+        }
         if let Some(w) = self.prior_reward_scale {
             float_in("train.prior_reward_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.prior_image_scale {
+            float_in("train.prior_image_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.open_loop_image_scale {
+            float_in("train.open_loop_image_scale", w, 0.0, 1e6)?;
         }
         if let Some(lr) = self.lr_final {
             float_in("train.lr_final", lr, 0.0, self.lr)?;
@@ -524,5 +572,38 @@ mod tests {
         );
         let plain = serde_json::to_string(&TrainConfig::default()).unwrap();
         assert!(!plain.contains("lr_final") && !plain.contains("open_loop_reward_scale"));
+    }
+
+    #[test]
+    fn static_share_interleaves_static_episodes_evenly() {
+        let t = TrainConfig::default();
+        assert!((0..100).all(|i| !t.is_static_episode(i)), "unset: none");
+        let half = TrainConfig {
+            static_share: Some(0.5),
+            ..t.clone()
+        };
+        half.validate().unwrap();
+        let picks: Vec<bool> = (0..6).map(|i| half.is_static_episode(i)).collect();
+        assert_eq!(picks, [false, true, false, true, false, true]);
+        let quarter = TrainConfig {
+            static_share: Some(0.25),
+            ..t.clone()
+        };
+        assert_eq!(
+            (0..1000).filter(|&i| quarter.is_static_episode(i)).count(),
+            250
+        );
+        let all = TrainConfig {
+            static_share: Some(1.0),
+            ..t.clone()
+        };
+        assert!((0..100).all(|i| all.is_static_episode(i)));
+        let bad = TrainConfig {
+            static_share: Some(1.5),
+            ..t
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "train.static_share");
+        let plain = serde_json::to_string(&TrainConfig::default()).unwrap();
+        assert!(!plain.contains("static_share"), "unset: not serialised");
     }
 }
