@@ -39,6 +39,13 @@ pub const TARGET_POSTERIOR_REWARD: f64 = 0.98;
 pub const TARGET_PRIOR_REWARD: f64 = 0.95;
 /// Agent-position accuracy target.
 pub const TARGET_POSITION: f64 = 0.95;
+/// FrozenLake: 1-step prior reward-accuracy target on volatile maps (a map change makes the
+/// next tile unpredictable, which bounds it at about 0.96).
+pub const TARGET_VOLATILE_PRIOR_REWARD: f64 = 0.90;
+/// Open-loop reward-accuracy target after the full horizon on static maps: FrozenLake.
+pub const TARGET_OPEN_LOOP_FROZEN_LAKE: f64 = 0.90;
+/// Open-loop reward-accuracy target after the full horizon on static maps: TileWorld.
+pub const TARGET_OPEN_LOOP_TILE_WORLD: f64 = 0.85;
 
 /// Why the report failed.
 #[derive(Debug, thiserror::Error)]
@@ -127,7 +134,8 @@ pub struct SettingQuality {
     pub prior_1step_decoded_reward_acc: Option<f64>,
 }
 
-/// Pass/fail against the FrozenLake paper targets (static-map episodes).
+/// Pass/fail against the quality targets: the first three on static-map episodes (what
+/// `train.early_stop` checks on its probe), the next two on the full report.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Targets {
     /// Posterior reward accuracy >= 0.98.
@@ -136,6 +144,14 @@ pub struct Targets {
     pub prior_1step_reward: bool,
     /// Position accuracy >= 0.95 (FrozenLake only; true elsewhere).
     pub position: bool,
+    /// FrozenLake: 1-step prior reward accuracy on volatile maps >= 0.90 (true elsewhere).
+    /// Absent from reports written before it (read as `false`; their `all` is as written).
+    #[serde(default)]
+    pub volatile_prior_1step_reward: bool,
+    /// Open-loop reward accuracy after the horizon on static maps >= 0.90 (FrozenLake) or
+    /// >= 0.85 (TileWorld). Absent from older reports (read as `false`).
+    #[serde(default)]
+    pub open_loop: bool,
     /// All of the above.
     pub all: bool,
 }
@@ -751,7 +767,7 @@ pub fn report_with(
         ..spec
     };
     let vol = evaluate_setting_with(model, &volatile, spec, dev, beat)?;
-    let targets = targets_of(&static_map);
+    let targets = report_targets(&static_map, &vol);
     let mut figures = Vec::new();
     if ev.figures {
         let recon_path = with_suffix(prefix, ".recon.png");
@@ -779,7 +795,8 @@ pub fn report_with(
     })
 }
 
-/// The paper targets checked on one setting's numbers.
+/// The static-map targets checked on one setting's numbers (the report's last two fields are
+/// left `true`; [`report_targets`] fills them).
 pub fn targets_of(q: &SettingQuality) -> Targets {
     let position = q.position_acc.is_none_or(|p| p >= TARGET_POSITION);
     let posterior_reward = q.posterior_reward_acc >= TARGET_POSTERIOR_REWARD;
@@ -788,11 +805,31 @@ pub fn targets_of(q: &SettingQuality) -> Targets {
         posterior_reward,
         prior_1step_reward,
         position,
+        volatile_prior_1step_reward: true,
+        open_loop: true,
         all: posterior_reward && prior_1step_reward && position,
     }
 }
 
-/// Whether `q` meets every paper target.
+/// Every target of a report: [`targets_of`] on the static maps, the volatile 1-step prior
+/// (FrozenLake) and the static open loop after the horizon. FrozenLake is told by its
+/// position accuracy (FrozenLake reports have one).
+pub fn report_targets(static_map: &SettingQuality, volatile: &SettingQuality) -> Targets {
+    let mut t = targets_of(static_map);
+    let frozen_lake = static_map.position_acc.is_some();
+    t.volatile_prior_1step_reward =
+        !frozen_lake || volatile.prior_1step_reward_acc >= TARGET_VOLATILE_PRIOR_REWARD;
+    let open_target = if frozen_lake {
+        TARGET_OPEN_LOOP_FROZEN_LAKE
+    } else {
+        TARGET_OPEN_LOOP_TILE_WORLD
+    };
+    t.open_loop = static_map.open_loop_final_reward_acc >= open_target;
+    t.all = t.all && t.volatile_prior_1step_reward && t.open_loop;
+    t
+}
+
+/// Whether `q` meets every static-map target (what `train.early_stop` checks).
 pub fn meets_targets(q: &SettingQuality) -> bool {
     targets_of(q).all
 }
@@ -1282,5 +1319,46 @@ mod tests {
             ),
             Err(QualityError::Episodes(_))
         ));
+    }
+
+    #[test]
+    fn report_targets_add_the_volatile_prior_and_the_open_loop() {
+        let good = SettingQuality {
+            posterior_reward_acc: 0.99,
+            prior_1step_reward_acc: 0.96,
+            position_acc: Some(0.99),
+            open_loop_final_reward_acc: 0.91,
+            ..SettingQuality::default()
+        };
+        let vol = SettingQuality {
+            prior_1step_reward_acc: 0.91,
+            ..good.clone()
+        };
+        assert!(report_targets(&good, &vol).all);
+        // The volatile 1-step prior is held to 0.90, not to the static 0.95.
+        let weak = SettingQuality {
+            prior_1step_reward_acc: 0.89,
+            ..vol.clone()
+        };
+        let t = report_targets(&good, &weak);
+        assert!(!t.volatile_prior_1step_reward && !t.all && t.open_loop);
+        assert!(
+            meets_targets(&good),
+            "early stop looks at the static targets only"
+        );
+        let drift = SettingQuality {
+            open_loop_final_reward_acc: 0.89,
+            ..good.clone()
+        };
+        let t = report_targets(&drift, &vol);
+        assert!(!t.open_loop && !t.all && t.prior_1step_reward);
+        // TileWorld (no position): open loop against 0.85, no volatile prior target.
+        let tile = SettingQuality {
+            position_acc: None,
+            open_loop_final_reward_acc: 0.86,
+            ..good
+        };
+        let t = report_targets(&tile, &weak);
+        assert!(t.open_loop && t.volatile_prior_1step_reward && t.all);
     }
 }

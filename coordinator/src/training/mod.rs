@@ -677,24 +677,52 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
     if q.targets.all {
         return None;
     }
+    // Every missed target, by name and value.
     let s = &q.static_map;
-    let mut parts = vec![
-        format!(
+    let t = &q.targets;
+    let mut parts = Vec::new();
+    if !t.posterior_reward {
+        parts.push(format!(
             "posterior reward accuracy {:.3} (target {})",
             s.posterior_reward_acc,
             quality::TARGET_POSTERIOR_REWARD
-        ),
-        format!(
+        ));
+    }
+    if !t.prior_1step_reward {
+        parts.push(format!(
             "1-step prior {:.3} (target {})",
             s.prior_1step_reward_acc,
             quality::TARGET_PRIOR_REWARD
-        ),
-    ];
-    if let Some(p) = s.position_acc {
+        ));
+    }
+    if let Some(p) = s.position_acc.filter(|_| !t.position) {
         parts.push(format!(
             "agent position {p:.3} (target {})",
             quality::TARGET_POSITION
         ));
+    }
+    if !t.volatile_prior_1step_reward {
+        parts.push(format!(
+            "1-step prior on volatile maps {:.3} (target {})",
+            q.volatile.prior_1step_reward_acc,
+            quality::TARGET_VOLATILE_PRIOR_REWARD
+        ));
+    }
+    if !t.open_loop {
+        let target = if s.position_acc.is_some() {
+            quality::TARGET_OPEN_LOOP_FROZEN_LAKE
+        } else {
+            quality::TARGET_OPEN_LOOP_TILE_WORLD
+        };
+        parts.push(format!(
+            "{}-step open loop {:.3} (target {target})",
+            s.open_loop_reward_acc.len(),
+            s.open_loop_final_reward_acc
+        ));
+    }
+    if parts.is_empty() {
+        // A report written before the later targets: its `all` is what it was judged by.
+        parts.push("see its quality report".to_string());
     }
     let hint = if file.inputs.env.kind == EnvKind::FrozenLake {
         " (--model tabular plans with a perfect model)"
@@ -710,7 +738,7 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
          are unreliable"
     };
     Some(format!(
-        "world model {}-{} misses its quality targets on held-out static maps: {}; \
+        "world model {}-{} misses its quality targets on held-out maps: {}; \
          {meaning}{hint}",
         file.name,
         file.hash8,
@@ -981,6 +1009,8 @@ mod tests {
                 posterior_reward: all,
                 prior_1step_reward: all,
                 position: all,
+                volatile_prior_1step_reward: all,
+                open_loop: all,
                 all,
             };
             let report = QualityReport {
@@ -1002,13 +1032,41 @@ mod tests {
         );
         assert!(w.contains("1-step prior 0.799 (target 0.95)"), "{w}");
         assert!(w.contains("agent position 0.004 (target 0.95)"), "{w}");
+        assert!(
+            w.contains("1-step prior on volatile maps 0.799 (target 0.9)"),
+            "{w}"
+        );
+        assert!(w.contains("1-step open loop 0.800 (target 0.9)"), "{w}");
         assert!(w.contains("--model tabular"), "{w}");
         // TileWorld reports have no position, and TileWorld has no perfect model.
         inputs.env.kind = EnvKind::TileWorld;
         write(&inputs, false, None);
         let w = quality_warning(&snap).unwrap();
         assert!(!w.contains("position") && !w.contains("tabular"), "{w}");
+        assert!(w.contains("open loop 0.800 (target 0.85)"), "{w}");
         inputs.env.kind = EnvKind::FrozenLake;
+        // Static targets met, the open loop missed: only it is named.
+        let report = QualityReport {
+            static_map: setting(Some(0.99)),
+            volatile: setting(Some(0.99)),
+            targets: Targets {
+                posterior_reward: true,
+                prior_1step_reward: true,
+                position: true,
+                volatile_prior_1step_reward: true,
+                open_loop: false,
+                all: false,
+            },
+            figures: vec![],
+        };
+        crate::training::write_quality(&quality_path, &inputs, &snap, None, report).unwrap();
+        let w = quality_warning(&snap).unwrap();
+        assert!(w.contains("open loop 0.800 (target 0.9)"), "{w}");
+        assert!(
+            !w.contains("posterior reward") && !w.contains("agent position"),
+            "{w}"
+        );
+        assert!(w.contains("imagined roll-outs"), "{w}");
         write(&inputs, true, Some(0.99));
         assert_eq!(quality_warning(&snap), None);
         std::fs::write(&quality_path, "{ not json").unwrap();
