@@ -819,14 +819,18 @@ pub fn report_targets(static_map: &SettingQuality, volatile: &SettingQuality) ->
     let frozen_lake = static_map.position_acc.is_some();
     t.volatile_prior_1step_reward =
         !frozen_lake || volatile.prior_1step_reward_acc >= TARGET_VOLATILE_PRIOR_REWARD;
-    let open_target = if frozen_lake {
+    t.open_loop = static_map.open_loop_final_reward_acc >= open_loop_target(frozen_lake);
+    t.all = t.all && t.volatile_prior_1step_reward && t.open_loop;
+    t
+}
+
+/// The open-loop target after the horizon on static maps: FrozenLake's or TileWorld's.
+pub fn open_loop_target(frozen_lake: bool) -> f64 {
+    if frozen_lake {
         TARGET_OPEN_LOOP_FROZEN_LAKE
     } else {
         TARGET_OPEN_LOOP_TILE_WORLD
-    };
-    t.open_loop = static_map.open_loop_final_reward_acc >= open_target;
-    t.all = t.all && t.volatile_prior_1step_reward && t.open_loop;
-    t
+    }
 }
 
 /// Whether `q` meets every static-map target (what `train.early_stop` checks).

@@ -1096,15 +1096,6 @@ pub struct Trained {
 /// Each from its own agent index (so its own base map), as the training episodes.
 /// With `train.static_share`, held-out episode `i` is static as training episode `i` is.
 pub fn heldout_episodes(inputs: &TrainInputs) -> Result<Vec<Episode>, TrainError> {
-    if inputs.train.static_share.is_none() {
-        return Ok(collect::collect_spread(
-            &inputs.train_env(),
-            inputs.seed,
-            HELDOUT_AGENT,
-            inputs.train.heldout_episodes,
-            inputs.train.episode_len,
-        )?);
-    }
     let mut out = Vec::with_capacity(inputs.train.heldout_episodes);
     for i in 0..inputs.train.heldout_episodes as u64 {
         out.extend(collect::collect(

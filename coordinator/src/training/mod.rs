@@ -709,15 +709,11 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
         ));
     }
     if !t.open_loop {
-        let target = if s.position_acc.is_some() {
-            quality::TARGET_OPEN_LOOP_FROZEN_LAKE
-        } else {
-            quality::TARGET_OPEN_LOOP_TILE_WORLD
-        };
         parts.push(format!(
-            "{}-step open loop {:.3} (target {target})",
+            "{}-step open loop {:.3} (target {})",
             s.open_loop_reward_acc.len(),
-            s.open_loop_final_reward_acc
+            s.open_loop_final_reward_acc,
+            quality::open_loop_target(s.position_acc.is_some())
         ));
     }
     if parts.is_empty() {
