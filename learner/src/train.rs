@@ -19,7 +19,10 @@
 //!         (only with `train.open_loop_reward_scale` u; 0 otherwise)
 //! oimg  = mean_{k=1..T-1} mean_b sum_o w_o ln Bernoulli(o_k | dec(h'_k, s'_k)),  the same roll-out
 //!         (only with `train.open_loop_image_scale` y; 0 otherwise)
+//! dimg  = mean_{t,b} sum_o w_o ln Bernoulli(o_t | dec(h_t, 0)),  the deterministic state alone
+//!         (only with `train.deter_image_scale` z; 0 otherwise)
 //! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew - x * pimg - u * orew - y * oimg
+//!         - z * dimg
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -516,9 +519,16 @@ fn elbo(
         )),
         _ => None,
     };
+    let deter_fit = cfg.deter_image_scale.map(|z| {
+        // dec(h_t, 0): the recurrent state's own picture of o_t. [T*B, O]
+        let zeros = Tensor::<2>::zeros([t * b, sh.stoch()], dev);
+        let logits = model.decode_logits(f.hs.clone(), zeros);
+        let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
+        fitted_image(cfg, logits, obs.clone(), image) * z
+    });
     let (kl_loss, kl) = balanced_kl(f.posts.clone(), prior, cfg.kl_balance, cfg.free_nats);
     let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
-    for term in [prior_fit, open_fit].into_iter().flatten() {
+    for term in [prior_fit, open_fit, deter_fit].into_iter().flatten() {
         total = total - term;
     }
     let ensemble = ensemble_loss(model, &f, embed, act, (t, b), dev);
@@ -1455,6 +1465,16 @@ mod tests {
             .sqrt()
     }
 
+    /// The tiny model of seed 3 and a batch of 4 windows of 6 steps of corridor episodes.
+    fn corridor_model_and_batch(dev: &Device) -> (Rssm, Batch) {
+        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), dev, 3).unwrap();
+        let replay = Replay::new(corridor_episodes(8, 16));
+        let batch = replay
+            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
+            .unwrap();
+        (m, batch)
+    }
+
     fn tiny_train() -> TrainConfig {
         TrainConfig {
             batch: 8,
@@ -1717,11 +1737,7 @@ mod tests {
             ..tiny_train()
         };
         let dev = Device::flex().autodiff();
-        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
-        let replay = Replay::new(corridor_episodes(8, 16));
-        let batch = replay
-            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
-            .unwrap();
+        let (m, batch) = corridor_model_and_batch(&dev);
         let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
         let g = l.model.backward();
         let norm = |w: &Param<Tensor<2>>| l2(w.val().grad(&g).unwrap());
@@ -1746,11 +1762,7 @@ mod tests {
     fn the_open_loop_and_prior_sample_terms_train_the_prior_and_are_off_at_zero() {
         // Without a KL term nothing but these terms reaches the prior layers.
         let dev = Device::flex().autodiff();
-        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
-        let replay = Replay::new(corridor_episodes(8, 16));
-        let batch = replay
-            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
-            .unwrap();
+        let (m, batch) = corridor_model_and_batch(&dev);
         type Set = fn(&mut TrainConfig, Option<f64>);
         let terms: [(&str, Set); 3] = [
             ("train.open_loop_reward_scale", |c, w| {
@@ -1793,14 +1805,43 @@ mod tests {
     }
 
     #[test]
+    fn the_deter_image_term_is_the_decoder_on_h_alone_and_off_at_zero() {
+        let dev = Device::flex();
+        let (m, batch) = corridor_model_and_batch(&dev);
+        let run = |scale: Option<f64>| {
+            let cfg = TrainConfig {
+                deter_image_scale: scale,
+                ..tiny_train()
+            };
+            scalar(elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev).model)
+        };
+        let (off, zero, on) = (run(None), run(Some(0.0)), run(Some(10.0)));
+        assert_eq!(off, zero, "scale 0 is the plain objective");
+        // The same posterior pass (the term draws no noise), then dec(h_t, 0) against o_t.
+        let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
+        let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), &dev);
+        let act = onehot_rows(&batch.actions, m.shape().num_actions(), &dev);
+        let embed = m.encode(obs.clone());
+        let mut noise = ChaCha8Rng::seed_from_u64(2);
+        let f = filter_window(&m, &embed, &act, (t, b), &mut noise, &dev);
+        let zeros = Tensor::<2>::zeros([t * b, m.shape().stoch()], &dev);
+        let want = scalar(bernoulli_log_lik(m.decode_logits(f.hs, zeros), obs).mean());
+        let got = (off - on) / 10.0;
+        assert!(
+            (got - want).abs() < 1e-3 * want.abs(),
+            "loss moved by -10 x {got}, want -10 x {want}"
+        );
+        let mut bad = tiny_train();
+        bad.deter_image_scale = Some(-1.0);
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("train.deter_image_scale"), "{e}");
+    }
+
+    #[test]
     fn the_agent_plane_scale_weights_only_the_last_plane_of_the_fitted_image_term() {
         // Corridor observations: 12 values, so the "agent plane" is the last 12 / 5 = 2.
         let dev = Device::flex();
-        let m = Rssm::with_seed(&tiny_model(), corridor_dims(), &dev, 3).unwrap();
-        let replay = Replay::new(corridor_episodes(8, 16));
-        let batch = replay
-            .sample(4, 6, &mut ChaCha8Rng::seed_from_u64(1))
-            .unwrap();
+        let (m, batch) = corridor_model_and_batch(&dev);
         let run = |scale: Option<f64>| {
             let cfg = TrainConfig {
                 agent_plane_scale: scale,

@@ -153,6 +153,33 @@ pub struct MachineInfo {
     pub load_start: String,
     /// `/proc/loadavg` at the end.
     pub load_end: String,
+    /// The element-wise kernels' instruction set (`avx512`, `avx2` or `scalar`).
+    pub simd: String,
+    /// Share of the machine's CPU time taken by the hypervisor (steal) during the run, in %,
+    /// from `/proc/stat`; `None` where it cannot be read.
+    pub steal_percent: Option<f64>,
+}
+
+/// The `cpu` line of `/proc/stat`: (steal, total) jiffies, `None` where it cannot be read.
+pub(crate) fn cpu_jiffies() -> Option<(u64, u64)> {
+    let text = std::fs::read_to_string("/proc/stat").ok()?;
+    let line = text.lines().find(|l| l.starts_with("cpu "))?;
+    let v: Vec<u64> = line
+        .split_whitespace()
+        .skip(1)
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    // user nice system idle iowait irq softirq steal [guest guest_nice]; guests are counted in
+    // user and nice already.
+    let total: u64 = v.iter().take(8).sum();
+    Some((*v.get(7)?, total))
+}
+
+/// Steal share in % between two [`cpu_jiffies`] readings: `100 * d_steal / d_total`.
+pub(crate) fn steal_percent(start: Option<(u64, u64)>, end: Option<(u64, u64)>) -> Option<f64> {
+    let ((s0, t0), (s1, t1)) = (start?, end?);
+    let dt = t1.checked_sub(t0).filter(|&d| d > 0)?;
+    Some(100.0 * s1.saturating_sub(s0) as f64 / dt as f64)
 }
 
 /// Whether the PyTorch peer ran.
@@ -1172,13 +1199,18 @@ fn fmt_value(v: f64) -> String {
 /// The plain-text table: one line per metric (median, min..max, unit), then the targets.
 pub fn table(report: &BenchReport) -> String {
     let mut s = format!(
-        "pepper bench: {} rep(s){}; {} ({} core(s)); load {} -> {}\n",
+        "pepper bench: {} rep(s){}; {} ({} core(s), {}); load {} -> {}, steal {}\n",
         report.reps,
         if report.quick { ", quick" } else { "" },
         report.machine.cpu,
         report.machine.cores,
+        report.machine.simd,
         report.machine.load_start,
-        report.machine.load_end
+        report.machine.load_end,
+        report
+            .machine
+            .steal_percent
+            .map_or_else(|| "unknown".to_string(), |p| format!("{p:.1} %"))
     );
     if let Some(line) = report.peer.line() {
         s.push_str(&line);
@@ -1243,6 +1275,20 @@ mod tests {
     use super::*;
 
     #[test]
+    fn steal_is_the_share_of_all_jiffies_between_two_readings() {
+        assert_eq!(steal_percent(Some((10, 1000)), Some((60, 2000))), Some(5.0));
+        // No time passed, a counter went back, or a reading failed: unknown.
+        assert_eq!(steal_percent(Some((10, 1000)), Some((10, 1000))), None);
+        assert_eq!(steal_percent(Some((10, 2000)), Some((10, 1000))), None);
+        assert_eq!(steal_percent(None, Some((10, 1000))), None);
+        // On Linux the counters read and only grow.
+        if let Some((s0, t0)) = cpu_jiffies() {
+            let (s1, t1) = cpu_jiffies().unwrap();
+            assert!(s1 >= s0 && t1 >= t0 && s0 <= t0);
+        }
+    }
+
+    #[test]
     fn the_chosen_w1_dims_are_those_of_the_shipped_16x16_configs() {
         for name in ["frozenlake-long-term.toml", "frozenlake-short-term.toml"] {
             let path = Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -1302,6 +1348,8 @@ mod tests {
                 cores: 2,
                 load_start: "0".into(),
                 load_end: "0".into(),
+                simd: "avx2".into(),
+                steal_percent: Some(0.0),
             },
             peer: PeerStatus::Skipped("python3 cannot import torch".into()),
             reps: 1,

@@ -8,8 +8,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::bench::peer::Peer;
 use crate::bench::{
-    BenchReport, Ctx, MachineInfo, PeerStatus, Rep, Workload, cpu_model, loadavg, summarise, table,
-    targets, w1, w2, w3, w4, w5,
+    BenchReport, Ctx, MachineInfo, PeerStatus, Rep, Workload, cpu_jiffies, cpu_model, loadavg,
+    steal_percent, summarise, table, targets, w1, w2, w3, w4, w5,
 };
 
 /// Arguments of `pepper bench`.
@@ -58,6 +58,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         _ => None,
     };
     let load_start = loadavg();
+    let jiffies_start = cpu_jiffies();
     let bar = if args.quiet {
         ProgressBar::hidden()
     } else {
@@ -104,6 +105,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
             load_start,
             load_end: loadavg(),
+            simd: pepper_shared::infer::simd::instruction_set().into(),
+            steal_percent: steal_percent(jiffies_start, cpu_jiffies()),
         },
         peer,
         reps: args.reps,

@@ -1,5 +1,6 @@
-//! Vectorised element-wise kernels: AVX2 + FMA (8 lanes) through `pulp`, detected at run time,
-//! with a scalar fallback running the same code one lane at a time.
+//! Vectorised element-wise kernels through `pulp`, the instruction set detected at run time:
+//! AVX-512 (16 lanes) where the CPU has it, else AVX2 + FMA (8 lanes), else a scalar fallback
+//! running the same code one lane at a time. Every kernel is written once over `S: Simd`.
 //!
 //! The transcendental functions are the same polynomials as the scalar
 //! [`super::kernels::exp`] and [`super::kernels::ln`], evaluated with fused multiply-adds, so
@@ -8,14 +9,33 @@
 
 use pulp::{Simd, WithSimd};
 
-/// Runs `op` with the best instruction set available (AVX2 + FMA, else scalar).
+/// Runs `op` with the best instruction set available (AVX-512, else AVX2 + FMA, else scalar).
 #[inline(always)]
 fn run<Op: WithSimd>(op: Op) -> Op::Output {
     #[cfg(target_arch = "x86_64")]
-    if let Some(simd) = pulp::x86::V3::try_new() {
-        return Simd::vectorize(simd, op);
+    {
+        if let Some(simd) = pulp::x86::V4::try_new() {
+            return Simd::vectorize(simd, op);
+        }
+        if let Some(simd) = pulp::x86::V3::try_new() {
+            return Simd::vectorize(simd, op);
+        }
     }
     Simd::vectorize(pulp::Scalar::new(), op)
+}
+
+/// The instruction set [`run`] picks on this machine: `"avx512"`, `"avx2"` or `"scalar"`.
+pub fn instruction_set() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if pulp::x86::V4::try_new().is_some() {
+            return "avx512";
+        }
+        if pulp::x86::V3::try_new().is_some() {
+            return "avx2";
+        }
+    }
+    "scalar"
 }
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;

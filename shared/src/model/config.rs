@@ -276,6 +276,14 @@ pub struct TrainConfig {
     /// s'_k))`. `None` (absent from the serialised config, so snapshot names hold): off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub open_loop_image_scale: Option<f64>,
+    /// Weight of an auxiliary image term on the deterministic state alone, fitted as the
+    /// posterior's image term: `deter_image_scale * mean_{t,b} sum_o w_o ln Bernoulli(o_t |
+    /// dec(h_t, 0))` (the latent sample replaced by zeros). `h_t` is a function of the past
+    /// samples and actions only, so the term asks the recurrent state to carry the map and the
+    /// agent's cell forward, as the open loop needs. `None` (absent from the serialised
+    /// config, so snapshot names hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deter_image_scale: Option<f64>,
     /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
     /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
     /// of the observation instead of near-uniform noise, so the decoder can use them from the
@@ -343,6 +351,7 @@ impl Default for TrainConfig {
             prior_reward_scale: None,
             open_loop_reward_scale: None,
             prior_image_scale: None,
+            deter_image_scale: None,
             open_loop_image_scale: None,
             lr_final: None,
             post_init_gain: 1.0,
@@ -424,6 +433,9 @@ impl TrainConfig {
         }
         if let Some(w) = self.prior_image_scale {
             float_in("train.prior_image_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.deter_image_scale {
+            float_in("train.deter_image_scale", w, 0.0, 1e6)?;
         }
         if let Some(w) = self.open_loop_image_scale {
             float_in("train.open_loop_image_scale", w, 0.0, 1e6)?;
