@@ -21,8 +21,10 @@
 //!         (only with `train.open_loop_image_scale` y; 0 otherwise)
 //! dimg  = mean_{t,b} sum_o w_o ln Bernoulli(o_t | dec(h_t, 0)),  the deterministic state alone
 //!         (only with `train.deter_image_scale` z; 0 otherwise)
+//! odimg = mean_{k=1..T-1} mean_b sum_o w_o ln Bernoulli(o_k | dec(h'_k, 0)),  the same roll-out
+//!         (only with `train.open_loop_deter_scale` q; 0 otherwise)
 //! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew - x * pimg - u * orew - y * oimg
-//!         - z * dimg
+//!         - z * dimg - q * odimg
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -405,12 +407,23 @@ fn image_fit(
     fitted_image(cfg, logits, obs, image)
 }
 
+/// The fitted image term of the recurrent state alone, `dec(h, 0)` (the latent sample replaced
+/// by zeros), against `obs` ([`fitted_image`]). hs: `[N, Hd]`, obs: `[N, O]`.
+fn deter_fit(model: &Rssm, cfg: &TrainConfig, hs: Tensor<2>, obs: Tensor<2>) -> Tensor<1> {
+    let [n, _] = hs.dims();
+    let zeros = Tensor::<2>::zeros([n, model.shape().stoch()], &hs.device());
+    let logits = model.decode_logits(hs, zeros);
+    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
+    fitted_image(cfg, logits, obs, image)
+}
+
 /// The open-loop terms from `(h_0, s_0)` along the window's actions:
 ///   `h'_k = gru(img_in(s'_{k-1}, a_{k-1}), h'_{k-1})`, `s'_k ~ p(s | h'_k)` straight-through,
 ///   `open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k))` (weight u =
 ///   `open_loop_reward_scale`) and `open_image = mean_{k=1..T-1}` of the fitted image term of
-///   `dec(h'_k, s'_k)` against `o_k` (weight y = `open_loop_image_scale`); returns
-///   `u * open_reward + y * open_image` (an unset scale is 0).
+///   `dec(h'_k, s'_k)` against `o_k` (weight y = `open_loop_image_scale`) and `open_deter`, the
+///   same of `dec(h'_k, 0)` (weight q = `open_loop_deter_scale`); returns
+///   `u * open_reward + y * open_image + q * open_deter` (an unset scale is 0).
 /// act, cats, obs: `[T*B, A]`, `[T*B, C]` one-hot, `[T*B, O]` (time-major, `b` windows).
 #[allow(clippy::too_many_arguments)]
 fn open_loop_terms(
@@ -440,6 +453,10 @@ fn open_loop_terms(
         if let Some(y) = cfg.open_loop_image_scale {
             let want = obs.clone().narrow(0, step * b, b);
             sum = sum + image_fit(model, cfg, hk.clone(), &sk, want) * y;
+        }
+        if let Some(q) = cfg.open_loop_deter_scale {
+            let want = obs.clone().narrow(0, step * b, b);
+            sum = sum + deter_fit(model, cfg, hk.clone(), want) * q;
         }
     }
     sum / (t.max(2) - 1) as f64
@@ -505,7 +522,9 @@ fn elbo(
         noise,
         dev,
     );
-    let open_on = cfg.open_loop_reward_scale.is_some() || cfg.open_loop_image_scale.is_some();
+    let open_on = cfg.open_loop_reward_scale.is_some()
+        || cfg.open_loop_image_scale.is_some()
+        || cfg.open_loop_deter_scale.is_some();
     let open_fit = match f.first.clone() {
         Some(first) if open_on && t > 1 => Some(open_loop_terms(
             model,
@@ -519,16 +538,12 @@ fn elbo(
         )),
         _ => None,
     };
-    let deter_fit = cfg.deter_image_scale.map(|z| {
-        // dec(h_t, 0): the recurrent state's own picture of o_t. [T*B, O]
-        let zeros = Tensor::<2>::zeros([t * b, sh.stoch()], dev);
-        let logits = model.decode_logits(f.hs.clone(), zeros);
-        let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
-        fitted_image(cfg, logits, obs.clone(), image) * z
-    });
+    let deter_term = cfg
+        .deter_image_scale
+        .map(|z| deter_fit(model, cfg, f.hs.clone(), obs.clone()) * z);
     let (kl_loss, kl) = balanced_kl(f.posts.clone(), prior, cfg.kl_balance, cfg.free_nats);
     let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
-    for term in [prior_fit, open_fit, deter_fit].into_iter().flatten() {
+    for term in [prior_fit, open_fit, deter_term].into_iter().flatten() {
         total = total - term;
     }
     let ensemble = ensemble_loss(model, &f, embed, act, (t, b), dev);
@@ -1764,7 +1779,7 @@ mod tests {
         let dev = Device::flex().autodiff();
         let (m, batch) = corridor_model_and_batch(&dev);
         type Set = fn(&mut TrainConfig, Option<f64>);
-        let terms: [(&str, Set); 3] = [
+        let terms: [(&str, Set); 4] = [
             ("train.open_loop_reward_scale", |c, w| {
                 c.open_loop_reward_scale = w
             }),
@@ -1772,6 +1787,9 @@ mod tests {
                 c.open_loop_image_scale = w
             }),
             ("train.prior_image_scale", |c, w| c.prior_image_scale = w),
+            ("train.open_loop_deter_scale", |c, w| {
+                c.open_loop_deter_scale = w
+            }),
         ];
         for (field, set) in terms {
             let run = |scale: Option<f64>| {

@@ -284,6 +284,13 @@ pub struct TrainConfig {
     /// config, so snapshot names hold): off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deter_image_scale: Option<f64>,
+    /// Weight of the same term on the open-loop states of `open_loop_reward_scale` (the same
+    /// roll-out; any open-loop scale turns it on): `open_loop_deter_scale * mean_{k=1..T-1}
+    /// mean_b sum_o w_o ln Bernoulli(o_k | dec(h'_k, 0))`. It asks the imagined recurrent state
+    /// itself to keep the map and the agent's cell. `None` (absent from the serialised config,
+    /// so snapshot names hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_deter_scale: Option<f64>,
     /// Gain of the initial posterior-logit weights (`post2`): the Glorot draw is multiplied by
     /// it. A gain well above 1 makes the first posterior samples a sharp, deterministic function
     /// of the observation instead of near-uniform noise, so the decoder can use them from the
@@ -352,6 +359,7 @@ impl Default for TrainConfig {
             open_loop_reward_scale: None,
             prior_image_scale: None,
             deter_image_scale: None,
+            open_loop_deter_scale: None,
             open_loop_image_scale: None,
             lr_final: None,
             post_init_gain: 1.0,
@@ -436,6 +444,9 @@ impl TrainConfig {
         }
         if let Some(w) = self.deter_image_scale {
             float_in("train.deter_image_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.open_loop_deter_scale {
+            float_in("train.open_loop_deter_scale", w, 0.0, 1e6)?;
         }
         if let Some(w) = self.open_loop_image_scale {
             float_in("train.open_loop_image_scale", w, 0.0, 1e6)?;
