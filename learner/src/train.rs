@@ -450,13 +450,12 @@ fn open_loop_terms(
             let want = cats.clone().narrow(0, step * b, b);
             sum = sum + categorical_log_lik(model.reward_sparse(hk.clone(), &sk), want).mean() * u;
         }
+        let want = || obs.clone().narrow(0, step * b, b);
         if let Some(y) = cfg.open_loop_image_scale {
-            let want = obs.clone().narrow(0, step * b, b);
-            sum = sum + image_fit(model, cfg, hk.clone(), &sk, want) * y;
+            sum = sum + image_fit(model, cfg, hk.clone(), &sk, want()) * y;
         }
         if let Some(q) = cfg.open_loop_deter_scale {
-            let want = obs.clone().narrow(0, step * b, b);
-            sum = sum + deter_fit(model, cfg, hk.clone(), want) * q;
+            sum = sum + deter_fit(model, cfg, hk.clone(), want()) * q;
         }
     }
     sum / (t.max(2) - 1) as f64

@@ -9,33 +9,22 @@
 
 use pulp::{Simd, WithSimd};
 
-/// Runs `op` with the best instruction set available (AVX-512, else AVX2 + FMA, else scalar).
+/// Runs `op` with the best instruction set available (AVX-512, else AVX2 + FMA, else scalar):
+/// pulp's own run-time dispatch.
 #[inline(always)]
 fn run<Op: WithSimd>(op: Op) -> Op::Output {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if let Some(simd) = pulp::x86::V4::try_new() {
-            return Simd::vectorize(simd, op);
-        }
-        if let Some(simd) = pulp::x86::V3::try_new() {
-            return Simd::vectorize(simd, op);
-        }
-    }
-    Simd::vectorize(pulp::Scalar::new(), op)
+    pulp::Arch::new().dispatch(op)
 }
 
 /// The instruction set [`run`] picks on this machine: `"avx512"`, `"avx2"` or `"scalar"`.
 pub fn instruction_set() -> &'static str {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if pulp::x86::V4::try_new().is_some() {
-            return "avx512";
-        }
-        if pulp::x86::V3::try_new().is_some() {
-            return "avx2";
-        }
+    match pulp::Arch::new() {
+        #[cfg(target_arch = "x86_64")]
+        pulp::Arch::V4(_) => "avx512",
+        #[cfg(target_arch = "x86_64")]
+        pulp::Arch::V3(_) => "avx2",
+        _ => "scalar",
     }
-    "scalar"
 }
 
 const LOG2E: f32 = std::f32::consts::LOG2_E;
