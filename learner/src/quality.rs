@@ -132,6 +132,19 @@ pub struct SettingQuality {
     /// the prior sample holds the next tile and the reward head fails to read it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior_1step_decoded_reward_acc: Option<f64>,
+    /// FrozenLake: tile-plane accuracy of `dec(h_t, 0)`, the recurrent state alone with the
+    /// latent sample replaced by zeros: how much of the map `h` itself carries (beside
+    /// `tile_plane_base_rate`; meaningful for models trained with `train.deter_image_scale`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deter_tile_plane_acc: Option<f64>,
+    /// FrozenLake: tile-plane accuracy of the open-loop reconstruction after k = 1..=H
+    /// imagined steps (index k-1): whether the imagined state still holds the map.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_tile_plane_acc: Option<Vec<f64>>,
+    /// FrozenLake: open-loop reward-category accuracy after k steps read off the decoder (the
+    /// most probable tile plane at the decoded agent cell) instead of the reward head.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_decoded_reward_acc: Option<Vec<f64>>,
 }
 
 /// Pass/fail against the quality targets: the first three on static-map episodes (what
@@ -255,6 +268,8 @@ struct Tally {
     tile_ones: Vec<(usize, usize)>,
     /// FrozenLake: 1-step prior categories read off the decoded prior sample.
     prior_decoded: (usize, usize),
+    /// FrozenLake: tile-plane values of `dec(h_t, 0)` right, and all.
+    deter_tiles: (usize, usize),
 }
 
 impl Tally {
@@ -375,13 +390,23 @@ impl Tally {
             ones.0 += xs.iter().filter(|v| **v > 0.5).count();
             ones.1 += plane;
         }
-        self.tiles.0 += r[..tiles]
-            .iter()
-            .zip(&x[..tiles])
-            .filter(|(p, v)| (**p > 0.5) == (**v > 0.5))
-            .count();
-        self.tiles.1 += tiles;
+        let (hit, n) = tile_hits(r, x, obs_shape);
+        self.tiles.0 += hit;
+        self.tiles.1 += n;
+        debug_assert_eq!(n, tiles);
     }
+}
+
+/// FrozenLake: tile-plane values (every plane before the agent's) of reconstruction `r` on
+/// the right side of 0.5 against observation `x` (both `[O]`), and their count.
+fn tile_hits(r: &[f32], x: &[f32], obs_shape: [usize; 3]) -> (usize, usize) {
+    let tiles = AGENT_PLANE * obs_shape[1] * obs_shape[2];
+    let hit = r[..tiles]
+        .iter()
+        .zip(&x[..tiles])
+        .filter(|(p, v)| (**p > 0.5) == (**v > 0.5))
+        .count();
+    (hit, tiles)
 }
 
 /// Filters `eps` (equal lengths) through `model`; tallies posterior and 1-step prior numbers.
@@ -411,14 +436,14 @@ fn filter(
             let acts: Vec<usize> = eps.iter().map(|e| e.actions[t - 1] as usize).collect();
             actions_tensor(&acts, sh.num_actions(), dev)
         };
-        h = model.img_step(h, s, a_prev);
+        h = model.img_step(h, s.clone(), a_prev);
         let mut obs = Vec::with_capacity(b * o);
         for e in eps {
             e.obs_into(t, &mut obs);
         }
         let obs_t = Tensor::<2>::from_data(TensorData::new(obs.clone(), [b, o]), dev);
         let post = model.post_logits(h.clone(), model.encode(obs_t.clone()));
-        let prior = model.prior_logits(h.clone());
+        let prior = model.prior_logits(h.clone(), Some(s.clone()));
         tally.kl += tensor_values(pepper_shared::model::loss::kl_categorical(
             post.clone(),
             prior.clone(),
@@ -438,6 +463,19 @@ fn filter(
         let ll = pepper_shared::model::loss::bernoulli_log_lik(logits.clone(), obs_t);
         tally.image_ll += tensor_values(ll).iter().map(|x| *x as f64).sum::<f64>();
         let recon = tensor_values(sigmoid(logits));
+        if frozen_lake {
+            let zeros = Tensor::<2>::zeros([b, sh.stoch()], dev);
+            let deter = tensor_values(sigmoid(model.decode_logits(h.clone(), zeros)));
+            for i in 0..b {
+                let (hit, n) = tile_hits(
+                    &deter[i * o..(i + 1) * o],
+                    &obs[i * o..(i + 1) * o],
+                    sh.input.obs_shape,
+                );
+                tally.deter_tiles.0 += hit;
+                tally.deter_tiles.1 += n;
+            }
+        }
         if tally.confusion.len() != c {
             tally.confusion = vec![vec![0; c]; c];
         }
@@ -490,8 +528,8 @@ fn open_loop(
     let mut out = Vec::with_capacity(horizon);
     for k in 1..=horizon {
         let acts: Vec<usize> = eps.iter().map(|e| e.actions[t0 + k - 1] as usize).collect();
-        h = model.img_step(h, s, actions_tensor(&acts, sh.num_actions(), dev));
-        s = sample_flat(model.prior_logits(h.clone()), rng);
+        h = model.img_step(h, s.clone(), actions_tensor(&acts, sh.num_actions(), dev));
+        s = sample_flat(model.prior_logits(h.clone(), Some(s)), rng);
         let (c, r) = rows(model.reward_logits(h.clone(), s.clone()));
         let recon = tensor_values(sigmoid(model.decode_logits(h.clone(), s.clone())));
         let mut reward_hits = 0;
@@ -579,15 +617,40 @@ pub fn evaluate_setting_with(
     // Open-loop roll-outs from every start t0 = context, context + 5, ... that fits.
     let mut reward_hits = vec![0usize; horizon];
     let mut pos_hits = vec![0usize; horizon];
+    let mut tile = vec![(0usize, 0usize); horizon];
+    let mut decoded_hits = vec![0usize; horizon];
+    // The decoded categories' tie-breaking draws come from a stream of their own, so the
+    // numbers above are those of reports written before them.
+    let mut tie_rng = rng::stream(
+        seed,
+        EVAL_STATIC_AGENT,
+        volatility_every as u64,
+        Purpose::Misc,
+    );
+    let obs_shape = model.shape().input.obs_shape;
+    let o = model.shape().obs_len();
     let mut rollouts = 0usize;
     let mut t0 = context;
     while t0 + horizon <= len {
-        for (k, (rh, ph, _)) in open_loop(model, eps, &filtered, t0, horizon, &mut rng, dev)
+        for (k, (rh, ph, recon)) in open_loop(model, eps, &filtered, t0, horizon, &mut rng, dev)
             .into_iter()
             .enumerate()
         {
             reward_hits[k] += rh;
             pos_hits[k] += ph;
+            if frozen_lake {
+                let mut x = Vec::with_capacity(o);
+                for (i, e) in eps.iter().enumerate() {
+                    let r = &recon[i * o..(i + 1) * o];
+                    x.clear();
+                    e.obs_into(t0 + k + 1, &mut x);
+                    let (hit, n) = tile_hits(r, &x, obs_shape);
+                    tile[k].0 += hit;
+                    tile[k].1 += n;
+                    let got = decoded_category(r, obs_shape, &mut tie_rng);
+                    decoded_hits[k] += (got == Some(e.categories[t0 + k + 1] as usize)) as usize;
+                }
+            }
         }
         rollouts += eps.len();
         t0 += 5;
@@ -635,6 +698,9 @@ pub fn evaluate_setting_with(
         tile_plane_acc: frozen_lake.then(|| ratio(tally.tiles)),
         tile_plane_base_rate: frozen_lake.then_some(tile_base),
         prior_1step_decoded_reward_acc: frozen_lake.then(|| ratio(tally.prior_decoded)),
+        deter_tile_plane_acc: frozen_lake.then(|| ratio(tally.deter_tiles)),
+        open_loop_tile_plane_acc: frozen_lake.then(|| tile.iter().map(|t| ratio(*t)).collect()),
+        open_loop_decoded_reward_acc: frozen_lake.then(|| per(&decoded_hits)),
     })
 }
 
@@ -1062,6 +1128,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1133,6 +1200,14 @@ mod tests {
                 let cell = cell_index(e.positions[t], 16);
                 let cat = (0..4).find(|p| obs[p * 256 + cell] == 1.0).unwrap();
                 assert_eq!(cat, e.categories[t] as usize);
+                // The tile planes of the observation itself are all right, of its negation
+                // all wrong, and the agent plane is not counted.
+                assert_eq!(tile_hits(&obs, &obs, shape), (4 * 256, 4 * 256));
+                let neg: Vec<f32> = obs.iter().map(|v| 1.0 - v).collect();
+                assert_eq!(tile_hits(&neg, &obs, shape), (0, 4 * 256));
+                let mut moved = obs.clone();
+                moved[AGENT_PLANE * 256..].fill(1.0);
+                assert_eq!(tile_hits(&moved, &obs, shape).0, 4 * 256);
             }
         }
     }
@@ -1219,6 +1294,7 @@ mod tests {
                 standardise: recipe,
                 local_channels: recipe.then_some([16, 8]),
                 skips: false,
+                prior_copy: None,
             },
             train: TrainConfig {
                 batch: 8,
@@ -1285,6 +1361,18 @@ mod tests {
             assert!(q.position_probe_acc.unwrap() > 0.5, "{q:?}");
             let decoded = q.prior_1step_decoded_reward_acc.unwrap();
             assert!((0.0..=1.0).contains(&decoded), "{q:?}");
+            // The map of the posterior reconstruction beats naming each plane's majority
+            // value; the open-loop numbers come per imagined step.
+            assert!(
+                q.tile_plane_acc.unwrap() > q.tile_plane_base_rate.unwrap(),
+                "{q:?}"
+            );
+            assert!((0.0..=1.0).contains(&q.deter_tile_plane_acc.unwrap()));
+            for per_k in [&q.open_loop_tile_plane_acc, &q.open_loop_decoded_reward_acc] {
+                let per_k = per_k.as_ref().unwrap();
+                assert_eq!(per_k.len(), 5, "{q:?}");
+                assert!(per_k.iter().all(|x| (0.0..=1.0).contains(x)), "{q:?}");
+            }
         }
         // Without the input transform and the agent-plane weight the same budget does not
         // localise the agent.

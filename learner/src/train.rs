@@ -442,7 +442,7 @@ fn open_loop_terms(
     let mut sum = Tensor::<1>::zeros([1], dev);
     for step in 1..t {
         hk = model.img_step_sparse(hk, Some(&sk), act.clone().narrow(0, (step - 1) * b, b));
-        let pl = model.prior_logits(hk.clone());
+        let pl = model.prior_logits_sparse(hk.clone(), Some(&sk));
         let idx = sample_indices(&pl, noise);
         let p = softmax(pl, 2).reshape([b, v * k]);
         sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
@@ -505,7 +505,15 @@ fn elbo(
     let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
     let embed = model.encode(obs.clone());
     let f = filter_window(model, &embed, &act, (t, b), noise, dev);
-    let prior = model.prior_logits(f.hs.clone());
+    // The latent fed into each step: zeros before the first, s_{t-1} after (sticky prior only).
+    let prev = model.prior_copy.as_ref().map(|_| {
+        let zeros = Tensor::<2>::zeros([b, sh.stoch()], dev);
+        match t {
+            1 => zeros,
+            _ => Tensor::cat(vec![zeros, f.lat.dense().narrow(0, 0, (t - 1) * b)], 0),
+        }
+    });
+    let prior = model.prior_logits(f.hs.clone(), prev);
 
     let logits = model.decode_sparse(f.hs.clone(), &f.lat);
     let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
@@ -1428,6 +1436,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         }
     }
 
@@ -1770,6 +1779,51 @@ mod tests {
                 .iter()
                 .all(|x| *x == 0.0)
         }));
+    }
+
+    #[test]
+    fn the_kl_term_trains_the_sticky_prior_weights() {
+        // Only the KL term: its gradient reaches the sticky weights, which take part in the
+        // prior of every step after the first (so the KL differs from the plain model's).
+        let dev = Device::flex().autodiff();
+        let cfg = TrainConfig {
+            reward_scale: 0.0,
+            ..tiny_train()
+        };
+        let (plain, batch) = corridor_model_and_batch(&dev);
+        let sticky = Rssm::with_seed(
+            &ModelConfig {
+                prior_copy: Some(2),
+                ..tiny_model()
+            },
+            corridor_dims(),
+            &dev,
+            3,
+        )
+        .unwrap();
+        let kl = |m: &Rssm| {
+            let l = elbo(m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
+            (scalar(l.kl.clone()), l.kl_loss.backward())
+        };
+        let (kl_plain, _) = kl(&plain);
+        let (kl_sticky, g) = kl(&sticky);
+        assert_ne!(kl_plain, kl_sticky);
+        let c = sticky.prior_copy.as_ref().unwrap();
+        let grad = c.val().grad(&g).map_or(0.0, |t| {
+            pepper_shared::model::loss::tensor_values(t)
+                .iter()
+                .map(|x| x.abs())
+                .sum::<f32>()
+        });
+        assert!(
+            grad > 1e-5,
+            "no KL gradient reaches the sticky weights: {grad}"
+        );
+        // The weights start at the configured value.
+        assert_eq!(
+            pepper_shared::model::loss::tensor_values(c.val()),
+            vec![2.0; sticky.shape().stoch()]
+        );
     }
 
     #[test]

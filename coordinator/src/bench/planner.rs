@@ -240,6 +240,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         standardise: true,
         local_channels: Some([32, 16]),
         skips: false,
+        prior_copy: None,
     }
 }
 

@@ -615,7 +615,8 @@ fn print_report(r: &QualityReport) {
         println!(
             "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}, read off the decoder {}), {}-step open loop {:.4} \
              (reward base rate {:.4}), position {} (most frequent cell {}, linear probe {}), \
-             image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {})",
+             image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
+             after the open loop {}), open loop read off the decoder {}",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
@@ -631,6 +632,15 @@ fn print_report(r: &QualityReport) {
             s.pixel_acc,
             opt(s.tile_plane_acc),
             opt(s.tile_plane_base_rate),
+            opt(s.deter_tile_plane_acc),
+            opt(s
+                .open_loop_tile_plane_acc
+                .as_ref()
+                .and_then(|v| v.last().copied())),
+            opt(s
+                .open_loop_decoded_reward_acc
+                .as_ref()
+                .and_then(|v| v.last().copied())),
         );
     }
     println!("targets met: {}", r.targets.all);

@@ -911,6 +911,7 @@ mod tests {
             standardise: local,
             local_channels: local.then_some([6, 4]),
             skips: false,
+            prior_copy: None,
         };
         let input = InputDims {
             obs_shape,

@@ -108,8 +108,8 @@ impl Imagination for BurnModel {
                 Tensor::zeros([1, d.num_actions], &self.device),
             ),
         };
-        let h = self.rssm.img_step(h, s_flat, a);
-        let prior_probs = probs(self.rssm.prior_logits(h.clone()), d.stoch());
+        let h = self.rssm.img_step(h, s_flat.clone(), a);
+        let prior_probs = probs(self.rssm.prior_logits(h.clone(), Some(s_flat)), d.stoch());
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
         let mut o = obs.to_vec();
@@ -156,9 +156,9 @@ impl Imagination for BurnModel {
             let at = m * n * d.embed;
             copy_into(pred, &mut out.ensemble_pred[at..at + n * d.embed]);
         }
-        let h = self.rssm.img_step(h, s_flat, a);
+        let h = self.rssm.img_step(h, s_flat.clone(), a);
         copy_into(
-            softmax(self.rssm.prior_logits(h.clone()), 2),
+            softmax(self.rssm.prior_logits(h.clone(), Some(s_flat)), 2),
             &mut out.prior_probs,
         );
         sample_categorical(&out.prior_probs, d.latent_classes, rng, &mut out.sample);
@@ -383,6 +383,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -467,6 +468,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -485,6 +487,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         }
     }
 
@@ -525,12 +528,36 @@ mod tests {
             standardise: true,
             local_channels: Some([6, 4]),
             skips: true,
+            prior_copy: None,
             ..small_conv(Some(EncoderKind::Mlp))
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         compare(
             ModelConfig {
                 standardise: false,
+                local_channels: None,
+                ..cfg
+            },
+            [5, 3, 3],
+            5,
+            2,
+        );
+    }
+
+    #[test]
+    fn fast_equals_burn_with_a_sticky_prior() {
+        // The perturbed weights differ per class, so a wrong gather index shows.
+        let cfg = ModelConfig {
+            standardise: true,
+            local_channels: Some([6, 4]),
+            skips: true,
+            prior_copy: Some(3),
+            ..small_conv(Some(EncoderKind::Mlp))
+        };
+        compare(cfg.clone(), [5, 4, 4], 7, 3);
+        compare(
+            ModelConfig {
+                skips: false,
                 local_channels: None,
                 ..cfg
             },

@@ -163,6 +163,8 @@ pub struct FastModel {
     prior2: Layer,
     /// `[Hd, S]` skip from `h` to the prior logits (`model.skips`).
     prior_skip: Option<Layer>,
+    /// `[S]` sticky-prior weights (`model.prior_copy`).
+    prior_copy: Option<Vec<f32>>,
     post2: Layer,
     /// `[E, S]` skip from the embedding to the posterior logits (`model.skips`).
     post_skip: Option<Layer>,
@@ -578,6 +580,15 @@ impl FastModel {
         if let Some(ps) = &w.prior_skip {
             ps.check("prior_skip", hd, dims.stoch())?;
         }
+        if let Some(c) = &w.prior_copy
+            && c.len() != dims.stoch()
+        {
+            return Err(FastError::Shape {
+                layer: "prior_copy".into(),
+                expected: dims.stoch(),
+                got: c.len(),
+            });
+        }
 
         Ok(Self {
             dims,
@@ -598,6 +609,7 @@ impl FastModel {
             post1_e: w.post1.rows(hd, hd + e).to_vec(),
             prior2: Layer::from(&w.prior2),
             prior_skip: w.prior_skip.as_ref().map(Layer::from),
+            prior_copy: w.prior_copy.clone(),
             post2: Layer::from(&w.post2),
             post_skip: w.post_skip.as_ref().map(Layer::from),
             reward2: Layer::from(&w.reward2),
@@ -874,9 +886,17 @@ impl FastModel {
     }
 
     /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, width]`; then the prior:
-    /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b (+ h @ prior_skip + b_skip))`,
-    /// `[n, V*K]`.
-    fn heads_and_prior(&self, f: &mut FastScratch, n: usize, h: &[f32], prior: &mut [f32]) {
+    /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b (+ h @ prior_skip + b_skip)
+    /// (+ c ⊙ onehot(s_prev)))`, `[n, V*K]`; `s_prev: [n*V]` the classes fed into the step
+    /// (`None` before the first).
+    fn heads_and_prior(
+        &self,
+        f: &mut FastScratch,
+        n: usize,
+        h: &[f32],
+        s_prev: Option<&[u16]>,
+        prior: &mut [f32],
+    ) {
         let (hid, hd) = (self.hid, self.dims.deter);
         let wh = self.heads.width;
         fill_rows(&mut f.heads, wh, n, &self.heads_b);
@@ -898,6 +918,16 @@ impl FastModel {
             .forward(self.threads, n, &f.heads, wh, prior, self.dims.stoch());
         if let Some(ps) = &self.prior_skip {
             ps.apply(self.threads, n, h, hd, prior, self.dims.stoch(), true);
+        }
+        if let (Some(c), Some(s)) = (&self.prior_copy, s_prev) {
+            // logits[i, v*K + s_iv] += c[v*K + s_iv].
+            let (v, k) = (self.dims.latent_vars, self.dims.latent_classes);
+            for (i, row) in s[..n * v].chunks_exact(v).enumerate() {
+                for (j, &cls) in row.iter().enumerate() {
+                    let at = j * k + cls as usize;
+                    prior[i * v * k + at] += c[at];
+                }
+            }
         }
         softmax_groups_inplace(
             &mut prior[..n * self.dims.stoch()],
@@ -1091,7 +1121,8 @@ impl Imagination for FastModel {
         }
         self.gru(f, 1, &mut belief.h);
         let mut prior_probs = vec![0.0; d.stoch()];
-        self.heads_and_prior(f, 1, &belief.h, &mut prior_probs);
+        let s_prev = prev_action.map(|_| belief.s.clone());
+        self.heads_and_prior(f, 1, &belief.h, s_prev.as_deref(), &mut prior_probs);
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
         let mut post_probs = vec![0.0; d.stoch()];
@@ -1155,7 +1186,7 @@ impl Imagination for FastModel {
 
         // h' and the prior; s' ~ p(s'|h').
         self.gru(f, n, &mut r.h);
-        self.heads_and_prior(f, n, &r.h, &mut out.prior_probs);
+        self.heads_and_prior(f, n, &r.h, Some(&r.s[..n * v]), &mut out.prior_probs);
         sample_categorical(
             &out.prior_probs[..n * d.stoch()],
             d.latent_classes,

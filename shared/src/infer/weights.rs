@@ -213,6 +213,9 @@ pub struct RssmWeights {
     pub prior2: DenseWeights,
     /// `[Hd, S]` linear skip from `h` added to the prior logits, if any.
     pub prior_skip: Option<DenseWeights>,
+    /// `[S]` sticky-prior weights `c`, if any: `c ⊙ onehot(s_{t-1})` is added to the prior
+    /// logits (`model.prior_copy`).
+    pub prior_copy: Option<Vec<f32>>,
     /// Posterior layer 1 over `cat(h, embed)`, ELU.
     pub post1: DenseWeights,
     /// Posterior logits.
@@ -290,6 +293,7 @@ impl RssmWeights {
             prior1,
             prior2,
             prior_skip: None,
+            prior_copy: None,
             post1,
             post2,
             post_skip: None,
@@ -406,6 +410,11 @@ impl RssmWeights {
                 .prior_skip
                 .as_ref()
                 .map(|l| read_linear("prior_skip", l))
+                .transpose()?,
+            prior_copy: m
+                .prior_copy
+                .as_ref()
+                .map(|c| read_vec("prior_copy", c))
                 .transpose()?,
             post1: read_linear("post1", &m.post1)?,
             post2: read_linear("post2", &m.post2)?,

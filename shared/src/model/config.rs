@@ -57,6 +57,14 @@ pub struct ModelConfig {
     /// serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub skips: bool,
+    /// A sticky prior: a learnt weight `c` per latent class (`[V*K]`, all starting at this
+    /// value, in nats) adds `c ⊙ onehot(s_{t-1})` to the prior logits, `prior(h_t, s_{t-1}) = prior2(elu(
+    /// prior1(h_t))) (+ prior_skip(h_t)) + c ⊙ s_{t-1}` (zero for the first step), so a variable
+    /// can keep its class from one step to the next through one weight instead of through the
+    /// GRU. What does not change (a static map) is then carried by the latent itself, in the
+    /// posterior pass and in imagination alike. Absent: off (left out of the serialised form).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_copy: Option<u32>,
 }
 
 impl Default for ModelConfig {
@@ -73,6 +81,7 @@ impl Default for ModelConfig {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         }
     }
 }
@@ -121,6 +130,9 @@ impl ModelConfig {
         if let Some([c1, c2]) = self.local_channels {
             in_range("model.local_channels[0]", c1, 1, 4096)?;
             in_range("model.local_channels[1]", c2, 1, 4096)?;
+        }
+        if let Some(c) = self.prior_copy {
+            in_range("model.prior_copy", c as usize, 0, 50)?;
         }
         Ok(())
     }
@@ -533,6 +545,25 @@ mod tests {
         assert!(!text.contains("skips"), "{text}");
         let back: ModelConfig = toml::from_str(&toml::to_string(&on).unwrap()).unwrap();
         assert!(back.skips);
+    }
+
+    #[test]
+    fn the_sticky_prior_is_bounded_and_leaves_the_serialised_form_when_off() {
+        let text = toml::to_string(&ModelConfig::default()).unwrap();
+        assert!(!text.contains("prior_copy"), "{text}");
+        let on = ModelConfig {
+            prior_copy: Some(3),
+            ..ModelConfig::default()
+        };
+        let back: ModelConfig = toml::from_str(&toml::to_string(&on).unwrap()).unwrap();
+        assert_eq!(back.prior_copy, Some(3));
+        let e = ModelConfig {
+            prior_copy: Some(51),
+            ..ModelConfig::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(e.field, "model.prior_copy");
     }
 
     #[test]

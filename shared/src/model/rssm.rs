@@ -442,6 +442,9 @@ pub struct Rssm {
     pub prior2: Linear,
     /// Linear(Hd, S), no activation, added to the prior logits (`model.skips`).
     pub prior_skip: Option<Linear>,
+    /// `[S]` sticky-prior weights `c` (`model.prior_copy`): `c ⊙ s_{t-1}` is added to the prior
+    /// logits.
+    pub prior_copy: Option<Param<Tensor<1>>>,
     /// Linear(Hd + E, Hh) ELU over cat(h, embed).
     pub post1: Linear,
     /// Linear(Hh, S): posterior logits, reshaped to [B, V, K].
@@ -461,6 +464,18 @@ pub struct Rssm {
     /// Sizes of this model.
     #[module(skip)]
     pub shape: RssmShape,
+}
+
+/// Replaces the values of a vector parameter by `v`, keeping its id (so snapshot bytes stay a
+/// function of the values).
+fn set_param(p: &mut Param<Tensor<1>>, v: &[f32]) {
+    let dev = p.val().device();
+    let mut fresh = Param::from_tensor(Tensor::<1>::from_data(
+        TensorData::new(v.to_vec(), [v.len()]),
+        &dev,
+    ));
+    fresh.id = p.id;
+    *p = fresh;
 }
 
 /// Builds a Linear layer (parameters are replaced by [`DeterministicInit`] afterwards).
@@ -579,6 +594,9 @@ impl Rssm {
             prior2: linear(hh, s, dev),
             prior_skip: (cfg.skips && input.encoder == EncoderKind::Mlp)
                 .then(|| linear(hd, s, dev)),
+            prior_copy: cfg
+                .prior_copy
+                .map(|_| Param::from_tensor(Tensor::zeros([s], dev))),
             post1: linear(hd + e, hh, dev),
             post2: linear(hh, s, dev),
             post_skip: (cfg.skips && input.encoder == EncoderKind::Mlp).then(|| linear(e, s, dev)),
@@ -591,8 +609,12 @@ impl Rssm {
         };
         let mut init = DeterministicInit::new(seed, dev.clone());
         let mut model = model.map(&mut init);
-        // The initialiser zeroes every vector; the standardisation starts as the identity.
+        // The initialiser zeroes every vector; the standardisation starts as the identity and
+        // the sticky-prior weights at their configured value.
         model.set_input_norm(&vec![0.0; ch], &vec![1.0; ch]);
+        if let (Some(c), Some(p)) = (cfg.prior_copy, model.prior_copy.as_mut()) {
+            set_param(p, &vec![c as f32; s]);
+        }
         Ok(model)
     }
 
@@ -607,17 +629,8 @@ impl Rssm {
         if shift.len() != c || scale.len() != c {
             return;
         }
-        let set = |p: &mut Param<Tensor<1>>, v: &[f32]| {
-            let dev = p.val().device();
-            let mut fresh = Param::from_tensor(Tensor::<1>::from_data(
-                TensorData::new(v.to_vec(), [v.len()]),
-                &dev,
-            ));
-            fresh.id = p.id;
-            *p = fresh;
-        };
-        set(&mut norm.shift, shift);
-        set(&mut norm.scale, scale);
+        set_param(&mut norm.shift, shift);
+        set_param(&mut norm.scale, scale);
     }
 
     /// The sizes of this model.
@@ -648,14 +661,20 @@ impl Rssm {
         self.gru.forward(self.img_input(s_flat, a), h)
     }
 
-    /// h: [B, Hd] -> prior logits [B, V, K] of p(s | h): `prior2(elu(prior1(h))) (+
-    /// prior_skip(h))`.
-    pub fn prior_logits(&self, h: Tensor<2>) -> Tensor<3> {
+    /// h: [B, Hd], s_prev: [B, S] (the one-hot latent fed into the step that made `h`; `None`
+    /// or zeros before the first step) -> prior logits [B, V, K] of p(s | h, s_prev):
+    /// `prior2(elu(prior1(h))) (+ prior_skip(h)) (+ c ⊙ s_prev)`, the last with
+    /// `model.prior_copy`.
+    pub fn prior_logits(&self, h: Tensor<2>, s_prev: Option<Tensor<2>>) -> Tensor<3> {
         let x = elu(self.prior1.forward(h.clone()), 1.0);
         let y = self.prior2.forward(x);
         let y = match &self.prior_skip {
             Some(skip) => y + skip.forward(h),
             None => y,
+        };
+        let y = match (&self.prior_copy, s_prev) {
+            (Some(c), Some(s)) => y + s * c.val().unsqueeze::<2>(),
+            _ => y,
         };
         self.to_vk(y)
     }
@@ -771,6 +790,15 @@ impl OneHotLatent {
         }
     }
 
+    /// The dense one-hot rows `[N, S]`, straight-through to the probabilities when present:
+    /// `onehot + p - sg(p)`.
+    pub fn dense(&self) -> Tensor<2> {
+        match &self.probs {
+            Some(p) => self.hot.clone() + (p.clone() - p.clone().detach()),
+            None => self.hot.clone(),
+        }
+    }
+
     /// The same sample without gradient to the probabilities.
     pub fn detached(&self) -> Self {
         Self {
@@ -853,6 +881,13 @@ impl Rssm {
             None => linear_sparse(&self.img_in, None, None, stoch, Some(a)),
         };
         self.gru.forward(elu(x, 1.0), h)
+    }
+
+    /// [`Rssm::prior_logits`] with `s_{t-1}` as a one-hot latent (`None` = the zero vector),
+    /// straight-through to its probabilities. h: [N, Hd] -> [N, V, K].
+    pub fn prior_logits_sparse(&self, h: Tensor<2>, prev: Option<&OneHotLatent>) -> Tensor<3> {
+        let prev = self.prior_copy.as_ref().and(prev).map(OneHotLatent::dense);
+        self.prior_logits(h, prev)
     }
 
     /// [`Rssm::decode_logits`] for a one-hot latent. h: [N, Hd] -> [N, O].
@@ -983,6 +1018,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         }
     }
 
@@ -1023,6 +1059,40 @@ mod tests {
     }
 
     #[test]
+    fn the_sticky_prior_adds_its_weight_to_the_previous_class_only() {
+        let dev = Device::flex();
+        let cfg = ModelConfig {
+            prior_copy: Some(3),
+            ..tiny_cfg()
+        };
+        let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 4).unwrap();
+        // Classes 1, 0, 3 of the 3 x 4 latent.
+        let classes = [1u16, 0, 3];
+        let lat = OneHotLatent::new(&classes, 1, 3, 4, None, &dev);
+        let h = m.img_step(
+            Tensor::<2>::zeros([1, 8], &dev),
+            lat.hot.clone(),
+            Tensor::<2>::zeros([1, 4], &dev),
+        );
+        let plain = vec_of(m.prior_logits(h.clone(), None));
+        let sticky = vec_of(m.prior_logits(h.clone(), Some(lat.hot.clone())));
+        for (i, (p, q)) in plain.iter().zip(&sticky).enumerate() {
+            let hit = classes[i / 4] as usize == i % 4;
+            let want = p + if hit { 3.0 } else { 0.0 };
+            assert!((q - want).abs() < 1e-5, "logit {i}: {q} against {want}");
+        }
+        // The sparse form is the same, and a model without the weights ignores s_prev.
+        assert_eq!(vec_of(m.prior_logits_sparse(h.clone(), Some(&lat))), sticky);
+        assert_eq!(vec_of(m.prior_logits_sparse(h.clone(), None)), plain);
+        let off = Rssm::with_seed(&tiny_cfg(), mlp_dims(), &dev, 4).unwrap();
+        assert!(off.prior_copy.is_none());
+        assert_eq!(
+            vec_of(off.prior_logits(h.clone(), Some(lat.hot.clone()))),
+            vec_of(off.prior_logits(h, None))
+        );
+    }
+
+    #[test]
     fn forward_pieces_have_documented_shapes() {
         let dev = Device::flex();
         let m = Rssm::new(&tiny_cfg(), mlp_dims(), &dev).unwrap();
@@ -1035,7 +1105,7 @@ mod tests {
         let a = Tensor::<2>::zeros([b, 4], &dev);
         let h = m.img_step(h, s.clone(), a.clone());
         assert_eq!(h.dims(), [b, 8]);
-        assert_eq!(m.prior_logits(h.clone()).dims(), [b, 3, 4]);
+        assert_eq!(m.prior_logits(h.clone(), None).dims(), [b, 3, 4]);
         assert_eq!(m.post_logits(h.clone(), e).dims(), [b, 3, 4]);
         assert_eq!(m.decode_logits(h.clone(), s.clone()).dims(), [b, 30]);
         assert_eq!(m.reward_logits(h.clone(), s.clone()).dims(), [b, 4]);
@@ -1172,6 +1242,7 @@ mod tests {
         sparse_equals_dense(&tiny_cfg());
         sparse_equals_dense(&ModelConfig {
             skips: true,
+            prior_copy: None,
             ..tiny_cfg()
         });
     }

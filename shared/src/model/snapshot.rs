@@ -312,6 +312,7 @@ mod tests {
             standardise: false,
             local_channels: None,
             skips: false,
+            prior_copy: None,
         }
     }
 
@@ -343,7 +344,7 @@ mod tests {
             dev,
         );
         let h = m.img_step(h0, s.clone(), a.clone());
-        let mut out = tensor_values(m.prior_logits(h.clone()));
+        let mut out = tensor_values(m.prior_logits(h.clone(), Some(s.clone())));
         out.extend(tensor_values(m.post_logits(h.clone(), m.encode(obs))));
         out.extend(tensor_values(m.decode_logits(h.clone(), s.clone())));
         out.extend(tensor_values(m.reward_logits(h.clone(), s.clone())));
