@@ -145,6 +145,16 @@ pub struct SettingQuality {
     /// most probable tile plane at the decoded agent cell) instead of the reward head.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub open_loop_decoded_reward_acc: Option<Vec<f64>>,
+    /// Open-loop reward-category accuracy after k steps when every imagined latent is the
+    /// prior's most probable class per variable instead of a draw (a diagnostic: the planner
+    /// draws): beside `open_loop_reward_acc` it tells how much the draws' noise costs.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_mode_reward_acc: Option<Vec<f64>>,
+    /// Mean number of latent variables (of `model.latent_vars`) whose most probable posterior
+    /// class changes from one step to the next: on static maps, what the agent's move alone
+    /// changes in the code (a latent that keeps the map where it is changes few).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posterior_class_changes: Option<f64>,
 }
 
 /// Pass/fail against the quality targets: the first three on static-map episodes (what
@@ -270,6 +280,8 @@ struct Tally {
     prior_decoded: (usize, usize),
     /// FrozenLake: tile-plane values of `dec(h_t, 0)` right, and all.
     deter_tiles: (usize, usize),
+    /// Latent variables whose most probable posterior class differs from the previous step's.
+    class_changes: usize,
 }
 
 impl Tally {
@@ -429,6 +441,7 @@ fn filter(
         s: Vec::new(),
         recon: Vec::new(),
     };
+    let mut prev_modes: Vec<usize> = Vec::new();
     for t in 0..steps {
         let a_prev = if t == 0 {
             Tensor::<2>::zeros([b, sh.num_actions()], dev)
@@ -443,6 +456,15 @@ fn filter(
         }
         let obs_t = Tensor::<2>::from_data(TensorData::new(obs.clone(), [b, o]), dev);
         let post = model.post_logits(h.clone(), model.encode(obs_t.clone()));
+        // The posterior's most probable class per variable, against the previous step's.
+        let k = sh.latent_classes;
+        let modes: Vec<usize> = tensor_values(post.clone()).chunks(k).map(argmax).collect();
+        if t > 0 {
+            tally.class_changes += (modes.iter().zip(&prev_modes))
+                .filter(|(a, b)| a != b)
+                .count();
+        }
+        prev_modes = modes;
         let prior = model.prior_logits(h.clone(), Some(s.clone()));
         tally.kl += tensor_values(pepper_shared::model::loss::kl_categorical(
             post.clone(),
@@ -510,14 +532,17 @@ fn filter(
 }
 
 /// Imagines `horizon` steps from the filtered state at `t0` of every episode with the real
-/// actions; returns per k the reward predictions' hits, the position hits and the decoded
+/// actions, each latent drawn from the prior (or with `mode` its most probable class per
+/// variable); returns per k the reward predictions' hits, the position hits and the decoded
 /// probabilities `[B*O]`.
+#[allow(clippy::too_many_arguments)]
 fn open_loop(
     model: &Rssm,
     eps: &[Episode],
     filtered: &Filtered,
     t0: usize,
     horizon: usize,
+    mode: bool,
     rng: &mut ChaCha8Rng,
     dev: &Device,
 ) -> Vec<(usize, usize, Vec<f32>)> {
@@ -529,7 +554,12 @@ fn open_loop(
     for k in 1..=horizon {
         let acts: Vec<usize> = eps.iter().map(|e| e.actions[t0 + k - 1] as usize).collect();
         h = model.img_step(h, s.clone(), actions_tensor(&acts, sh.num_actions(), dev));
-        s = sample_flat(model.prior_logits(h.clone(), Some(s)), rng);
+        let prior = model.prior_logits(h.clone(), Some(s));
+        s = if mode {
+            mode_flat(prior)
+        } else {
+            sample_flat(prior, rng)
+        };
         let (c, r) = rows(model.reward_logits(h.clone(), s.clone()));
         let recon = tensor_values(sigmoid(model.decode_logits(h.clone(), s.clone())));
         let mut reward_hits = 0;
@@ -619,6 +649,7 @@ pub fn evaluate_setting_with(
     let mut pos_hits = vec![0usize; horizon];
     let mut tile = vec![(0usize, 0usize); horizon];
     let mut decoded_hits = vec![0usize; horizon];
+    let mut mode_hits = vec![0usize; horizon];
     // The decoded categories' tie-breaking draws come from a stream of their own, so the
     // numbers above are those of reports written before them.
     let mut tie_rng = rng::stream(
@@ -632,10 +663,12 @@ pub fn evaluate_setting_with(
     let mut rollouts = 0usize;
     let mut t0 = context;
     while t0 + horizon <= len {
-        for (k, (rh, ph, recon)) in open_loop(model, eps, &filtered, t0, horizon, &mut rng, dev)
-            .into_iter()
-            .enumerate()
-        {
+        let mode = open_loop(model, eps, &filtered, t0, horizon, true, &mut tie_rng, dev);
+        for (k, (rh, _, _)) in mode.into_iter().enumerate() {
+            mode_hits[k] += rh;
+        }
+        let sampled = open_loop(model, eps, &filtered, t0, horizon, false, &mut rng, dev);
+        for (k, (rh, ph, recon)) in sampled.into_iter().enumerate() {
             reward_hits[k] += rh;
             pos_hits[k] += ph;
             if frozen_lake {
@@ -701,6 +734,10 @@ pub fn evaluate_setting_with(
         deter_tile_plane_acc: frozen_lake.then(|| ratio(tally.deter_tiles)),
         open_loop_tile_plane_acc: frozen_lake.then(|| tile.iter().map(|t| ratio(*t)).collect()),
         open_loop_decoded_reward_acc: frozen_lake.then(|| per(&decoded_hits)),
+        open_loop_mode_reward_acc: Some(per(&mode_hits)),
+        posterior_class_changes: Some(
+            tally.class_changes as f64 / (tally.steps.saturating_sub(eps.len())).max(1) as f64,
+        ),
     })
 }
 
@@ -1074,7 +1111,7 @@ pub fn rollout_figure(
     let mut tally = Tally::default();
     let one = std::slice::from_ref(ep);
     let f = filter(model, one, frozen_lake, &mut rng, dev, &mut tally);
-    let imagined: Vec<Vec<f32>> = open_loop(model, one, &f, context, horizon, &mut rng, dev)
+    let imagined: Vec<Vec<f32>> = open_loop(model, one, &f, context, horizon, false, &mut rng, dev)
         .into_iter()
         .map(|(_, _, r)| r)
         .collect();
@@ -1368,7 +1405,11 @@ mod tests {
                 "{q:?}"
             );
             assert!((0.0..=1.0).contains(&q.deter_tile_plane_acc.unwrap()));
-            for per_k in [&q.open_loop_tile_plane_acc, &q.open_loop_decoded_reward_acc] {
+            for per_k in [
+                &q.open_loop_tile_plane_acc,
+                &q.open_loop_decoded_reward_acc,
+                &q.open_loop_mode_reward_acc,
+            ] {
                 let per_k = per_k.as_ref().unwrap();
                 assert_eq!(per_k.len(), 5, "{q:?}");
                 assert!(per_k.iter().all(|x| (0.0..=1.0).contains(x)), "{q:?}");

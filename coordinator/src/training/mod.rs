@@ -616,7 +616,8 @@ fn print_report(r: &QualityReport) {
             "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}, read off the decoder {}), {}-step open loop {:.4} \
              (reward base rate {:.4}), position {} (most frequent cell {}, linear probe {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
-             after the open loop {}), open loop read off the decoder {}",
+             after the open loop {}), open loop read off the decoder {}, with the prior's modes {}, \
+             posterior classes changed per step {}",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
