@@ -642,6 +642,12 @@ fn print_report(r: &QualityReport) {
                 .open_loop_decoded_reward_acc
                 .as_ref()
                 .and_then(|v| v.last().copied())),
+            opt(s
+                .open_loop_mode_reward_acc
+                .as_ref()
+                .and_then(|v| v.last().copied())),
+            s.posterior_class_changes
+                .map_or("n/a".to_string(), |c| format!("{c:.1}")),
         );
     }
     println!("targets met: {}", r.targets.all);
