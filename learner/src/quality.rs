@@ -455,7 +455,11 @@ fn filter(
             e.obs_into(t, &mut obs);
         }
         let obs_t = Tensor::<2>::from_data(TensorData::new(obs.clone(), [b, o]), dev);
-        let post = model.post_logits(h.clone(), model.encode(obs_t.clone()));
+        let post = model.post_logits_map(
+            h.clone(),
+            model.encode(obs_t.clone()),
+            model.map_logits(obs_t.clone()),
+        );
         // The posterior's most probable class per variable, against the previous step's.
         let k = sh.latent_classes;
         let modes: Vec<usize> = tensor_values(post.clone()).chunks(k).map(argmax).collect();
@@ -1166,6 +1170,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1332,6 +1337,7 @@ mod tests {
                 local_channels: recipe.then_some([16, 8]),
                 skips: false,
                 prior_copy: None,
+                map_vars: None,
             },
             train: TrainConfig {
                 batch: 8,

@@ -286,7 +286,7 @@ struct Filtered {
 /// `softmax(post)`. embed: `[T*B, E]`, act: `[T*B, A]` (time-major, `b` windows).
 fn filter_window(
     model: &Rssm,
-    embed: &Tensor<2>,
+    (embed, map): (&Tensor<2>, Option<&Tensor<2>>),
     act: &Tensor<2>,
     (t, b): (usize, usize),
     noise: &mut ChaCha8Rng,
@@ -313,7 +313,11 @@ fn filter_window(
             act.clone().narrow(0, (step - 1) * b, b)
         };
         h = model.img_step_sparse(h, prev.as_ref(), a_prev);
-        let post = model.post_logits(h.clone(), embed.clone().narrow(0, step * b, b));
+        let post = model.post_logits_map(
+            h.clone(),
+            embed.clone().narrow(0, step * b, b),
+            map.map(|m| m.clone().narrow(0, step * b, b)),
+        );
         // s_t ~ q(s | h_t, e_t) by Gumbel-max; straight-through to p = softmax(post).
         let idx = sample_indices(&post, noise);
         let p = softmax(post.clone(), 2).reshape([b, s_len]);
@@ -504,7 +508,8 @@ fn elbo(
     let act = onehot_rows(&batch.actions, sh.num_actions(), dev);
     let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
     let embed = model.encode(obs.clone());
-    let f = filter_window(model, &embed, &act, (t, b), noise, dev);
+    let map = model.map_logits(obs.clone());
+    let f = filter_window(model, (&embed, map.as_ref()), &act, (t, b), noise, dev);
     // The latent fed into each step: zeros before the first, s_{t-1} after (sticky prior only).
     let prev = model.prior_copy.as_ref().map(|_| {
         let zeros = Tensor::<2>::zeros([b, sh.stoch()], dev);
@@ -1437,6 +1442,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         }
     }
 
@@ -1794,6 +1800,7 @@ mod tests {
         let sticky = Rssm::with_seed(
             &ModelConfig {
                 prior_copy: Some(2),
+                map_vars: None,
                 ..tiny_model()
             },
             corridor_dims(),
@@ -1894,7 +1901,7 @@ mod tests {
         let act = onehot_rows(&batch.actions, m.shape().num_actions(), &dev);
         let embed = m.encode(obs.clone());
         let mut noise = ChaCha8Rng::seed_from_u64(2);
-        let f = filter_window(&m, &embed, &act, (t, b), &mut noise, &dev);
+        let f = filter_window(&m, (&embed, None), &act, (t, b), &mut noise, &dev);
         let zeros = Tensor::<2>::zeros([t * b, m.shape().stoch()], &dev);
         let want = scalar(bernoulli_log_lik(m.decode_logits(f.hs, zeros), obs).mean());
         let got = (off - on) / 10.0;

@@ -241,6 +241,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         local_channels: Some([32, 16]),
         skips: false,
         prior_copy: None,
+        map_vars: None,
     }
 }
 

@@ -912,6 +912,7 @@ mod tests {
             local_channels: local.then_some([6, 4]),
             skips: false,
             prior_copy: None,
+            map_vars: None,
         };
         let input = InputDims {
             obs_shape,

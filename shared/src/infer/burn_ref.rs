@@ -114,8 +114,10 @@ impl Imagination for BurnModel {
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
         let mut o = obs.to_vec();
         o.resize(d.obs_len, 0.0);
-        let e = self.rssm.encode(self.tensor(o, 1, d.obs_len));
-        let post_probs = probs(self.rssm.post_logits(h.clone(), e), d.stoch());
+        let o = self.tensor(o, 1, d.obs_len);
+        let e = self.rssm.encode(o.clone());
+        let map = self.rssm.map_logits(o);
+        let post_probs = probs(self.rssm.post_logits_map(h.clone(), e, map), d.stoch());
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
         copy_into(h, &mut belief.h);
@@ -173,9 +175,10 @@ impl Imagination for BurnModel {
             let obs = sigmoid(self.rssm.decode_logits(h.clone(), s_flat));
             copy_into(obs.clone(), &mut out.obs_probs);
             if needs.posterior {
-                let e = self.rssm.encode(obs);
+                let e = self.rssm.encode(obs.clone());
+                let map = self.rssm.map_logits(obs);
                 copy_into(
-                    softmax(self.rssm.post_logits(h.clone(), e), 2),
+                    softmax(self.rssm.post_logits_map(h.clone(), e, map), 2),
                     &mut out.post_probs,
                 );
             }
@@ -384,6 +387,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -469,6 +473,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -488,6 +493,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         }
     }
 
@@ -529,6 +535,7 @@ mod tests {
             local_channels: Some([6, 4]),
             skips: true,
             prior_copy: None,
+            map_vars: None,
             ..small_conv(Some(EncoderKind::Mlp))
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
@@ -552,6 +559,7 @@ mod tests {
             local_channels: Some([6, 4]),
             skips: true,
             prior_copy: Some(3),
+            map_vars: None,
             ..small_conv(Some(EncoderKind::Mlp))
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);

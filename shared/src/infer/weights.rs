@@ -316,6 +316,11 @@ impl RssmWeights {
 
     /// Reads every weight out of the burn modules.
     pub fn from_rssm(m: &Rssm) -> Result<Self, FastError> {
+        if m.post_map.is_some() {
+            return Err(FastError::Unsupported(
+                "map variables (model.map_vars)".into(),
+            ));
+        }
         let encoder = match (&m.enc_mlp, &m.enc_conv) {
             (Some(enc), None) => EncoderWeights::Mlp {
                 l1: read_linear("enc_mlp.l1", &enc.l1)?,

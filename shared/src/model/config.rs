@@ -65,6 +65,15 @@ pub struct ModelConfig {
     /// posterior pass and in imagination alike. Absent: off (left out of the serialised form).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prior_copy: Option<u32>,
+    /// MLP encoder only: the first `M` latent variables are map variables, whose posterior
+    /// logits are a linear map of the observation without its last plane (FrozenLake's agent
+    /// plane), `post[:, :M] = post_map(x_tiles)`, not of `h` or of the agent's cell. Their code
+    /// is then a function of the map alone, so on a static map it does not change when the
+    /// agent moves and a sticky prior (`prior_copy`) can carry it. Not supported by the
+    /// planner's fast inference yet (it refuses such a model). Absent: off (left out of the
+    /// serialised form).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_vars: Option<usize>,
 }
 
 impl Default for ModelConfig {
@@ -82,6 +91,7 @@ impl Default for ModelConfig {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         }
     }
 }
@@ -134,6 +144,9 @@ impl ModelConfig {
         if let Some(c) = self.prior_copy {
             in_range("model.prior_copy", c as usize, 0, 50)?;
         }
+        if let Some(m) = self.map_vars {
+            in_range("model.map_vars", m, 1, self.latent_vars)?;
+        }
         Ok(())
     }
 
@@ -162,6 +175,13 @@ impl ModelConfig {
                 "model.local_channels",
                 format!("[{c1}, {c2}]"),
                 "absent with the conv encoder (it is a front-end of the MLP encoder)",
+            ));
+        }
+        if let Some(m) = self.map_vars {
+            return Err(ConfigError::new(
+                "model.map_vars",
+                m,
+                "absent with the conv encoder (it reads the MLP encoder's planes)",
             ));
         }
         Ok(())

@@ -451,6 +451,9 @@ pub struct Rssm {
     pub post2: Linear,
     /// Linear(E, S), no activation, added to the posterior logits (`model.skips`).
     pub post_skip: Option<Linear>,
+    /// Linear((C - 1) * H * W, M * K): the map variables' posterior logits from every plane
+    /// but the last (`model.map_vars`).
+    pub post_map: Option<Linear>,
     /// MLP decoder (FrozenLake): Bernoulli logits of every plane cell.
     pub dec_mlp: Option<MlpDecoder>,
     /// Conv decoder (TileWorld): Bernoulli logits of every pixel channel.
@@ -600,6 +603,16 @@ impl Rssm {
             post1: linear(hd + e, hh, dev),
             post2: linear(hh, s, dev),
             post_skip: (cfg.skips && input.encoder == EncoderKind::Mlp).then(|| linear(e, s, dev)),
+            post_map: cfg
+                .map_vars
+                .filter(|_| input.encoder == EncoderKind::Mlp)
+                .map(|m| {
+                    linear(
+                        (ch - 1) * input.obs_shape[1] * input.obs_shape[2],
+                        m * cfg.latent_classes,
+                        dev,
+                    )
+                }),
             dec_mlp,
             dec_conv,
             reward1: linear(hd + s, hh, dev),
@@ -689,6 +702,32 @@ impl Rssm {
             None => y,
         };
         self.to_vk(y)
+    }
+
+    /// obs: [B, O] -> the map variables' posterior logits [B, M*K] from every plane but the
+    /// last, `post_map(obs[:, :O - H*W])` (`None` without `model.map_vars`).
+    pub fn map_logits(&self, obs: Tensor<2>) -> Option<Tensor<2>> {
+        let lin = self.post_map.as_ref()?;
+        let [_, h, w] = self.shape.input.obs_shape;
+        let [_, o] = obs.dims();
+        Some(lin.forward(obs.narrow(1, 0, o - h * w)))
+    }
+
+    /// [`Rssm::post_logits`] with the map variables' logits `map: [B, M*K]` (from
+    /// [`Rssm::map_logits`]) in place of the first M variables' -> [B, V, K].
+    pub fn post_logits_map(&self, h: Tensor<2>, e: Tensor<2>, map: Option<Tensor<2>>) -> Tensor<3> {
+        let post = self.post_logits(h, e);
+        match map {
+            Some(map) => {
+                let [b, v, k] = post.dims();
+                let m = map.dims()[1] / k;
+                if m >= v {
+                    return map.reshape([b, v, k]);
+                }
+                Tensor::cat(vec![map.reshape([b, m, k]), post.narrow(1, m, v - m)], 1)
+            }
+            None => post,
+        }
     }
 
     /// h: [B, Hd], s_flat: [B, S] -> cat(h, s): [B, Hd+S].
@@ -1019,6 +1058,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         }
     }
 
@@ -1063,6 +1103,7 @@ mod tests {
         let dev = Device::flex();
         let cfg = ModelConfig {
             prior_copy: Some(3),
+            map_vars: None,
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 4).unwrap();
@@ -1090,6 +1131,40 @@ mod tests {
             vec_of(off.prior_logits(h.clone(), Some(lat.hot.clone()))),
             vec_of(off.prior_logits(h, None))
         );
+    }
+
+    #[test]
+    fn map_variables_read_the_tile_planes_only() {
+        let dev = Device::flex();
+        let cfg = ModelConfig {
+            map_vars: Some(2),
+            ..tiny_cfg()
+        };
+        let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 5).unwrap();
+        // Two observations that differ in the agent plane only (the last 6 of 30 values),
+        // under two different recurrent states.
+        let base: Vec<f32> = (0..30).map(|i| ((i * 7) % 3 == 0) as u8 as f32).collect();
+        let mut moved = base.clone();
+        moved[24..].iter_mut().for_each(|v| *v = 1.0 - *v);
+        let post = |obs: &[f32], h: f32| {
+            let o = Tensor::<2>::from_data(TensorData::new(obs.to_vec(), [1, 30]), &dev);
+            let h = Tensor::<2>::full([1, 8], h, &dev);
+            vec_of(m.post_logits_map(h, m.encode(o.clone()), m.map_logits(o)))
+        };
+        let (a, b) = (post(&base, 0.0), post(&moved, 0.7));
+        // Variables 0 and 1 (8 logits) are the map's: the same; variable 2 reads everything.
+        assert_eq!(a[..8], b[..8]);
+        assert_ne!(a[8..], b[8..]);
+        // A tile change moves the map variables.
+        let mut tiles = base.clone();
+        tiles[3] = 1.0 - tiles[3];
+        assert_ne!(post(&tiles, 0.0)[..8], a[..8]);
+        // The planner's fast inference refuses such a model rather than ignore the map part.
+        let err = crate::infer::weights::RssmWeights::from_rssm(&m).unwrap_err();
+        assert!(err.to_string().contains("model.map_vars"), "{err}");
+        // The conv encoder has no planes to split.
+        let e = cfg.validate_for(EncoderKind::Conv).unwrap_err();
+        assert_eq!(e.field, "model.map_vars");
     }
 
     #[test]
@@ -1243,6 +1318,7 @@ mod tests {
         sparse_equals_dense(&ModelConfig {
             skips: true,
             prior_copy: None,
+            map_vars: None,
             ..tiny_cfg()
         });
     }

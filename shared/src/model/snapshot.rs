@@ -313,6 +313,7 @@ mod tests {
             local_channels: None,
             skips: false,
             prior_copy: None,
+            map_vars: None,
         }
     }
 
