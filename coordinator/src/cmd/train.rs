@@ -22,6 +22,11 @@ pub struct TrainArgs {
     /// uninterrupted run's. Without a checkpoint, training starts from the beginning.
     #[arg(long, conflicts_with = "actors")]
     pub resume: bool,
+    /// Rewrite the quality report of the existing snapshot of this config with the current
+    /// evaluation (`[train.eval]`, for example more held-out episodes), keeping the training
+    /// summary of the report it replaces; nothing is trained.
+    #[arg(long, conflicts_with_all = ["force", "resume", "actors"])]
+    pub report: bool,
     /// Collect the training episodes on N actor processes and train in a learner process, over
     /// iceoryx2 (the snapshot is the same as without).
     #[arg(long, value_name = "N")]
@@ -36,6 +41,9 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     let inputs = TrainInputs::of(&cfg);
     let dev = pepper_actor::model::device(cfg.runtime.backend).map_err(anyhow::Error::msg)?;
     let backend = cfg.runtime.backend.name();
+    if args.report {
+        return crate::training::rereport(&inputs, &dev).map(|_| ());
+    }
     match args.actors {
         Some(actors) => {
             if snapshot_path(&inputs).exists() && !args.force {

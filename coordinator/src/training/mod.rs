@@ -476,6 +476,35 @@ fn show_progress(bar: &ProgressBar, p: &Progress) {
 
 /// Reuses the snapshot at `snap_path`: checks that it loads for this config and writes its
 /// quality report if there is none yet.
+/// `pepper train --report`: rewrites the quality report of the config's existing snapshot
+/// with the current evaluation (`train.eval`), keeping the training summary of the report it
+/// replaces; the snapshot is not touched. Returns the report's path.
+pub fn rereport(inputs: &TrainInputs, device: &Device) -> anyhow::Result<PathBuf> {
+    inputs.validate()?;
+    let prefix = prefix(inputs);
+    let snap_path = snapshot_path(inputs);
+    if !snap_path.exists() {
+        anyhow::bail!(
+            "no snapshot of this config at {} (pepper train without --report trains it)",
+            snap_path.display()
+        );
+    }
+    let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
+    let model = Snapshot::read_file(&snap_path, &inputs.model, dims, device)
+        .with_context(|| format!("reading {}", snap_path.display()))?;
+    let quality_path = quality::with_suffix(&prefix, ".quality.json");
+    // The old report's training summary, when it has one that still parses.
+    let training = std::fs::read_to_string(&quality_path)
+        .ok()
+        .and_then(|text| serde_json::from_str::<QualityFile>(&text).ok())
+        .and_then(|old| old.training);
+    let report = quality::report(&model, inputs, &prefix, device)?;
+    print_report(&report);
+    write_quality(&quality_path, inputs, &snap_path, training, report)?;
+    println!("quality report {}", quality_path.display());
+    Ok(quality_path)
+}
+
 fn reuse(
     inputs: &TrainInputs,
     prefix: &Path,
@@ -825,8 +854,25 @@ mod tests {
         assert!(report.quality.figures.iter().all(|f| f.exists()));
         assert!(!quality::with_suffix(&prefix(&inputs), ".partial.snapshot").exists());
 
-        // Same config: the snapshot is reused, byte for byte.
+        // A new report of the same snapshot: the same numbers (the evaluation is seeded), the
+        // training summary kept, the snapshot untouched.
         let before = std::fs::read(&path).unwrap();
+        assert_eq!(rereport(&inputs, &Device::flex()).unwrap(), qpath);
+        let again: QualityFile =
+            serde_json::from_str(&std::fs::read_to_string(&qpath).unwrap()).unwrap();
+        assert_eq!(again.quality.static_map, report.quality.static_map);
+        let kept = again.training.unwrap();
+        assert_eq!(
+            (kept.steps, kept.curve.len()),
+            (training.steps, training.curve.len())
+        );
+        assert_eq!(kept.train_s, training.train_s);
+        assert_eq!(std::fs::read(&path).unwrap(), before);
+        let other = tiny(&dir.path().join("none"));
+        let err = rereport(&other, &Device::flex()).unwrap_err().to_string();
+        assert!(err.contains("no snapshot"), "{err}");
+
+        // Same config: the snapshot is reused, byte for byte.
         let modified = std::fs::metadata(&path).unwrap().modified().unwrap();
         assert_eq!(train_or_reuse(&inputs, false).unwrap(), path);
         assert_eq!(
