@@ -58,7 +58,8 @@ pub struct ModelConfig {
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub skips: bool,
     /// A sticky prior: a learnt weight `c` per latent class (`[V*K]`, all starting at this
-    /// value, in nats) adds `c ⊙ onehot(s_{t-1})` to the prior logits, `prior(h_t, s_{t-1}) = prior2(elu(
+    /// value, in nats; with `map_vars` only the map variables' start there, the others at 0)
+    /// adds `c ⊙ onehot(s_{t-1})` to the prior logits, `prior(h_t, s_{t-1}) = prior2(elu(
     /// prior1(h_t))) (+ prior_skip(h_t)) + c ⊙ s_{t-1}` (zero for the first step), so a variable
     /// can keep its class from one step to the next through one weight instead of through the
     /// GRU. What does not change (a static map) is then carried by the latent itself, in the

@@ -626,7 +626,13 @@ impl Rssm {
         // the sticky-prior weights at their configured value.
         model.set_input_norm(&vec![0.0; ch], &vec![1.0; ch]);
         if let (Some(c), Some(p)) = (cfg.prior_copy, model.prior_copy.as_mut()) {
-            set_param(p, &vec![c as f32; s]);
+            // With map variables only theirs start at `c` (the others at 0): what the agent's
+            // move changes must not be held back.
+            let sticky = cfg.map_vars.map_or(s, |m| (m * cfg.latent_classes).min(s));
+            let init: Vec<f32> = (0..s)
+                .map(|i| if i < sticky { c as f32 } else { 0.0 })
+                .collect();
+            set_param(p, &init);
         }
         Ok(model)
     }
@@ -1165,6 +1171,20 @@ mod tests {
         // The conv encoder has no planes to split.
         let e = cfg.validate_for(EncoderKind::Conv).unwrap_err();
         assert_eq!(e.field, "model.map_vars");
+        // With a sticky prior only the map variables' weights start at its value.
+        let sticky = Rssm::with_seed(
+            &ModelConfig {
+                prior_copy: Some(3),
+                ..cfg
+            },
+            mlp_dims(),
+            &dev,
+            5,
+        )
+        .unwrap();
+        let c = vec_of(sticky.prior_copy.as_ref().unwrap().val());
+        assert_eq!(c[..8], [3.0; 8]);
+        assert_eq!(c[8..], [0.0; 4]);
     }
 
     #[test]
