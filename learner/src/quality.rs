@@ -155,6 +155,10 @@ pub struct SettingQuality {
     /// changes in the code (a latent that keeps the map where it is changes few).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub posterior_class_changes: Option<f64>,
+    /// Share of the most frequent category among the open loop's targets after the horizon:
+    /// the accuracy of always naming it there (`reward_base_rate` counts every step).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_base_rate: Option<f64>,
 }
 
 /// Pass/fail against the quality targets: the first three on static-map episodes (what
@@ -654,6 +658,8 @@ pub fn evaluate_setting_with(
     let mut tile = vec![(0usize, 0usize); horizon];
     let mut decoded_hits = vec![0usize; horizon];
     let mut mode_hits = vec![0usize; horizon];
+    // The categories the open loop must name after the horizon (their own base rate).
+    let mut final_cats: Vec<usize> = Vec::new();
     // The decoded categories' tie-breaking draws come from a stream of their own, so the
     // numbers above are those of reports written before them.
     let mut tie_rng = rng::stream(
@@ -688,6 +694,13 @@ pub fn evaluate_setting_with(
                     decoded_hits[k] += (got == Some(e.categories[t0 + k + 1] as usize)) as usize;
                 }
             }
+        }
+        for e in eps {
+            let cat = e.categories[t0 + horizon] as usize;
+            if final_cats.len() <= cat {
+                final_cats.resize(cat + 1, 0);
+            }
+            final_cats[cat] += 1;
         }
         rollouts += eps.len();
         t0 += 5;
@@ -739,6 +752,7 @@ pub fn evaluate_setting_with(
         open_loop_tile_plane_acc: frozen_lake.then(|| tile.iter().map(|t| ratio(*t)).collect()),
         open_loop_decoded_reward_acc: frozen_lake.then(|| per(&decoded_hits)),
         open_loop_mode_reward_acc: Some(per(&mode_hits)),
+        open_loop_base_rate: Some(Tally::top_share(&final_cats)),
         posterior_class_changes: Some(
             tally.class_changes as f64 / (tally.steps.saturating_sub(eps.len())).max(1) as f64,
         ),
@@ -1411,6 +1425,10 @@ mod tests {
                 "{q:?}"
             );
             assert!((0.0..=1.0).contains(&q.deter_tile_plane_acc.unwrap()));
+            assert!(
+                (0.25..=1.0).contains(&q.open_loop_base_rate.unwrap()),
+                "{q:?}"
+            );
             for per_k in [
                 &q.open_loop_tile_plane_acc,
                 &q.open_loop_decoded_reward_acc,

@@ -643,7 +643,7 @@ fn print_report(r: &QualityReport) {
     for s in [&r.static_map, &r.volatile] {
         println!(
             "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}, read off the decoder {}), {}-step open loop {:.4} \
-             (reward base rate {:.4}), position {} (most frequent cell {}, linear probe {}), \
+             (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell {}, linear probe {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
              after the open loop {}), open loop read off the decoder {}, with the prior's modes {}, \
              posterior classes changed per step {}",
@@ -655,6 +655,7 @@ fn print_report(r: &QualityReport) {
             s.open_loop_reward_acc.len(),
             s.open_loop_final_reward_acc,
             s.reward_base_rate,
+            opt(s.open_loop_base_rate),
             opt(s.position_acc),
             opt(s.position_baseline),
             opt(s.position_probe_acc),
