@@ -43,6 +43,10 @@ fn say(bar: &ProgressBar, line: String) {
     }
 }
 
+/// Held-out static episodes of the probes at every checkpoint (at most; the final report
+/// uses all `train.eval.episodes`).
+const PROBE_EPISODES: usize = 20;
+
 /// What `<prefix>.quality.json` holds.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct QualityFile {
@@ -313,8 +317,9 @@ pub fn run_with(
     let bar = train_bar(tc.steps, resumed.as_ref().map_or(0, |(r, _)| r.state.step))?;
     let started = Instant::now();
     // Checkpoints: the latest snapshot (so a stopped run keeps its model) and the static-map
-    // quality numbers on a few held-out episodes.
-    let probe_eps = quality::eval_episodes(inputs)?.0;
+    // quality numbers on a few held-out episodes (the first PROBE_EPISODES static ones).
+    let mut probe_eps = quality::eval_episodes(inputs)?.0;
+    probe_eps.truncate(PROBE_EPISODES);
     let (resume_from, probes) = match resumed {
         Some((r, p)) => (Some(r), p),
         None => (None, Vec::new()),
