@@ -194,6 +194,11 @@ pub struct QualityReport {
     pub targets: Targets,
     /// Figures written (paths).
     pub figures: Vec<PathBuf>,
+    /// With `model.prior_copy`: the mean learnt sticky-prior weight of the map variables
+    /// (`model.map_vars`; all variables without them) and of the others (0 when there are
+    /// none), in nats.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prior_copy_mean: Option<[f64; 2]>,
 }
 
 /// Per-step filtering results of B episodes.
@@ -908,11 +913,29 @@ pub fn report_with(
         )?;
         figures.push(roll_path);
     }
+    let prior_copy_mean = model.prior_copy.as_ref().map(|c| {
+        let c = tensor_values(c.val());
+        let sh = model.shape();
+        let m = model.post_map.as_ref().map_or(c.len(), |_| {
+            let [_, out] = model.post_map.as_ref().map_or([0, 0], |l| l.weight.dims());
+            out.min(c.len())
+        });
+        let mean = |v: &[f32]| {
+            if v.is_empty() {
+                0.0
+            } else {
+                v.iter().map(|x| *x as f64).sum::<f64>() / v.len() as f64
+            }
+        };
+        debug_assert_eq!(c.len(), sh.stoch());
+        [mean(&c[..m]), mean(&c[m..])]
+    });
     Ok(QualityReport {
         static_map,
         volatile: vol,
         targets,
         figures,
+        prior_copy_mean,
     })
 }
 
@@ -1185,6 +1208,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1352,6 +1376,7 @@ mod tests {
                 skips: false,
                 prior_copy: None,
                 map_vars: None,
+                map_decoder: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -1443,6 +1443,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         }
     }
 
@@ -1801,6 +1802,7 @@ mod tests {
             &ModelConfig {
                 prior_copy: Some(2),
                 map_vars: None,
+                map_decoder: false,
                 ..tiny_model()
             },
             corridor_dims(),

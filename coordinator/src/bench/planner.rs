@@ -242,6 +242,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         skips: false,
         prior_copy: None,
         map_vars: None,
+        map_decoder: false,
     }
 }
 

@@ -685,6 +685,9 @@ fn print_report(r: &QualityReport) {
                 .map_or("n/a".to_string(), |c| format!("{c:.1}")),
         );
     }
+    if let Some([map, rest]) = r.prior_copy_mean {
+        println!("sticky-prior weights: map variables {map:.2}, others {rest:.2} (mean, nats)");
+    }
     println!("targets met: {}", r.targets.all);
 }
 
@@ -1079,6 +1082,8 @@ mod tests {
                 all,
             };
             let report = QualityReport {
+                prior_copy_mean: None,
+                prior_copy_mean: None,
                 static_map: setting(position),
                 volatile: setting(position),
                 targets,
@@ -1112,6 +1117,7 @@ mod tests {
         inputs.env.kind = EnvKind::FrozenLake;
         // Static targets met, the open loop missed: only it is named.
         let report = QualityReport {
+            prior_copy_mean: None,
             static_map: setting(Some(0.99)),
             volatile: setting(Some(0.99)),
             targets: Targets {

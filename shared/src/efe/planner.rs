@@ -913,6 +913,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         };
         let input = InputDims {
             obs_shape,

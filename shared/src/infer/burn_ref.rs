@@ -388,6 +388,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -474,6 +475,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -494,6 +496,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         }
     }
 
@@ -536,6 +539,7 @@ mod tests {
             skips: true,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
             ..small_conv(Some(EncoderKind::Mlp))
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
@@ -560,6 +564,7 @@ mod tests {
             skips: true,
             prior_copy: Some(3),
             map_vars: None,
+            map_decoder: false,
             ..small_conv(Some(EncoderKind::Mlp))
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);

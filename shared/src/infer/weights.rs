@@ -316,7 +316,7 @@ impl RssmWeights {
 
     /// Reads every weight out of the burn modules.
     pub fn from_rssm(m: &Rssm) -> Result<Self, FastError> {
-        if m.post_map.is_some() {
+        if m.post_map.is_some() || m.dec_map.is_some() {
             return Err(FastError::Unsupported(
                 "map variables (model.map_vars)".into(),
             ));

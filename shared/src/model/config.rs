@@ -75,6 +75,12 @@ pub struct ModelConfig {
     /// serialised form).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map_vars: Option<usize>,
+    /// With `map_vars`: every plane but the last is decoded from the map variables alone,
+    /// `logits[:, :O - H*W] = dec_map(s[:, :M*K])` (linear), in place of the decoder's; the
+    /// last plane (the agent's) stays the decoder's. The imagined map is then the map
+    /// variables' and nothing else. Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub map_decoder: bool,
 }
 
 impl Default for ModelConfig {
@@ -93,6 +99,7 @@ impl Default for ModelConfig {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         }
     }
 }
@@ -147,6 +154,13 @@ impl ModelConfig {
         }
         if let Some(m) = self.map_vars {
             in_range("model.map_vars", m, 1, self.latent_vars)?;
+        }
+        if self.map_decoder && self.map_vars.is_none() {
+            return Err(ConfigError::new(
+                "model.map_decoder",
+                true,
+                "false without model.map_vars (it decodes the map variables)",
+            ));
         }
         Ok(())
     }

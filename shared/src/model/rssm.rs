@@ -454,6 +454,9 @@ pub struct Rssm {
     /// Linear((C - 1) * H * W, M * K): the map variables' posterior logits from every plane
     /// but the last (`model.map_vars`).
     pub post_map: Option<Linear>,
+    /// Linear(M * K, (C - 1) * H * W): every plane but the last decoded from the map
+    /// variables alone (`model.map_decoder`).
+    pub dec_map: Option<Linear>,
     /// MLP decoder (FrozenLake): Bernoulli logits of every plane cell.
     pub dec_mlp: Option<MlpDecoder>,
     /// Conv decoder (TileWorld): Bernoulli logits of every pixel channel.
@@ -613,6 +616,16 @@ impl Rssm {
                         dev,
                     )
                 }),
+            dec_map: cfg
+                .map_vars
+                .filter(|_| cfg.map_decoder && input.encoder == EncoderKind::Mlp)
+                .map(|m| {
+                    linear(
+                        m * cfg.latent_classes,
+                        (ch - 1) * input.obs_shape[1] * input.obs_shape[2],
+                        dev,
+                    )
+                }),
             dec_mlp,
             dec_conv,
             reward1: linear(hd + s, hh, dev),
@@ -743,7 +756,20 @@ impl Rssm {
 
     /// h: [B, Hd], s_flat: [B, S] -> Bernoulli logits of p(o | h, s): [B, O] (CHW flattened).
     pub fn decode_logits(&self, h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
-        self.decode_feat(Self::features(h, s_flat))
+        let logits = self.decode_feat(Self::features(h, s_flat.clone()));
+        self.with_map_planes(logits, s_flat)
+    }
+
+    /// With `model.map_decoder`: `logits [B, O]` with every plane but the last replaced by
+    /// `dec_map(s_flat[:, :M*K])` (s_flat `[B, S]`, straight-through one-hot or zeros).
+    fn with_map_planes(&self, logits: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
+        let Some(dec) = &self.dec_map else {
+            return logits;
+        };
+        let [mk, tiles] = dec.weight.dims();
+        let [_, o] = logits.dims();
+        let map = dec.forward(s_flat.narrow(1, 0, mk));
+        Tensor::cat(vec![map, logits.narrow(1, tiles, o - tiles)], 1)
     }
 
     /// feat = cat(h, s): [B, Hd+S] -> Bernoulli logits [B, O].
@@ -955,7 +981,7 @@ impl Rssm {
             );
             let x = elu(dec.l2.forward(x), 1.0);
             let y = dec.out.forward(x);
-            match &dec.skip {
+            let y = match &dec.skip {
                 // Dense: `cat(h, onehot + p - sg(p)) W + b`; at O outputs the gather's
                 // scatter-add backward costs more than the product.
                 Some(skip) => {
@@ -966,7 +992,8 @@ impl Rssm {
                     y + skip.forward(Self::features(h, st))
                 }
                 None => y,
-            }
+            };
+            self.with_map_planes(y, s.dense())
         } else {
             unreachable!("a model is built with exactly one decoder")
         }
@@ -1065,6 +1092,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         }
     }
 
@@ -1110,6 +1138,7 @@ mod tests {
         let cfg = ModelConfig {
             prior_copy: Some(3),
             map_vars: None,
+            map_decoder: false,
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 4).unwrap();
@@ -1185,6 +1214,40 @@ mod tests {
         let c = vec_of(sticky.prior_copy.as_ref().unwrap().val());
         assert_eq!(c[..8], [3.0; 8]);
         assert_eq!(c[8..], [0.0; 4]);
+        // With the map decoder the tile planes (the first 24 of 30 values) are the map
+        // variables' alone: h and the other variable do not move them, a map class does,
+        // and the agent plane is still the decoder's; the sparse path agrees.
+        let dm = Rssm::with_seed(
+            &ModelConfig {
+                map_decoder: true,
+                ..cfg.clone()
+            },
+            mlp_dims(),
+            &dev,
+            5,
+        )
+        .unwrap();
+        let lat = |classes: [u16; 3]| OneHotLatent::new(&classes, 1, 3, 4, None, &dev);
+        let dec = |h: f32, classes: [u16; 3]| {
+            let h = Tensor::<2>::full([1, 8], h, &dev);
+            let dense = vec_of(dm.decode_logits(h.clone(), lat(classes).hot.clone()));
+            let sparse = vec_of(dm.decode_sparse(h, &lat(classes)));
+            for (a, b) in dense.iter().zip(&sparse) {
+                assert!((a - b).abs() < 1e-5, "{a} against {b}");
+            }
+            dense
+        };
+        let a = dec(0.0, [1, 2, 0]);
+        let b = dec(0.9, [1, 2, 3]);
+        assert_eq!(a[..24], b[..24]);
+        assert_ne!(a[24..], b[24..]);
+        assert_ne!(dec(0.0, [0, 2, 0])[..24], a[..24]);
+        let bad = ModelConfig {
+            map_vars: None,
+            map_decoder: true,
+            ..tiny_cfg()
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "model.map_decoder");
     }
 
     #[test]
@@ -1339,6 +1402,7 @@ mod tests {
             skips: true,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
             ..tiny_cfg()
         });
     }

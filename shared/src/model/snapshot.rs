@@ -314,6 +314,7 @@ mod tests {
             skips: false,
             prior_copy: None,
             map_vars: None,
+            map_decoder: false,
         }
     }
 
