@@ -915,11 +915,8 @@ pub fn report_with(
     }
     let prior_copy_mean = model.prior_copy.as_ref().map(|c| {
         let c = tensor_values(c.val());
-        let sh = model.shape();
-        let m = model.post_map.as_ref().map_or(c.len(), |_| {
-            let [_, out] = model.post_map.as_ref().map_or([0, 0], |l| l.weight.dims());
-            out.min(c.len())
-        });
+        // The map variables' classes come first: as many as `post_map` has outputs.
+        let m = (model.post_map.as_ref()).map_or(c.len(), |l| l.weight.dims()[1].min(c.len()));
         let mean = |v: &[f32]| {
             if v.is_empty() {
                 0.0
@@ -927,7 +924,6 @@ pub fn report_with(
                 v.iter().map(|x| *x as f64).sum::<f64>() / v.len() as f64
             }
         };
-        debug_assert_eq!(c.len(), sh.stoch());
         [mean(&c[..m]), mean(&c[m..])]
     });
     Ok(QualityReport {

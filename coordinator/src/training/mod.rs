@@ -1083,7 +1083,6 @@ mod tests {
             };
             let report = QualityReport {
                 prior_copy_mean: None,
-                prior_copy_mean: None,
                 static_map: setting(position),
                 volatile: setting(position),
                 targets,
