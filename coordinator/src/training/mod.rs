@@ -816,7 +816,7 @@ pub fn resolve_snapshot(
             let snapshot = read_snapshot(&path)?;
             // Refuse a snapshot that does not fit before starting anything.
             load_planning_model(&snapshot, cfg).map_err(|e| {
-                anyhow::anyhow!("snapshot {} does not fit this config: {e}", path.display())
+                anyhow::anyhow!("the planner cannot use snapshot {}: {e}", path.display())
             })?;
             if let Some(warning) = quality_warning(&path) {
                 tracing::warn!(snapshot = %path.display(), "{warning}");
