@@ -1801,8 +1801,6 @@ mod tests {
         let sticky = Rssm::with_seed(
             &ModelConfig {
                 prior_copy: Some(2),
-                map_vars: None,
-                map_decoder: false,
                 ..tiny_model()
             },
             corridor_dims(),

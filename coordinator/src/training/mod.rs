@@ -494,20 +494,43 @@ pub fn rereport(inputs: &TrainInputs, device: &Device) -> anyhow::Result<PathBuf
             snap_path.display()
         );
     }
-    let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
-    let model = Snapshot::read_file(&snap_path, &inputs.model, dims, device)
-        .with_context(|| format!("reading {}", snap_path.display()))?;
+    let model = read_model(inputs, &snap_path, device)?;
     let quality_path = quality::with_suffix(&prefix, ".quality.json");
     // The old report's training summary, when it has one that still parses.
     let training = std::fs::read_to_string(&quality_path)
         .ok()
         .and_then(|text| serde_json::from_str::<QualityFile>(&text).ok())
         .and_then(|old| old.training);
-    let report = quality::report(&model, inputs, &prefix, device)?;
-    print_report(&report);
-    write_quality(&quality_path, inputs, &snap_path, training, report)?;
+    write_report(&model, inputs, &prefix, &snap_path, device, training)?;
     println!("quality report {}", quality_path.display());
     Ok(quality_path)
+}
+
+/// The world model of `snap_path`, checked against the config.
+fn read_model(
+    inputs: &TrainInputs,
+    snap_path: &Path,
+    device: &Device,
+) -> anyhow::Result<pepper_shared::model::Rssm> {
+    let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
+    Snapshot::read_file(snap_path, &inputs.model, dims, device)
+        .with_context(|| format!("reading {}", snap_path.display()))
+}
+
+/// Evaluates `model`, prints the report and writes it to `<prefix>.quality.json` with
+/// `training` as its summary.
+fn write_report(
+    model: &pepper_shared::model::Rssm,
+    inputs: &TrainInputs,
+    prefix: &Path,
+    snap_path: &Path,
+    device: &Device,
+    training: Option<TrainingSummary>,
+) -> anyhow::Result<()> {
+    let report = quality::report(model, inputs, prefix, device)?;
+    print_report(&report);
+    let quality_path = quality::with_suffix(prefix, ".quality.json");
+    write_quality(&quality_path, inputs, snap_path, training, report)
 }
 
 fn reuse(
@@ -516,18 +539,13 @@ fn reuse(
     snap_path: &Path,
     device: &Device,
 ) -> anyhow::Result<()> {
-    let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model)?;
-    let quality_path = quality::with_suffix(prefix, ".quality.json");
-    let model = Snapshot::read_file(snap_path, &inputs.model, dims, device)
-        .with_context(|| format!("reusing {}", snap_path.display()))?;
+    let model = read_model(inputs, snap_path, device)?;
     println!(
         "reusing world model {} (same config; --force retrains)",
         snap_path.display()
     );
-    if !quality_path.exists() {
-        let report = quality::report(&model, inputs, prefix, device)?;
-        print_report(&report);
-        write_quality(&quality_path, inputs, snap_path, None, report)?;
+    if !quality::with_suffix(prefix, ".quality.json").exists() {
+        write_report(&model, inputs, prefix, snap_path, device, None)?;
     }
     Ok(())
 }

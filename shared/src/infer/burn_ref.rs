@@ -529,19 +529,21 @@ mod tests {
         );
     }
 
+    /// The MLP model with the whole input transform and the skip connections.
+    fn with_skips() -> ModelConfig {
+        ModelConfig {
+            standardise: true,
+            local_channels: Some([6, 4]),
+            skips: true,
+            ..small_conv(Some(EncoderKind::Mlp))
+        }
+    }
+
     #[test]
     fn fast_equals_burn_with_skip_connections() {
         // With the whole input transform, and on raw planes (the encoder skip then reads the
         // observation itself).
-        let cfg = ModelConfig {
-            standardise: true,
-            local_channels: Some([6, 4]),
-            skips: true,
-            prior_copy: None,
-            map_vars: None,
-            map_decoder: false,
-            ..small_conv(Some(EncoderKind::Mlp))
-        };
+        let cfg = with_skips();
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         compare(
             ModelConfig {
@@ -559,13 +561,8 @@ mod tests {
     fn fast_equals_burn_with_a_sticky_prior() {
         // The perturbed weights differ per class, so a wrong gather index shows.
         let cfg = ModelConfig {
-            standardise: true,
-            local_channels: Some([6, 4]),
-            skips: true,
             prior_copy: Some(3),
-            map_vars: None,
-            map_decoder: false,
-            ..small_conv(Some(EncoderKind::Mlp))
+            ..with_skips()
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         compare(

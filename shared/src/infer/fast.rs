@@ -1121,8 +1121,8 @@ impl Imagination for FastModel {
         }
         self.gru(f, 1, &mut belief.h);
         let mut prior_probs = vec![0.0; d.stoch()];
-        let s_prev = prev_action.map(|_| belief.s.clone());
-        self.heads_and_prior(f, 1, &belief.h, s_prev.as_deref(), &mut prior_probs);
+        let s_prev = prev_action.map(|_| belief.s.as_slice());
+        self.heads_and_prior(f, 1, &belief.h, s_prev, &mut prior_probs);
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
         let mut post_probs = vec![0.0; d.stoch()];

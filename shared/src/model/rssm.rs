@@ -1137,8 +1137,6 @@ mod tests {
         let dev = Device::flex();
         let cfg = ModelConfig {
             prior_copy: Some(3),
-            map_vars: None,
-            map_decoder: false,
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 4).unwrap();
@@ -1400,9 +1398,6 @@ mod tests {
         sparse_equals_dense(&tiny_cfg());
         sparse_equals_dense(&ModelConfig {
             skips: true,
-            prior_copy: None,
-            map_vars: None,
-            map_decoder: false,
             ..tiny_cfg()
         });
     }
