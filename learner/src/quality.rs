@@ -155,6 +155,10 @@ pub struct SettingQuality {
     /// changes in the code (a latent that keeps the map where it is changes few).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub posterior_class_changes: Option<f64>,
+    /// With `model.map_keep`: the mean keep gate `g` of the map variables over the filtered
+    /// steps after the first (how often the prior expects a map variable to keep its class).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub keep_gate_mean: Option<f64>,
     /// Share of the most frequent category among the open loop's targets after the horizon:
     /// the accuracy of always naming it there (`reward_base_rate` counts every step).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -291,6 +295,8 @@ struct Tally {
     deter_tiles: (usize, usize),
     /// Latent variables whose most probable posterior class differs from the previous step's.
     class_changes: usize,
+    /// Sum and count of the map variables' keep gates after the first step.
+    gate: (f64, usize),
 }
 
 impl Tally {
@@ -478,6 +484,11 @@ fn filter(
                 .count();
         }
         prev_modes = modes;
+        if let (Some(gate), true) = (&model.keep_gate, t > 0) {
+            let g = tensor_values(sigmoid(gate.forward(h.clone())));
+            tally.gate.0 += g.iter().map(|x| *x as f64).sum::<f64>();
+            tally.gate.1 += g.len();
+        }
         let prior = model.prior_logits(h.clone(), Some(s.clone()));
         tally.kl += tensor_values(pepper_shared::model::loss::kl_categorical(
             post.clone(),
@@ -761,6 +772,10 @@ pub fn evaluate_setting_with(
         posterior_class_changes: Some(
             tally.class_changes as f64 / (tally.steps.saturating_sub(eps.len())).max(1) as f64,
         ),
+        keep_gate_mean: model
+            .keep_gate
+            .as_ref()
+            .map(|_| tally.gate.0 / tally.gate.1.max(1) as f64),
     })
 }
 
@@ -1205,6 +1220,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1373,6 +1389,7 @@ mod tests {
                 prior_copy: None,
                 map_vars: None,
                 map_decoder: false,
+                map_keep: false,
             },
             train: TrainConfig {
                 batch: 8,

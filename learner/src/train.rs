@@ -510,8 +510,9 @@ fn elbo(
     let embed = model.encode(obs.clone());
     let map = model.map_logits(obs.clone());
     let f = filter_window(model, (&embed, map.as_ref()), &act, (t, b), noise, dev);
-    // The latent fed into each step: zeros before the first, s_{t-1} after (sticky prior only).
-    let prev = model.prior_copy.as_ref().map(|_| {
+    // The latent fed into each step: zeros before the first, s_{t-1} after (sticky or gated
+    // prior only).
+    let prev = model.prior_reads_prev().then(|| {
         let zeros = Tensor::<2>::zeros([b, sh.stoch()], dev);
         match t {
             1 => zeros,
@@ -1444,6 +1445,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         }
     }
 

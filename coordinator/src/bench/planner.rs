@@ -243,6 +243,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         prior_copy: None,
         map_vars: None,
         map_decoder: false,
+        map_keep: false,
     }
 }
 

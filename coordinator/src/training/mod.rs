@@ -669,7 +669,7 @@ fn print_report(r: &QualityReport) {
              (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell {}, linear probe {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
              after the open loop {}), open loop read off the decoder {}, with the prior's modes {}, \
-             posterior classes changed per step {}",
+             posterior classes changed per step {}{}",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
@@ -701,6 +701,8 @@ fn print_report(r: &QualityReport) {
                 .and_then(|v| v.last().copied())),
             s.posterior_class_changes
                 .map_or("n/a".to_string(), |c| format!("{c:.1}")),
+            s.keep_gate_mean
+                .map_or(String::new(), |g| format!(", map keep gate {g:.3}")),
         );
     }
     if let Some([map, rest]) = r.prior_copy_mean {

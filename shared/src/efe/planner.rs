@@ -914,6 +914,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         };
         let input = InputDims {
             obs_shape,

@@ -389,6 +389,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         };
         let input = InputDims {
             obs_shape: [5, 2, 3],
@@ -476,6 +477,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -497,6 +499,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         }
     }
 
@@ -567,6 +570,43 @@ mod tests {
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         compare(
             ModelConfig {
+                skips: false,
+                local_channels: None,
+                ..cfg
+            },
+            [5, 3, 3],
+            5,
+            2,
+        );
+    }
+
+    #[test]
+    fn fast_equals_burn_with_map_variables() {
+        // Map variables read the tile planes, decode them and keep their class through the
+        // gate; with and without the decoder and the gate, with fewer map variables than
+        // variables and with all of them.
+        let cfg = ModelConfig {
+            latent_vars: 6,
+            map_vars: Some(4),
+            map_decoder: true,
+            map_keep: true,
+            ..with_skips()
+        };
+        compare(cfg.clone(), [5, 4, 4], 7, 3);
+        compare(
+            ModelConfig {
+                map_decoder: false,
+                prior_copy: Some(2),
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            5,
+            2,
+        );
+        compare(
+            ModelConfig {
+                map_keep: false,
+                map_vars: Some(6),
                 skips: false,
                 local_channels: None,
                 ..cfg

@@ -165,6 +165,13 @@ pub struct FastModel {
     prior_skip: Option<Layer>,
     /// `[S]` sticky-prior weights (`model.prior_copy`).
     prior_copy: Option<Vec<f32>>,
+    /// `[Hd, M]` keep-gate logits of the map variables (`model.map_keep`).
+    keep_gate: Option<Layer>,
+    /// `[T, M*K]` the map variables' posterior logits from the first `T = (C-1)*H*W`
+    /// observation values (`model.map_vars`).
+    post_map: Option<Layer>,
+    /// `[M*K, T]` the first `T` decoder logits from the map variables (`model.map_decoder`).
+    dec_map: Option<Layer>,
     post2: Layer,
     /// `[E, S]` skip from the embedding to the posterior logits (`model.skips`).
     post_skip: Option<Layer>,
@@ -201,6 +208,8 @@ pub struct FastScratch {
     /// with standardisation or local front-end).
     norm_obs: Vec<f32>,
     enc_in: Vec<f32>,
+    /// `[N, M]` keep gates of the map variables (`model.map_keep`).
+    gate: Vec<f32>,
 }
 
 fn shape_err(layer: &str, expected: usize, got: usize) -> FastError {
@@ -589,6 +598,33 @@ impl FastModel {
                 got: c.len(),
             });
         }
+        // The map part: T tile values (every plane but the last), M map variables.
+        let [_, oh, ow] = w.obs_shape;
+        let tiles = dims.obs_len.saturating_sub(oh * ow);
+        let k = dims.latent_classes;
+        let map_vars = |layer: &str, cols: usize| {
+            if cols % k == 0 && cols / k >= 1 && cols / k <= dims.latent_vars {
+                Ok(cols / k)
+            } else {
+                Err(FastError::Shape {
+                    layer: layer.into(),
+                    expected: dims.stoch(),
+                    got: cols,
+                })
+            }
+        };
+        if let Some(pm) = &w.post_map {
+            let m = map_vars("post_map.d_out", pm.d_out)?;
+            pm.check("post_map", tiles, m * k)?;
+        }
+        if let Some(dm) = &w.dec_map {
+            let m = map_vars("dec_map.d_in", dm.d_in)?;
+            dm.check("dec_map", m * k, tiles)?;
+        }
+        if let Some(g) = &w.keep_gate {
+            let m = map_vars("keep_gate.d_out", g.d_out * k)?;
+            g.check("keep_gate", hd, m)?;
+        }
 
         Ok(Self {
             dims,
@@ -610,6 +646,9 @@ impl FastModel {
             prior2: Layer::from(&w.prior2),
             prior_skip: w.prior_skip.as_ref().map(Layer::from),
             prior_copy: w.prior_copy.clone(),
+            keep_gate: w.keep_gate.as_ref().map(Layer::from),
+            post_map: w.post_map.as_ref().map(Layer::from),
+            dec_map: w.dec_map.as_ref().map(Layer::from),
             post2: Layer::from(&w.post2),
             post_skip: w.post_skip.as_ref().map(Layer::from),
             reward2: Layer::from(&w.reward2),
@@ -687,6 +726,9 @@ impl FastModel {
         if self.prior_skip.is_some() {
             v.push((n, d.stoch(), hd));
         }
+        if let Some(g) = &self.keep_gate {
+            v.push((n, g.d_out, hd));
+        }
         if needs.observation || needs.posterior {
             match &self.decoder {
                 Decoder::Mlp { skip, .. } => {
@@ -734,6 +776,9 @@ impl FastModel {
             v.push((n, d.stoch(), hid)); // posterior logits
             if self.post_skip.is_some() {
                 v.push((n, d.stoch(), d.embed));
+            }
+            if let Some(pm) = &self.post_map {
+                v.push((n, pm.d_out, pm.d_in));
             }
         }
         for _ in 0..d.ensemble {
@@ -792,6 +837,7 @@ impl FastModel {
                 f.norm_obs = vec![0.0; n * d.obs_len];
                 f.enc_in = vec![0.0; n * l1.d_in];
             }
+            f.gate = vec![0.0; n * self.keep_gate.as_ref().map_or(0, |g| g.d_out)];
         }
         f
     }
@@ -887,8 +933,10 @@ impl FastModel {
 
     /// `heads = b + h @ [prior1 | dec1 | reward1 | post1]_h`, `[n, width]`; then the prior:
     /// `prior_probs = softmax_K(ELU(heads[:, :Hh]) @ prior2 + b (+ h @ prior_skip + b_skip)
-    /// (+ c ⊙ onehot(s_prev)))`, `[n, V*K]`; `s_prev: [n*V]` the classes fed into the step
-    /// (`None` before the first).
+    /// (+ c ⊙ onehot(s_prev)))`, `[n, V*K]`; with the keep gate (`model.map_keep`) the first
+    /// M variables' probabilities become `g ⊙ onehot(s_prev) + (1 - g) ⊙ p`, `g =
+    /// sigmoid(h @ keep_gate + b)`. `s_prev: [n*V]` the classes fed into the step (`None`
+    /// before the first: no sticky term, `g = 0`).
     fn heads_and_prior(
         &self,
         f: &mut FastScratch,
@@ -933,6 +981,21 @@ impl FastModel {
             &mut prior[..n * self.dims.stoch()],
             self.dims.latent_classes,
         );
+        if let (Some(gate), Some(s)) = (&self.keep_gate, s_prev) {
+            let (v, k, m) = (self.dims.latent_vars, self.dims.latent_classes, gate.d_out);
+            gate.forward(self.threads, n, h, hd, &mut f.gate, m);
+            sigmoid(&mut f.gate[..n * m]);
+            let sd = self.dims.stoch();
+            for i in 0..n {
+                let (g_row, s_row) = (&f.gate[i * m..(i + 1) * m], &s[i * v..i * v + m]);
+                let p_row = &mut prior[i * sd..i * sd + m * k];
+                for ((probs, &g), &cls) in p_row.chunks_exact_mut(k).zip(g_row).zip(s_row) {
+                    // p' = g onehot(s_prev) + (1 - g) p.
+                    probs.iter_mut().for_each(|p| *p *= 1.0 - g);
+                    probs[(cls as usize).min(k - 1)] += g;
+                }
+            }
+        }
     }
 
     /// Decoder after its first layer (`heads[:, dec..]`, activated for the MLP decoder) ->
@@ -974,6 +1037,21 @@ impl FastModel {
                 d2.forward(t, n, &f.img_b, &mut f.cols, Layout::Hwc, &mut f.img_a);
                 elu(&mut f.img_a[..n * d2.g.out_len()]);
                 d3.forward(t, n, &f.img_a, &mut f.cols, Layout::Chw, obs);
+            }
+        }
+        if let Some(dm) = &self.dec_map {
+            // logits[:, :T] = b + sum_{v < M} dec_map[v*K + s_v] (`model.map_decoder`).
+            let (v, k, tiles) = (self.dims.latent_vars, self.dims.latent_classes, dm.d_out);
+            let m = dm.d_in / k;
+            for (row, s_row) in obs.chunks_exact_mut(o).zip(s.chunks_exact(v)).take(n) {
+                let dst = &mut row[..tiles];
+                dst.copy_from_slice(&dm.b);
+                for (j, &cls) in s_row[..m].iter().enumerate() {
+                    let at = (j * k + (cls as usize).min(k - 1)) * tiles;
+                    dst.iter_mut()
+                        .zip(&dm.w[at..at + tiles])
+                        .for_each(|(d, w)| *d += w);
+                }
             }
         }
         sigmoid(&mut obs[..n * o]);
@@ -1091,6 +1169,10 @@ impl FastModel {
         self.post2.forward(t, n, heads, wh, post, d.stoch());
         if let Some(ps) = &self.post_skip {
             ps.apply(t, n, &f.emb, d.embed, post, d.stoch(), true);
+        }
+        if let Some(pm) = &self.post_map {
+            // post[:, :M*K] = obs[:, :T] @ post_map + b (`model.map_vars`, raw planes).
+            pm.forward(t, n, obs, d.obs_len, post, d.stoch());
         }
         softmax_groups_inplace(&mut post[..n * d.stoch()], d.latent_classes);
     }

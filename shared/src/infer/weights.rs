@@ -216,6 +216,15 @@ pub struct RssmWeights {
     /// `[S]` sticky-prior weights `c`, if any: `c ⊙ onehot(s_{t-1})` is added to the prior
     /// logits (`model.prior_copy`).
     pub prior_copy: Option<Vec<f32>>,
+    /// `[Hd, M]` keep-gate logits of the map variables, if any (`model.map_keep`): their
+    /// prior is `g ⊙ onehot(s_{t-1}) + (1 - g) ⊙ softmax(logits)`, `g = sigmoid(h W + b)`.
+    pub keep_gate: Option<DenseWeights>,
+    /// `[(C-1)*H*W, M*K]` the map variables' posterior logits from every plane but the last,
+    /// if any (`model.map_vars`).
+    pub post_map: Option<DenseWeights>,
+    /// `[M*K, (C-1)*H*W]` every plane but the last decoded from the map variables alone, if
+    /// any (`model.map_decoder`).
+    pub dec_map: Option<DenseWeights>,
     /// Posterior layer 1 over `cat(h, embed)`, ELU.
     pub post1: DenseWeights,
     /// Posterior logits.
@@ -294,6 +303,9 @@ impl RssmWeights {
             prior2,
             prior_skip: None,
             prior_copy: None,
+            keep_gate: None,
+            post_map: None,
+            dec_map: None,
             post1,
             post2,
             post_skip: None,
@@ -316,11 +328,6 @@ impl RssmWeights {
 
     /// Reads every weight out of the burn modules.
     pub fn from_rssm(m: &Rssm) -> Result<Self, FastError> {
-        if m.post_map.is_some() || m.dec_map.is_some() {
-            return Err(FastError::Unsupported(
-                "map variables (model.map_vars)".into(),
-            ));
-        }
         let encoder = match (&m.enc_mlp, &m.enc_conv) {
             (Some(enc), None) => EncoderWeights::Mlp {
                 l1: read_linear("enc_mlp.l1", &enc.l1)?,
@@ -420,6 +427,21 @@ impl RssmWeights {
                 .prior_copy
                 .as_ref()
                 .map(|c| read_vec("prior_copy", c))
+                .transpose()?,
+            keep_gate: m
+                .keep_gate
+                .as_ref()
+                .map(|l| read_linear("keep_gate", l))
+                .transpose()?,
+            post_map: m
+                .post_map
+                .as_ref()
+                .map(|l| read_linear("post_map", l))
+                .transpose()?,
+            dec_map: m
+                .dec_map
+                .as_ref()
+                .map(|l| read_linear("dec_map", l))
                 .transpose()?,
             post1: read_linear("post1", &m.post1)?,
             post2: read_linear("post2", &m.post2)?,

@@ -70,9 +70,8 @@ pub struct ModelConfig {
     /// logits are a linear map of the observation without its last plane (FrozenLake's agent
     /// plane), `post[:, :M] = post_map(x_tiles)`, not of `h` or of the agent's cell. Their code
     /// is then a function of the map alone, so on a static map it does not change when the
-    /// agent moves and a sticky prior (`prior_copy`) can carry it. Not supported by the
-    /// planner's fast inference yet (it refuses such a model). Absent: off (left out of the
-    /// serialised form).
+    /// agent moves and a sticky prior (`prior_copy`) or the keep gate (`map_keep`) can carry
+    /// it. Absent: off (left out of the serialised form).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map_vars: Option<usize>,
     /// With `map_vars`: every plane but the last is decoded from the map variables alone,
@@ -81,6 +80,15 @@ pub struct ModelConfig {
     /// variables' and nothing else. Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub map_decoder: bool,
+    /// With `map_vars`: a gated prior that keeps the map variables by construction. For each
+    /// map variable `m`, `p(s_m | h_t, s_{t-1}) = g_m * onehot(s_{m,t-1}) + (1 - g_m) *
+    /// softmax(l_m)`, with `g = sigmoid(keep_gate(h_t))` (`[M]`, learnt, its bias starting at
+    /// 2: `g` about 0.88) and `l` the prior's own logits; `g = 0` for the first step. On the
+    /// steps where the map does not change the variable keeps its class with probability
+    /// `g`, so the KL term cannot trade the map away for a prior that drifts with `h`; a map
+    /// change is a separate, learnt event (`g` low). Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub map_keep: bool,
 }
 
 impl Default for ModelConfig {
@@ -100,6 +108,7 @@ impl Default for ModelConfig {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         }
     }
 }
@@ -154,6 +163,13 @@ impl ModelConfig {
         }
         if let Some(m) = self.map_vars {
             in_range("model.map_vars", m, 1, self.latent_vars)?;
+        }
+        if self.map_keep && self.map_vars.is_none() {
+            return Err(ConfigError::new(
+                "model.map_keep",
+                true,
+                "false without model.map_vars (it keeps the map variables)",
+            ));
         }
         if self.map_decoder && self.map_vars.is_none() {
             return Err(ConfigError::new(

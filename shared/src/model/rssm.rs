@@ -19,7 +19,7 @@
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::{sigmoid, tanh};
+use burn::tensor::activation::{sigmoid, softmax, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::Rng;
 use rand::SeedableRng;
@@ -49,6 +49,13 @@ pub fn elu<const D: usize>(x: Tensor<D>, alpha: f64) -> Tensor<D> {
 
 /// Epsilon of the GRU cell's layer norm (DreamerV2 / Keras default).
 pub const GRU_NORM_EPS: f64 = 1e-3;
+
+/// The keep gate's starting bias (`model.map_keep`): `g = sigmoid(2) = 0.88`.
+pub const KEEP_GATE_INIT: f32 = 2.0;
+
+/// The smallest probability of a gated prior's class before its log (`model.map_keep`):
+/// keeps `log` finite where a class has neither the kept mass nor the prior's.
+pub const KEEP_MIN_PROB: f32 = 1e-30;
 
 /// Channels of the three convolution stages of the image encoder (the decoder mirrors them).
 pub const CONV_CHANNELS: [usize; 3] = [16, 32, 64];
@@ -445,6 +452,9 @@ pub struct Rssm {
     /// `[S]` sticky-prior weights `c` (`model.prior_copy`): `c ⊙ s_{t-1}` is added to the prior
     /// logits.
     pub prior_copy: Option<Param<Tensor<1>>>,
+    /// Linear(Hd, M): the map variables' keep-gate logits (`model.map_keep`), `g =
+    /// sigmoid(keep_gate(h))`.
+    pub keep_gate: Option<Linear>,
     /// Linear(Hd + E, Hh) ELU over cat(h, embed).
     pub post1: Linear,
     /// Linear(Hh, S): posterior logits, reshaped to [B, V, K].
@@ -603,6 +613,10 @@ impl Rssm {
             prior_copy: cfg
                 .prior_copy
                 .map(|_| Param::from_tensor(Tensor::zeros([s], dev))),
+            keep_gate: cfg
+                .map_vars
+                .filter(|_| cfg.map_keep && input.encoder == EncoderKind::Mlp)
+                .map(|m| linear(hd, m.min(cfg.latent_vars), dev)),
             post1: linear(hd + e, hh, dev),
             post2: linear(hh, s, dev),
             post_skip: (cfg.skips && input.encoder == EncoderKind::Mlp).then(|| linear(e, s, dev)),
@@ -646,6 +660,13 @@ impl Rssm {
                 .map(|i| if i < sticky { c as f32 } else { 0.0 })
                 .collect();
             set_param(p, &init);
+        }
+        if let Some(gate) = model.keep_gate.as_mut() {
+            // The gate starts open: g = sigmoid(2) = 0.88 (keep the previous class).
+            if let Some(bias) = gate.bias.as_mut() {
+                let n = bias.val().dims()[0];
+                set_param(bias, &vec![KEEP_GATE_INIT; n]);
+            }
         }
         Ok(model)
     }
@@ -693,22 +714,48 @@ impl Rssm {
         self.gru.forward(self.img_input(s_flat, a), h)
     }
 
+    /// Whether the prior reads `s_{t-1}` (`model.prior_copy` or `model.map_keep`).
+    pub fn prior_reads_prev(&self) -> bool {
+        self.prior_copy.is_some() || self.keep_gate.is_some()
+    }
+
     /// h: [B, Hd], s_prev: [B, S] (the one-hot latent fed into the step that made `h`; `None`
     /// or zeros before the first step) -> prior logits [B, V, K] of p(s | h, s_prev):
-    /// `prior2(elu(prior1(h))) (+ prior_skip(h)) (+ c ⊙ s_prev)`, the last with
-    /// `model.prior_copy`.
+    /// `l = prior2(elu(prior1(h))) (+ prior_skip(h)) (+ c ⊙ s_prev)`, the last with
+    /// `model.prior_copy`; with `model.map_keep` the first M variables' logits are
+    /// `log(g ⊙ s_prev + (1 - g) ⊙ softmax(l))`, `g = sigmoid(keep_gate(h)) * sum_k s_prev`
+    /// (0 for a zero `s_prev`).
     pub fn prior_logits(&self, h: Tensor<2>, s_prev: Option<Tensor<2>>) -> Tensor<3> {
         let x = elu(self.prior1.forward(h.clone()), 1.0);
         let y = self.prior2.forward(x);
         let y = match &self.prior_skip {
-            Some(skip) => y + skip.forward(h),
+            Some(skip) => y + skip.forward(h.clone()),
             None => y,
         };
-        let y = match (&self.prior_copy, s_prev) {
+        let y = match (&self.prior_copy, s_prev.clone()) {
             (Some(c), Some(s)) => y + s * c.val().unsqueeze::<2>(),
             _ => y,
         };
-        self.to_vk(y)
+        let y = self.to_vk(y);
+        match (&self.keep_gate, s_prev) {
+            (Some(gate), Some(prev)) => {
+                let [b, v, k] = y.dims();
+                let m = gate.weight.dims()[1];
+                // prev: [B, M, K]; g: [B, M, 1], zero where prev is the zero vector.
+                let prev = prev.narrow(1, 0, m * k).reshape([b, m, k]);
+                let on = prev.clone().sum_dim(2);
+                let g = sigmoid(gate.forward(h)).unsqueeze_dim::<3>(2) * on;
+                let p = softmax(y.clone().narrow(1, 0, m), 2);
+                let mix = prev * g.clone() + p * (g.neg() + 1.0);
+                let kept = mix.clamp_min(KEEP_MIN_PROB).log();
+                if m >= v {
+                    kept
+                } else {
+                    Tensor::cat(vec![kept, y.narrow(1, m, v - m)], 1)
+                }
+            }
+            _ => y,
+        }
     }
 
     /// h: [B, Hd], e: [B, E] -> posterior logits [B, V, K] of q(s | h, o) over cat(h, e):
@@ -957,7 +1004,9 @@ impl Rssm {
     /// [`Rssm::prior_logits`] with `s_{t-1}` as a one-hot latent (`None` = the zero vector),
     /// straight-through to its probabilities. h: [N, Hd] -> [N, V, K].
     pub fn prior_logits_sparse(&self, h: Tensor<2>, prev: Option<&OneHotLatent>) -> Tensor<3> {
-        let prev = self.prior_copy.as_ref().and(prev).map(OneHotLatent::dense);
+        let prev = prev
+            .filter(|_| self.prior_reads_prev())
+            .map(OneHotLatent::dense);
         self.prior_logits(h, prev)
     }
 
@@ -1093,6 +1142,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         }
     }
 
@@ -1167,6 +1217,60 @@ mod tests {
     }
 
     #[test]
+    fn the_keep_gate_mixes_the_previous_class_into_the_map_variables_prior() {
+        let dev = Device::flex();
+        let cfg = ModelConfig {
+            map_vars: Some(2),
+            map_keep: true,
+            ..tiny_cfg()
+        };
+        let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 6).unwrap();
+        let gate = m.keep_gate.as_ref().unwrap();
+        assert_eq!(gate.weight.dims(), [8, 2]);
+        assert_eq!(
+            vec_of(gate.bias.as_ref().unwrap().val()),
+            vec![KEEP_GATE_INIT; 2]
+        );
+        let classes = [2u16, 1, 3];
+        let lat = OneHotLatent::new(&classes, 1, 3, 4, None, &dev);
+        let h = Tensor::<2>::from_data(
+            TensorData::new((0..8).map(|i| i as f32 * 0.1 - 0.3).collect(), [1, 8]),
+            &dev,
+        );
+        let soft = |t: Tensor<3>| vec_of(softmax(t, 2));
+        let plain = soft(m.prior_logits(h.clone(), None));
+        let kept = soft(m.prior_logits(h.clone(), Some(lat.hot.clone())));
+        let g = vec_of(sigmoid(gate.forward(h.clone())));
+        for (i, (p, q)) in plain.iter().zip(&kept).enumerate() {
+            let (var, cls) = (i / 4, i % 4);
+            // Map variables: g onehot + (1 - g) p; the third variable is untouched.
+            let want = if var < 2 {
+                let hot = if classes[var] as usize == cls {
+                    1.0
+                } else {
+                    0.0
+                };
+                g[var] * hot + (1.0 - g[var]) * p
+            } else {
+                *p
+            };
+            assert!((q - want).abs() < 1e-5, "prob {i}: {q} against {want}");
+        }
+        // The zero latent (before the first step) keeps nothing; the sparse path agrees.
+        let zeros = Tensor::<2>::zeros([1, 12], &dev);
+        let first = soft(m.prior_logits(h.clone(), Some(zeros)));
+        assert!(first.iter().zip(&plain).all(|(a, b)| (a - b).abs() < 1e-6));
+        let sparse = soft(m.prior_logits_sparse(h, Some(&lat)));
+        assert!(sparse.iter().zip(&kept).all(|(a, b)| (a - b).abs() < 1e-6));
+        // Without map variables the key is refused.
+        let bad = ModelConfig {
+            map_keep: true,
+            ..tiny_cfg()
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "model.map_keep");
+    }
+
+    #[test]
     fn map_variables_read_the_tile_planes_only() {
         let dev = Device::flex();
         let cfg = ModelConfig {
@@ -1192,9 +1296,12 @@ mod tests {
         let mut tiles = base.clone();
         tiles[3] = 1.0 - tiles[3];
         assert_ne!(post(&tiles, 0.0)[..8], a[..8]);
-        // The planner's fast inference refuses such a model rather than ignore the map part.
-        let err = crate::infer::weights::RssmWeights::from_rssm(&m).unwrap_err();
-        assert!(err.to_string().contains("model.map_vars"), "{err}");
+        // The planner's fast inference reads the map part (equality: infer::burn_ref).
+        let w = crate::infer::weights::RssmWeights::from_rssm(&m).unwrap();
+        assert_eq!(
+            w.post_map.as_ref().map(|l| (l.d_in, l.d_out)),
+            Some((24, 8))
+        );
         // The conv encoder has no planes to split.
         let e = cfg.validate_for(EncoderKind::Conv).unwrap_err();
         assert_eq!(e.field, "model.map_vars");

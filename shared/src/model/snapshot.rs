@@ -315,6 +315,7 @@ mod tests {
             prior_copy: None,
             map_vars: None,
             map_decoder: false,
+            map_keep: false,
         }
     }
 
