@@ -22,7 +22,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use pepper_shared::env::render::RgbImage;
 use pepper_shared::env::{EnvError, EnvKind};
 use pepper_shared::model::Rssm;
-use pepper_shared::model::loss::{one_hot, sample_indices, tensor_values};
+use pepper_shared::model::loss::{modes_of_first, one_hot, sample_indices, tensor_values};
 use pepper_shared::rng::{self, Purpose};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -264,8 +264,15 @@ fn mode_flat(logits: Tensor<3>) -> Tensor<2> {
 
 /// A categorical sample of `logits` [N, V, K] as flat one-hot rows [N, V*K].
 fn sample_flat(logits: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<2> {
+    sample_flat_modes(logits, 0, rng)
+}
+
+/// [`sample_flat`] with the first `m` variables at their most probable class (the map
+/// variables with `model.map_keep`).
+fn sample_flat_modes(logits: Tensor<3>, m: usize, rng: &mut ChaCha8Rng) -> Tensor<2> {
     let [n, v, k] = logits.dims();
-    let idx = sample_indices(&logits, rng);
+    let mut idx = sample_indices(&logits, rng);
+    modes_of_first(&logits, m, &mut idx);
     one_hot(&idx, n, v, k, &logits.device()).reshape([n, v * k])
 }
 
@@ -497,7 +504,7 @@ fn filter(
         .iter()
         .map(|x| *x as f64)
         .sum::<f64>();
-        s = sample_flat(post, rng);
+        s = sample_flat_modes(post, model.mode_vars(), rng);
         let s_mode = mode_flat(prior.clone());
         let s_prior = sample_flat(prior, rng);
         let (_, mode_r) = rows(model.reward_logits(h.clone(), s_mode));

@@ -41,7 +41,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use pepper_shared::config::ConfigError;
 use pepper_shared::env::{EnvConfig, EnvError};
 use pepper_shared::model::loss::{
-    balanced_kl, bernoulli_log_lik, categorical_log_lik, sample_indices,
+    balanced_kl_map, bernoulli_log_lik, categorical_log_lik, modes_of_first, sample_indices,
 };
 use pepper_shared::model::rssm::OneHotLatent;
 use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
@@ -318,8 +318,10 @@ fn filter_window(
             embed.clone().narrow(0, step * b, b),
             map.map(|m| m.clone().narrow(0, step * b, b)),
         );
-        // s_t ~ q(s | h_t, e_t) by Gumbel-max; straight-through to p = softmax(post).
-        let idx = sample_indices(&post, noise);
+        // s_t ~ q(s | h_t, e_t) by Gumbel-max (the map variables' mode with `model.map_keep`);
+        // straight-through to p = softmax(post).
+        let mut idx = sample_indices(&post, noise);
+        modes_of_first(&post, model.mode_vars(), &mut idx);
         let p = softmax(post.clone(), 2).reshape([b, s_len]);
         let s = OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev);
         if step == 0 {
@@ -554,7 +556,13 @@ fn elbo(
     let deter_term = cfg
         .deter_image_scale
         .map(|z| deter_fit(model, cfg, f.hs.clone(), obs.clone()) * z);
-    let (kl_loss, kl) = balanced_kl(f.posts.clone(), prior, cfg.kl_balance, cfg.free_nats);
+    let (kl_loss, kl) = balanced_kl_map(
+        f.posts.clone(),
+        prior,
+        model.mode_vars(),
+        cfg.kl_balance,
+        cfg.free_nats,
+    );
     let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
     for term in [prior_fit, open_fit, deter_term].into_iter().flatten() {
         total = total - term;

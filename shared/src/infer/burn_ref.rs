@@ -120,6 +120,8 @@ impl Imagination for BurnModel {
         let post_probs = probs(self.rssm.post_logits_map(h.clone(), e, map), d.stoch());
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
+        let m = self.rssm.mode_vars();
+        super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
         copy_into(h, &mut belief.h);
         belief.s.copy_from_slice(&post_sample);
         Observed {

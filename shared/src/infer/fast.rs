@@ -1211,6 +1211,8 @@ impl Imagination for FastModel {
         self.posterior(f, 1, &o, &mut post_probs);
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
+        let m = self.keep_gate.as_ref().map_or(0, |g| g.d_out);
+        super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
         belief.s.copy_from_slice(&post_sample);
         Observed {
             prior_probs,

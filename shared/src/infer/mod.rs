@@ -223,6 +223,21 @@ pub struct Separable {
     pub min_block: usize,
 }
 
+/// Sets each of `classes` (the first `classes.len()` variables) to the most probable class of
+/// its group of `k` in `probs` (`[V*K]`, the first of ties): the map variables' deterministic
+/// code with `model.map_keep`.
+pub fn modes_into(probs: &[f32], k: usize, classes: &mut [u16]) {
+    for (c, group) in classes.iter_mut().zip(probs.chunks_exact(k)) {
+        let mut best = 0;
+        for (i, p) in group.iter().enumerate() {
+            if *p > group[best] {
+                best = i;
+            }
+        }
+        *c = best as u16;
+    }
+}
+
 /// Batched imagination over a frozen world model.
 ///
 /// Shapes use the names of the module documentation. Implementations are deterministic: the

@@ -86,7 +86,11 @@ pub struct ModelConfig {
     /// 2: `g` about 0.88) and `l` the prior's own logits; `g = 0` for the first step. On the
     /// steps where the map does not change the variable keeps its class with probability
     /// `g`, so the KL term cannot trade the map away for a prior that drifts with `h`; a map
-    /// change is a separate, learnt event (`g` low). Left out of the serialised form when false.
+    /// change is a separate, learnt event (`g` low). The map variables are then a
+    /// deterministic code of the tile planes: their latent is the posterior's mode (not a
+    /// draw, straight-through to its probabilities) and their KL term the prior's
+    /// cross-entropy at that mode, `-ln p(c)`, so on a static map the kept class is always the
+    /// right one. Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub map_keep: bool,
 }

@@ -52,6 +52,82 @@ pub fn balanced_kl(
     (loss, value)
 }
 
+/// [`balanced_kl`] with the first `m` variables' posterior a point mass at its most probable
+/// class `c` (the map variables' deterministic code, `model.map_keep`), straight-through to
+/// `q = softmax(post)`:
+///
+/// ```text
+/// map part: lhs = -ln p(c)  (trains the prior)    rhs = -sum_k (q_k - sg(q_k)) sg(ln p_k)
+/// ```
+///
+/// (the second is 0 in value; its gradient pulls `q` towards the prior's classes, as the
+/// straight-through sample's would). The other variables' terms are [`balanced_kl`]'s; the
+/// free nats floor the sums. post, prior: [N, V, K] logits; `m = 0` is [`balanced_kl`].
+/// Returns `(loss [1], mean KL [1])`, the second without gradient.
+pub fn balanced_kl_map(
+    post: Tensor<3>,
+    prior: Tensor<3>,
+    m: usize,
+    balance: f64,
+    free_nats: f64,
+) -> (Tensor<1>, Tensor<1>) {
+    let [n, v, k] = post.dims();
+    let m = m.min(v);
+    if m == 0 {
+        return balanced_kl(post, prior, balance, free_nats);
+    }
+    let per_row = |x: Tensor<3>| {
+        let [n, v, k] = x.dims();
+        x.reshape([n, v * k]).sum_dim(1).mean()
+    };
+    let post_map = post.clone().narrow(1, 0, m);
+    let lp_map = log_softmax(prior.clone().narrow(1, 0, m), 2);
+    let values = tensor_values(post_map.clone());
+    let modes: Vec<u16> = values.chunks_exact(k).map(argmax_u16).collect();
+    let hot = one_hot(&modes, n, m, k, &post.device());
+    let q_map = softmax(post_map, 2);
+    let mut lhs = per_row(hot * lp_map.clone()).neg();
+    let mut rhs = per_row((q_map.clone() - q_map.detach()) * lp_map.detach()).neg();
+    if m < v {
+        let lq = log_softmax(post.narrow(1, m, v - m), 2);
+        let lp = log_softmax(prior.narrow(1, m, v - m), 2);
+        let q = lq.clone().exp();
+        let (q_sg, lq_sg, lp_sg) = (q.clone().detach(), lq.clone().detach(), lp.clone().detach());
+        lhs = lhs + per_row(q_sg * (lq_sg - lp));
+        rhs = rhs + per_row(q * (lq - lp_sg));
+    }
+    let value = lhs.clone().detach();
+    let loss = lhs.clamp_min(free_nats) * balance + rhs.clamp_min(free_nats) * (1.0 - balance);
+    (loss, value)
+}
+
+/// The index of the largest value (the first of ties).
+fn argmax_u16(row: &[f32]) -> u16 {
+    let mut best = 0usize;
+    for (i, x) in row.iter().enumerate() {
+        if *x > row[best] {
+            best = i;
+        }
+    }
+    best as u16
+}
+
+/// Sets the first `m` of every `v` classes in `idx` (`[N*V]`, row-major) to the most probable
+/// class of `logits` ([N, V, K]): the map variables' deterministic code (`model.map_keep`).
+/// The draws of the other variables are kept.
+pub fn modes_of_first(logits: &Tensor<3>, m: usize, idx: &mut [u16]) {
+    let [_, v, k] = logits.dims();
+    if m == 0 {
+        return;
+    }
+    let values = tensor_values(logits.clone());
+    for (row, cls) in values.chunks_exact(v * k).zip(idx.chunks_exact_mut(v)) {
+        for (j, c) in cls.iter_mut().take(m.min(v)).enumerate() {
+            *c = argmax_u16(&row[j * k..(j + 1) * k]);
+        }
+    }
+}
+
 /// Gumbel(0, 1) noise, `g = -ln(-ln u)`, `u ~ U(0, 1)` (open interval), `n` values.
 pub fn gumbel_noise(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
     (0..n)
@@ -231,6 +307,61 @@ mod tests {
         }
         for (a, b) in gp.iter().zip(&gp1) {
             assert!((a - 0.8 * b).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn map_variables_take_their_mode_and_a_point_mass_kl() {
+        let dev = Device::flex().autodiff();
+        let raw_q: Vec<f32> = (0..24).map(|i| ((i * 5) % 7) as f32 * 0.4 - 1.0).collect();
+        let raw_p: Vec<f32> = (0..24).map(|i| ((i * 3) % 5) as f32 * 0.3 - 0.5).collect();
+        let q = logits(&dev, raw_q.clone(), [2, 3, 4]).require_grad();
+        let p = logits(&dev, raw_p.clone(), [2, 3, 4]).require_grad();
+        // m = 0 is the plain balanced KL.
+        let plain = tensor_values(balanced_kl(q.clone(), p.clone(), 0.8, 0.0).0)[0];
+        let none = tensor_values(balanced_kl_map(q.clone(), p.clone(), 0, 0.8, 0.0).0)[0];
+        assert_eq!(plain, none);
+        // The first variable of each row: -ln p(mode of q); the other two: their KL.
+        let (loss, value) = balanced_kl_map(q.clone(), p.clone(), 1, 0.8, 0.0);
+        let lp = |row: usize, var: usize| {
+            let l = &raw_p[(row * 3 + var) * 4..(row * 3 + var + 1) * 4];
+            let z = l.iter().map(|x| x.exp()).sum::<f32>().ln();
+            l.iter().map(|x| x - z).collect::<Vec<_>>()
+        };
+        let mut want = 0.0;
+        for row in 0..2 {
+            let ql = &raw_q[row * 12..row * 12 + 4];
+            let mode = argmax_u16(ql) as usize;
+            want -= lp(row, 0)[mode];
+        }
+        let rest = kl_categorical(q.clone().narrow(1, 1, 2), p.clone().narrow(1, 1, 2));
+        let (ce, rest) = (want / 2.0, tensor_values(rest.mean())[0]);
+        assert!((tensor_values(value)[0] - (ce + rest)).abs() < 1e-5);
+        // In the loss the map variable's posterior side is 0: 0.8 ce + (0.8 + 0.2) rest.
+        let got = tensor_values(loss.clone())[0];
+        assert!(
+            (got - (0.8 * ce + rest)).abs() < 1e-5,
+            "{got} against {ce}, {rest}"
+        );
+        // Both sides still learn: the prior from the mode, the posterior straight-through.
+        let g = loss.backward();
+        let gq = tensor_values(q.grad(&g).unwrap());
+        assert!(gq[..4].iter().any(|x| x.abs() > 1e-5), "{gq:?}");
+        assert!(
+            tensor_values(p.grad(&g).unwrap())[..4]
+                .iter()
+                .any(|x| x.abs() > 1e-5)
+        );
+        // modes_of_first: the first m variables of each row at their mode, the rest kept.
+        let lq = logits(&dev, raw_q.clone(), [2, 3, 4]);
+        let mut idx = vec![9u16; 6];
+        modes_of_first(&lq, 2, &mut idx);
+        for row in 0..2 {
+            for var in 0..2 {
+                let at = (row * 3 + var) * 4;
+                assert_eq!(idx[row * 3 + var], argmax_u16(&raw_q[at..at + 4]));
+            }
+            assert_eq!(idx[row * 3 + 2], 9);
         }
     }
 

@@ -714,6 +714,13 @@ impl Rssm {
         self.gru.forward(self.img_input(s_flat, a), h)
     }
 
+    /// How many leading variables take their posterior's mode instead of a draw: the map
+    /// variables with `model.map_keep` (their code is a deterministic function of the tile
+    /// planes, so on a static map it never changes and the gate can keep it), else 0.
+    pub fn mode_vars(&self) -> usize {
+        self.keep_gate.as_ref().map_or(0, |g| g.weight.dims()[1])
+    }
+
     /// Whether the prior reads `s_{t-1}` (`model.prior_copy` or `model.map_keep`).
     pub fn prior_reads_prev(&self) -> bool {
         self.prior_copy.is_some() || self.keep_gate.is_some()
