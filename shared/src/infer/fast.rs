@@ -603,7 +603,7 @@ impl FastModel {
         let tiles = dims.obs_len.saturating_sub(oh * ow);
         let k = dims.latent_classes;
         let map_vars = |layer: &str, cols: usize| {
-            if cols % k == 0 && cols / k >= 1 && cols / k <= dims.latent_vars {
+            if cols.is_multiple_of(k) && cols / k >= 1 && cols / k <= dims.latent_vars {
                 Ok(cols / k)
             } else {
                 Err(FastError::Shape {
