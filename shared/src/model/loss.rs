@@ -53,15 +53,15 @@ pub fn balanced_kl(
 }
 
 /// [`balanced_kl`] with the first `m` variables' posterior a point mass at its most probable
-/// class `c` (the map variables' deterministic code, `model.map_keep`), straight-through to
-/// `q = softmax(post)`:
+/// class `c` (the map variables' deterministic code, `model.map_keep`):
 ///
 /// ```text
-/// map part: lhs = -ln p(c)  (trains the prior)    rhs = -sum_k (q_k - sg(q_k)) sg(ln p_k)
+/// map part: lhs = -ln p(c)  (trains the prior)    rhs = 0
 /// ```
 ///
-/// (the second is 0 in value; its gradient pulls `q` towards the prior's classes, as the
-/// straight-through sample's would). The other variables' terms are [`balanced_kl`]'s; the
+/// The map code gets no gradient from the KL term: it is shaped by what reads it (decoder,
+/// reward head, dynamics), and the prior learns to predict it; a KL pull on a deterministic
+/// code towards the prior empties it. The other variables' terms are [`balanced_kl`]'s; the
 /// free nats floor the sums. post, prior: [N, V, K] logits; `m = 0` is [`balanced_kl`].
 /// Returns `(loss [1], mean KL [1])`, the second without gradient.
 pub fn balanced_kl_map(
@@ -80,14 +80,12 @@ pub fn balanced_kl_map(
         let [n, v, k] = x.dims();
         x.reshape([n, v * k]).sum_dim(1).mean()
     };
-    let post_map = post.clone().narrow(1, 0, m);
     let lp_map = log_softmax(prior.clone().narrow(1, 0, m), 2);
-    let values = tensor_values(post_map.clone());
+    let values = tensor_values(post.clone().narrow(1, 0, m));
     let modes: Vec<u16> = values.chunks_exact(k).map(argmax_u16).collect();
     let hot = one_hot(&modes, n, m, k, &post.device());
-    let q_map = softmax(post_map, 2);
-    let mut lhs = per_row(hot * lp_map.clone()).neg();
-    let mut rhs = per_row((q_map.clone() - q_map.detach()) * lp_map.detach()).neg();
+    let mut lhs = per_row(hot * lp_map).neg();
+    let mut rhs = Tensor::<1>::zeros([1], &post.device());
     if m < v {
         let lq = log_softmax(post.narrow(1, m, v - m), 2);
         let lp = log_softmax(prior.narrow(1, m, v - m), 2);
@@ -343,10 +341,14 @@ mod tests {
             (got - (0.8 * ce + rest)).abs() < 1e-5,
             "{got} against {ce}, {rest}"
         );
-        // Both sides still learn: the prior from the mode, the posterior straight-through.
+        // The prior learns the mode; the map variable's posterior gets no KL gradient, the
+        // others' do.
         let g = loss.backward();
         let gq = tensor_values(q.grad(&g).unwrap());
-        assert!(gq[..4].iter().any(|x| x.abs() > 1e-5), "{gq:?}");
+        for row in 0..2 {
+            assert!(gq[row * 12..row * 12 + 4].iter().all(|x| x.abs() < 1e-9), "{gq:?}");
+            assert!(gq[row * 12 + 4..row * 12 + 12].iter().any(|x| x.abs() > 1e-5));
+        }
         assert!(
             tensor_values(p.grad(&g).unwrap())[..4]
                 .iter()
