@@ -748,8 +748,11 @@ impl Rssm {
             (Some(gate), Some(prev)) => {
                 let [b, v, k] = y.dims();
                 let m = gate.weight.dims()[1];
-                // prev: [B, M, K]; g: [B, M, 1], zero where prev is the zero vector.
-                let prev = prev.narrow(1, 0, m * k).reshape([b, m, k]);
+                // prev: [B, M, K] without gradient (keeping a class is no evidence for the
+                // class kept: a gradient here makes every map posterior more certain of its
+                // own mode until the straight-through gradient vanishes); g: [B, M, 1], zero
+                // where prev is the zero vector.
+                let prev = prev.narrow(1, 0, m * k).reshape([b, m, k]).detach();
                 let on = prev.clone().sum_dim(2);
                 let g = sigmoid(gate.forward(h)).unsqueeze_dim::<3>(2) * on;
                 let p = softmax(y.clone().narrow(1, 0, m), 2);
