@@ -346,8 +346,15 @@ mod tests {
         let g = loss.backward();
         let gq = tensor_values(q.grad(&g).unwrap());
         for row in 0..2 {
-            assert!(gq[row * 12..row * 12 + 4].iter().all(|x| x.abs() < 1e-9), "{gq:?}");
-            assert!(gq[row * 12 + 4..row * 12 + 12].iter().any(|x| x.abs() > 1e-5));
+            assert!(
+                gq[row * 12..row * 12 + 4].iter().all(|x| x.abs() < 1e-9),
+                "{gq:?}"
+            );
+            assert!(
+                gq[row * 12 + 4..row * 12 + 12]
+                    .iter()
+                    .any(|x| x.abs() > 1e-5)
+            );
         }
         assert!(
             tensor_values(p.grad(&g).unwrap())[..4]
