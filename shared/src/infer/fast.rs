@@ -732,10 +732,12 @@ impl FastModel {
         if needs.observation || needs.posterior {
             match &self.decoder {
                 Decoder::Mlp { skip, .. } => {
+                    // Without the tile columns the map decoder fills (a gather).
+                    let o = d.obs_len - self.dec_map.as_ref().map_or(0, |dm| dm.d_out);
                     v.push((n, hid, hid));
-                    v.push((n, d.obs_len, hid));
+                    v.push((n, o, hid));
                     if skip.is_some() {
-                        v.push((n, d.obs_len, hd)); // skip, h rows (latent rows: gathers)
+                        v.push((n, o, hd)); // skip, h rows (latent rows: gathers)
                     }
                 }
                 Decoder::Conv { deconvs } => {
@@ -1008,21 +1010,26 @@ impl FastModel {
             Decoder::Mlp { l2, l3, skip } => {
                 l2.forward(t, n, &f.heads[h.dec..], wh, &mut f.tmp, hid);
                 elu(&mut f.tmp[..n * hid]);
-                l3.forward(t, n, &f.tmp, hid, obs, o);
+                // Columns from c0 on: the first c0 (the tiles, with the map decoder) are
+                // dec_map's below, so the decoder does not compute them.
+                let c0 = self.dec_map.as_ref().map_or(0, |dm| dm.d_out);
+                let (out, w) = (&mut obs[c0..], o - c0);
+                fill_rows(out, o, n, &l3.b[c0..]);
+                matmul(t, n, w, hid, out, o, true, &f.tmp, hid, &l3.w[c0..], o);
                 if let Some(sk) = skip {
                     // logits += b + h W_h + sum_v W_s[v*K + s_v].
                     let (hd, d) = (self.dims.deter, &self.dims);
-                    add_rows(obs, o, n, &sk.b);
-                    matmul(t, n, o, hd, obs, o, true, hs, hd, &sk.w[..hd * o], o);
+                    add_rows(out, o, n, &sk.b[c0..]);
+                    matmul(t, n, w, hd, out, o, true, hs, hd, &sk.w[c0..hd * o], o);
                     gather_add(
-                        obs,
+                        out,
                         o,
                         &s[..n * d.latent_vars],
                         d.latent_vars,
                         d.latent_classes,
-                        &sk.w[hd * o..],
+                        &sk.w[hd * o + c0..],
                         o,
-                        o,
+                        w,
                     );
                 }
             }

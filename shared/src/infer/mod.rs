@@ -228,13 +228,7 @@ pub struct Separable {
 /// code with `model.map_keep`.
 pub fn modes_into(probs: &[f32], k: usize, classes: &mut [u16]) {
     for (c, group) in classes.iter_mut().zip(probs.chunks_exact(k)) {
-        let mut best = 0;
-        for (i, p) in group.iter().enumerate() {
-            if *p > group[best] {
-                best = i;
-            }
-        }
-        *c = best as u16;
+        *c = crate::model::loss::argmax_u16(group);
     }
 }
 

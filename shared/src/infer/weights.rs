@@ -346,11 +346,7 @@ impl RssmWeights {
                     ])),
                     None => None,
                 },
-                skip: enc
-                    .skip
-                    .as_ref()
-                    .map(|l| read_linear("enc_mlp.skip", l))
-                    .transpose()?,
+                skip: read_opt("enc_mlp.skip", &enc.skip)?,
             },
             (None, Some(enc)) => EncoderWeights::Conv {
                 convs: Box::new([
@@ -371,11 +367,7 @@ impl RssmWeights {
                 l1: read_linear("dec_mlp.l1", &dec.l1)?,
                 l2: read_linear("dec_mlp.l2", &dec.l2)?,
                 out: read_linear("dec_mlp.out", &dec.out)?,
-                skip: dec
-                    .skip
-                    .as_ref()
-                    .map(|l| read_linear("dec_mlp.skip", l))
-                    .transpose()?,
+                skip: read_opt("dec_mlp.skip", &dec.skip)?,
             },
             (None, Some(dec)) => DecoderWeights::Conv {
                 lin: read_linear("dec_conv.lin", &dec.lin)?,
@@ -418,38 +410,18 @@ impl RssmWeights {
             gru_norm_eps: GRU_NORM_EPS as f32,
             prior1: read_linear("prior1", &m.prior1)?,
             prior2: read_linear("prior2", &m.prior2)?,
-            prior_skip: m
-                .prior_skip
-                .as_ref()
-                .map(|l| read_linear("prior_skip", l))
-                .transpose()?,
+            prior_skip: read_opt("prior_skip", &m.prior_skip)?,
             prior_copy: m
                 .prior_copy
                 .as_ref()
                 .map(|c| read_vec("prior_copy", c))
                 .transpose()?,
-            keep_gate: m
-                .keep_gate
-                .as_ref()
-                .map(|l| read_linear("keep_gate", l))
-                .transpose()?,
-            post_map: m
-                .post_map
-                .as_ref()
-                .map(|l| read_linear("post_map", l))
-                .transpose()?,
-            dec_map: m
-                .dec_map
-                .as_ref()
-                .map(|l| read_linear("dec_map", l))
-                .transpose()?,
+            keep_gate: read_opt("keep_gate", &m.keep_gate)?,
+            post_map: read_opt("post_map", &m.post_map)?,
+            dec_map: read_opt("dec_map", &m.dec_map)?,
             post1: read_linear("post1", &m.post1)?,
             post2: read_linear("post2", &m.post2)?,
-            post_skip: m
-                .post_skip
-                .as_ref()
-                .map(|l| read_linear("post_skip", l))
-                .transpose()?,
+            post_skip: read_opt("post_skip", &m.post_skip)?,
             reward1: read_linear("reward1", &m.reward1)?,
             reward2: read_linear("reward2", &m.reward2)?,
             ensemble,
@@ -465,6 +437,11 @@ fn read_vec<const D: usize>(layer: &str, p: &Param<Tensor<D>>) -> Result<Vec<f32
             layer: layer.to_string(),
             message: format!("{e:?}"),
         })
+}
+
+/// [`read_linear`] of a layer a model may lack.
+fn read_opt(name: &str, l: &Option<burn::nn::Linear>) -> Result<Option<DenseWeights>, FastError> {
+    l.as_ref().map(|l| read_linear(name, l)).transpose()
 }
 
 fn read_linear(name: &str, l: &burn::nn::Linear) -> Result<DenseWeights, FastError> {

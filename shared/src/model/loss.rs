@@ -100,7 +100,7 @@ pub fn balanced_kl_map(
 }
 
 /// The index of the largest value (the first of ties).
-fn argmax_u16(row: &[f32]) -> u16 {
+pub fn argmax_u16(row: &[f32]) -> u16 {
     let mut best = 0usize;
     for (i, x) in row.iter().enumerate() {
         if *x > row[best] {
