@@ -262,13 +262,8 @@ fn mode_flat(logits: Tensor<3>) -> Tensor<2> {
     one_hot(&idx, n, v, k, &logits.device()).reshape([n, v * k])
 }
 
-/// A categorical sample of `logits` [N, V, K] as flat one-hot rows [N, V*K].
-fn sample_flat(logits: Tensor<3>, rng: &mut ChaCha8Rng) -> Tensor<2> {
-    sample_flat_modes(logits, 0, rng)
-}
-
-/// [`sample_flat`] with the first `m` variables at their most probable class (the map
-/// variables with `model.map_keep`).
+/// A categorical sample of `logits` [N, V, K] as flat one-hot rows [N, V*K], with the first
+/// `m` variables at their most probable class (the map variables with `model.map_keep`).
 fn sample_flat_modes(logits: Tensor<3>, m: usize, rng: &mut ChaCha8Rng) -> Tensor<2> {
     let [n, v, k] = logits.dims();
     let mut idx = sample_indices(&logits, rng);
@@ -506,7 +501,7 @@ fn filter(
         .sum::<f64>();
         s = sample_flat_modes(post, model.mode_vars(), rng);
         let s_mode = mode_flat(prior.clone());
-        let s_prior = sample_flat(prior, rng);
+        let s_prior = sample_flat_modes(prior, model.mode_vars(), rng);
         let (_, mode_r) = rows(model.reward_logits(h.clone(), s_mode));
         let (c, post_r) = rows(model.reward_logits(h.clone(), s.clone()));
         let prior_recon = frozen_lake
@@ -589,7 +584,7 @@ fn open_loop(
         s = if mode {
             mode_flat(prior)
         } else {
-            sample_flat(prior, rng)
+            sample_flat_modes(prior, model.mode_vars(), rng)
         };
         let (c, r) = rows(model.reward_logits(h.clone(), s.clone()));
         let recon = tensor_values(sigmoid(model.decode_logits(h.clone(), s.clone())));
@@ -1228,6 +1223,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1397,6 +1393,7 @@ mod tests {
                 map_vars: None,
                 map_decoder: false,
                 map_keep: false,
+                plane_reward: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -385,7 +385,9 @@ fn prior_terms(
         return None;
     }
     let [n, v, k] = prior.dims();
-    let idx = sample_indices(prior, noise);
+    // The map variables take the prior's mode (`model.map_keep`), as in imagination.
+    let mut idx = sample_indices(prior, noise);
+    modes_of_first(prior, model.mode_vars(), &mut idx);
     let p = softmax(prior.clone(), 2).reshape([n, v * k]);
     let prior_lat = OneHotLatent::new(&idx, n, v, k, Some(p), dev);
     let mut sum = Tensor::<1>::zeros([1], dev);
@@ -449,7 +451,8 @@ fn open_loop_terms(
     for step in 1..t {
         hk = model.img_step_sparse(hk, Some(&sk), act.clone().narrow(0, (step - 1) * b, b));
         let pl = model.prior_logits_sparse(hk.clone(), Some(&sk));
-        let idx = sample_indices(&pl, noise);
+        let mut idx = sample_indices(&pl, noise);
+        modes_of_first(&pl, model.mode_vars(), &mut idx);
         let p = softmax(pl, 2).reshape([b, v * k]);
         sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
         if let Some(u) = cfg.open_loop_reward_scale {
@@ -1454,6 +1457,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         }
     }
 

@@ -915,6 +915,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         };
         let input = InputDims {
             obs_shape,

@@ -112,6 +112,8 @@ impl Imagination for BurnModel {
         let prior_probs = probs(self.rssm.prior_logits(h.clone(), Some(s_flat)), d.stoch());
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
+        let m = self.rssm.mode_vars();
+        super::modes_into(&prior_probs, d.latent_classes, &mut prior_sample[..m]);
         let mut o = obs.to_vec();
         o.resize(d.obs_len, 0.0);
         let o = self.tensor(o, 1, d.obs_len);
@@ -166,6 +168,9 @@ impl Imagination for BurnModel {
             &mut out.prior_probs,
         );
         sample_categorical(&out.prior_probs, d.latent_classes, rng, &mut out.sample);
+        let (v, k) = (d.latent_vars, d.latent_classes);
+        let m = self.rssm.mode_vars();
+        super::modes_of_rows(&out.prior_probs, v, k, m, &mut out.sample);
         r.s.copy_from_slice(&out.sample);
         let s_flat = self.one_hot_latent(&r.s, n);
         let needs = out.needs;
@@ -392,14 +397,28 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         };
+        // With the reward read off the decoded planes too: then the reward alone decodes.
+        for cfg in [
+            cfg.clone(),
+            ModelConfig {
+                plane_reward: true,
+                ..cfg
+            },
+        ] {
+            partial_needs(&cfg);
+        }
+    }
+
+    fn partial_needs(cfg: &ModelConfig) {
         let input = InputDims {
             obs_shape: [5, 2, 3],
             num_actions: 4,
             reward_cats: 4,
             encoder: EncoderKind::Mlp,
         };
-        let (fast, burn) = models(&cfg, input, 12);
+        let (fast, burn) = models(cfg, input, 12);
         let d = fast.dims();
         let mut b = Belief::initial(&d);
         fast.observe(
@@ -480,6 +499,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -502,6 +522,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         }
     }
 
@@ -592,6 +613,7 @@ mod tests {
             map_vars: Some(4),
             map_decoder: true,
             map_keep: true,
+            plane_reward: true,
             ..with_skips()
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
@@ -608,6 +630,7 @@ mod tests {
         compare(
             ModelConfig {
                 map_keep: false,
+                plane_reward: false,
                 map_vars: Some(6),
                 skips: false,
                 local_channels: None,
@@ -616,6 +639,69 @@ mod tests {
             [5, 3, 3],
             5,
             2,
+        );
+    }
+
+    #[test]
+    fn imagined_map_variables_take_the_priors_mode() {
+        // With the keep gate the map variables are a deterministic code: their imagined class
+        // is the prior's most probable one, the other variables are drawn.
+        let cfg = ModelConfig {
+            latent_vars: 6,
+            map_vars: Some(4),
+            map_decoder: true,
+            map_keep: true,
+            ..with_skips()
+        };
+        let input = InputDims {
+            obs_shape: [5, 4, 4],
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        };
+        let (fast, burn) = models(&cfg, input, 13);
+        let d = fast.dims();
+        let (n, k) = (16, d.latent_classes);
+        let models: [&dyn Imagination; 2] = [&fast, &burn];
+        for model in models {
+            let mut r = model.begin(&Belief::initial(&d), n);
+            let mut out = ImaginedStep::new(&d, n);
+            let mut drawn_off_mode = 0;
+            for t in 0..3 {
+                let actions: Vec<usize> = (0..n).map(|i| (i + t) % 4).collect();
+                model.step(
+                    &mut r,
+                    &actions,
+                    &mut stream(7, 0, t as u64, Purpose::Latent),
+                    &mut out,
+                );
+                for i in 0..n {
+                    for j in 0..d.latent_vars {
+                        let p = &out.prior_probs[(i * d.latent_vars + j) * k..][..k];
+                        let mode = crate::model::loss::argmax_u16(p);
+                        let got = out.sample[i * d.latent_vars + j];
+                        if j < 4 {
+                            assert_eq!(got, mode, "map variable {j}, rollout {i}, step {t}");
+                        } else {
+                            drawn_off_mode += usize::from(got != mode);
+                        }
+                    }
+                }
+            }
+            assert!(drawn_off_mode > 0, "the other variables are drawn");
+        }
+    }
+
+    #[test]
+    fn fast_equals_burn_reading_the_reward_off_the_planes() {
+        compare(
+            ModelConfig {
+                plane_reward: true,
+                ..with_skips()
+            },
+            [5, 4, 4],
+            7,
+            3,
         );
     }
 

@@ -176,6 +176,9 @@ pub struct FastModel {
     /// `[E, S]` skip from the embedding to the posterior logits (`model.skips`).
     post_skip: Option<Layer>,
     reward2: Layer,
+    /// The reward category is read off the decoder's logits, not `reward1 | reward2`
+    /// (`model.plane_reward`).
+    plane_reward: bool,
     encoder: Encoder,
     decoder: Decoder,
     ens2: Vec<Layer>,
@@ -210,6 +213,29 @@ pub struct FastScratch {
     enc_in: Vec<f32>,
     /// `[N, M]` keep gates of the map variables (`model.map_keep`).
     gate: Vec<f32>,
+}
+
+/// `model.plane_reward`: one row of decoder logits `[(C+1)*P]` (C tile planes, then the
+/// agent's; P cells) -> the category probabilities of the tile under the agent `[C]`,
+/// `p(c) = sum_i softmax_i(a)_i softmax_c(t_i)_c` (`a` the agent plane's logits, `t_i` the
+/// tile logits at cell `i`), as burn's `Rssm::reward_of_planes` (in log space there).
+fn reward_of_planes(logits: &[f32], c: usize, out: &mut [f32]) {
+    let p = logits.len() / (c + 1);
+    let agent = &logits[c * p..(c + 1) * p];
+    let top = agent.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+    let mut tile = vec![0.0f32; c];
+    out.fill(0.0);
+    let mut z = 0.0f32;
+    for (i, &a) in agent.iter().enumerate() {
+        let wa = (a - top).exp();
+        z += wa;
+        for (j, t) in tile.iter_mut().enumerate() {
+            *t = logits[j * p + i];
+        }
+        softmax_groups_inplace(&mut tile, c);
+        out.iter_mut().zip(&tile).for_each(|(o, &t)| *o += wa * t);
+    }
+    out.iter_mut().for_each(|o| *o /= z);
 }
 
 fn shape_err(layer: &str, expected: usize, got: usize) -> FastError {
@@ -625,6 +651,15 @@ impl FastModel {
             let m = map_vars("keep_gate.d_out", g.d_out * k)?;
             g.check("keep_gate", hd, m)?;
         }
+        if w.plane_reward
+            && (!matches!(decoder, Decoder::Mlp { .. }) || w.obs_shape[0] != dims.reward_cats + 1)
+        {
+            return Err(FastError::Unsupported(format!(
+                "plane_reward needs the MLP decoder and {} tile planes plus the agent's, \
+                 not {} planes",
+                dims.reward_cats, w.obs_shape[0]
+            )));
+        }
 
         Ok(Self {
             dims,
@@ -652,6 +687,7 @@ impl FastModel {
             post2: Layer::from(&w.post2),
             post_skip: w.post_skip.as_ref().map(Layer::from),
             reward2: Layer::from(&w.reward2),
+            plane_reward: w.plane_reward,
             encoder,
             decoder,
             ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
@@ -729,7 +765,8 @@ impl FastModel {
         if let Some(g) = &self.keep_gate {
             v.push((n, g.d_out, hd));
         }
-        if needs.observation || needs.posterior {
+        let plane_reward = needs.reward && self.plane_reward;
+        if needs.observation || needs.posterior || plane_reward {
             match &self.decoder {
                 Decoder::Mlp { skip, .. } => {
                     // Without the tile columns the map decoder fills (a gather).
@@ -748,7 +785,7 @@ impl FastModel {
                 }
             }
         }
-        if needs.reward {
+        if needs.reward && !self.plane_reward {
             v.push((n, d.reward_cats, hid));
         }
         if needs.posterior {
@@ -1002,8 +1039,18 @@ impl FastModel {
 
     /// Decoder after its first layer (`heads[:, dec..]`, activated for the MLP decoder) ->
     /// Bernoulli means `obs: [n, O]` (CHW). `hs: [n, Hd]` and `s: [n*V]` are the decoder's
-    /// input `cat(h, s)`, read by the skip connection only.
-    fn decode(&self, f: &mut FastScratch, n: usize, hs: &[f32], s: &[u16], obs: &mut [f32]) {
+    /// input `cat(h, s)`, read by the skip connection only. With `reward` (`[n, C]`,
+    /// `model.plane_reward`) the reward categories are read off the logits first
+    /// ([`reward_of_planes`]).
+    fn decode(
+        &self,
+        f: &mut FastScratch,
+        n: usize,
+        hs: &[f32],
+        s: &[u16],
+        obs: &mut [f32],
+        reward: Option<&mut [f32]>,
+    ) {
         let (t, hid, o) = (self.threads, self.hid, self.dims.obs_len);
         let (wh, h) = (self.heads.width, self.heads);
         match &self.decoder {
@@ -1059,6 +1106,12 @@ impl FastModel {
                         .zip(&dm.w[at..at + tiles])
                         .for_each(|(d, w)| *d += w);
                 }
+            }
+        }
+        if let Some(r) = reward {
+            let c = self.dims.reward_cats;
+            for (row, dst) in obs.chunks_exact(o).zip(r.chunks_exact_mut(c)).take(n) {
+                reward_of_planes(row, c, dst);
             }
         }
         sigmoid(&mut obs[..n * o]);
@@ -1214,6 +1267,8 @@ impl Imagination for FastModel {
         self.heads_and_prior(f, 1, &belief.h, s_prev, &mut prior_probs);
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
+        let m = self.keep_gate.as_ref().map_or(0, |g| g.d_out);
+        super::modes_into(&prior_probs, d.latent_classes, &mut prior_sample[..m]);
         let mut post_probs = vec![0.0; d.stoch()];
         self.posterior(f, 1, &o, &mut post_probs);
         let mut post_sample = vec![0; d.latent_vars];
@@ -1284,15 +1339,26 @@ impl Imagination for FastModel {
             rng,
             &mut out.sample[..n * v],
         );
+        // The map variables take the prior's mode (`model.map_keep`).
+        let m = self.keep_gate.as_ref().map_or(0, |g| g.d_out);
+        super::modes_of_rows(
+            &out.prior_probs[..n * d.stoch()],
+            v,
+            d.latent_classes,
+            m,
+            &mut out.sample[..n * v],
+        );
         r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
 
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.
         let needs = out.needs;
-        let decode = needs.observation || needs.posterior;
+        let plane_reward = needs.reward && self.plane_reward;
+        let mlp_reward = needs.reward && !self.plane_reward;
+        let decode = needs.observation || needs.posterior || plane_reward;
         let h = self.heads;
         let wh = h.width;
         let c0 = if decode { h.dec } else { h.reward };
-        let c1 = if needs.reward { h.post } else { h.reward };
+        let c1 = if mlp_reward { h.post } else { h.reward };
         if c1 > c0 {
             let ws = h.dec_w + hid;
             let heads_s = &self.heads_s[c0 - h.dec..];
@@ -1310,7 +1376,7 @@ impl Imagination for FastModel {
         if decode && matches!(self.decoder, Decoder::Mlp { .. }) {
             elu_rows(&mut f.heads[h.dec..], wh, n, h.dec_w);
         }
-        if needs.reward {
+        if mlp_reward {
             elu_rows(&mut f.heads[h.reward..], wh, n, hid);
             self.reward2.forward(
                 t,
@@ -1323,7 +1389,8 @@ impl Imagination for FastModel {
             softmax_groups_inplace(&mut out.reward_probs[..n * d.reward_cats], d.reward_cats);
         }
         if decode {
-            self.decode(f, n, &r.h, &r.s, &mut out.obs_probs);
+            let reward = plane_reward.then_some(&mut out.reward_probs[..]);
+            self.decode(f, n, &r.h, &r.s, &mut out.obs_probs, reward);
         }
         // Posterior from re-encoding the decoder mean.
         if needs.posterior {

@@ -223,6 +223,17 @@ pub struct Separable {
     pub min_block: usize,
 }
 
+/// [`modes_into`] for the first `m` variables of each of the rows of `probs` (`[N, V*K]`) and
+/// `classes` (`[N, V]`): the map variables' draws replaced by their modes (`model.map_keep`).
+pub fn modes_of_rows(probs: &[f32], v: usize, k: usize, m: usize, classes: &mut [u16]) {
+    if m == 0 {
+        return;
+    }
+    for (p, c) in probs.chunks_exact(v * k).zip(classes.chunks_exact_mut(v)) {
+        modes_into(p, k, &mut c[..m.min(v)]);
+    }
+}
+
 /// Sets each of `classes` (the first `classes.len()` variables) to the most probable class of
 /// its group of `k` in `probs` (`[V*K]`, the first of ties): the map variables' deterministic
 /// code with `model.map_keep`.

@@ -235,6 +235,9 @@ pub struct RssmWeights {
     pub reward1: DenseWeights,
     /// Reward logits.
     pub reward2: DenseWeights,
+    /// The reward category is read off the decoded observation instead of `reward1` and
+    /// `reward2` (`model.plane_reward`).
+    pub plane_reward: bool,
     /// Ensemble members.
     pub ensemble: Vec<MemberWeights>,
 }
@@ -311,6 +314,7 @@ impl RssmWeights {
             post_skip: None,
             reward1,
             reward2,
+            plane_reward: false,
             ensemble,
         }
     }
@@ -401,6 +405,7 @@ impl RssmWeights {
         };
         Ok(Self {
             obs_shape: m.shape().input.obs_shape,
+            plane_reward: m.shape().plane_reward,
             encoder,
             decoder,
             img_in: read_linear("img_in", &m.img_in)?,

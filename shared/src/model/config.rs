@@ -88,11 +88,21 @@ pub struct ModelConfig {
     /// `g`, so the KL term cannot trade the map away for a prior that drifts with `h`; a map
     /// change is a separate, learnt event (`g` low). The map variables are then a
     /// deterministic code of the tile planes: their latent is the posterior's mode (not a
-    /// draw, straight-through to its probabilities) and their KL term the prior's
+    /// draw, straight-through to its probabilities; in imagination the prior's mode, which
+    /// is the kept class whenever `g > 1/2`) and their KL term the prior's
     /// cross-entropy at that mode, `-ln p(c)`, so on a static map the kept class is always the
     /// right one. Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub map_keep: bool,
+    /// MLP encoder, observations of `C + 1` planes (C tile planes one-hot per cell, then the
+    /// agent's plane; FrozenLake): the reward category is read off the decoded observation
+    /// instead of a reward head, as the category of the tile under the agent,
+    /// `p(c | h, s) = sum_i softmax_i(a) * softmax_c(t_i)`, with `a [H*W]` the agent plane's
+    /// logits and `t_i [C]` the tile planes' logits at cell `i`. The category of an imagined
+    /// state is then what its imagined observation shows. Left out of the serialised form
+    /// when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub plane_reward: bool,
 }
 
 impl Default for ModelConfig {
@@ -113,6 +123,7 @@ impl Default for ModelConfig {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         }
     }
 }

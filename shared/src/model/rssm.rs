@@ -19,7 +19,7 @@
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
-use burn::tensor::activation::{sigmoid, softmax, tanh};
+use burn::tensor::activation::{log_softmax, sigmoid, softmax, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::Rng;
 use rand::SeedableRng;
@@ -125,6 +125,8 @@ pub struct RssmShape {
     pub ensemble_hidden: usize,
     /// The environment's sizes.
     pub input: InputDims,
+    /// The reward category is read off the decoded observation (`model.plane_reward`).
+    pub plane_reward: bool,
 }
 
 impl RssmShape {
@@ -139,6 +141,7 @@ impl RssmShape {
             ensemble: cfg.ensemble,
             ensemble_hidden: cfg.ensemble_hidden,
             input,
+            plane_reward: cfg.plane_reward,
         }
     }
 
@@ -537,6 +540,19 @@ impl Rssm {
         cfg.validate_for(input.encoder)
             .map_err(ModelError::Config)?;
         input.validate()?;
+        if cfg.plane_reward
+            && (input.encoder != EncoderKind::Mlp || input.obs_shape[0] != input.reward_cats + 1)
+        {
+            return Err(ModelError::Config(crate::field_error::ConfigError::new(
+                "model.plane_reward",
+                true,
+                format!(
+                    "false unless the observation is {} tile planes and the agent's \
+                     (FrozenLake); this one has {} planes, {} reward categories",
+                    input.reward_cats, input.obs_shape[0], input.reward_cats
+                ),
+            )));
+        }
         let shape = RssmShape::new(cfg, input);
         let (s, hd, hh, e) = (shape.stoch(), shape.deter, shape.hidden, shape.embed);
         let (a, c, o) = (input.num_actions, input.reward_cats, input.obs_len());
@@ -714,9 +730,11 @@ impl Rssm {
         self.gru.forward(self.img_input(s_flat, a), h)
     }
 
-    /// How many leading variables take their posterior's mode instead of a draw: the map
-    /// variables with `model.map_keep` (their code is a deterministic function of the tile
-    /// planes, so on a static map it never changes and the gate can keep it), else 0.
+    /// How many leading variables take their posterior's mode instead of a draw, and in
+    /// imagination their prior's: the map variables with `model.map_keep` (their code is a
+    /// deterministic function of the tile planes, so on a static map it never changes and the
+    /// gate can keep it; the prior's mode is the kept class whenever the gate is above 1/2),
+    /// else 0.
     pub fn mode_vars(&self) -> usize {
         self.keep_gate.as_ref().map_or(0, |g| g.weight.dims()[1])
     }
@@ -843,9 +861,30 @@ impl Rssm {
         }
     }
 
-    /// h: [B, Hd], s_flat: [B, S] -> reward-category logits of q(r | h, s): [B, C].
+    /// h: [B, Hd], s_flat: [B, S] -> reward-category logits of q(r | h, s): [B, C] (with
+    /// `model.plane_reward`, log-probabilities read off the decoded observation).
     pub fn reward_logits(&self, h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
+        if self.shape.plane_reward {
+            return self.reward_of_planes(self.decode_logits(h, s_flat));
+        }
         self.reward_feat(Self::features(h, s_flat))
+    }
+
+    /// `model.plane_reward`: decoder logits `[B, (C+1)*P]` (C tile planes, then the agent's;
+    /// P = H*W cells) -> log-probabilities of the category of the tile under the agent `[B, C]`:
+    /// `ln p(c) = logsumexp_i (log_softmax_i(a)_i + log_softmax_c(t_i)_c)`, the agent plane's
+    /// logits `a` normalised over the cells and the tile logits `t_i` over the C planes.
+    pub fn reward_of_planes(&self, logits: Tensor<2>) -> Tensor<2> {
+        let [b, _] = logits.dims();
+        let c = self.shape.input.reward_cats;
+        let [_, hh, ww] = self.shape.input.obs_shape;
+        let p = hh * ww;
+        let x = logits.reshape([b, c + 1, p]);
+        let agent = log_softmax(x.clone().narrow(1, c, 1), 2); // [B, 1, P]
+        let tiles = log_softmax(x.narrow(1, 0, c), 1); // [B, C, P]
+        let joint = tiles + agent; // [B, C, P]
+        let top = joint.clone().max_dim(2).detach(); // [B, C, 1]
+        ((joint - top.clone()).exp().sum_dim(2).log() + top).reshape([b, c])
     }
 
     /// feat = cat(h, s): [B, Hd+S] -> reward-category logits [B, C].
@@ -1060,6 +1099,9 @@ impl Rssm {
 
     /// [`Rssm::reward_logits`] for a one-hot latent. h: [N, Hd] -> [N, C].
     pub fn reward_sparse(&self, h: Tensor<2>, s: &OneHotLatent) -> Tensor<2> {
+        if self.shape.plane_reward {
+            return self.reward_of_planes(self.decode_sparse(h, s));
+        }
         let x = linear_sparse(&self.reward1, Some(h), Some(s), self.shape.stoch(), None);
         self.reward2.forward(elu(x, 1.0))
     }
@@ -1153,6 +1195,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            plane_reward: false,
         }
     }
 
@@ -1227,11 +1270,62 @@ mod tests {
     }
 
     #[test]
+    fn the_plane_reward_is_the_category_of_the_tile_under_the_agent() {
+        let dev = Device::default();
+        let cfg = ModelConfig {
+            plane_reward: true,
+            ..tiny_cfg()
+        };
+        let m = Rssm::new(&cfg, mlp_dims(), &dev).unwrap();
+        // 4 tile planes then the agent's, over 6 cells: logits [5 * 6].
+        let big = 30.0f32;
+        let mut certain = vec![-big; 30];
+        certain[4 * 6 + 2] = big; // the agent on cell 2
+        certain[6 + 2] = big; // a hole (plane 1) there
+        certain[3 * 6] = big; // the goal elsewhere does not count
+        // Agent on cell 0 or 1 with logits 0 and ln 3 (p = 1/4, 3/4); tiles there: cell 0
+        // planes 0/2 at even odds, cell 1 frozen.
+        let mut mixed = vec![-big; 30];
+        mixed[4 * 6] = 0.0;
+        mixed[4 * 6 + 1] = 3f32.ln();
+        mixed[0] = 0.0;
+        mixed[2 * 6] = 0.0;
+        mixed[1] = big;
+        let x = Tensor::<2>::from_data(TensorData::new([certain, mixed].concat(), [2, 30]), &dev);
+        let p: Vec<f32> = vec_of(m.reward_of_planes(x))
+            .iter()
+            .map(|l| l.exp())
+            .collect();
+        let want = [0.0, 1.0, 0.0, 0.0, 0.25 * 0.5 + 0.75, 0.0, 0.125, 0.0];
+        for (got, want) in p.iter().zip(want) {
+            assert!((got - want).abs() < 1e-5, "{p:?}");
+        }
+        // The head follows the decoder: the same latent, the same category.
+        let (h, s) = (
+            Tensor::<2>::ones([3, 8], &dev),
+            Tensor::<2>::zeros([3, 12], &dev),
+        );
+        let via_decoder = vec_of(m.reward_of_planes(m.decode_logits(h.clone(), s.clone())));
+        assert_eq!(vec_of(m.reward_logits(h, s)), via_decoder);
+        // Only for tile planes plus the agent's.
+        let rgb = InputDims {
+            obs_shape: [3, 8, 8],
+            encoder: EncoderKind::Mlp,
+            ..mlp_dims()
+        };
+        match Rssm::new(&cfg, rgb, &dev) {
+            Err(ModelError::Config(e)) => assert_eq!(e.field, "model.plane_reward"),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
     fn the_keep_gate_mixes_the_previous_class_into_the_map_variables_prior() {
         let dev = Device::flex();
         let cfg = ModelConfig {
             map_vars: Some(2),
             map_keep: true,
+            plane_reward: false,
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 6).unwrap();
@@ -1275,6 +1369,7 @@ mod tests {
         // Without map variables the key is refused.
         let bad = ModelConfig {
             map_keep: true,
+            plane_reward: false,
             ..tiny_cfg()
         };
         assert_eq!(bad.validate().unwrap_err().field, "model.map_keep");
