@@ -108,6 +108,16 @@ impl TrainInputs {
             ))
             .into());
         }
+        if self.train.tile_plane_scale.is_some()
+            && self.env.kind != pepper_shared::env::EnvKind::FrozenLake
+        {
+            return Err(ModelError::Config(ConfigError::new(
+                "train.tile_plane_scale",
+                "set",
+                "only with env.kind = \"frozen_lake\" (its observation's tile planes)",
+            ))
+            .into());
+        }
         Ok(())
     }
 
@@ -344,8 +354,9 @@ fn filter_window(
 }
 
 /// The fitted image term: with `agent_plane_scale` w (FrozenLake), the last of the five
-/// planes (the agent's cell) counts w times,
-///   `fit = image + (w - 1) mean sum_{o in agent plane} ln Bernoulli(o | dec)`.
+/// planes (the agent's cell) counts w times, and with `tile_plane_scale` u the tile plane
+/// `p < 4` counts `u_p` times,
+///   `fit = image + sum_p (w_p - 1) mean sum_{o in plane p} ln Bernoulli(o | dec)`.
 /// logits, obs: `[N, O]`; `image` is the plain mean log-likelihood.
 fn fitted_image(
     cfg: &TrainConfig,
@@ -354,17 +365,23 @@ fn fitted_image(
     image: Tensor<1>,
 ) -> Tensor<1> {
     let o = obs.dims()[1];
-    match cfg.agent_plane_scale {
-        Some(w) => {
-            let plane = o / pepper_shared::env::frozen_lake::NUM_PLANES;
-            let agent = bernoulli_log_lik(
-                logits.narrow(1, o - plane, plane),
-                obs.narrow(1, o - plane, plane),
+    let planes = pepper_shared::env::frozen_lake::NUM_PLANES;
+    let plane = o / planes;
+    let tiles = cfg.tile_plane_scale.unwrap_or([1.0; 4]);
+    let weights = tiles
+        .into_iter()
+        .chain([cfg.agent_plane_scale.unwrap_or(1.0)]);
+    let mut fit = image;
+    for (p, w) in weights.enumerate() {
+        if w != 1.0 {
+            let ll = bernoulli_log_lik(
+                logits.clone().narrow(1, p * plane, plane),
+                obs.clone().narrow(1, p * plane, plane),
             );
-            image + agent.mean() * (w - 1.0)
+            fit = fit + ll.mean() * (w - 1.0);
         }
-        None => image,
     }
+    fit
 }
 
 /// The 1-step prior terms: `s'_t ~ p(s | h_t)` straight-through (one draw for both),
@@ -1954,6 +1971,43 @@ mod tests {
         assert!(zero < plain && plain < three, "{zero} {plain} {three}");
         let (d0, d3) = (plain - zero, three - plain);
         assert!((d3 - 2.0 * d0).abs() < 1e-3 * d3, "{d0} {d3}");
+    }
+
+    #[test]
+    fn the_tile_plane_scale_weights_each_tile_plane_of_the_fitted_image_term() {
+        // Corridor observations: 12 values in five "planes" of 2 (the last two values unused).
+        let dev = Device::flex();
+        let (m, batch) = corridor_model_and_batch(&dev);
+        let run = |scale: Option<[f64; 4]>| {
+            let cfg = TrainConfig {
+                tile_plane_scale: scale,
+                ..tiny_train()
+            };
+            scalar(elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev).model)
+        };
+        let plain = run(None);
+        let ones = run(Some([1.0; 4]));
+        assert!(
+            (plain - ones).abs() < 1e-4 * plain.abs(),
+            "{plain} vs {ones}"
+        );
+        // Each plane's weight moves the loss by (w - 1) times that plane's log-likelihood
+        // (negative); the moves of two planes add up.
+        let d = |p: usize| {
+            let mut w = [1.0; 4];
+            w[p] = 2.0;
+            run(Some(w)) - plain
+        };
+        let (d0, d2) = (d(0), d(2));
+        assert!(d0 > 0.0 && d2 > 0.0, "{d0} {d2}");
+        let both = run(Some([2.0, 1.0, 2.0, 1.0])) - plain;
+        assert!((both - d0 - d2).abs() < 1e-3 * both, "{both} {d0} {d2}");
+        let bad = TrainConfig {
+            tile_plane_scale: Some([1.0, -1.0, 1.0, 1.0]),
+            ..tiny_train()
+        };
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("train.tile_plane_scale[1]"), "{e}");
     }
 
     #[test]

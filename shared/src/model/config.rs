@@ -324,6 +324,11 @@ pub struct TrainConfig {
     /// the serialised config, so snapshot names hold) is 1, the plain ELBO.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub agent_plane_scale: Option<f64>,
+    /// FrozenLake only: weights of the four tile planes' log-likelihoods in the image term
+    /// (frozen, hole, sub-goal, goal), so that the rare tiles count beside the frozen ones.
+    /// `None` (absent from the serialised config) is 1 each, the plain ELBO.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tile_plane_scale: Option<[f64; 4]>,
     /// Weight of an auxiliary reward term on 1-step prior samples,
     /// `prior_reward_scale * mean_{t,b} ln Cat(r_t | rew(h_t, s'_t))` with `s'_t ~ p(s | h_t)`
     /// (straight-through): it trains the dynamics to carry what the next tile is, which the
@@ -433,6 +438,7 @@ impl Default for TrainConfig {
             kl_scale: 1.0,
             reward_scale: 1.0,
             agent_plane_scale: None,
+            tile_plane_scale: None,
             prior_reward_scale: None,
             open_loop_reward_scale: None,
             prior_image_scale: None,
@@ -510,6 +516,11 @@ impl TrainConfig {
         float_in("train.reward_scale", self.reward_scale, 0.0, 1e6)?;
         if let Some(w) = self.agent_plane_scale {
             float_in("train.agent_plane_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(ws) = self.tile_plane_scale {
+            for (i, w) in ws.into_iter().enumerate() {
+                float_in(&format!("train.tile_plane_scale[{i}]"), w, 0.0, 1e6)?;
+            }
         }
         if let Some(p) = self.static_share {
             float_in("train.static_share", p, 0.0, 1.0)?;
