@@ -219,11 +219,11 @@ pub struct FastScratch {
 /// agent's; P cells) -> the category probabilities of the tile under the agent `[C]`,
 /// `p(c) = sum_i softmax_i(a)_i softmax_c(t_i)_c` (`a` the agent plane's logits, `t_i` the
 /// tile logits at cell `i`), as burn's `Rssm::reward_of_planes` (in log space there).
-fn reward_of_planes(logits: &[f32], c: usize, out: &mut [f32]) {
+/// `tile: [C]` is working space.
+fn reward_of_planes(logits: &[f32], c: usize, tile: &mut [f32], out: &mut [f32]) {
     let p = logits.len() / (c + 1);
     let agent = &logits[c * p..(c + 1) * p];
     let top = agent.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-    let mut tile = vec![0.0f32; c];
     out.fill(0.0);
     let mut z = 0.0f32;
     for (i, &a) in agent.iter().enumerate() {
@@ -232,8 +232,10 @@ fn reward_of_planes(logits: &[f32], c: usize, out: &mut [f32]) {
         for (j, t) in tile.iter_mut().enumerate() {
             *t = logits[j * p + i];
         }
-        softmax_groups_inplace(&mut tile, c);
-        out.iter_mut().zip(&tile).for_each(|(o, &t)| *o += wa * t);
+        softmax_groups_inplace(tile, c);
+        out.iter_mut()
+            .zip(tile.iter())
+            .for_each(|(o, &t)| *o += wa * t);
     }
     out.iter_mut().for_each(|o| *o /= z);
 }
@@ -732,6 +734,12 @@ impl FastModel {
         Self::new(&RssmWeights::from_rssm(m)?, dims)
     }
 
+    /// How many leading variables take their mode instead of a draw: the map variables
+    /// with the keep gate (`model.map_keep`), as burn's `Rssm::mode_vars`.
+    fn mode_vars(&self) -> usize {
+        self.keep_gate.as_ref().map_or(0, |g| g.d_out)
+    }
+
     /// The same model with `gemm` using `threads`.
     pub fn with_threads(mut self, threads: Threads) -> Self {
         self.threads = threads;
@@ -876,7 +884,7 @@ impl FastModel {
                 f.norm_obs = vec![0.0; n * d.obs_len];
                 f.enc_in = vec![0.0; n * l1.d_in];
             }
-            f.gate = vec![0.0; n * self.keep_gate.as_ref().map_or(0, |g| g.d_out)];
+            f.gate = vec![0.0; n * self.mode_vars()];
         }
         f
     }
@@ -1110,8 +1118,9 @@ impl FastModel {
         }
         if let Some(r) = reward {
             let c = self.dims.reward_cats;
+            let mut tile = vec![0.0f32; c];
             for (row, dst) in obs.chunks_exact(o).zip(r.chunks_exact_mut(c)).take(n) {
-                reward_of_planes(row, c, dst);
+                reward_of_planes(row, c, &mut tile, dst);
             }
         }
         sigmoid(&mut obs[..n * o]);
@@ -1267,13 +1276,12 @@ impl Imagination for FastModel {
         self.heads_and_prior(f, 1, &belief.h, s_prev, &mut prior_probs);
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
-        let m = self.keep_gate.as_ref().map_or(0, |g| g.d_out);
+        let m = self.mode_vars();
         super::modes_into(&prior_probs, d.latent_classes, &mut prior_sample[..m]);
         let mut post_probs = vec![0.0; d.stoch()];
         self.posterior(f, 1, &o, &mut post_probs);
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
-        let m = self.keep_gate.as_ref().map_or(0, |g| g.d_out);
         super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
         belief.s.copy_from_slice(&post_sample);
         Observed {
@@ -1340,7 +1348,7 @@ impl Imagination for FastModel {
             &mut out.sample[..n * v],
         );
         // The map variables take the prior's mode (`model.map_keep`).
-        let m = self.keep_gate.as_ref().map_or(0, |g| g.d_out);
+        let m = self.mode_vars();
         super::modes_of_rows(
             &out.prior_probs[..n * d.stoch()],
             v,
