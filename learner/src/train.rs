@@ -545,9 +545,14 @@ fn elbo(
 
     let logits = model.decode_sparse(f.hs.clone(), &f.lat);
     let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
+    // With `model.plane_reward` the reward is read off these same logits (not decoded twice).
+    let reward_logits = if sh.plane_reward {
+        model.reward_of_planes(logits.clone())
+    } else {
+        model.reward_sparse(f.hs.clone(), &f.lat)
+    };
     let fit = fitted_image(cfg, logits, obs.clone(), image.clone());
-    let reward =
-        categorical_log_lik(model.reward_sparse(f.hs.clone(), &f.lat), cats.clone()).mean();
+    let reward = categorical_log_lik(reward_logits, cats.clone()).mean();
     let prior_fit = prior_terms(
         model,
         cfg,
@@ -1944,6 +1949,52 @@ mod tests {
         bad.deter_image_scale = Some(-1.0);
         let e = bad.validate().unwrap_err().to_string();
         assert!(e.contains("train.deter_image_scale"), "{e}");
+    }
+
+    #[test]
+    fn the_plane_reward_term_reads_the_posterior_image_logits() {
+        // Corridor observations (12 values) read as three planes of 1 x 4: two "tile" planes
+        // and the agent's, for the two reward categories.
+        let dev = Device::flex();
+        let dims = InputDims {
+            obs_shape: [3, 1, 4],
+            ..corridor_dims()
+        };
+        let cfg = ModelConfig {
+            map_vars: Some(2),
+            map_decoder: true,
+            skips: true,
+            plane_reward: true,
+            ..tiny_model()
+        };
+        let m = Rssm::with_seed(&cfg, dims, &dev, 3).unwrap();
+        let (_, batch) = corridor_model_and_batch(&dev);
+        let got = scalar(
+            elbo(
+                &m,
+                &batch,
+                &tiny_train(),
+                &mut ChaCha8Rng::seed_from_u64(2),
+                &dev,
+            )
+            .reward,
+        );
+        // The same posterior pass, then ln Cat(r_t | the category of the tile under the agent
+        // in dec(h_t, s_t)).
+        let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
+        let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), &dev);
+        let act = onehot_rows(&batch.actions, m.shape().num_actions(), &dev);
+        let cats = onehot_rows(&batch.categories, m.shape().reward_cats(), &dev);
+        let embed = m.encode(obs.clone());
+        let map = m.map_logits(obs);
+        let mut noise = ChaCha8Rng::seed_from_u64(2);
+        let f = filter_window(&m, (&embed, map.as_ref()), &act, (t, b), &mut noise, &dev);
+        let planes = m.reward_of_planes(m.decode_sparse(f.hs, &f.lat));
+        let want = scalar(categorical_log_lik(planes, cats).mean());
+        assert!(
+            (got - want).abs() < 1e-5 * want.abs().max(1.0),
+            "{got} against {want}"
+        );
     }
 
     #[test]

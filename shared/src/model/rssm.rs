@@ -342,13 +342,34 @@ pub struct MlpDecoder {
 impl MlpDecoder {
     /// feat: [B, Hd+S] -> logits [B, O].
     pub fn forward(&self, feat: Tensor<2>) -> Tensor<2> {
+        self.forward_from(feat, 0)
+    }
+
+    /// feat: [B, Hd+S] -> the logits' columns from `from` on, [B, O - from]: the output layer
+    /// and the skip evaluated on those columns only (with `model.map_decoder` the tile columns
+    /// come from the map decoder, and computing them here would only be thrown away).
+    pub fn forward_from(&self, feat: Tensor<2>, from: usize) -> Tensor<2> {
         let x = elu(self.l1.forward(feat.clone()), 1.0);
         let x = elu(self.l2.forward(x), 1.0);
-        let y = self.out.forward(x);
+        let y = linear_from(&self.out, x, from);
         match &self.skip {
-            Some(skip) => y + skip.forward(feat),
+            Some(skip) => y + linear_from(skip, feat, from),
             None => y,
         }
+    }
+}
+
+/// x: [B, I] -> `x W[:, from..] + b[from..]`: [B, O - from], the output columns of `lin` from
+/// `from` on (all of them, `lin.forward(x)`, for `from = 0`).
+fn linear_from(lin: &Linear, x: Tensor<2>, from: usize) -> Tensor<2> {
+    if from == 0 {
+        return lin.forward(x);
+    }
+    let [_, o] = lin.weight.dims();
+    let y = x.matmul(lin.weight.val().narrow(1, from, o - from));
+    match &lin.bias {
+        Some(b) => y + b.val().narrow(0, from, o - from).unsqueeze_dim::<2>(0),
+        None => y,
     }
 }
 
@@ -831,34 +852,37 @@ impl Rssm {
 
     /// h: [B, Hd], s_flat: [B, S] -> Bernoulli logits of p(o | h, s): [B, O] (CHW flattened).
     pub fn decode_logits(&self, h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
-        let logits = self.decode_feat(Self::features(h, s_flat.clone()));
-        self.with_map_planes(logits, s_flat)
-    }
-
-    /// With `model.map_decoder`: `logits [B, O]` with every plane but the last replaced by
-    /// `dec_map(s_flat[:, :M*K])` (s_flat `[B, S]`, straight-through one-hot or zeros).
-    fn with_map_planes(&self, logits: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
-        let Some(dec) = &self.dec_map else {
-            return logits;
-        };
-        let [mk, tiles] = dec.weight.dims();
-        let [_, o] = logits.dims();
-        let map = dec.forward(s_flat.narrow(1, 0, mk));
-        Tensor::cat(vec![map, logits.narrow(1, tiles, o - tiles)], 1)
-    }
-
-    /// feat = cat(h, s): [B, Hd+S] -> Bernoulli logits [B, O].
-    pub fn decode_feat(&self, feat: Tensor<2>) -> Tensor<2> {
+        let feat = Self::features(h, s_flat.clone());
         if let Some(dec) = &self.dec_conv {
             let side8 = self.shape.input.obs_shape[1] / 8;
             let x = dec.forward(feat, side8);
             let [b, c, h, w] = x.dims();
             x.reshape([b, c * h * w])
         } else if let Some(dec) = &self.dec_mlp {
-            dec.forward(feat)
+            let agent = dec.forward_from(feat, self.map_columns());
+            self.with_map_planes(agent, s_flat)
         } else {
             unreachable!("a model is built with exactly one decoder")
         }
+    }
+
+    /// How many leading output columns (the tile planes) the map decoder gives
+    /// (`model.map_decoder`), else 0: the MLP decoder computes the columns from there on.
+    fn map_columns(&self) -> usize {
+        self.dec_map.as_ref().map_or(0, |d| d.weight.dims()[1])
+    }
+
+    /// The MLP decoder's columns from [`Rssm::map_columns`] on, `rest: [B, O - T]`, with the
+    /// tile planes `dec_map(s_flat[:, :M*K])` put before them (`model.map_decoder`; without it
+    /// `rest` is every column and is returned as it is) -> [B, O]. s_flat `[B, S]`,
+    /// straight-through one-hot or zeros.
+    fn with_map_planes(&self, rest: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
+        let Some(dec) = &self.dec_map else {
+            return rest;
+        };
+        let [mk, _] = dec.weight.dims();
+        let map = dec.forward(s_flat.narrow(1, 0, mk));
+        Tensor::cat(vec![map, rest], 1)
     }
 
     /// h: [B, Hd], s_flat: [B, S] -> reward-category logits of q(r | h, s): [B, C] (with
@@ -1078,7 +1102,8 @@ impl Rssm {
                 1.0,
             );
             let x = elu(dec.l2.forward(x), 1.0);
-            let y = dec.out.forward(x);
+            let from = self.map_columns();
+            let y = linear_from(&dec.out, x, from);
             let y = match &dec.skip {
                 // Dense: `cat(h, onehot + p - sg(p)) W + b`; at O outputs the gather's
                 // scatter-add backward costs more than the product.
@@ -1087,7 +1112,7 @@ impl Rssm {
                         Some(p) => s.hot.clone() + p.clone() - p.clone().detach(),
                         None => s.hot.clone(),
                     };
-                    y + skip.forward(Self::features(h, st))
+                    y + linear_from(skip, Self::features(h, st), from)
                 }
                 None => y,
             };
@@ -1610,6 +1635,13 @@ mod tests {
         sparse_equals_dense(&tiny_cfg());
         sparse_equals_dense(&ModelConfig {
             skips: true,
+            ..tiny_cfg()
+        });
+        // The map decoder gives the tile columns; the MLP decoder computes the agent plane's.
+        sparse_equals_dense(&ModelConfig {
+            skips: true,
+            map_vars: Some(2),
+            map_decoder: true,
             ..tiny_cfg()
         });
     }
