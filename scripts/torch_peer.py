@@ -42,7 +42,7 @@ all rows, the balanced KL with free nats, the optional agent-plane and 1-step pr
 and the ensemble's squared error on detached inputs. Two sets of dims:
 
 - `paper`: the default `[model]` and `[train]` (50 x 64 latents, 200 wide, batch 16 x 50);
-- `quickstart`: `configs/quickstart.toml` (64 x 4 latents, GRU 256, hidden 128, embed 128,
+- `quickstart`: the earlier `configs/quickstart.toml` model, before its map variables (64 x 4 latents, GRU 256, hidden 128, embed 128,
   ensemble 5 x 64, standardised planes and the local front-end [32, 16] as `conv2d`, batch
   16 x 16 on the 8 x 8 lake, reward x100, prior reward x100, agent plane x10, no free nats).
 

@@ -21,6 +21,7 @@ use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
 use pepper_shared::env::render::RgbImage;
 use pepper_shared::env::{EnvError, EnvKind};
+use pepper_shared::infer::map_change;
 use pepper_shared::model::Rssm;
 use pepper_shared::model::loss::{modes_of_first, one_hot, sample_indices, tensor_values};
 use pepper_shared::rng::{self, Purpose};
@@ -213,6 +214,31 @@ struct Filtered {
     s: Vec<Tensor<2>>,
     /// Posterior reconstruction probabilities per step: [B, O].
     recon: Vec<Vec<f32>>,
+    /// The map's change at each step per episode: [B] ([`map_change`] of the classes before
+    /// and after the step; read by the GRU with `model.change_input`).
+    change: Vec<Vec<f32>>,
+}
+
+/// The class of each variable of one-hot rows `[N, V*K]`: `[N*V]`.
+fn classes_of(s: &Tensor<2>, k: usize) -> Vec<u16> {
+    tensor_values(s.clone())
+        .chunks_exact(k)
+        .map(|g| argmax(g) as u16)
+        .collect()
+}
+
+/// The map's change per row between the one-hot latents `prev` and `next` (`[N, V*K]`):
+/// [`map_change`] over the model's mode variables, `[N]`.
+fn change_between(model: &Rssm, prev: &Tensor<2>, next: &Tensor<2>) -> Vec<f32> {
+    let sh = model.shape();
+    let [n, _] = next.dims();
+    let mut out = vec![0.0; n];
+    if sh.change_input {
+        let k = sh.latent_classes;
+        let (p, q) = (classes_of(prev, k), classes_of(next, k));
+        map_change(&p, &q, sh.latent_vars, model.mode_vars(), &mut out);
+    }
+    out
 }
 
 /// The index of the maximum of `v`, ties broken uniformly at random (a reconstruction whose
@@ -457,7 +483,9 @@ fn filter(
         h: Vec::new(),
         s: Vec::new(),
         recon: Vec::new(),
+        change: Vec::new(),
     };
+    let mut change = vec![0.0f32; b];
     let mut prev_modes: Vec<usize> = Vec::new();
     for t in 0..steps {
         let a_prev = if t == 0 {
@@ -466,7 +494,7 @@ fn filter(
             let acts: Vec<usize> = eps.iter().map(|e| e.actions[t - 1] as usize).collect();
             actions_tensor(&acts, sh.num_actions(), dev)
         };
-        h = model.img_step(h, s.clone(), a_prev);
+        h = model.img_step(h, s.clone(), model.with_change(a_prev, &change));
         let mut obs = Vec::with_capacity(b * o);
         for e in eps {
             e.obs_into(t, &mut obs);
@@ -499,7 +527,11 @@ fn filter(
         .iter()
         .map(|x| *x as f64)
         .sum::<f64>();
-        s = sample_flat_modes(post, model.mode_vars(), rng);
+        let s_next = sample_flat_modes(post, model.mode_vars(), rng);
+        if t > 0 {
+            change = change_between(model, &s, &s_next);
+        }
+        s = s_next;
         let s_mode = mode_flat(prior.clone());
         let s_prior = sample_flat_modes(prior, model.mode_vars(), rng);
         let (_, mode_r) = rows(model.reward_logits(h.clone(), s_mode));
@@ -553,6 +585,7 @@ fn filter(
         out.h.push(h.clone());
         out.s.push(s.clone());
         out.recon.push(recon);
+        out.change.push(change.clone());
     }
     out
 }
@@ -576,16 +609,20 @@ fn open_loop(
     let o = sh.obs_len();
     let mut h = filtered.h[t0].clone();
     let mut s = filtered.s[t0].clone();
+    let mut change = filtered.change[t0].clone();
     let mut out = Vec::with_capacity(horizon);
     for k in 1..=horizon {
         let acts: Vec<usize> = eps.iter().map(|e| e.actions[t0 + k - 1] as usize).collect();
-        h = model.img_step(h, s.clone(), actions_tensor(&acts, sh.num_actions(), dev));
-        let prior = model.prior_logits(h.clone(), Some(s));
-        s = if mode {
+        let a = model.with_change(actions_tensor(&acts, sh.num_actions(), dev), &change);
+        h = model.img_step(h, s.clone(), a);
+        let prior = model.prior_logits(h.clone(), Some(s.clone()));
+        let s_next = if mode {
             mode_flat(prior)
         } else {
             sample_flat_modes(prior, model.mode_vars(), rng)
         };
+        change = change_between(model, &s, &s_next);
+        s = s_next;
         let (c, r) = rows(model.reward_logits(h.clone(), s.clone()));
         let recon = tensor_values(sigmoid(model.decode_logits(h.clone(), s.clone())));
         let mut reward_hits = 0;
@@ -1223,6 +1260,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         };
         let d = InputDims {
@@ -1393,6 +1431,7 @@ mod tests {
                 map_vars: None,
                 map_decoder: false,
                 map_keep: false,
+                change_input: false,
                 plane_reward: false,
             },
             train: TrainConfig {

@@ -40,6 +40,7 @@ use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 use pepper_shared::config::ConfigError;
 use pepper_shared::env::{EnvConfig, EnvError};
+use pepper_shared::infer::map_change;
 use pepper_shared::model::loss::{
     balanced_kl_map, bernoulli_log_lik, categorical_log_lik, modes_of_first, sample_indices,
 };
@@ -316,13 +317,16 @@ fn filter_window(
     let mut probs = Vec::with_capacity(t);
     let mut classes = Vec::with_capacity(t * b * v);
     let mut first = None;
+    // c_{t-1}: the map's change between s_{t-2} and s_{t-1} (`model.change_input`; 0 for the
+    // first two steps).
+    let mut change = vec![0.0f32; b];
     for step in 0..t {
         let a_prev = if step == 0 {
             Tensor::<2>::zeros([b, a_len], dev)
         } else {
             act.clone().narrow(0, (step - 1) * b, b)
         };
-        h = model.img_step_sparse(h, prev.as_ref(), a_prev);
+        h = model.img_step_sparse(h, prev.as_ref(), model.with_change(a_prev, &change));
         let post = model.post_logits_map(
             h.clone(),
             embed.clone().narrow(0, step * b, b),
@@ -336,6 +340,9 @@ fn filter_window(
         let s = OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev);
         if step == 0 {
             first = Some((h.clone(), s.clone()));
+        } else {
+            let last = &classes[(step - 1) * b * v..];
+            map_change(last, &idx, v, model.mode_vars(), &mut change);
         }
         prev = Some(s);
         classes.extend_from_slice(&idx);
@@ -454,7 +461,7 @@ fn deter_fit(model: &Rssm, cfg: &TrainConfig, hs: Tensor<2>, obs: Tensor<2>) -> 
 fn open_loop_terms(
     model: &Rssm,
     cfg: &TrainConfig,
-    (h0, s0): (Tensor<2>, OneHotLatent),
+    ((h0, s0), s0_classes): ((Tensor<2>, OneHotLatent), &[u16]),
     act: &Tensor<2>,
     (cats, obs): (&Tensor<2>, &Tensor<2>),
     (t, b): (usize, usize),
@@ -464,12 +471,18 @@ fn open_loop_terms(
     let sh = model.shape();
     let (v, k) = (sh.latent_vars, sh.latent_classes);
     let (mut hk, mut sk) = (h0, s0);
+    let mut last = s0_classes.to_vec();
+    // The map's change fed into each imagined step (0 into the first, as in the window).
+    let mut change = vec![0.0f32; b];
     let mut sum = Tensor::<1>::zeros([1], dev);
     for step in 1..t {
-        hk = model.img_step_sparse(hk, Some(&sk), act.clone().narrow(0, (step - 1) * b, b));
+        let a = model.with_change(act.clone().narrow(0, (step - 1) * b, b), &change);
+        hk = model.img_step_sparse(hk, Some(&sk), a);
         let pl = model.prior_logits_sparse(hk.clone(), Some(&sk));
         let mut idx = sample_indices(&pl, noise);
         modes_of_first(&pl, model.mode_vars(), &mut idx);
+        map_change(&last, &idx, v, model.mode_vars(), &mut change);
+        last.clone_from(&idx);
         let p = softmax(pl, 2).reshape([b, v * k]);
         sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
         if let Some(u) = cfg.open_loop_reward_scale {
@@ -569,7 +582,7 @@ fn elbo(
         Some(first) if open_on && t > 1 => Some(open_loop_terms(
             model,
             cfg,
-            first,
+            (first, &f.classes[..b * sh.latent_vars]),
             &act,
             (&cats, &obs),
             (t, b),
@@ -1479,6 +1492,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         }
     }
@@ -1995,6 +2009,85 @@ mod tests {
             (got - want).abs() < 1e-5 * want.abs().max(1.0),
             "{got} against {want}"
         );
+    }
+
+    #[test]
+    fn the_change_input_feeds_the_map_change_into_the_step_after_it() {
+        // Two windows of 4 steps over 3 planes of 1 x 4 (two tile planes, the agent's): the
+        // first keeps its tiles, the second changes them between steps 1 and 2. The change
+        // c = change(s_1, s_2) enters the GRU at step 3, so zeroing its `img_in` row changes
+        // only the second window's h_3.
+        let dev = Device::flex();
+        let dims = InputDims {
+            obs_shape: [3, 1, 4],
+            ..corridor_dims()
+        };
+        let cfg = ModelConfig {
+            latent_vars: 8,
+            map_vars: Some(6),
+            map_keep: true,
+            change_input: true,
+            ..tiny_model()
+        };
+        let m = Rssm::with_seed(&cfg, dims, &dev, 3).unwrap();
+        let (t, b, o) = (4, 2, 12);
+        let tiles_a = [1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0];
+        let tiles_b = [0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0];
+        let mut obs = Vec::with_capacity(t * b * o);
+        for step in 0..t {
+            for window in 0..b {
+                let tiles = if window == 1 && step >= 2 {
+                    tiles_b
+                } else {
+                    tiles_a
+                };
+                obs.extend_from_slice(&tiles);
+                let mut agent = [0.0; 4];
+                agent[step] = 1.0;
+                obs.extend_from_slice(&agent);
+            }
+        }
+        let obs = Tensor::<2>::from_data(TensorData::new(obs, [t * b, o]), &dev);
+        let act = onehot_rows(&[1; 8], 2, &dev);
+        let run = |m: &Rssm| {
+            let embed = m.encode(obs.clone());
+            let map = m.map_logits(obs.clone());
+            let mut noise = ChaCha8Rng::seed_from_u64(2);
+            filter_window(m, (&embed, map.as_ref()), &act, (t, b), &mut noise, &dev)
+        };
+        let on = run(&m);
+        // The map code changed in the second window between steps 1 and 2, and only there.
+        let v = 8;
+        let codes = |step: usize, w: usize| &on.classes[(step * b + w) * v..][..6];
+        assert_eq!(codes(1, 0), codes(2, 0));
+        assert_ne!(codes(1, 1), codes(2, 1));
+        let mut off = m.clone();
+        let [rows, cols] = off.img_in.weight.dims();
+        let mut w = pepper_shared::model::loss::tensor_values(off.img_in.weight.val());
+        w[(rows - 1) * cols..].fill(0.0);
+        off.img_in.weight =
+            Param::from_tensor(Tensor::from_data(TensorData::new(w, [rows, cols]), &dev));
+        let off = run(&off);
+        let hs = |f: &Filtered| pepper_shared::model::loss::tensor_values(f.hs.clone());
+        let (h_on, h_off) = (hs(&on), hs(&off));
+        let d = cfg.deter;
+        for step in 0..t {
+            for window in 0..b {
+                let r = (step * b + window) * d;
+                let same = h_on[r..r + d] == h_off[r..r + d];
+                assert_eq!(
+                    same,
+                    !(window == 1 && step == 3),
+                    "step {step} window {window}"
+                );
+            }
+        }
+        // Without the keep gate there is no change input.
+        let bad = ModelConfig {
+            map_keep: false,
+            ..cfg
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "model.change_input");
     }
 
     #[test]

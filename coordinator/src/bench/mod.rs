@@ -946,6 +946,12 @@ pub fn w5_setting(
     }
 }
 
+/// Whether the PyTorch peer's W5 model is `m`'s kind: the plain RSSM, without the map
+/// variables, their decoder, gate and category read off the planes, or the skips.
+fn peer_has_model(m: &pepper_shared::model::ModelConfig) -> bool {
+    m.map_vars.is_none() && !m.skips && !m.plane_reward && m.prior_copy.is_none()
+}
+
 /// Seconds per ELBO update at `dims` with `train.threads = threads` (after one warm-up update),
 /// over `updates` updates on 40 collected random episodes.
 fn w5_rust(
@@ -999,6 +1005,21 @@ pub(crate) fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     let Some(peer) = ctx.peer else {
         return Ok(());
     };
+    // The peer implements the plain RSSM: dims whose model has the map variables or the
+    // skips have no peer run (the same work is not there).
+    let peer_dims: Vec<&str> = dims
+        .into_iter()
+        .filter(|d| w5_setting(d).is_ok_and(|(m, _, _)| peer_has_model(&m)))
+        .collect();
+    if peer_dims.len() < dims.len() && ctx.rep == 0 {
+        println!(
+            "W5: no PyTorch peer at the quickstart dims (its model has map variables and skips, \
+             which the peer lacks)"
+        );
+    }
+    if peer_dims.is_empty() {
+        return Ok(());
+    }
     ctx.bar
         .set_message(format!("W5 rep {} PyTorch peer", ctx.rep + 1));
     let args = vec![
@@ -1007,7 +1028,7 @@ pub(crate) fn w5(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
         "--threads".into(),
         peer::threads_arg(&threads),
         "--dims".into(),
-        dims.join(","),
+        peer_dims.join(","),
         "--updates".into(),
         updates.to_string(),
     ];
@@ -1273,6 +1294,16 @@ pub(crate) fn cpu_model() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_peer_runs_w5_at_the_paper_dims_and_not_at_the_map_variable_quickstart() {
+        let (paper, _, _) = w5_setting("paper").unwrap();
+        let (quick, _, _) = w5_setting("quickstart").unwrap();
+        assert!(peer_has_model(&paper));
+        assert_eq!(quick.map_vars, Some(128));
+        assert!(!peer_has_model(&quick));
+        assert!(w5_setting("other").is_err());
+    }
 
     #[test]
     fn steal_is_the_share_of_all_jiffies_between_two_readings() {

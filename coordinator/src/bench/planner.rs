@@ -244,6 +244,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         map_vars: None,
         map_decoder: false,
         map_keep: false,
+        change_input: false,
         plane_reward: false,
     }
 }

@@ -723,6 +723,7 @@ mod tests {
         let belief = Belief {
             h: vec![],
             s: vec![24],
+            change: 0.0,
         };
         let d1 = p
             .plan(
@@ -760,6 +761,7 @@ mod tests {
         let belief = Belief {
             h: vec![],
             s: vec![model.start() as u16],
+            change: 0.0,
         };
         let d = p
             .plan(
@@ -822,6 +824,7 @@ mod tests {
         let belief = Belief {
             h: vec![],
             s: vec![model.start() as u16],
+            change: 0.0,
         };
         let plan = |m: &dyn Imagination| {
             p.plan(m, &belief, &prefs, &mut stream(0, 0, 0, Purpose::Planner))
@@ -843,6 +846,7 @@ mod tests {
         let belief = Belief {
             h: vec![],
             s: vec![0],
+            change: 0.0,
         };
         let mut rng = stream(0, 0, 0, Purpose::Planner);
         let p = planner(Objective::Reward, 8);
@@ -875,6 +879,7 @@ mod tests {
         let bad_belief = Belief {
             h: vec![0.0],
             s: vec![0],
+            change: 0.0,
         };
         assert!(matches!(
             p.plan(
@@ -915,6 +920,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         };
         let input = InputDims {
@@ -1058,6 +1064,7 @@ mod tests {
         let belief = Belief {
             h: vec![],
             s: vec![model.start() as u16],
+            change: 0.0,
         };
         let one = plan_with(&p, &model, &belief, &prefs, 1);
         let two = plan_with(&p, &model, &belief, &prefs, 2);

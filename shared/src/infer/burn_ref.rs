@@ -108,7 +108,14 @@ impl Imagination for BurnModel {
                 Tensor::zeros([1, d.num_actions], &self.device),
             ),
         };
-        let h = self.rssm.img_step(h, s_flat.clone(), a);
+        let change = if prev_action.is_some() {
+            belief.change
+        } else {
+            0.0
+        };
+        let h = self
+            .rssm
+            .img_step(h, s_flat.clone(), self.rssm.with_change(a, &[change]));
         let prior_probs = probs(self.rssm.prior_logits(h.clone(), Some(s_flat)), d.stoch());
         let mut prior_sample = vec![0; d.latent_vars];
         sample_categorical(&prior_probs, d.latent_classes, rng, &mut prior_sample);
@@ -125,6 +132,11 @@ impl Imagination for BurnModel {
         let m = self.rssm.mode_vars();
         super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
         copy_into(h, &mut belief.h);
+        let mut change = [0.0];
+        if prev_action.is_some() {
+            super::map_change(&belief.s, &post_sample, d.latent_vars, m, &mut change);
+        }
+        belief.change = change[0];
         belief.s.copy_from_slice(&post_sample);
         Observed {
             prior_probs,
@@ -162,6 +174,8 @@ impl Imagination for BurnModel {
             let at = m * n * d.embed;
             copy_into(pred, &mut out.ensemble_pred[at..at + n * d.embed]);
         }
+        r.change.resize(n, 0.0);
+        let a = self.rssm.with_change(a, &r.change);
         let h = self.rssm.img_step(h, s_flat.clone(), a);
         copy_into(
             softmax(self.rssm.prior_logits(h.clone(), Some(s_flat)), 2),
@@ -171,6 +185,7 @@ impl Imagination for BurnModel {
         let (v, k) = (d.latent_vars, d.latent_classes);
         let m = self.rssm.mode_vars();
         super::modes_of_rows(&out.prior_probs, v, k, m, &mut out.sample);
+        super::map_change(&r.s, &out.sample, v, m, &mut r.change);
         r.s.copy_from_slice(&out.sample);
         let s_flat = self.one_hot_latent(&r.s, n);
         let needs = out.needs;
@@ -307,6 +322,7 @@ mod tests {
             );
             assert!(max_diff(&bf.h, &bb.h) < tol, "observe h");
             assert_eq!(of.post_sample, ob.post_sample);
+            assert_eq!(bf.change, bb.change, "observe change");
             bb = bf.clone();
         }
 
@@ -320,8 +336,12 @@ mod tests {
         for s in &mut rf.s {
             *s = srng.random_range(0..d.latent_classes as u16);
         }
+        for c in &mut rf.change {
+            *c = srng.random_range(0.0..1.0);
+        }
         rb.h = rf.h.clone();
         rb.s = rf.s.clone();
+        rb.change = rf.change.clone();
         let mut of = ImaginedStep::new(&d, n);
         let mut ob = ImaginedStep::new(&d, n);
         let (mut rows, mut same) = (0, 0);
@@ -369,9 +389,13 @@ mod tests {
                 max_diff_rows(&of.post_probs, &ob.post_probs, d.stoch(), &keep) < tol,
                 "post, step {t}"
             );
+            for i in (0..n).filter(|&i| keep[i]) {
+                assert_eq!(rf.change[i], rb.change[i], "change, step {t}");
+            }
             // Continue both from the fast model's state.
             rb.h = rf.h.clone();
             rb.s = rf.s.clone();
+            rb.change = rf.change.clone();
         }
         assert!(
             same * 100 >= rows * 99,
@@ -397,6 +421,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
@@ -499,6 +524,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
@@ -522,6 +548,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         }
     }
@@ -613,10 +640,20 @@ mod tests {
             map_vars: Some(4),
             map_decoder: true,
             map_keep: true,
+            change_input: true,
             plane_reward: true,
             ..with_skips()
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
+        compare(
+            ModelConfig {
+                change_input: false,
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
         compare(
             ModelConfig {
                 map_decoder: false,
@@ -630,6 +667,7 @@ mod tests {
         compare(
             ModelConfig {
                 map_keep: false,
+                change_input: false,
                 plane_reward: false,
                 map_vars: Some(6),
                 skips: false,
@@ -651,6 +689,7 @@ mod tests {
             map_vars: Some(4),
             map_decoder: true,
             map_keep: true,
+            change_input: false,
             ..with_skips()
         };
         let input = InputDims {

@@ -146,6 +146,8 @@ pub struct FastModel {
     pre_b: Vec<f32>,
     /// `[Hd, M*He]`: the `h` rows of every member's first layer.
     ens1_h: Vec<f32>,
+    /// `[Hh]` the `img_in` row of the map's change (`model.change_input`).
+    change_w: Option<Vec<f32>>,
     /// `[Hh + Hd, 3Hd]` GRU projection over `cat(x, h)`.
     gru_w: Vec<f32>,
     ln_gamma: Vec<f32>,
@@ -362,7 +364,9 @@ fn check_core(w: &RssmWeights, dims: &Dims) -> Result<(usize, usize), FastError>
     if oc * oh * ow != o {
         return Err(shape_err("obs_shape", o, oc * oh * ow));
     }
-    w.img_in.check("img_in", s + a, hid)?;
+    // With `model.change_input` the image input has one more row, the map's change.
+    let change_rows = usize::from(w.img_in.d_in == s + a + 1 && w.keep_gate.is_some());
+    w.img_in.check("img_in", s + a + change_rows, hid)?;
     w.gru.check("gru.lin", hid + hd, 3 * hd)?;
     if w.gru_norm_gamma.len() != 3 * hd {
         return Err(shape_err("gru.norm.gamma", 3 * hd, w.gru_norm_gamma.len()));
@@ -671,6 +675,10 @@ impl FastModel {
             pre_w,
             pre_b,
             ens1_h,
+            change_w: (w.img_in.d_in > dims.stoch() + dims.num_actions).then(|| {
+                let r = dims.stoch() + dims.num_actions;
+                w.img_in.rows(r, r + 1).to_vec()
+            }),
             gru_w: w.gru.w.clone(),
             ln_gamma: w.gru_norm_gamma.clone(),
             ln_beta: w.gru_norm_beta.clone(),
@@ -889,9 +897,11 @@ impl FastModel {
         f
     }
 
-    /// The pre-step block for `n` rollouts: `pre = ELU(b + gather(s) + row(a) [+ h @ ens1_h])`,
-    /// `[n, Hh + M*He]`. `s: [n*V]` and `actions: [n]` (missing actions add nothing), or `None`
-    /// for zero vectors.
+    /// The pre-step block for `n` rollouts: `pre = ELU(b + gather(s) + row(a) [+ c w_c]
+    /// [+ h @ ens1_h])`, `[n, Hh + M*He]`, the change term in the `img_in` columns only
+    /// (`model.change_input`). `s: [n*V]`, `actions: [n]` (missing actions add nothing) and
+    /// `change: [n]`, or `None` for zero vectors.
+    #[allow(clippy::too_many_arguments)]
     fn pre_step(
         &self,
         f: &mut FastScratch,
@@ -899,6 +909,7 @@ impl FastModel {
         h: &[f32],
         s: Option<&[u16]>,
         actions: Option<&[usize]>,
+        change: Option<&[f32]>,
         ensemble: bool,
     ) {
         let d = &self.dims;
@@ -921,6 +932,13 @@ impl FastModel {
                 wpre,
                 cols,
             );
+        }
+        if let (Some(w), Some(c)) = (&self.change_w, change) {
+            for (row, &c) in f.pre.chunks_exact_mut(wpre).zip(&c[..n.min(c.len())]) {
+                for (x, &w) in row[..hid].iter_mut().zip(w) {
+                    *x += c * w;
+                }
+            }
         }
         if ensemble && d.ensemble > 0 {
             let mh = d.ensemble * self.ens_hid;
@@ -1267,8 +1285,16 @@ impl Imagination for FastModel {
         let mut o = obs.to_vec();
         o.resize(d.obs_len, 0.0);
         match prev_action {
-            Some(a) => self.pre_step(f, 1, &belief.h, Some(&belief.s), Some(&[a]), false),
-            None => self.pre_step(f, 1, &belief.h, None, None, false),
+            Some(a) => self.pre_step(
+                f,
+                1,
+                &belief.h,
+                Some(&belief.s),
+                Some(&[a]),
+                Some(&[belief.change]),
+                false,
+            ),
+            None => self.pre_step(f, 1, &belief.h, None, None, None, false),
         }
         self.gru(f, 1, &mut belief.h);
         let mut prior_probs = vec![0.0; d.stoch()];
@@ -1283,6 +1309,11 @@ impl Imagination for FastModel {
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
         super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
+        let mut change = [0.0];
+        if prev_action.is_some() {
+            super::map_change(&belief.s, &post_sample, d.latent_vars, m, &mut change);
+        }
+        belief.change = change[0];
         belief.s.copy_from_slice(&post_sample);
         Observed {
             prior_probs,
@@ -1321,7 +1352,8 @@ impl Imagination for FastModel {
         let t = self.threads;
 
         // Ensemble members from (h, s, a): l1 (fused in pre), l2, out.
-        self.pre_step(f, n, &r.h, Some(&r.s), Some(actions), true);
+        r.change.resize(n, 0.0);
+        self.pre_step(f, n, &r.h, Some(&r.s), Some(actions), Some(&r.change), true);
         let wpre = hid + d.ensemble * he;
         let mh = d.ensemble * he;
         for (m, (l2, l3)) in self.ens2.iter().zip(&self.ens3).enumerate() {
@@ -1356,6 +1388,7 @@ impl Imagination for FastModel {
             m,
             &mut out.sample[..n * v],
         );
+        super::map_change(&r.s, &out.sample[..n * v], v, m, &mut r.change);
         r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
 
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.

@@ -76,6 +76,10 @@ pub struct Belief {
     pub h: Vec<f32>,
     /// `[V]` class index per latent variable.
     pub s: Vec<u16>,
+    /// The fraction of map variables whose class changed at the last observation,
+    /// [`map_change`] of the `s` before and after it (0 at the first); read by the next step's
+    /// GRU with `model.change_input`, else unused.
+    pub change: f32,
 }
 
 impl Belief {
@@ -86,6 +90,7 @@ impl Belief {
         Self {
             h: vec![0.0; dims.deter],
             s: vec![0; dims.latent_vars],
+            change: 0.0,
         }
     }
 }
@@ -113,6 +118,8 @@ pub struct Rollouts {
     pub h: Vec<f32>,
     /// `[N*V]` class index per rollout and latent variable.
     pub s: Vec<u16>,
+    /// `[N]` the map's change at each rollout's last step ([`Belief::change`]).
+    pub change: Vec<f32>,
     /// Working memory owned by the implementation that created these rollouts (sized on first
     /// use, then reused by every step). Opaque to callers; cloning clones the buffers.
     pub scratch: Scratch,
@@ -131,6 +138,7 @@ impl Rollouts {
             n,
             h,
             s,
+            change: vec![belief.change; n],
             scratch: Scratch::default(),
         }
     }
@@ -221,6 +229,25 @@ pub struct Separable {
     pub words_per_rollout: usize,
     /// Fewest rollouts in a block for which the outputs do not depend on the block's size.
     pub min_block: usize,
+}
+
+/// The map's change between two latents, per row: `c_b = (1/m) sum_{i<m} [prev[b, i] !=
+/// next[b, i]]` over the first `m` of each row's `v` variables (the map variables with
+/// `model.change_input`), written to `out` (`[N]`); `prev`, `next`: `[N, V]`. Zero for `m = 0`.
+pub fn map_change(prev: &[u16], next: &[u16], v: usize, m: usize, out: &mut [f32]) {
+    let m = m.min(v);
+    for ((c, p), q) in out
+        .iter_mut()
+        .zip(prev.chunks_exact(v))
+        .zip(next.chunks_exact(v))
+    {
+        let changed = p[..m].iter().zip(&q[..m]).filter(|(a, b)| a != b).count();
+        *c = if m == 0 {
+            0.0
+        } else {
+            changed as f32 / m as f32
+        };
+    }
 }
 
 /// [`modes_into`] for the first `m` variables of each of the rows of `probs` (`[N, V*K]`) and
@@ -332,7 +359,9 @@ mod tests {
         let mut b = Belief::initial(&d);
         b.h[2] = 1.5;
         b.s[1] = 3;
+        b.change = 0.25;
         let r = Rollouts::copies(&b, 4);
+        assert_eq!(r.change, vec![0.25; 4]);
         assert_eq!(r.n, 4);
         assert_eq!(r.h.len(), 20);
         assert_eq!(r.s.len(), 12);
@@ -340,5 +369,18 @@ mod tests {
             assert_eq!(&r.h[i * 5..(i + 1) * 5], &b.h[..]);
             assert_eq!(&r.s[i * 3..(i + 1) * 3], &b.s[..]);
         }
+    }
+
+    #[test]
+    fn the_map_change_counts_the_changed_map_variables_of_each_row() {
+        // Two rows of 4 variables, the first 2 of them map variables.
+        let prev = [0, 1, 2, 3, 1, 1, 0, 0];
+        let next = [0, 2, 0, 0, 3, 0, 0, 0];
+        let mut out = [9.0; 2];
+        map_change(&prev, &next, 4, 2, &mut out);
+        // Row 0: variable 1 changed (variables 2 and 3 are not map variables); row 1: both.
+        assert_eq!(out, [0.5, 1.0]);
+        map_change(&prev, &next, 4, 0, &mut out);
+        assert_eq!(out, [0.0, 0.0]);
     }
 }

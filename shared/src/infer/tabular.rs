@@ -339,6 +339,7 @@ impl Imagination for TabularModel {
         let b = Belief {
             h,
             s: vec![belief.s.first().copied().unwrap_or(0)],
+            change: 0.0,
         };
         Rollouts::copies(&b, n)
     }

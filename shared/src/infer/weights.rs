@@ -185,7 +185,8 @@ pub enum DecoderWeights {
 
 /// All weights of the RSSM as plain arrays.
 ///
-/// Layer shapes (see `shared::model`): `img_in [S+A, Hh]`, `gru [Hh+Hd, 3Hd]` (no bias) with
+/// Layer shapes (see `shared::model`): `img_in [S+A, Hh]` (`[S+A+1, Hh]` with
+/// `model.change_input`, the last row the map's change), `gru [Hh+Hd, 3Hd]` (no bias) with
 /// layer norm `[3Hd]`, `prior1 [Hd, Hh]`, `prior2 [Hh, S]`, `post1 [Hd+E, Hh]`, `post2 [Hh, S]`,
 /// `reward1 [Hd+S, Hh]`, `reward2 [Hh, C]`, the encoder and decoder as [`EncoderWeights`] and
 /// [`DecoderWeights`], ensemble members as [`MemberWeights`].
@@ -197,7 +198,8 @@ pub struct RssmWeights {
     pub encoder: EncoderWeights,
     /// Observation decoder.
     pub decoder: DecoderWeights,
-    /// Image-step input over `cat(s_flat, onehot(a))`, ELU.
+    /// Image-step input over `cat(s_flat, onehot(a))` (`cat(s_flat, onehot(a), c)` with
+    /// `model.change_input`), ELU.
     pub img_in: DenseWeights,
     /// GRU input projection over `cat(x, h)`, no bias.
     pub gru: DenseWeights,

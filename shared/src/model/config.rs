@@ -94,6 +94,14 @@ pub struct ModelConfig {
     /// right one. Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub map_keep: bool,
+    /// With `map_keep`: the GRU also reads how much of the map changed at the last step,
+    /// `h_t = gru(img_in(cat(s_{t-1}, onehot(a_{t-1}), c_{t-1})), h_{t-1})` with `c_{t-1} =
+    /// (1/M) sum_{m<M} [s_{m,t-1} != s_{m,t-2}]` (0 at the first two steps), the fraction of
+    /// map variables whose class changed. A map change is then an input event, so `h` can
+    /// count the steps since the last one and the keep gate can open for the next. Left out
+    /// of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub change_input: bool,
     /// MLP encoder, observations of `C + 1` planes (C tile planes one-hot per cell, then the
     /// agent's plane; FrozenLake): the reward category is read off the decoded observation
     /// instead of a reward head, as the category of the tile under the agent,
@@ -123,6 +131,7 @@ impl Default for ModelConfig {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         }
     }
@@ -184,6 +193,13 @@ impl ModelConfig {
                 "model.map_keep",
                 true,
                 "false without model.map_vars (it keeps the map variables)",
+            ));
+        }
+        if self.change_input && !self.map_keep {
+            return Err(ConfigError::new(
+                "model.change_input",
+                true,
+                "false without model.map_keep (it counts the kept map variables' changes)",
             ));
         }
         if self.map_decoder && self.map_vars.is_none() {

@@ -14,6 +14,9 @@
 //! feat  = cat(h_t, s_t)                                   decoder, reward head
 //! ens_m = member_m(cat(h_t, s_t, onehot(a_t)))            predicts enc(o_{t+1})
 //! ```
+//! With `model.change_input` the GRU input also reads `c_{t-1}`, the fraction of map variables
+//! whose class changed from `s_{t-2}` to `s_{t-1}` (`img_in(cat(s_{t-1}, onehot(a_{t-1}),
+//! c_{t-1}))`, [`Rssm::with_change`]; `c = 0` at the first two steps).
 //! Every forward method takes observations flattened to `[B, O]`, whatever the encoder kind.
 
 use burn::module::{Module, ModuleMapper, Param, ParamId};
@@ -127,6 +130,9 @@ pub struct RssmShape {
     pub input: InputDims,
     /// The reward category is read off the decoded observation (`model.plane_reward`).
     pub plane_reward: bool,
+    /// The GRU input has one more column, the map's change at the last step
+    /// (`model.change_input`).
+    pub change_input: bool,
 }
 
 impl RssmShape {
@@ -142,6 +148,7 @@ impl RssmShape {
             ensemble_hidden: cfg.ensemble_hidden,
             input,
             plane_reward: cfg.plane_reward,
+            change_input: cfg.change_input,
         }
     }
 
@@ -463,7 +470,8 @@ pub struct Rssm {
     pub enc_mlp: Option<MlpEncoder>,
     /// TileWorld: c1, c2, c3 Conv2d(k4, s2, p1) ELU, flatten, out Linear(1024, E) ELU.
     pub enc_conv: Option<ConvEncoder>,
-    /// Linear(S + A, Hh) ELU over cat(s_flat, onehot(a)).
+    /// Linear(S + A, Hh) ELU over cat(s_flat, onehot(a)); Linear(S + A + 1, Hh) over
+    /// cat(s_flat, onehot(a), c) with `model.change_input` ([`Rssm::with_change`]).
     pub img_in: Linear,
     /// GRU cell over (img_in output, h).
     pub gru: GruCell,
@@ -634,7 +642,7 @@ impl Rssm {
         let model = Rssm {
             enc_mlp,
             enc_conv,
-            img_in: linear(s + a, hh, dev),
+            img_in: linear(s + a + usize::from(shape.change_input), hh, dev),
             gru: GruCell {
                 lin: LinearConfig::new(hh + hd, 3 * hd)
                     .with_bias(false)
@@ -741,12 +749,28 @@ impl Rssm {
         }
     }
 
-    /// s_flat: [B, S], a: [B, A] (one-hot, or zeros for "no action") -> elu(img_in(cat(s, a))) [B, Hh].
+    /// a: [B, A], change: [B] (the map's change at the last step, [`crate::infer::map_change`])
+    /// -> the action part of the GRU input: `cat(a, change)` [B, A + 1] with
+    /// `model.change_input`, else `a` unchanged.
+    pub fn with_change(&self, a: Tensor<2>, change: &[f32]) -> Tensor<2> {
+        if !self.shape.change_input {
+            return a;
+        }
+        let [b, _] = a.dims();
+        let mut c = change.to_vec();
+        c.resize(b, 0.0);
+        let c = Tensor::<2>::from_data(TensorData::new(c, [b, 1]), &a.device());
+        Tensor::cat(vec![a, c], 1)
+    }
+
+    /// s_flat: [B, S], a: [B, A] (one-hot, or zeros for "no action"; [B, A + 1] with
+    /// `model.change_input`, [`Rssm::with_change`]) -> elu(img_in(cat(s, a))) [B, Hh].
     pub fn img_input(&self, s_flat: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
         elu(self.img_in.forward(Tensor::cat(vec![s_flat, a], 1)), 1.0)
     }
 
-    /// h: [B, Hd], s_flat: [B, S], a: [B, A] -> h' = gru(img_input(s, a), h): [B, Hd].
+    /// h: [B, Hd], s_flat: [B, S], a: [B, A] ([B, A + 1] with `model.change_input`) ->
+    /// h' = gru(img_input(s, a), h): [B, Hd].
     pub fn img_step(&self, h: Tensor<2>, s_flat: Tensor<2>, a: Tensor<2>) -> Tensor<2> {
         self.gru.forward(self.img_input(s_flat, a), h)
     }
@@ -1058,7 +1082,7 @@ fn linear_sparse(
 /// The sparse training path: the same functions as the dense methods, for one-hot latents.
 impl Rssm {
     /// [`Rssm::img_step`] with `s_{t-1}` as a one-hot latent (`None` = the zero vector).
-    /// h: [N, Hd], a: [N, A] -> [N, Hd].
+    /// h: [N, Hd], a: [N, A] ([N, A + 1] with `model.change_input`) -> [N, Hd].
     pub fn img_step_sparse(
         &self,
         h: Tensor<2>,
@@ -1220,6 +1244,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         }
     }
@@ -1350,6 +1375,7 @@ mod tests {
         let cfg = ModelConfig {
             map_vars: Some(2),
             map_keep: true,
+            change_input: false,
             plane_reward: false,
             ..tiny_cfg()
         };
@@ -1394,6 +1420,7 @@ mod tests {
         // Without map variables the key is refused.
         let bad = ModelConfig {
             map_keep: true,
+            change_input: false,
             plane_reward: false,
             ..tiny_cfg()
         };

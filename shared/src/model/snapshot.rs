@@ -316,6 +316,7 @@ mod tests {
             map_vars: None,
             map_decoder: false,
             map_keep: false,
+            change_input: false,
             plane_reward: false,
         }
     }
