@@ -379,15 +379,28 @@ pub fn run_with(
 /// The first line of a training: what is trained on what.
 fn print_start(snap_path: &Path, tc: &pepper_shared::model::TrainConfig) {
     println!(
-        "training world model {} ({} updates of {}x{}, data: {} episodes x {} steps, map change every {})",
+        "training world model {} ({} updates of {} windows x {} steps, data: {} episodes x {} steps, {})",
         snap_path.display(),
         tc.steps,
         tc.batch,
         tc.seq_len,
         tc.collect_episodes,
         tc.episode_len,
-        tc.volatility_every
+        data_volatility(tc)
     );
+}
+
+/// How the training data's maps change, in words: `map change every 5` or, with
+/// `train.static_share`, `map change every 5 in 50 % of the episodes`.
+fn data_volatility(tc: &pepper_shared::model::TrainConfig) -> String {
+    match (tc.volatility_every, tc.static_share.unwrap_or(0.0)) {
+        (0, _) => "static maps".to_string(),
+        (k, share) if share > 0.0 => format!(
+            "map change every {k} in {:.0} % of the episodes",
+            100.0 * (1.0 - share)
+        ),
+        (k, _) => format!("map change every {k}"),
+    }
 }
 
 /// What a checkpoint (every `train.log_every` updates) does: probe the model on held-out
@@ -861,6 +874,22 @@ mod tests {
         inputs.train.steps = 20;
         inputs.train.log_every = 10;
         inputs
+    }
+
+    #[test]
+    fn the_start_line_says_how_the_training_maps_change() {
+        let mut tc = pepper_shared::model::TrainConfig {
+            volatility_every: 0,
+            ..Default::default()
+        };
+        assert_eq!(data_volatility(&tc), "static maps");
+        tc.volatility_every = 5;
+        assert_eq!(data_volatility(&tc), "map change every 5");
+        tc.static_share = Some(0.25);
+        assert_eq!(
+            data_volatility(&tc),
+            "map change every 5 in 75 % of the episodes"
+        );
     }
 
     #[test]
