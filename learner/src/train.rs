@@ -340,7 +340,7 @@ fn filter_window(
         let s = OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev);
         if step == 0 {
             first = Some((h.clone(), s.clone()));
-        } else {
+        } else if model.shape().change_input {
             let last = &classes[(step - 1) * b * v..];
             map_change(last, &idx, v, model.mode_vars(), &mut change);
         }
@@ -481,8 +481,10 @@ fn open_loop_terms(
         let pl = model.prior_logits_sparse(hk.clone(), Some(&sk));
         let mut idx = sample_indices(&pl, noise);
         modes_of_first(&pl, model.mode_vars(), &mut idx);
-        map_change(&last, &idx, v, model.mode_vars(), &mut change);
-        last.clone_from(&idx);
+        if model.shape().change_input {
+            map_change(&last, &idx, v, model.mode_vars(), &mut change);
+            last.clone_from(&idx);
+        }
         let p = softmax(pl, 2).reshape([b, v * k]);
         sk = OneHotLatent::new(&idx, b, v, k, Some(p), dev);
         if let Some(u) = cfg.open_loop_reward_scale {

@@ -133,7 +133,7 @@ impl Imagination for BurnModel {
         super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
         copy_into(h, &mut belief.h);
         let mut change = [0.0];
-        if prev_action.is_some() {
+        if prev_action.is_some() && self.rssm.shape().change_input {
             super::map_change(&belief.s, &post_sample, d.latent_vars, m, &mut change);
         }
         belief.change = change[0];
@@ -185,7 +185,9 @@ impl Imagination for BurnModel {
         let (v, k) = (d.latent_vars, d.latent_classes);
         let m = self.rssm.mode_vars();
         super::modes_of_rows(&out.prior_probs, v, k, m, &mut out.sample);
-        super::map_change(&r.s, &out.sample, v, m, &mut r.change);
+        if self.rssm.shape().change_input {
+            super::map_change(&r.s, &out.sample, v, m, &mut r.change);
+        }
         r.s.copy_from_slice(&out.sample);
         let s_flat = self.one_hot_latent(&r.s, n);
         let needs = out.needs;

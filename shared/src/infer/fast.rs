@@ -675,7 +675,7 @@ impl FastModel {
             pre_w,
             pre_b,
             ens1_h,
-            change_w: (w.img_in.d_in > dims.stoch() + dims.num_actions).then(|| {
+            change_w: (w.img_in.d_in == dims.stoch() + dims.num_actions + 1).then(|| {
                 let r = dims.stoch() + dims.num_actions;
                 w.img_in.rows(r, r + 1).to_vec()
             }),
@@ -1309,8 +1309,9 @@ impl Imagination for FastModel {
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
         super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
+        // The map's change feeds the next step only with `model.change_input`.
         let mut change = [0.0];
-        if prev_action.is_some() {
+        if prev_action.is_some() && self.change_w.is_some() {
             super::map_change(&belief.s, &post_sample, d.latent_vars, m, &mut change);
         }
         belief.change = change[0];
@@ -1388,7 +1389,9 @@ impl Imagination for FastModel {
             m,
             &mut out.sample[..n * v],
         );
-        super::map_change(&r.s, &out.sample[..n * v], v, m, &mut r.change);
+        if self.change_w.is_some() {
+            super::map_change(&r.s, &out.sample[..n * v], v, m, &mut r.change);
+        }
         r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
 
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.
