@@ -1262,6 +1262,7 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1433,6 +1434,7 @@ mod tests {
                 map_keep: false,
                 change_input: false,
                 plane_reward: false,
+                agent_decoder: Default::default(),
             },
             train: TrainConfig {
                 batch: 8,

@@ -922,6 +922,7 @@ impl Trainer {
             .take()
             .unwrap_or_else(|| unreachable!("model present between steps"));
         let (mut losses, mut g_model, mut g_ens) = self.gradients(&model, batch);
+        model.mask_agent_decoder_grads(&mut g_model);
         if !losses.total.is_finite() || !losses.ensemble.is_finite() {
             self.model = Some(model);
             let loss = if losses.total.is_finite() {
@@ -1474,7 +1475,7 @@ fn scaled(l: &Losses, f: f32) -> Losses {
 mod tests {
     use super::*;
     use crate::collect::tests::corridor_episodes;
-    use pepper_shared::model::EncoderKind;
+    use pepper_shared::model::{AgentDecoder, EncoderKind};
     use rand::SeedableRng;
 
     fn tiny_model() -> ModelConfig {
@@ -1496,6 +1497,7 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         }
     }
 
@@ -1981,6 +1983,7 @@ mod tests {
             map_decoder: true,
             skips: true,
             plane_reward: true,
+            agent_decoder: Default::default(),
             ..tiny_model()
         };
         let m = Rssm::with_seed(&cfg, dims, &dev, 3).unwrap();
@@ -2011,6 +2014,75 @@ mod tests {
             (got - want).abs() < 1e-5 * want.abs().max(1.0),
             "{got} against {want}"
         );
+    }
+
+    #[test]
+    fn an_agent_decoder_without_map_keeps_its_map_weights_at_zero() {
+        use pepper_shared::model::loss::tensor_values;
+        // Corridor observations read as two tile planes of 1 x 4 and the agent's; 6 latent
+        // variables of 4 classes, the first 4 of them map variables.
+        let dev = Device::flex();
+        let dims = InputDims {
+            obs_shape: [3, 1, 4],
+            ..corridor_dims()
+        };
+        let cfg = ModelConfig {
+            latent_vars: 6,
+            map_vars: Some(4),
+            map_decoder: true,
+            skips: true,
+            agent_decoder: AgentDecoder::WithoutMap,
+            ..tiny_model()
+        };
+        let replay = Replay::new(corridor_episodes(16, 16));
+        let trained = |cfg: &ModelConfig| {
+            let mut tr = Trainer::new(cfg, dims, &tiny_train(), 5, &dev).unwrap();
+            for _ in 0..20 {
+                tr.step(&replay).unwrap();
+            }
+            tr.model()
+        };
+        let (hd, mk) = (16, 4 * 4);
+        let map_rows = |m: &Rssm| {
+            let dec = m.dec_mlp.as_ref().unwrap();
+            let mut v = tensor_values(dec.l1.weight.val().narrow(0, hd, mk));
+            v.extend(tensor_values(
+                dec.skip.as_ref().unwrap().weight.val().narrow(0, hd, mk),
+            ));
+            v
+        };
+        let m = trained(&cfg);
+        assert!(map_rows(&m).iter().all(|&w| w == 0.0));
+        // Two latents that differ in the map variables only: the tile planes (columns 0..8)
+        // differ, the agent plane (8..12) does not.
+        let h = Tensor::<2>::from_data(
+            TensorData::new((0..16).map(|i| (i as f32 * 0.37).sin()).collect(), [1, 16]),
+            &dev,
+        );
+        let hot = |cls: [usize; 6]| {
+            let mut v = vec![0.0f32; 24];
+            for (var, c) in cls.iter().enumerate() {
+                v[var * 4 + c] = 1.0;
+            }
+            Tensor::<2>::from_data(TensorData::new(v, [1, 24]), &dev)
+        };
+        let a = tensor_values(m.decode_logits(h.clone(), hot([0, 1, 2, 3, 1, 2])));
+        let b = tensor_values(m.decode_logits(h.clone(), hot([3, 2, 1, 0, 1, 2])));
+        assert_ne!(a[..8], b[..8]);
+        assert_eq!(a[8..], b[8..]);
+        let c = tensor_values(m.decode_logits(h, hot([0, 1, 2, 3, 0, 0])));
+        assert_ne!(a[8..], c[8..], "the agent's variables are read");
+        // Without the option the same training leaves those weights non-zero.
+        let joint = trained(&ModelConfig {
+            agent_decoder: Default::default(),
+            ..cfg.clone()
+        });
+        assert!(map_rows(&joint).iter().any(|&w| w != 0.0));
+        let bad = ModelConfig {
+            map_decoder: false,
+            ..cfg
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "model.agent_decoder");
     }
 
     #[test]

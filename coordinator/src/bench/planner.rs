@@ -246,6 +246,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         map_keep: false,
         change_input: false,
         plane_reward: false,
+        agent_decoder: Default::default(),
     }
 }
 

@@ -922,6 +922,7 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         };
         let input = InputDims {
             obs_shape,

@@ -425,12 +425,14 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
             cfg.clone(),
             ModelConfig {
                 plane_reward: true,
+                agent_decoder: Default::default(),
                 ..cfg
             },
         ] {
@@ -528,6 +530,7 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -552,6 +555,7 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         }
     }
 
@@ -644,6 +648,7 @@ mod tests {
             map_keep: true,
             change_input: true,
             plane_reward: true,
+            agent_decoder: Default::default(),
             ..with_skips()
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
@@ -671,6 +676,7 @@ mod tests {
                 map_keep: false,
                 change_input: false,
                 plane_reward: false,
+                agent_decoder: Default::default(),
                 map_vars: Some(6),
                 skips: false,
                 local_channels: None,
@@ -738,6 +744,7 @@ mod tests {
         compare(
             ModelConfig {
                 plane_reward: true,
+                agent_decoder: Default::default(),
                 ..with_skips()
             },
             [5, 4, 4],

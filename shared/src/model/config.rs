@@ -10,6 +10,40 @@ use crate::field_error::ConfigError;
 
 /// Architecture sizes of the RSSM (TOML section `[model]`).
 ///
+/// What the agent plane's decoder (`dec_mlp`, input `cat(h, s)`) reads of the map variables
+/// `s[:, :M*K]` (`model.agent_decoder`, with `model.map_decoder`, whose linear decoder gives
+/// the tile planes from the map variables alone).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AgentDecoder {
+    /// All of `s`: the agent plane's likelihood trains the map variables too.
+    #[default]
+    Joint,
+    /// Not at all: the decoder's first-layer (and skip) weights from the map variables' `M*K`
+    /// one-hot inputs start at zero and their gradients are held at zero, so they stay zero.
+    WithoutMap,
+    /// Their values, without gradient: `cat(h, sg(s[:, :M*K]), s[:, M*K:])`, so the agent
+    /// plane's likelihood cannot pull the map code towards the agent's cell, but the decoder
+    /// still reads the map.
+    MapDetached,
+}
+
+impl AgentDecoder {
+    /// Whether this is the default, [`AgentDecoder::Joint`].
+    pub fn is_joint(&self) -> bool {
+        *self == Self::Joint
+    }
+
+    /// The configuration name (`joint`, `without_map`, `map_detached`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Joint => "joint",
+            Self::WithoutMap => "without_map",
+            Self::MapDetached => "map_detached",
+        }
+    }
+}
+
 /// The input sizes follow the environment (see [`InputDims`](super::InputDims)); the
 /// encoder/decoder kind follows it too unless `encoder` names one.
 #[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -111,6 +145,11 @@ pub struct ModelConfig {
     /// when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub plane_reward: bool,
+    /// With `map_decoder`: what the agent plane's decoder reads of the map variables
+    /// ([`AgentDecoder`]; default `joint`, all of `s`). Left out of the serialised form when
+    /// `joint`.
+    #[serde(default, skip_serializing_if = "AgentDecoder::is_joint")]
+    pub agent_decoder: AgentDecoder,
 }
 
 impl Default for ModelConfig {
@@ -133,6 +172,7 @@ impl Default for ModelConfig {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         }
     }
 }
@@ -207,6 +247,13 @@ impl ModelConfig {
                 "model.map_decoder",
                 true,
                 "false without model.map_vars (it decodes the map variables)",
+            ));
+        }
+        if !self.agent_decoder.is_joint() && !self.map_decoder {
+            return Err(ConfigError::new(
+                "model.agent_decoder",
+                self.agent_decoder.name(),
+                "false without model.map_decoder (the map decoder takes the map variables)",
             ));
         }
         Ok(())

@@ -10,7 +10,7 @@ pub mod loss;
 pub mod rssm;
 pub mod snapshot;
 
-pub use config::{EvalConfig, ModelConfig, TrainConfig};
+pub use config::{AgentDecoder, EvalConfig, ModelConfig, TrainConfig};
 pub use rssm::{EncoderKind, InputDims, Rssm, RssmShape};
 pub use snapshot::{Snapshot, SnapshotError};
 

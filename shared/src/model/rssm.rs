@@ -22,6 +22,7 @@
 use burn::module::{Module, ModuleMapper, Param, ParamId};
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
+use burn::optim::GradientsParams;
 use burn::tensor::activation::{log_softmax, sigmoid, softmax, tanh};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::Rng;
@@ -29,7 +30,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::ModelError;
-use super::config::ModelConfig;
+use super::config::{AgentDecoder, ModelConfig};
 
 /// ELU (`alpha` > 0) with a finite gradient for every finite input:
 /// `elu(x) = x` for `x > 0`, `alpha (e^x - 1)` otherwise.
@@ -133,6 +134,8 @@ pub struct RssmShape {
     /// The GRU input has one more column, the map's change at the last step
     /// (`model.change_input`).
     pub change_input: bool,
+    /// What the agent plane's decoder reads of the map variables (`model.agent_decoder`).
+    pub agent_decoder: AgentDecoder,
 }
 
 impl RssmShape {
@@ -149,6 +152,7 @@ impl RssmShape {
             input,
             plane_reward: cfg.plane_reward,
             change_input: cfg.change_input,
+            agent_decoder: cfg.agent_decoder,
         }
     }
 
@@ -526,6 +530,16 @@ fn set_param(p: &mut Param<Tensor<1>>, v: &[f32]) {
     *p = fresh;
 }
 
+/// Sets rows `rows` of a weight matrix to zero, keeping its id.
+fn zero_rows(p: &mut Param<Tensor<2>>, rows: std::ops::Range<usize>) {
+    let w = p.val();
+    let [_, cols] = w.dims();
+    let zeros = Tensor::<2>::zeros([rows.len(), cols], &w.device());
+    let mut fresh = Param::from_tensor(w.slice_assign([rows, 0..cols], zeros).detach());
+    fresh.id = p.id;
+    *p = fresh;
+}
+
 /// Builds a Linear layer (parameters are replaced by [`DeterministicInit`] afterwards).
 fn linear(d_in: usize, d_out: usize, dev: &Device) -> Linear {
     LinearConfig::new(d_in, d_out).init(dev)
@@ -713,7 +727,53 @@ impl Rssm {
                 set_param(bias, &vec![KEEP_GATE_INIT; n]);
             }
         }
+        model.zero_agent_decoder_map_rows();
         Ok(model)
+    }
+
+    /// The rows of the agent plane's decoder weights that read the map variables'
+    /// one-hot inputs (`model.agent_decoder = "without_map"`): rows `Hd .. Hd + M*K` of `dec_mlp.l1`
+    /// (`[Hd + S, Hh]`) and of `dec_mlp.skip` (`[Hd + S, O]`), or `None` without the option.
+    fn agent_decoder_map_rows(&self) -> Option<std::ops::Range<usize>> {
+        let mk = self.dec_map.as_ref()?.weight.dims()[0];
+        let hd = self.shape.deter;
+        (self.shape.agent_decoder == AgentDecoder::WithoutMap && self.dec_mlp.is_some())
+            .then_some(hd..hd + mk)
+    }
+
+    /// Zeroes the agent plane's decoder weights from the map variables
+    /// (`model.agent_decoder = "without_map"`; no effect otherwise), keeping the parameter ids.
+    fn zero_agent_decoder_map_rows(&mut self) {
+        let Some(rows) = self.agent_decoder_map_rows() else {
+            return;
+        };
+        let dec = self
+            .dec_mlp
+            .as_mut()
+            .unwrap_or_else(|| unreachable!("checked by agent_decoder_map_rows"));
+        zero_rows(&mut dec.l1.weight, rows.clone());
+        if let Some(skip) = dec.skip.as_mut() {
+            zero_rows(&mut skip.weight, rows);
+        }
+    }
+
+    /// Holds the agent plane's decoder weights from the map variables at zero
+    /// (`model.agent_decoder = "without_map"`): their gradients in `grads` (of this model's
+    /// parameters) are zeroed, so Adam leaves them where they started, at zero. No effect
+    /// otherwise.
+    pub fn mask_agent_decoder_grads(&self, grads: &mut GradientsParams) {
+        let (Some(rows), Some(dec)) = (self.agent_decoder_map_rows(), self.dec_mlp.as_ref()) else {
+            return;
+        };
+        let mut weights = vec![&dec.l1.weight];
+        weights.extend(dec.skip.as_ref().map(|s| &s.weight));
+        for w in weights {
+            if let Some(g) = grads.remove::<2>(w.id) {
+                let [_, cols] = g.dims();
+                let zeros = Tensor::<2>::zeros([rows.len(), cols], &g.device());
+                grads.register(w.id, g.slice_assign([rows.clone(), 0..cols], zeros));
+            }
+        }
     }
 
     /// Sets the per-plane standardisation `x' = (x - shift) * scale` (`[C]` each), keeping the
@@ -876,7 +936,7 @@ impl Rssm {
 
     /// h: [B, Hd], s_flat: [B, S] -> Bernoulli logits of p(o | h, s): [B, O] (CHW flattened).
     pub fn decode_logits(&self, h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
-        let feat = Self::features(h, s_flat.clone());
+        let feat = Self::features(h, self.agent_decoder_latent(s_flat.clone()));
         if let Some(dec) = &self.dec_conv {
             let side8 = self.shape.input.obs_shape[1] / 8;
             let x = dec.forward(feat, side8);
@@ -888,6 +948,33 @@ impl Rssm {
         } else {
             unreachable!("a model is built with exactly one decoder")
         }
+    }
+
+    /// s_flat `[B, S]` -> what the agent plane's decoder reads of it: with
+    /// `model.agent_decoder = "map_detached"` `cat(sg(s[:, :M*K]), s[:, M*K:])` (the same
+    /// values, no gradient to the map variables), else `s_flat` itself.
+    fn agent_decoder_latent(&self, s_flat: Tensor<2>) -> Tensor<2> {
+        let Some(mk) = self.detached_map_columns() else {
+            return s_flat;
+        };
+        let [_, s] = s_flat.dims();
+        if mk >= s {
+            return s_flat.detach();
+        }
+        Tensor::cat(
+            vec![
+                s_flat.clone().narrow(1, 0, mk).detach(),
+                s_flat.narrow(1, mk, s - mk),
+            ],
+            1,
+        )
+    }
+
+    /// `M*K` with `model.agent_decoder = "map_detached"` and a map decoder, else `None`.
+    fn detached_map_columns(&self) -> Option<usize> {
+        let mk = self.dec_map.as_ref()?.weight.dims()[0];
+        (self.shape.agent_decoder == AgentDecoder::MapDetached && self.dec_mlp.is_some())
+            .then_some(mk)
     }
 
     /// How many leading output columns (the tile planes) the map decoder gives
@@ -1014,6 +1101,28 @@ impl OneHotLatent {
         }
     }
 
+    /// The same sample with no gradient to the probabilities of its first `cols` columns
+    /// (`probs = cat(sg(p[:, :cols]), p[:, cols:])`).
+    pub fn with_detached_prefix(&self, cols: usize) -> Self {
+        let probs = self.probs.as_ref().map(|p| {
+            let [_, s] = p.dims();
+            if cols >= s {
+                return p.clone().detach();
+            }
+            Tensor::cat(
+                vec![
+                    p.clone().narrow(1, 0, cols).detach(),
+                    p.clone().narrow(1, cols, s - cols),
+                ],
+                1,
+            )
+        });
+        Self {
+            probs,
+            ..self.clone()
+        }
+    }
+
     /// The same sample without gradient to the probabilities.
     pub fn detached(&self) -> Self {
         Self {
@@ -1121,6 +1230,15 @@ impl Rssm {
             let [b, c, hh, w] = x.dims();
             x.reshape([b, c * hh * w])
         } else if let Some(dec) = &self.dec_mlp {
+            let full = s;
+            let detached;
+            let s = match self.detached_map_columns() {
+                Some(mk) => {
+                    detached = s.with_detached_prefix(mk);
+                    &detached
+                }
+                None => s,
+            };
             let x = elu(
                 linear_sparse(&dec.l1, Some(h.clone()), Some(s), stoch, None),
                 1.0,
@@ -1140,7 +1258,7 @@ impl Rssm {
                 }
                 None => y,
             };
-            self.with_map_planes(y, s.dense())
+            self.with_map_planes(y, full.dense())
         } else {
             unreachable!("a model is built with exactly one decoder")
         }
@@ -1246,6 +1364,7 @@ mod tests {
             map_keep: false,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
         }
     }
 
@@ -1324,6 +1443,7 @@ mod tests {
         let dev = Device::default();
         let cfg = ModelConfig {
             plane_reward: true,
+            agent_decoder: Default::default(),
             ..tiny_cfg()
         };
         let m = Rssm::new(&cfg, mlp_dims(), &dev).unwrap();
@@ -1377,6 +1497,7 @@ mod tests {
             map_keep: true,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 6).unwrap();
@@ -1422,6 +1543,7 @@ mod tests {
             map_keep: true,
             change_input: false,
             plane_reward: false,
+            agent_decoder: Default::default(),
             ..tiny_cfg()
         };
         assert_eq!(bad.validate().unwrap_err().field, "model.map_keep");
@@ -1665,12 +1787,74 @@ mod tests {
             ..tiny_cfg()
         });
         // The map decoder gives the tile columns; the MLP decoder computes the agent plane's.
-        sparse_equals_dense(&ModelConfig {
+        for agent_decoder in [
+            AgentDecoder::Joint,
+            AgentDecoder::WithoutMap,
+            AgentDecoder::MapDetached,
+        ] {
+            sparse_equals_dense(&ModelConfig {
+                skips: true,
+                map_vars: Some(2),
+                map_decoder: true,
+                agent_decoder,
+                ..tiny_cfg()
+            });
+        }
+    }
+
+    #[test]
+    fn a_map_detached_agent_decoder_reads_the_map_without_training_it() {
+        // 3 variables of 4 classes, the first 2 map variables (columns 0..8 of s); 5 planes
+        // of 2 x 3, the agent's in columns 24..30.
+        let dev = Device::flex().autodiff();
+        let cfg = ModelConfig {
             skips: true,
             map_vars: Some(2),
             map_decoder: true,
             ..tiny_cfg()
-        });
+        };
+        let joint = Rssm::with_seed(&cfg, mlp_dims(), &dev, 5).unwrap();
+        let detached = Rssm::with_seed(
+            &ModelConfig {
+                agent_decoder: AgentDecoder::MapDetached,
+                ..cfg
+            },
+            mlp_dims(),
+            &dev,
+            5,
+        )
+        .unwrap();
+        let h = Tensor::<2>::from_data(
+            TensorData::new((0..16).map(|i| (i as f32 * 0.37).sin()).collect(), [2, 8]),
+            &dev,
+        );
+        let s0: Vec<f32> = (0..24).map(|i| ((i * 5) % 7) as f32 / 7.0).collect();
+        let s0 = Tensor::<2>::from_data(TensorData::new(s0, [2, 12]), &dev);
+        assert_eq!(
+            vec_of(joint.decode_logits(h.clone(), s0.clone())),
+            vec_of(detached.decode_logits(h.clone(), s0.clone()))
+        );
+        // d(columns)/ds for the agent plane's columns and for the tile planes'.
+        let grad = |m: &Rssm, from: usize, len: usize| {
+            let s = s0.clone().require_grad();
+            let g = m
+                .decode_logits(h.clone(), s.clone())
+                .narrow(1, from, len)
+                .sum()
+                .backward();
+            vec_of(s.grad(&g).unwrap())
+        };
+        let (gj, gd) = (grad(&joint, 24, 6), grad(&detached, 24, 6));
+        let map = |g: &[f32]| -> Vec<f32> { g.chunks(12).flat_map(|r| r[..8].to_vec()).collect() };
+        let agent =
+            |g: &[f32]| -> Vec<f32> { g.chunks(12).flat_map(|r| r[8..].to_vec()).collect() };
+        assert!(map(&gj).iter().any(|&x| x != 0.0));
+        assert!(map(&gd).iter().all(|&x| x == 0.0));
+        assert_eq!(agent(&gj), agent(&gd));
+        assert!(agent(&gd).iter().any(|&x| x != 0.0));
+        // The tile planes still train the map variables.
+        assert_eq!(grad(&joint, 0, 24), grad(&detached, 0, 24));
+        assert!(map(&grad(&detached, 0, 24)).iter().any(|&x| x != 0.0));
     }
 
     fn sparse_equals_dense(cfg: &ModelConfig) {
