@@ -253,7 +253,7 @@ impl ModelConfig {
             return Err(ConfigError::new(
                 "model.agent_decoder",
                 self.agent_decoder.name(),
-                "false without model.map_decoder (the map decoder takes the map variables)",
+                "joint without model.map_decoder (without_map and map_detached need the map decoder, which takes the map variables)",
             ));
         }
         Ok(())
@@ -704,6 +704,25 @@ mod tests {
         .validate()
         .unwrap_err();
         assert_eq!(e.field, "model.prior_copy");
+    }
+
+    #[test]
+    fn the_agent_decoder_needs_the_map_decoder_and_leaves_the_serialised_form_when_joint() {
+        let text = toml::to_string(&ModelConfig::default()).unwrap();
+        assert!(!text.contains("agent_decoder"), "{text}");
+        let m: ModelConfig = toml::from_str("agent_decoder = \"map_detached\"\n").unwrap();
+        assert_eq!(m.agent_decoder, AgentDecoder::MapDetached);
+        assert!(toml::from_str::<ModelConfig>("agent_decoder = \"detached\"\n").is_err());
+        let e = m.validate().unwrap_err();
+        assert_eq!(e.field, "model.agent_decoder");
+        let ok = ModelConfig {
+            map_vars: Some(8),
+            map_decoder: true,
+            ..m
+        };
+        ok.validate().unwrap();
+        let back: ModelConfig = toml::from_str(&toml::to_string(&ok).unwrap()).unwrap();
+        assert_eq!(back.agent_decoder, AgentDecoder::MapDetached);
     }
 
     #[test]
