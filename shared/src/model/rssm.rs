@@ -530,6 +530,22 @@ fn set_param(p: &mut Param<Tensor<1>>, v: &[f32]) {
     *p = fresh;
 }
 
+/// x `[B, S]` -> `cat(sg(x[:, :cols]), x[:, cols:])`: the same values, no gradient to the first
+/// `cols` columns (all of them when `cols >= S`).
+fn detach_prefix(x: Tensor<2>, cols: usize) -> Tensor<2> {
+    let [_, s] = x.dims();
+    if cols >= s {
+        return x.detach();
+    }
+    Tensor::cat(
+        vec![
+            x.clone().narrow(1, 0, cols).detach(),
+            x.narrow(1, cols, s - cols),
+        ],
+        1,
+    )
+}
+
 /// Sets rows `rows` of a weight matrix to zero, keeping its id.
 fn zero_rows(p: &mut Param<Tensor<2>>, rows: std::ops::Range<usize>) {
     let w = p.val();
@@ -954,20 +970,10 @@ impl Rssm {
     /// `model.agent_decoder = "map_detached"` `cat(sg(s[:, :M*K]), s[:, M*K:])` (the same
     /// values, no gradient to the map variables), else `s_flat` itself.
     fn agent_decoder_latent(&self, s_flat: Tensor<2>) -> Tensor<2> {
-        let Some(mk) = self.detached_map_columns() else {
-            return s_flat;
-        };
-        let [_, s] = s_flat.dims();
-        if mk >= s {
-            return s_flat.detach();
+        match self.detached_map_columns() {
+            Some(mk) => detach_prefix(s_flat, mk),
+            None => s_flat,
         }
-        Tensor::cat(
-            vec![
-                s_flat.clone().narrow(1, 0, mk).detach(),
-                s_flat.narrow(1, mk, s - mk),
-            ],
-            1,
-        )
     }
 
     /// `M*K` with `model.agent_decoder = "map_detached"` and a map decoder, else `None`.
@@ -1104,19 +1110,7 @@ impl OneHotLatent {
     /// The same sample with no gradient to the probabilities of its first `cols` columns
     /// (`probs = cat(sg(p[:, :cols]), p[:, cols:])`).
     pub fn with_detached_prefix(&self, cols: usize) -> Self {
-        let probs = self.probs.as_ref().map(|p| {
-            let [_, s] = p.dims();
-            if cols >= s {
-                return p.clone().detach();
-            }
-            Tensor::cat(
-                vec![
-                    p.clone().narrow(1, 0, cols).detach(),
-                    p.clone().narrow(1, cols, s - cols),
-                ],
-                1,
-            )
-        });
+        let probs = self.probs.as_ref().map(|p| detach_prefix(p.clone(), cols));
         Self {
             probs,
             ..self.clone()
