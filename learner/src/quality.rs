@@ -23,7 +23,7 @@ use pepper_shared::env::render::RgbImage;
 use pepper_shared::env::{EnvError, EnvKind};
 use pepper_shared::infer::map_change;
 use pepper_shared::model::Rssm;
-use pepper_shared::model::loss::{modes_of_first, one_hot, sample_indices, tensor_values};
+use pepper_shared::model::loss::{one_hot, sample_with_modes, tensor_values};
 use pepper_shared::rng::{self, Purpose};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -292,8 +292,7 @@ fn mode_flat(logits: Tensor<3>) -> Tensor<2> {
 /// `m` variables at their most probable class (the map variables with `model.map_keep`).
 fn sample_flat_modes(logits: Tensor<3>, m: usize, rng: &mut ChaCha8Rng) -> Tensor<2> {
     let [n, v, k] = logits.dims();
-    let mut idx = sample_indices(&logits, rng);
-    modes_of_first(&logits, m, &mut idx);
+    let idx = sample_with_modes(&logits, m, rng);
     one_hot(&idx, n, v, k, &logits.device()).reshape([n, v * k])
 }
 
@@ -1263,6 +1262,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1435,6 +1435,7 @@ mod tests {
                 change_input: false,
                 plane_reward: false,
                 agent_decoder: Default::default(),
+                dynamics_without_map: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -42,7 +42,7 @@ use pepper_shared::config::ConfigError;
 use pepper_shared::env::{EnvConfig, EnvError};
 use pepper_shared::infer::map_change;
 use pepper_shared::model::loss::{
-    balanced_kl_map, bernoulli_log_lik, categorical_log_lik, modes_of_first, sample_indices,
+    balanced_kl_map, bernoulli_log_lik, categorical_log_lik, sample_with_modes,
 };
 use pepper_shared::model::rssm::OneHotLatent;
 use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
@@ -334,8 +334,7 @@ fn filter_window(
         );
         // s_t ~ q(s | h_t, e_t) by Gumbel-max (the map variables' mode with `model.map_keep`);
         // straight-through to p = softmax(post).
-        let mut idx = sample_indices(&post, noise);
-        modes_of_first(&post, model.mode_vars(), &mut idx);
+        let idx = sample_with_modes(&post, model.mode_vars(), noise);
         let p = softmax(post.clone(), 2).reshape([b, s_len]);
         let s = OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev);
         if step == 0 {
@@ -410,8 +409,7 @@ fn prior_terms(
     }
     let [n, v, k] = prior.dims();
     // The map variables take the prior's mode (`model.map_keep`), as in imagination.
-    let mut idx = sample_indices(prior, noise);
-    modes_of_first(prior, model.mode_vars(), &mut idx);
+    let idx = sample_with_modes(prior, model.mode_vars(), noise);
     let p = softmax(prior.clone(), 2).reshape([n, v * k]);
     let prior_lat = OneHotLatent::new(&idx, n, v, k, Some(p), dev);
     let mut sum = Tensor::<1>::zeros([1], dev);
@@ -442,9 +440,7 @@ fn image_fit(
 /// The fitted image term of the recurrent state alone, `dec(h, 0)` (the latent sample replaced
 /// by zeros), against `obs` ([`fitted_image`]). hs: `[N, Hd]`, obs: `[N, O]`.
 fn deter_fit(model: &Rssm, cfg: &TrainConfig, hs: Tensor<2>, obs: Tensor<2>) -> Tensor<1> {
-    let [n, _] = hs.dims();
-    let zeros = Tensor::<2>::zeros([n, model.shape().stoch()], &hs.device());
-    let logits = model.decode_logits(hs, zeros);
+    let logits = model.decode_deter(hs);
     let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
     fitted_image(cfg, logits, obs, image)
 }
@@ -479,8 +475,7 @@ fn open_loop_terms(
         let a = model.with_change(act.clone().narrow(0, (step - 1) * b, b), &change);
         hk = model.img_step_sparse(hk, Some(&sk), a);
         let pl = model.prior_logits_sparse(hk.clone(), Some(&sk));
-        let mut idx = sample_indices(&pl, noise);
-        modes_of_first(&pl, model.mode_vars(), &mut idx);
+        let idx = sample_with_modes(&pl, model.mode_vars(), noise);
         if model.shape().change_input {
             map_change(&last, &idx, v, model.mode_vars(), &mut change);
             last.clone_from(&idx);
@@ -1498,6 +1493,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         }
     }
 
@@ -1984,6 +1980,7 @@ mod tests {
             skips: true,
             plane_reward: true,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
             ..tiny_model()
         };
         let m = Rssm::with_seed(&cfg, dims, &dev, 3).unwrap();
@@ -2016,12 +2013,10 @@ mod tests {
         );
     }
 
-    #[test]
-    fn an_agent_decoder_without_map_keeps_its_map_weights_at_zero() {
-        use pepper_shared::model::loss::tensor_values;
-        // Corridor observations read as two tile planes of 1 x 4 and the agent's; 6 latent
-        // variables of 4 classes, the first 4 of them map variables.
-        let dev = Device::flex();
+    /// Corridor observations read as two tile planes of 1 x 4 and the agent's; 6 latent
+    /// variables of 4 classes, the first 4 of them map variables, with the map decoder and
+    /// skips: the input sizes, the model config and a function training it 20 updates.
+    fn map_corridor() -> (InputDims, ModelConfig, impl Fn(&ModelConfig) -> Rssm) {
         let dims = InputDims {
             obs_shape: [3, 1, 4],
             ..corridor_dims()
@@ -2031,16 +2026,27 @@ mod tests {
             map_vars: Some(4),
             map_decoder: true,
             skips: true,
-            agent_decoder: AgentDecoder::WithoutMap,
             ..tiny_model()
         };
         let replay = Replay::new(corridor_episodes(16, 16));
-        let trained = |cfg: &ModelConfig| {
-            let mut tr = Trainer::new(cfg, dims, &tiny_train(), 5, &dev).unwrap();
+        let trained = move |cfg: &ModelConfig| {
+            let mut tr = Trainer::new(cfg, dims, &tiny_train(), 5, &Device::flex()).unwrap();
             for _ in 0..20 {
                 tr.step(&replay).unwrap();
             }
             tr.model()
+        };
+        (dims, cfg, trained)
+    }
+
+    #[test]
+    fn an_agent_decoder_without_map_keeps_its_map_weights_at_zero() {
+        use pepper_shared::model::loss::tensor_values;
+        let dev = Device::flex();
+        let (_, base, trained) = map_corridor();
+        let cfg = ModelConfig {
+            agent_decoder: AgentDecoder::WithoutMap,
+            ..base
         };
         let (hd, mk) = (16, 4 * 4);
         let map_rows = |m: &Rssm| {
@@ -2075,6 +2081,7 @@ mod tests {
         // Without the option the same training leaves those weights non-zero.
         let joint = trained(&ModelConfig {
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
             ..cfg.clone()
         });
         assert!(map_rows(&joint).iter().any(|&w| w != 0.0));
@@ -2083,6 +2090,53 @@ mod tests {
             ..cfg
         };
         assert_eq!(bad.validate().unwrap_err().field, "model.agent_decoder");
+    }
+
+    #[test]
+    fn dynamics_without_map_keep_the_gru_input_weights_from_the_map_at_zero() {
+        use pepper_shared::model::loss::tensor_values;
+        // img_in's rows 0..16 read the map variables and rows 16..24 the agent's.
+        let dev = Device::flex();
+        let (_, base, trained) = map_corridor();
+        let cfg = ModelConfig {
+            map_keep: true,
+            dynamics_without_map: true,
+            ..base
+        };
+        let rows = |m: &Rssm, from: usize, len: usize| {
+            tensor_values(m.img_in.weight.val().narrow(0, from, len))
+        };
+        let m = trained(&cfg);
+        assert!(rows(&m, 0, 16).iter().all(|&w| w == 0.0));
+        assert!(rows(&m, 16, 8).iter().any(|&w| w != 0.0));
+        // Two latents that differ in the map variables only give the same next h.
+        let h = Tensor::<2>::from_data(
+            TensorData::new((0..16).map(|i| (i as f32 * 0.37).sin()).collect(), [1, 16]),
+            &dev,
+        );
+        let a = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0], [1, 2]), &dev);
+        let next = |cls: [u16; 6]| {
+            let lat = OneHotLatent::new(&cls, 1, 6, 4, None, &dev);
+            tensor_values(m.img_step_sparse(h.clone(), Some(&lat), a.clone()))
+        };
+        assert_eq!(next([0, 1, 2, 3, 1, 2]), next([3, 2, 1, 0, 1, 2]));
+        assert_ne!(next([0, 1, 2, 3, 1, 2]), next([0, 1, 2, 3, 0, 0]));
+        // Without the option the same training moves those weights.
+        let joint = trained(&ModelConfig {
+            dynamics_without_map: false,
+            ..cfg.clone()
+        });
+        assert!(rows(&joint, 0, 16).iter().any(|&w| w != 0.0));
+        let bad = ModelConfig {
+            map_vars: None,
+            map_decoder: false,
+            map_keep: false,
+            ..cfg
+        };
+        assert_eq!(
+            bad.validate().unwrap_err().field,
+            "model.dynamics_without_map"
+        );
     }
 
     #[test]

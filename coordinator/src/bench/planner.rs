@@ -247,6 +247,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         change_input: false,
         plane_reward: false,
         agent_decoder: Default::default(),
+        dynamics_without_map: false,
     }
 }
 

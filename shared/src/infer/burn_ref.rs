@@ -426,6 +426,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -433,6 +434,7 @@ mod tests {
             ModelConfig {
                 plane_reward: true,
                 agent_decoder: Default::default(),
+                dynamics_without_map: false,
                 ..cfg
             },
         ] {
@@ -531,6 +533,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -556,6 +559,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         }
     }
 
@@ -649,6 +653,7 @@ mod tests {
             change_input: true,
             plane_reward: true,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
             ..with_skips()
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
@@ -677,6 +682,7 @@ mod tests {
                 change_input: false,
                 plane_reward: false,
                 agent_decoder: Default::default(),
+                dynamics_without_map: false,
                 map_vars: Some(6),
                 skips: false,
                 local_channels: None,
@@ -745,6 +751,7 @@ mod tests {
             ModelConfig {
                 plane_reward: true,
                 agent_decoder: Default::default(),
+                dynamics_without_map: false,
                 ..with_skips()
             },
             [5, 4, 4],

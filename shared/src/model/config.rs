@@ -150,6 +150,13 @@ pub struct ModelConfig {
     /// `joint`.
     #[serde(default, skip_serializing_if = "AgentDecoder::is_joint")]
     pub agent_decoder: AgentDecoder,
+    /// With `map_vars`: the GRU input layer does not read the map variables. Its weights from
+    /// their one-hot inputs start at zero and their gradients are held at zero, so the
+    /// recurrent state takes the agent's variables and the action alone from `s_{t-1}` (the
+    /// map is carried by the map variables' gated prior, `map_keep`). Left out of the
+    /// serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub dynamics_without_map: bool,
 }
 
 impl Default for ModelConfig {
@@ -173,6 +180,7 @@ impl Default for ModelConfig {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         }
     }
 }
@@ -247,6 +255,13 @@ impl ModelConfig {
                 "model.map_decoder",
                 true,
                 "false without model.map_vars (it decodes the map variables)",
+            ));
+        }
+        if self.dynamics_without_map && self.map_vars.is_none() {
+            return Err(ConfigError::new(
+                "model.dynamics_without_map",
+                true,
+                "false without model.map_vars (it leaves the map variables out of the GRU input)",
             ));
         }
         if !self.agent_decoder.is_joint() && !self.map_decoder {

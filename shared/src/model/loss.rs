@@ -148,19 +148,50 @@ pub fn sample_indices(logits: &Tensor<3>, rng: &mut ChaCha8Rng) -> Vec<u16> {
     values
         .chunks_exact(k)
         .zip(noise.chunks_exact(k))
-        .map(|(l, g)| {
-            let mut best = 0usize;
-            let mut best_val = f32::NEG_INFINITY;
-            for (i, (li, gi)) in l.iter().zip(g).enumerate() {
-                let val = li + gi;
-                if val > best_val {
-                    best_val = val;
-                    best = i;
-                }
-            }
-            best as u16
-        })
+        .map(|(l, g)| gumbel_argmax(l, g))
         .collect()
+}
+
+/// `argmax_k (l_k + g_k)` (the first of ties): the Gumbel-max draw of one variable.
+fn gumbel_argmax(l: &[f32], g: &[f32]) -> u16 {
+    let mut best = 0usize;
+    let mut best_val = f32::NEG_INFINITY;
+    for (i, (li, gi)) in l.iter().zip(g).enumerate() {
+        let val = li + gi;
+        if val > best_val {
+            best_val = val;
+            best = i;
+        }
+    }
+    best as u16
+}
+
+/// [`sample_indices`] with the first `m` of every `v` variables at their most probable class
+/// (the map variables' deterministic code, `model.map_keep`), as [`modes_of_first`] after
+/// [`sample_indices`] gives, except that noise is drawn only for the `v - m` sampled variables
+/// of each row (`N*(V-m)*K` values, in row-major order): a mode needs none.
+///
+/// logits: [N, V, K] (read as values, no gradient) -> indices, row-major `[N*V]`.
+pub fn sample_with_modes(logits: &Tensor<3>, m: usize, rng: &mut ChaCha8Rng) -> Vec<u16> {
+    let [n, v, k] = logits.dims();
+    let m = m.min(v);
+    let values = tensor_values(logits.clone());
+    let noise = gumbel_noise(rng, n * (v - m) * k);
+    let mut out = Vec::with_capacity(n * v);
+    let mut g = noise.chunks_exact(k);
+    for row in values.chunks_exact(v * k) {
+        for (j, l) in row.chunks_exact(k).enumerate() {
+            if j < m {
+                out.push(argmax_u16(l));
+                continue;
+            }
+            let g = g
+                .next()
+                .unwrap_or_else(|| unreachable!("noise sized for the draws"));
+            out.push(gumbel_argmax(l, g));
+        }
+    }
+    out
 }
 
 /// One-hot rows of `indices` (each `< k`): `[N*V]` -> [N, V, K] on `device`.
@@ -417,6 +448,41 @@ mod tests {
         for (c, want) in counts.iter().zip(p) {
             assert!((*c as f32 / 20_000.0 - want).abs() < 0.015, "{counts:?}");
         }
+    }
+
+    #[test]
+    fn sampling_with_modes_takes_the_modes_and_draws_the_rest_from_their_categoricals() {
+        let dev = Device::flex();
+        // Two variables per row: the first at its mode, the second drawn from [0.1, 0.2, 0.7].
+        let p = [0.1f32, 0.2, 0.7];
+        let row: Vec<f32> = [0.5f32, 0.3, 0.2]
+            .iter()
+            .chain(&p)
+            .map(|x| x.ln())
+            .collect();
+        let rows = 4000;
+        let l = logits(&dev, row.repeat(rows), [rows, 2, 3]);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let idx = sample_with_modes(&l, 1, &mut rng);
+        let mut counts = [0usize; 3];
+        for pair in idx.chunks_exact(2) {
+            assert_eq!(pair[0], 0, "the mode of the first variable");
+            counts[pair[1] as usize] += 1;
+        }
+        for (c, want) in counts.iter().zip(p) {
+            assert!((*c as f32 / rows as f32 - want).abs() < 0.03, "{counts:?}");
+        }
+        // Without modes it is `sample_indices` draw for draw.
+        let (mut a, mut b) = (ChaCha8Rng::seed_from_u64(5), ChaCha8Rng::seed_from_u64(5));
+        assert_eq!(sample_with_modes(&l, 0, &mut a), sample_indices(&l, &mut b));
+        // With every variable at its mode no noise is drawn.
+        let mut c = ChaCha8Rng::seed_from_u64(5);
+        let all = sample_with_modes(&l, 2, &mut c);
+        assert!(all.chunks_exact(2).all(|pair| pair == [0, 2]));
+        assert_eq!(
+            c.random::<u32>(),
+            ChaCha8Rng::seed_from_u64(5).random::<u32>()
+        );
     }
 
     #[test]

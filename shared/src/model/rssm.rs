@@ -61,6 +61,13 @@ pub const KEEP_GATE_INIT: f32 = 2.0;
 /// keeps `log` finite where a class has neither the kept mass nor the prior's.
 pub const KEEP_MIN_PROB: f32 = 1e-30;
 
+/// Up to this many classes per variable, [`onehot_matmul`] multiplies the dense
+/// straight-through rows `onehot + p - sg(p)` by `W_s` (one product forward, two backward)
+/// instead of gathering V rows per sample: at K = 4 the gather materialises `N*V*D` floats
+/// and its scatter-add backward zero-fills a `[S, D]` gradient per call, slower than the
+/// product it replaces (`model.latent_classes = 64`, the paper's, keeps the gather).
+pub const DENSE_MAX_CLASSES: usize = 8;
+
 /// Channels of the three convolution stages of the image encoder (the decoder mirrors them).
 pub const CONV_CHANNELS: [usize; 3] = [16, 32, 64];
 
@@ -136,6 +143,9 @@ pub struct RssmShape {
     pub change_input: bool,
     /// What the agent plane's decoder reads of the map variables (`model.agent_decoder`).
     pub agent_decoder: AgentDecoder,
+    /// The GRU input layer's weights from the map variables are held at zero
+    /// (`model.dynamics_without_map`).
+    pub dynamics_without_map: bool,
 }
 
 impl RssmShape {
@@ -153,6 +163,7 @@ impl RssmShape {
             plane_reward: cfg.plane_reward,
             change_input: cfg.change_input,
             agent_decoder: cfg.agent_decoder,
+            dynamics_without_map: cfg.dynamics_without_map,
         }
     }
 
@@ -222,8 +233,9 @@ impl LocalFeatures {
     /// ```text
     /// P    = patches of pad(x, 1): [B*H*W, 9C], column (ky*3 + kx)*C + ci
     /// a1   = elu(P W1 + b1)        W1 = c1.weight [c1, C, 3, 3] as [(ky, kx, ci), c1]
-    /// a2   = elu(a1 W2 + b2)       W2 = c2.weight [c2, c1, 1, 1] as [c1, c2]
-    /// f    = max over the H*W cells of a2: [B, c2]
+    /// a2   = a1 W2                 W2 = c2.weight [c2, c1, 1, 1] as [c1, c2]
+    /// f    = elu(max over the H*W cells of a2 + b2): [B, c2]
+    ///      = max over the cells of elu(a1 W2 + b2) (elu and + b2 are monotone)
     /// ```
     pub fn forward(&self, x: Tensor<4>) -> Tensor<2> {
         let [b, c, h, w] = x.dims();
@@ -253,14 +265,17 @@ impl LocalFeatures {
         let a1 = elu(a1, 1.0);
         let [c2, _, _, _] = self.c2.weight.dims();
         let w2 = self.c2.weight.val().reshape([c2, c1]).transpose();
-        let mut a2 = a1.matmul(w2);
-        if let Some(b2) = &self.c2.bias {
-            a2 = a2 + b2.val().unsqueeze_dim::<2>(0);
-        }
-        elu(a2, 1.0)
+        // max_cells elu(z + b2) = elu(max_cells(z) + b2): elu and the bias are monotone, so
+        // both act on the [B, c2] maxima instead of every cell's [B*H*W, c2].
+        let mut f = a1
+            .matmul(w2)
             .reshape([b, h * w, c2])
             .max_dim(1)
-            .reshape([b, c2])
+            .reshape([b, c2]);
+        if let Some(b2) = &self.c2.bias {
+            f = f + b2.val().unsqueeze_dim::<2>(0);
+        }
+        elu(f, 1.0)
     }
 }
 
@@ -757,9 +772,21 @@ impl Rssm {
             .then_some(hd..hd + mk)
     }
 
-    /// Zeroes the agent plane's decoder weights from the map variables
-    /// (`model.agent_decoder = "without_map"`; no effect otherwise), keeping the parameter ids.
+    /// The rows of the GRU input layer `img_in` (`[S + A, Hh]`) that read the map variables'
+    /// one-hot inputs (`model.dynamics_without_map`): rows `0 .. M*K`, or `None` without the
+    /// option.
+    fn dynamics_map_rows(&self) -> Option<std::ops::Range<usize>> {
+        let mk = self.post_map.as_ref()?.weight.dims()[1];
+        self.shape.dynamics_without_map.then_some(0..mk)
+    }
+
+    /// Zeroes the weights held at zero: the agent plane's decoder weights from the map
+    /// variables (`model.agent_decoder = "without_map"`) and the GRU input layer's
+    /// (`model.dynamics_without_map`); no effect without either. Keeps the parameter ids.
     fn zero_agent_decoder_map_rows(&mut self) {
+        if let Some(rows) = self.dynamics_map_rows() {
+            zero_rows(&mut self.img_in.weight, rows);
+        }
         let Some(rows) = self.agent_decoder_map_rows() else {
             return;
         };
@@ -773,17 +800,22 @@ impl Rssm {
         }
     }
 
-    /// Holds the agent plane's decoder weights from the map variables at zero
-    /// (`model.agent_decoder = "without_map"`): their gradients in `grads` (of this model's
-    /// parameters) are zeroed, so Adam leaves them where they started, at zero. No effect
-    /// otherwise.
+    /// Holds the weights of [`Self::zero_agent_decoder_map_rows`] at zero: their gradients in
+    /// `grads` (of this model's parameters) are zeroed, so Adam leaves them where they
+    /// started, at zero. No effect without `model.agent_decoder = "without_map"` or
+    /// `model.dynamics_without_map`.
     pub fn mask_agent_decoder_grads(&self, grads: &mut GradientsParams) {
-        let (Some(rows), Some(dec)) = (self.agent_decoder_map_rows(), self.dec_mlp.as_ref()) else {
-            return;
-        };
-        let mut weights = vec![&dec.l1.weight];
-        weights.extend(dec.skip.as_ref().map(|s| &s.weight));
-        for w in weights {
+        let mut held = Vec::new();
+        if let Some(rows) = self.dynamics_map_rows() {
+            held.push((&self.img_in.weight, rows));
+        }
+        if let (Some(rows), Some(dec)) = (self.agent_decoder_map_rows(), self.dec_mlp.as_ref()) {
+            held.push((&dec.l1.weight, rows.clone()));
+            if let Some(skip) = dec.skip.as_ref() {
+                held.push((&skip.weight, rows));
+            }
+        }
+        for (w, rows) in held {
             if let Some(g) = grads.remove::<2>(w.id) {
                 let [_, cols] = g.dims();
                 let zeros = Tensor::<2>::zeros([rows.len(), cols], &g.device());
@@ -1132,7 +1164,10 @@ impl OneHotLatent {
 /// exactly `s^T dy`). With probabilities, the straight-through term `(p - sg(p)) sg(W_s)` adds
 /// zero to the value and passes `dL/dp = dy W_s^T`, the gradient of `onehot + p - sg(p)`.
 pub fn onehot_matmul(w_s: Tensor<2>, lat: &OneHotLatent) -> Tensor<2> {
-    let [_, d] = w_s.dims();
+    let [s, d] = w_s.dims();
+    if s <= DENSE_MAX_CLASSES * lat.vars {
+        return lat.dense().matmul(w_s);
+    }
     let rows = w_s.clone().select(0, lat.idx.clone());
     let y = rows
         .reshape([lat.n, lat.vars, d])
@@ -1233,28 +1268,70 @@ impl Rssm {
                 }
                 None => s,
             };
-            let x = elu(
-                linear_sparse(&dec.l1, Some(h.clone()), Some(s), stoch, None),
-                1.0,
-            );
-            let x = elu(dec.l2.forward(x), 1.0);
-            let from = self.map_columns();
-            let y = linear_from(&dec.out, x, from);
-            let y = match &dec.skip {
-                // Dense: `cat(h, onehot + p - sg(p)) W + b`; at O outputs the gather's
-                // scatter-add backward costs more than the product.
-                Some(skip) => {
-                    let st = match &s.probs {
-                        Some(p) => s.hot.clone() + p.clone() - p.clone().detach(),
-                        None => s.hot.clone(),
-                    };
-                    y + linear_from(skip, Self::features(h, st), from)
-                }
-                None => y,
-            };
-            self.with_map_planes(y, full.dense())
+            self.with_map_planes(self.mlp_columns(dec, h, Some(s)), full.dense())
         } else {
             unreachable!("a model is built with exactly one decoder")
+        }
+    }
+
+    /// `dec(h, 0)`, [`Rssm::decode_logits`] with the latent sample replaced by zeros, from the
+    /// rows of `h` alone: the zero columns add nothing to any product, so only the first `Hd`
+    /// rows of the first layer and of the skip are multiplied, and the map decoder's planes are
+    /// its bias. Same values and gradients as `decode_logits(h, zeros)`.
+    /// h: [N, Hd] -> [N, O].
+    pub fn decode_deter(&self, h: Tensor<2>) -> Tensor<2> {
+        let Some(dec) = &self.dec_mlp else {
+            let [n, _] = h.dims();
+            let zeros = Tensor::<2>::zeros([n, self.shape.stoch()], &h.device());
+            return self.decode_logits(h, zeros);
+        };
+        let y = self.mlp_columns(dec, h.clone(), None);
+        match &self.dec_map {
+            Some(map) => {
+                let [n, _] = h.dims();
+                let [_, t] = map.weight.dims();
+                let planes = Tensor::<2>::zeros([n, t], &h.device());
+                let planes = match &map.bias {
+                    Some(b) => planes + b.val().unsqueeze_dim::<2>(0),
+                    None => planes,
+                };
+                Tensor::cat(vec![planes, y], 1)
+            }
+            None => y,
+        }
+    }
+
+    /// The MLP decoder's columns from [`Rssm::map_columns`] on for `h` and the one-hot latent
+    /// `s` (`None`: the zero latent, whose products are left out): `out(elu(l2(elu(l1(cat(h,
+    /// s)))))) (+ skip(cat(h, s)))`. The skip is dense, `cat(h, onehot + p - sg(p)) W + b`:
+    /// at O outputs the gather's scatter-add backward costs more than the product.
+    /// h: [N, Hd] -> [N, O - T].
+    fn mlp_columns(&self, dec: &MlpDecoder, h: Tensor<2>, s: Option<&OneHotLatent>) -> Tensor<2> {
+        let stoch = self.shape.stoch();
+        let x = elu(linear_sparse(&dec.l1, Some(h.clone()), s, stoch, None), 1.0);
+        let x = elu(dec.l2.forward(x), 1.0);
+        let from = self.map_columns();
+        let y = linear_from(&dec.out, x, from);
+        let Some(skip) = &dec.skip else {
+            return y;
+        };
+        match s {
+            Some(s) => {
+                let st = match &s.probs {
+                    Some(p) => s.hot.clone() + p.clone() - p.clone().detach(),
+                    None => s.hot.clone(),
+                };
+                y + linear_from(skip, Self::features(h, st), from)
+            }
+            None => {
+                let [hd, o] = [self.shape.deter, skip.weight.dims()[1]];
+                let w = skip.weight.val().narrow(0, 0, hd).narrow(1, from, o - from);
+                let z = h.matmul(w);
+                match &skip.bias {
+                    Some(b) => y + z + b.val().narrow(0, from, o - from).unsqueeze_dim::<2>(0),
+                    None => y + z,
+                }
+            }
         }
     }
 
@@ -1359,6 +1436,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         }
     }
 
@@ -1438,6 +1516,7 @@ mod tests {
         let cfg = ModelConfig {
             plane_reward: true,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
             ..tiny_cfg()
         };
         let m = Rssm::new(&cfg, mlp_dims(), &dev).unwrap();
@@ -1492,6 +1571,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 6).unwrap();
@@ -1538,6 +1618,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
             ..tiny_cfg()
         };
         assert_eq!(bad.validate().unwrap_err().field, "model.map_keep");
@@ -1930,9 +2011,73 @@ mod tests {
         // The zero latent of the first step.
         let zero = Tensor::<2>::zeros([n, 12], &dev);
         close(
-            vec_of(m.img_step(h.clone(), zero, a.clone())),
-            vec_of(m.img_step_sparse(h, None, a)),
+            vec_of(m.img_step(h.clone(), zero.clone(), a.clone())),
+            vec_of(m.img_step_sparse(h.clone(), None, a)),
         );
+        // The decoder of h alone: the zero latent's products left out, the same values and
+        // gradients.
+        let hg = h.require_grad();
+        let full = m.decode_logits(hg.clone(), zero).powi_scalar(2).sum();
+        let deter = m.decode_deter(hg.clone()).powi_scalar(2).sum();
+        close(vec_of(full.clone()), vec_of(deter.clone()));
+        let (gf, gd) = (full.backward(), deter.backward());
+        close(vec_of(hg.grad(&gf).unwrap()), vec_of(hg.grad(&gd).unwrap()));
+        let dec = m.dec_mlp.as_ref().unwrap();
+        let mut params = vec![&dec.l1.weight, &dec.out.weight];
+        params.extend(dec.skip.as_ref().map(|l| &l.weight));
+        for w in params {
+            close(
+                vec_of(w.val().grad(&gf).unwrap()),
+                vec_of(w.val().grad(&gd).unwrap()),
+            );
+        }
+        if let Some(b) = m.dec_map.as_ref().and_then(|l| l.bias.as_ref()) {
+            close(
+                vec_of(b.val().grad(&gf).unwrap()),
+                vec_of(b.val().grad(&gd).unwrap()),
+            );
+        }
+    }
+
+    #[test]
+    fn the_gather_and_the_dense_product_of_a_one_hot_latent_agree() {
+        // K = 16 > DENSE_MAX_CLASSES: the gather path, against the dense straight-through rows.
+        let dev = Device::flex().autodiff();
+        let (n, v, k, d) = (3, 2, 16, 5);
+        assert!(k > DENSE_MAX_CLASSES);
+        let classes: Vec<u16> = vec![0, 15, 7, 3, 9, 9];
+        let raw: Vec<f32> = (0..n * v * k)
+            .map(|i| ((i * 5) % 7) as f32 * 0.4 - 1.0)
+            .collect();
+        let logits = Tensor::<2>::from_data(TensorData::new(raw, [n, v * k]), &dev).require_grad();
+        let w: Vec<f32> = (0..v * k * d).map(|i| (i as f32 * 0.21).cos()).collect();
+        let w = Tensor::<2>::from_data(TensorData::new(w, [v * k, d]), &dev).require_grad();
+        let probs = || {
+            burn::tensor::activation::softmax(logits.clone().reshape([n, v, k]), 2)
+                .reshape([n, v * k])
+        };
+        let lat = OneHotLatent::new(&classes, n, v, k, Some(probs()), &dev);
+        let gathered = onehot_matmul(w.clone(), &lat).powi_scalar(2).sum();
+        let lat2 = OneHotLatent::new(&classes, n, v, k, Some(probs()), &dev);
+        let dense = lat2.dense().matmul(w.clone()).powi_scalar(2).sum();
+        let (a, b) = (vec_of(gathered.clone()), vec_of(dense.clone()));
+        assert!(
+            (a[0] - b[0]).abs() < 1e-4 * (1.0 + a[0].abs()),
+            "{a:?} vs {b:?}"
+        );
+        let (ga, gb) = (gathered.backward(), dense.backward());
+        for (x, y) in [
+            (vec_of(w.grad(&ga).unwrap()), vec_of(w.grad(&gb).unwrap())),
+            (
+                vec_of(logits.grad(&ga).unwrap()),
+                vec_of(logits.grad(&gb).unwrap()),
+            ),
+        ] {
+            for (p, q) in x.iter().zip(&y) {
+                assert!((p - q).abs() < 1e-4 * (1.0 + p.abs()), "{p} vs {q}");
+            }
+            assert!(x.iter().any(|p| p.abs() > 1e-4));
+        }
     }
 
     #[test]

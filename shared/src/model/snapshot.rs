@@ -319,6 +319,7 @@ mod tests {
             change_input: false,
             plane_reward: false,
             agent_decoder: Default::default(),
+            dynamics_without_map: false,
         }
     }
 
