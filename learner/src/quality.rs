@@ -120,6 +120,12 @@ pub struct SettingQuality {
     /// (chance `1 / cells`).
     #[serde(default)]
     pub position_probe_acc: Option<f64>,
+    /// FrozenLake: the same probe from `h_t` alone, the recurrent state before `o_t` is seen:
+    /// how much of the agent's current cell the dynamics carry (chance `1 / cells`). Where the
+    /// posterior places the agent and this stays near chance, the prior has nothing to place it
+    /// from.
+    #[serde(default)]
+    pub position_probe_h_acc: Option<f64>,
     /// FrozenLake: per-value accuracy of the tile planes (all planes but the agent's) of the
     /// posterior reconstruction.
     #[serde(default)]
@@ -771,11 +777,14 @@ pub fn evaluate_setting_with(
         .map(|(ones, n)| (*ones).max(n - ones))
         .sum::<usize>() as f64
         / tally.tiles.1.max(1) as f64;
-    let probe = if frozen_lake && probe {
+    let (probe, probe_h) = if frozen_lake && probe {
         let [_, hh, ww] = model.shape().input.obs_shape;
-        Some(position_probe(&filtered, eps, hh * ww, ww, dev))
+        (
+            Some(position_probe(&filtered, eps, (hh * ww, ww), true, dev)),
+            Some(position_probe(&filtered, eps, (hh * ww, ww), false, dev)),
+        )
     } else {
-        None
+        (None, None)
     };
     beat();
     Ok(SettingQuality {
@@ -799,6 +808,7 @@ pub fn evaluate_setting_with(
         map_change_share: tally.map_changes as f64 / tally.prior_reward.1.max(1) as f64,
         position_baseline: frozen_lake.then(|| Tally::top_share(&tally.cells)),
         position_probe_acc: probe,
+        position_probe_h_acc: probe_h,
         tile_plane_acc: frozen_lake.then(|| ratio(tally.tiles)),
         tile_plane_base_rate: frozen_lake.then_some(tile_base),
         prior_1step_decoded_reward_acc: frozen_lake.then(|| ratio(tally.prior_decoded)),
@@ -820,14 +830,15 @@ pub fn evaluate_setting_with(
 /// Steps of full-batch Adam for the linear position probe.
 const PROBE_STEPS: usize = 300;
 
-/// Held-out accuracy of a softmax regression of the agent's cell from `cat(h_t, s_t)`: fitted
-/// (zero initial weights, Adam 1e-2, [`PROBE_STEPS`] full-batch steps, cross-entropy) on the
-/// filtered states of the first half of `eps`, scored on the second half. Deterministic.
+/// Held-out accuracy of a softmax regression of the agent's cell from `cat(h_t, s_t)` (or from
+/// `h_t` alone when `with_s` is false): fitted (zero initial weights, Adam 1e-2,
+/// [`PROBE_STEPS`] full-batch steps, cross-entropy) on the filtered states of the first half
+/// of `eps`, scored on the second half. `(cells, width)` of the lake. Deterministic.
 fn position_probe(
     filtered: &Filtered,
     eps: &[Episode],
-    cells: usize,
-    width: usize,
+    (cells, width): (usize, usize),
+    with_s: bool,
     dev: &Device,
 ) -> f64 {
     use burn::module::Module;
@@ -844,7 +855,12 @@ fn position_probe(
         let mut xs = Vec::new();
         let mut ys = Vec::new();
         for (t, (h, s)) in filtered.h.iter().zip(&filtered.s).enumerate() {
-            let f = Tensor::cat(vec![h.clone(), s.clone()], 1).narrow(0, lo, hi - lo);
+            let f = if with_s {
+                Tensor::cat(vec![h.clone(), s.clone()], 1)
+            } else {
+                h.clone()
+            }
+            .narrow(0, lo, hi - lo);
             xs.push(f);
             ys.extend(
                 eps[lo..hi]
@@ -1500,6 +1516,11 @@ mod tests {
             assert!(q.posterior_reward_acc >= 0.95, "{q:?}");
             assert!(q.posterior_reward_acc > q.reward_base_rate, "{q:?}");
             assert!(q.position_probe_acc.unwrap() > 0.5, "{q:?}");
+            // h alone, before o_t, carries some of the cell (test-sized training: well above
+            // chance, 1/16, short of the probe with s).
+            let from_h = q.position_probe_h_acc.unwrap();
+            assert!(from_h > 2.0 / 16.0, "{q:?}");
+            assert!(from_h < q.position_probe_acc.unwrap(), "{q:?}");
             let decoded = q.prior_1step_decoded_reward_acc.unwrap();
             assert!((0.0..=1.0).contains(&decoded), "{q:?}");
             // The map of the posterior reconstruction beats naming each plane's majority

@@ -679,7 +679,7 @@ fn print_report(r: &QualityReport) {
     for s in [&r.static_map, &r.volatile] {
         println!(
             "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}, read off the decoder {}), {}-step open loop {:.4} \
-             (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell {}, linear probe {}), \
+             (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell {}, linear probe {}, of h alone {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
              after the open loop {}), open loop read off the decoder {}, with the prior's modes {}, \
              posterior classes changed per step {}{}",
@@ -695,6 +695,7 @@ fn print_report(r: &QualityReport) {
             opt(s.position_acc),
             opt(s.position_baseline),
             opt(s.position_probe_acc),
+            opt(s.position_probe_h_acc),
             s.image_log_lik,
             s.pixel_acc,
             opt(s.tile_plane_acc),
