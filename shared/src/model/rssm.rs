@@ -1083,7 +1083,8 @@ impl Rssm {
 }
 
 /// A batch of one-hot latent samples for the sparse training path: a one-hot row times a
-/// weight matrix is a sum of V weight rows, so `s W_s` costs `N*V*D` instead of `N*S*D`.
+/// weight matrix is a sum of V weight rows, so `s W_s` costs `N*V*D` instead of `N*S*D`
+/// (above [`DENSE_MAX_CLASSES`] classes; at fewer, the dense product is faster and is used).
 #[derive(Debug, Clone)]
 pub struct OneHotLatent {
     /// N.
@@ -1160,9 +1161,11 @@ impl OneHotLatent {
 
 /// `s W_s` for the one-hot rows `s` of `lat`. w_s: [S, D] -> [N, D].
 ///
-/// Value: `y_n = sum_v W_s[v*K + k_nv]` (a gather; its gradient reaches `W_s` by scatter-add,
-/// exactly `s^T dy`). With probabilities, the straight-through term `(p - sg(p)) sg(W_s)` adds
-/// zero to the value and passes `dL/dp = dy W_s^T`, the gradient of `onehot + p - sg(p)`.
+/// Up to [`DENSE_MAX_CLASSES`] classes per variable: `(onehot + p - sg(p)) W_s`, one dense
+/// product. Above: `y_n = sum_v W_s[v*K + k_nv]` (a gather; its gradient reaches `W_s` by
+/// scatter-add, exactly `s^T dy`), and with probabilities the straight-through term
+/// `(p - sg(p)) sg(W_s)` adds zero to the value and passes `dL/dp = dy W_s^T`, the gradient of
+/// `onehot + p - sg(p)`. Both give the same values and gradients.
 pub fn onehot_matmul(w_s: Tensor<2>, lat: &OneHotLatent) -> Tensor<2> {
     let [s, d] = w_s.dims();
     if s <= DENSE_MAX_CLASSES * lat.vars {
