@@ -917,7 +917,7 @@ impl Trainer {
             .take()
             .unwrap_or_else(|| unreachable!("model present between steps"));
         let (mut losses, mut g_model, mut g_ens) = self.gradients(&model, batch);
-        model.mask_agent_decoder_grads(&mut g_model);
+        model.mask_held_grads(&mut g_model);
         if !losses.total.is_finite() || !losses.ensemble.is_finite() {
             self.model = Some(model);
             let loss = if losses.total.is_finite() {
@@ -2015,8 +2015,8 @@ mod tests {
 
     /// Corridor observations read as two tile planes of 1 x 4 and the agent's; 6 latent
     /// variables of 4 classes, the first 4 of them map variables, with the map decoder and
-    /// skips: the input sizes, the model config and a function training it 20 updates.
-    fn map_corridor() -> (InputDims, ModelConfig, impl Fn(&ModelConfig) -> Rssm) {
+    /// skips: the model config and a function training it 20 updates.
+    fn map_corridor() -> (ModelConfig, impl Fn(&ModelConfig) -> Rssm) {
         let dims = InputDims {
             obs_shape: [3, 1, 4],
             ..corridor_dims()
@@ -2036,14 +2036,14 @@ mod tests {
             }
             tr.model()
         };
-        (dims, cfg, trained)
+        (cfg, trained)
     }
 
     #[test]
     fn an_agent_decoder_without_map_keeps_its_map_weights_at_zero() {
         use pepper_shared::model::loss::tensor_values;
         let dev = Device::flex();
-        let (_, base, trained) = map_corridor();
+        let (base, trained) = map_corridor();
         let cfg = ModelConfig {
             agent_decoder: AgentDecoder::WithoutMap,
             ..base
@@ -2097,7 +2097,7 @@ mod tests {
         use pepper_shared::model::loss::tensor_values;
         // img_in's rows 0..16 read the map variables and rows 16..24 the agent's.
         let dev = Device::flex();
-        let (_, base, trained) = map_corridor();
+        let (base, trained) = map_corridor();
         let cfg = ModelConfig {
             map_keep: true,
             dynamics_without_map: true,

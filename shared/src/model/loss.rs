@@ -142,14 +142,7 @@ pub fn gumbel_noise(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
 ///
 /// logits: [N, V, K] (read as values, no gradient) -> indices, row-major `[N*V]`.
 pub fn sample_indices(logits: &Tensor<3>, rng: &mut ChaCha8Rng) -> Vec<u16> {
-    let [n, v, k] = logits.dims();
-    let values = tensor_values(logits.clone());
-    let noise = gumbel_noise(rng, n * v * k);
-    values
-        .chunks_exact(k)
-        .zip(noise.chunks_exact(k))
-        .map(|(l, g)| gumbel_argmax(l, g))
-        .collect()
+    sample_with_modes(logits, 0, rng)
 }
 
 /// `argmax_k (l_k + g_k)` (the first of ties): the Gumbel-max draw of one variable.

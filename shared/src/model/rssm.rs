@@ -758,7 +758,7 @@ impl Rssm {
                 set_param(bias, &vec![KEEP_GATE_INIT; n]);
             }
         }
-        model.zero_agent_decoder_map_rows();
+        model.zero_held_rows();
         Ok(model)
     }
 
@@ -783,7 +783,7 @@ impl Rssm {
     /// Zeroes the weights held at zero: the agent plane's decoder weights from the map
     /// variables (`model.agent_decoder = "without_map"`) and the GRU input layer's
     /// (`model.dynamics_without_map`); no effect without either. Keeps the parameter ids.
-    fn zero_agent_decoder_map_rows(&mut self) {
+    fn zero_held_rows(&mut self) {
         if let Some(rows) = self.dynamics_map_rows() {
             zero_rows(&mut self.img_in.weight, rows);
         }
@@ -800,11 +800,11 @@ impl Rssm {
         }
     }
 
-    /// Holds the weights of [`Self::zero_agent_decoder_map_rows`] at zero: their gradients in
+    /// Holds the weights of [`Self::zero_held_rows`] at zero: their gradients in
     /// `grads` (of this model's parameters) are zeroed, so Adam leaves them where they
     /// started, at zero. No effect without `model.agent_decoder = "without_map"` or
     /// `model.dynamics_without_map`.
-    pub fn mask_agent_decoder_grads(&self, grads: &mut GradientsParams) {
+    pub fn mask_held_grads(&self, grads: &mut GradientsParams) {
         let mut held = Vec::new();
         if let Some(rows) = self.dynamics_map_rows() {
             held.push((&self.img_in.weight, rows));
@@ -1320,6 +1320,9 @@ impl Rssm {
         };
         match s {
             Some(s) => {
+                // `(hot + p) - sg(p)`, not `s.dense()`'s `hot + (p - sg(p))`: the same value up
+                // to rounding, kept in this order so that snapshots trained before
+                // `decode_deter` shared this code are reproduced bit for bit.
                 let st = match &s.probs {
                     Some(p) => s.hot.clone() + p.clone() - p.clone().detach(),
                     None => s.hot.clone(),
