@@ -1279,6 +1279,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1452,6 +1453,7 @@ mod tests {
                 plane_reward: false,
                 agent_decoder: Default::default(),
                 dynamics_without_map: false,
+                posterior_without_h: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -1494,6 +1494,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         }
     }
 
@@ -1981,6 +1982,7 @@ mod tests {
             plane_reward: true,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..tiny_model()
         };
         let m = Rssm::with_seed(&cfg, dims, &dev, 3).unwrap();
@@ -2082,6 +2084,7 @@ mod tests {
         let joint = trained(&ModelConfig {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..cfg.clone()
         });
         assert!(map_rows(&joint).iter().any(|&w| w != 0.0));
@@ -2124,6 +2127,7 @@ mod tests {
         // Without the option the same training moves those weights.
         let joint = trained(&ModelConfig {
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..cfg.clone()
         });
         assert!(rows(&joint, 0, 16).iter().any(|&w| w != 0.0));
@@ -2137,6 +2141,39 @@ mod tests {
             bad.validate().unwrap_err().field,
             "model.dynamics_without_map"
         );
+    }
+
+    #[test]
+    fn a_posterior_without_h_keeps_its_weights_from_h_at_zero() {
+        use pepper_shared::model::loss::tensor_values;
+        // post1's rows 0..16 read h (deter 16), the rest the embedding.
+        let dev = Device::flex();
+        let (base, trained) = map_corridor();
+        let cfg = ModelConfig {
+            posterior_without_h: true,
+            ..base
+        };
+        let (hd, e) = (cfg.deter, cfg.embed);
+        let rows = |m: &Rssm, from: usize, len: usize| {
+            tensor_values(m.post1.weight.val().narrow(0, from, len))
+        };
+        let m = trained(&cfg);
+        assert!(rows(&m, 0, hd).iter().all(|&w| w == 0.0));
+        assert!(rows(&m, hd, e).iter().any(|&w| w != 0.0));
+        // Two recurrent states give the same posterior for the same embedding.
+        let vals = |n: usize, f: f32| (0..n).map(|i| (i as f32 * f).sin()).collect::<Vec<_>>();
+        let emb = Tensor::<2>::from_data(TensorData::new(vals(e, 0.21), [1, e]), &dev);
+        let post = |h: Vec<f32>| {
+            let h = Tensor::<2>::from_data(TensorData::new(h, [1, hd]), &dev);
+            tensor_values(m.post_logits(h, emb.clone()))
+        };
+        assert_eq!(post(vals(hd, 0.37)), post(vals(hd, 1.3)));
+        // Without the option the same training moves those weights.
+        let joint = trained(&ModelConfig {
+            posterior_without_h: false,
+            ..cfg
+        });
+        assert!(rows(&joint, 0, hd).iter().any(|&w| w != 0.0));
     }
 
     #[test]

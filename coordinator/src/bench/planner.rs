@@ -248,6 +248,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         plane_reward: false,
         agent_decoder: Default::default(),
         dynamics_without_map: false,
+        posterior_without_h: false,
     }
 }
 

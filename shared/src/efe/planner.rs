@@ -924,6 +924,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         };
         let input = InputDims {
             obs_shape,

@@ -427,6 +427,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -435,6 +436,7 @@ mod tests {
                 plane_reward: true,
                 agent_decoder: Default::default(),
                 dynamics_without_map: false,
+                posterior_without_h: false,
                 ..cfg
             },
         ] {
@@ -534,6 +536,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -560,6 +563,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         }
     }
 
@@ -654,6 +658,7 @@ mod tests {
             plane_reward: true,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..with_skips()
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
@@ -683,6 +688,7 @@ mod tests {
                 plane_reward: false,
                 agent_decoder: Default::default(),
                 dynamics_without_map: false,
+                posterior_without_h: false,
                 map_vars: Some(6),
                 skips: false,
                 local_channels: None,
@@ -752,6 +758,7 @@ mod tests {
                 plane_reward: true,
                 agent_decoder: Default::default(),
                 dynamics_without_map: false,
+                posterior_without_h: false,
                 ..with_skips()
             },
             [5, 4, 4],

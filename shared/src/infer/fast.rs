@@ -1186,14 +1186,15 @@ impl FastModel {
                     dst[..o].copy_from_slice(src);
                 }
                 if let Some(lc) = local {
-                    // f_j = max over cells of ELU(c2(ELU(c1(x'))))_j; activations are HWC.
+                    // f_j = max over cells of ELU(c2(ELU(c1(x'))))_j = ELU(max over cells of
+                    // c2(ELU(c1(x')))_j), ELU being monotone: the second ELU runs on the C
+                    // maxima, not on every cell (as in training). Activations are HWC.
                     let [c1, c2] = &**lc;
                     c1.forward(t, n, &f.norm_obs, Layout::Chw, &mut f.cols, &mut f.img_a);
                     elu(&mut f.img_a[..n * c1.g.out_len()]);
                     c2.forward(t, n, &f.img_a, Layout::Hwc, &mut f.cols, &mut f.img_b);
                     let g = c2.g;
                     let (cells, ch) = (g.h_out * g.w_out, g.c_out);
-                    elu(&mut f.img_b[..n * cells * ch]);
                     for (img, dst) in f.enc_in.chunks_exact_mut(w).take(n).enumerate() {
                         let feats = &mut dst[o..o + ch];
                         feats.fill(f32::NEG_INFINITY);
@@ -1203,6 +1204,7 @@ impl FastModel {
                                 *m = m.max(*v);
                             }
                         }
+                        elu(feats);
                     }
                 }
                 l1.forward(t, n, &f.enc_in, w, &mut f.tmp, hid);

@@ -157,6 +157,12 @@ pub struct ModelConfig {
     /// serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub dynamics_without_map: bool,
+    /// The posterior does not read the recurrent state: the first posterior layer's weights
+    /// from `h` start at zero and their gradients are held at zero, so `q(s_t | o_t)` is a
+    /// function of the observation alone and the code of a cell does not drift with `h`
+    /// (the prior still reads `h`). Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub posterior_without_h: bool,
 }
 
 impl Default for ModelConfig {
@@ -181,6 +187,7 @@ impl Default for ModelConfig {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         }
     }
 }

@@ -146,6 +146,9 @@ pub struct RssmShape {
     /// The GRU input layer's weights from the map variables are held at zero
     /// (`model.dynamics_without_map`).
     pub dynamics_without_map: bool,
+    /// The first posterior layer's weights from `h` are held at zero
+    /// (`model.posterior_without_h`).
+    pub posterior_without_h: bool,
 }
 
 impl RssmShape {
@@ -164,6 +167,7 @@ impl RssmShape {
             change_input: cfg.change_input,
             agent_decoder: cfg.agent_decoder,
             dynamics_without_map: cfg.dynamics_without_map,
+            posterior_without_h: cfg.posterior_without_h,
         }
     }
 
@@ -780,12 +784,24 @@ impl Rssm {
         self.shape.dynamics_without_map.then_some(0..mk)
     }
 
+    /// The rows of the first posterior layer `post1` (`[Hd + E, Hh]`) that read the recurrent
+    /// state (`model.posterior_without_h`): rows `0 .. Hd`, or `None` without the option.
+    fn posterior_h_rows(&self) -> Option<std::ops::Range<usize>> {
+        self.shape
+            .posterior_without_h
+            .then_some(0..self.shape.deter)
+    }
+
     /// Zeroes the weights held at zero: the agent plane's decoder weights from the map
-    /// variables (`model.agent_decoder = "without_map"`) and the GRU input layer's
-    /// (`model.dynamics_without_map`); no effect without either. Keeps the parameter ids.
+    /// variables (`model.agent_decoder = "without_map"`), the GRU input layer's
+    /// (`model.dynamics_without_map`) and the posterior's from `h`
+    /// (`model.posterior_without_h`); no effect without any. Keeps the parameter ids.
     fn zero_held_rows(&mut self) {
         if let Some(rows) = self.dynamics_map_rows() {
             zero_rows(&mut self.img_in.weight, rows);
+        }
+        if let Some(rows) = self.posterior_h_rows() {
+            zero_rows(&mut self.post1.weight, rows);
         }
         let Some(rows) = self.agent_decoder_map_rows() else {
             return;
@@ -802,12 +818,15 @@ impl Rssm {
 
     /// Holds the weights of [`Self::zero_held_rows`] at zero: their gradients in
     /// `grads` (of this model's parameters) are zeroed, so Adam leaves them where they
-    /// started, at zero. No effect without `model.agent_decoder = "without_map"` or
-    /// `model.dynamics_without_map`.
+    /// started, at zero. No effect without `model.agent_decoder = "without_map"`,
+    /// `model.dynamics_without_map` or `model.posterior_without_h`.
     pub fn mask_held_grads(&self, grads: &mut GradientsParams) {
         let mut held = Vec::new();
         if let Some(rows) = self.dynamics_map_rows() {
             held.push((&self.img_in.weight, rows));
+        }
+        if let Some(rows) = self.posterior_h_rows() {
+            held.push((&self.post1.weight, rows));
         }
         if let (Some(rows), Some(dec)) = (self.agent_decoder_map_rows(), self.dec_mlp.as_ref()) {
             held.push((&dec.l1.weight, rows.clone()));
@@ -1443,6 +1462,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         }
     }
 
@@ -1523,6 +1543,7 @@ mod tests {
             plane_reward: true,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..tiny_cfg()
         };
         let m = Rssm::new(&cfg, mlp_dims(), &dev).unwrap();
@@ -1578,6 +1599,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..tiny_cfg()
         };
         let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 6).unwrap();
@@ -1625,6 +1647,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
             ..tiny_cfg()
         };
         assert_eq!(bad.validate().unwrap_err().field, "model.map_keep");

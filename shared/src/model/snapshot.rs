@@ -320,6 +320,7 @@ mod tests {
             plane_reward: false,
             agent_decoder: Default::default(),
             dynamics_without_map: false,
+            posterior_without_h: false,
         }
     }
 
