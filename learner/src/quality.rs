@@ -624,7 +624,7 @@ fn open_loop(
         let s_next = if mode {
             mode_flat(prior)
         } else {
-            sample_flat_modes(prior, model.mode_vars(), rng)
+            sample_flat_modes(prior, model.imagined_mode_vars(), rng)
         };
         change = change_between(model, &s, &s_next);
         s = s_next;
@@ -1280,6 +1280,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1454,6 +1456,8 @@ mod tests {
                 agent_decoder: Default::default(),
                 dynamics_without_map: false,
                 posterior_without_h: false,
+                agent_plane_posterior: false,
+                imagine_modes: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -539,7 +539,7 @@ fn elbo(
     let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), dev);
     let act = onehot_rows(&batch.actions, sh.num_actions(), dev);
     let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
-    let embed = model.encode(obs.clone());
+    let embed = model.encode_for_training(obs.clone());
     let map = model.map_logits(obs.clone());
     let f = filter_window(model, (&embed, map.as_ref()), &act, (t, b), noise, dev);
     // The latent fed into each step: zeros before the first, s_{t-1} after (sticky or gated
@@ -1495,6 +1495,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         }
     }
 

@@ -249,6 +249,8 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         agent_decoder: Default::default(),
         dynamics_without_map: false,
         posterior_without_h: false,
+        agent_plane_posterior: false,
+        imagine_modes: false,
     }
 }
 

@@ -925,6 +925,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         };
         let input = InputDims {
             obs_shape,

@@ -184,7 +184,8 @@ impl Imagination for BurnModel {
         sample_categorical(&out.prior_probs, d.latent_classes, rng, &mut out.sample);
         let (v, k) = (d.latent_vars, d.latent_classes);
         let m = self.rssm.mode_vars();
-        super::modes_of_rows(&out.prior_probs, v, k, m, &mut out.sample);
+        let modes = self.rssm.imagined_mode_vars();
+        super::modes_of_rows(&out.prior_probs, v, k, modes, &mut out.sample);
         if self.rssm.shape().change_input {
             super::map_change(&r.s, &out.sample, v, m, &mut r.change);
         }
@@ -428,6 +429,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -537,6 +540,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -564,6 +569,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         }
     }
 
@@ -671,6 +678,17 @@ mod tests {
             7,
             3,
         );
+        // The agent's variables coded from the agent plane alone (the fast posterior then
+        // skips the encoder).
+        compare(
+            ModelConfig {
+                agent_plane_posterior: true,
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
         compare(
             ModelConfig {
                 map_decoder: false,
@@ -700,32 +718,24 @@ mod tests {
         );
     }
 
-    #[test]
-    fn imagined_map_variables_take_the_priors_mode() {
-        // With the keep gate the map variables are a deterministic code: their imagined class
-        // is the prior's most probable one, the other variables are drawn.
-        let cfg = ModelConfig {
-            latent_vars: 6,
-            map_vars: Some(4),
-            map_decoder: true,
-            map_keep: true,
-            change_input: false,
-            ..with_skips()
-        };
+    /// Three imagined steps of 16 roll-outs under `cfg` (6 variables, 4 of them map
+    /// variables), by the fast model and by burn's: for each, whether each drawn class is the
+    /// prior's most probable one, `[step][rollout][variable]` flattened.
+    fn drawn_is_mode(cfg: &ModelConfig) -> [Vec<bool>; 2] {
         let input = InputDims {
             obs_shape: [5, 4, 4],
             num_actions: 4,
             reward_cats: 4,
             encoder: EncoderKind::Mlp,
         };
-        let (fast, burn) = models(&cfg, input, 13);
+        let (fast, burn) = models(cfg, input, 13);
         let d = fast.dims();
         let (n, k) = (16, d.latent_classes);
         let models: [&dyn Imagination; 2] = [&fast, &burn];
-        for model in models {
+        models.map(|model| {
             let mut r = model.begin(&Belief::initial(&d), n);
             let mut out = ImaginedStep::new(&d, n);
-            let mut drawn_off_mode = 0;
+            let mut is_mode = Vec::new();
             for t in 0..3 {
                 let actions: Vec<usize> = (0..n).map(|i| (i + t) % 4).collect();
                 model.step(
@@ -734,20 +744,51 @@ mod tests {
                     &mut stream(7, 0, t as u64, Purpose::Latent),
                     &mut out,
                 );
-                for i in 0..n {
-                    for j in 0..d.latent_vars {
-                        let p = &out.prior_probs[(i * d.latent_vars + j) * k..][..k];
-                        let mode = crate::model::loss::argmax_u16(p);
-                        let got = out.sample[i * d.latent_vars + j];
-                        if j < 4 {
-                            assert_eq!(got, mode, "map variable {j}, rollout {i}, step {t}");
-                        } else {
-                            drawn_off_mode += usize::from(got != mode);
-                        }
-                    }
+                for (j, &got) in out.sample[..n * d.latent_vars].iter().enumerate() {
+                    let p = &out.prior_probs[j * k..][..k];
+                    is_mode.push(got == crate::model::loss::argmax_u16(p));
                 }
             }
-            assert!(drawn_off_mode > 0, "the other variables are drawn");
+            is_mode
+        })
+    }
+
+    /// The map model of the two tests below: 6 variables, the first 4 map variables.
+    fn map_model() -> ModelConfig {
+        ModelConfig {
+            latent_vars: 6,
+            map_vars: Some(4),
+            map_decoder: true,
+            map_keep: true,
+            change_input: false,
+            ..with_skips()
+        }
+    }
+
+    #[test]
+    fn imagined_map_variables_take_the_priors_mode() {
+        // With the keep gate the map variables are a deterministic code: their imagined class
+        // is the prior's most probable one, the other variables are drawn.
+        for is_mode in drawn_is_mode(&map_model()) {
+            let (map, other): (Vec<_>, Vec<_>) =
+                is_mode.iter().enumerate().partition(|(j, _)| j % 6 < 4);
+            assert!(map.iter().all(|&(_, &m)| m), "map variables take the mode");
+            assert!(
+                other.iter().any(|&(_, &m)| !m),
+                "the other variables are drawn"
+            );
+        }
+    }
+
+    #[test]
+    fn imagine_modes_takes_the_priors_mode_of_every_variable() {
+        let cfg = ModelConfig {
+            imagine_modes: true,
+            ..map_model()
+        };
+        compare(cfg.clone(), [5, 4, 4], 7, 3);
+        for is_mode in drawn_is_mode(&cfg) {
+            assert!(is_mode.iter().all(|&m| m));
         }
     }
 

@@ -172,6 +172,9 @@ pub struct FastModel {
     /// `[T, M*K]` the map variables' posterior logits from the first `T = (C-1)*H*W`
     /// observation values (`model.map_vars`).
     post_map: Option<Layer>,
+    /// `[H*W, (V-M)*K]` the other variables' posterior logits from the last plane alone
+    /// (`model.agent_plane_posterior`): with it the posterior needs no encoder.
+    post_agent: Option<Layer>,
     /// `[M*K, T]` the first `T` decoder logits from the map variables (`model.map_decoder`).
     dec_map: Option<Layer>,
     post2: Layer,
@@ -181,6 +184,8 @@ pub struct FastModel {
     /// The reward category is read off the decoder's logits, not `reward1 | reward2`
     /// (`model.plane_reward`).
     plane_reward: bool,
+    /// Imagined steps take the prior's mode of every variable (`model.imagine_modes`).
+    imagine_modes: bool,
     encoder: Encoder,
     decoder: Decoder,
     ens2: Vec<Layer>,
@@ -648,6 +653,9 @@ impl FastModel {
         if let Some(pm) = &w.post_map {
             let m = map_vars("post_map.d_out", pm.d_out)?;
             pm.check("post_map", tiles, m * k)?;
+            if let Some(pa) = &w.post_agent {
+                pa.check("post_agent", oh * ow, (dims.latent_vars - m) * k)?;
+            }
         }
         if let Some(dm) = &w.dec_map {
             let m = map_vars("dec_map.d_in", dm.d_in)?;
@@ -693,11 +701,17 @@ impl FastModel {
             prior_copy: w.prior_copy.clone(),
             keep_gate: w.keep_gate.as_ref().map(Layer::from),
             post_map: w.post_map.as_ref().map(Layer::from),
+            post_agent: w
+                .post_map
+                .as_ref()
+                .and(w.post_agent.as_ref())
+                .map(Layer::from),
             dec_map: w.dec_map.as_ref().map(Layer::from),
             post2: Layer::from(&w.post2),
             post_skip: w.post_skip.as_ref().map(Layer::from),
             reward2: Layer::from(&w.reward2),
             plane_reward: w.plane_reward,
+            imagine_modes: w.imagine_modes,
             encoder,
             decoder,
             ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
@@ -804,7 +818,12 @@ impl FastModel {
         if needs.reward && !self.plane_reward {
             v.push((n, d.reward_cats, hid));
         }
-        if needs.posterior {
+        if needs.posterior
+            && let (Some(pm), Some(pa)) = (&self.post_map, &self.post_agent)
+        {
+            v.push((n, pm.d_out, pm.d_in));
+            v.push((n, pa.d_out, pa.d_in));
+        } else if needs.posterior {
             match &self.encoder {
                 Encoder::Mlp {
                     l1, local, skip, ..
@@ -1150,6 +1169,15 @@ impl FastModel {
     fn posterior(&self, f: &mut FastScratch, n: usize, obs: &[f32], post: &mut [f32]) {
         let d = &self.dims;
         let (t, hid) = (self.threads, self.hid);
+        if let (Some(pm), Some(pa)) = (&self.post_map, &self.post_agent) {
+            // post = softmax_K(cat(obs[:, :T] @ post_map, obs[:, T:] @ post_agent) + b)
+            // (`model.agent_plane_posterior`): no encoder, no h.
+            let (o, s, mk) = (d.obs_len, d.stoch(), pm.d_out);
+            pm.forward(t, n, obs, o, post, s);
+            pa.forward(t, n, &obs[pm.d_in..], o, &mut post[mk..], s);
+            softmax_groups_inplace(&mut post[..n * s], d.latent_classes);
+            return;
+        }
         match &self.encoder {
             Encoder::Mlp {
                 l1,
@@ -1382,13 +1410,14 @@ impl Imagination for FastModel {
             rng,
             &mut out.sample[..n * v],
         );
-        // The map variables take the prior's mode (`model.map_keep`).
+        // The map variables take the prior's mode (`model.map_keep`), every variable with
+        // `model.imagine_modes`.
         let m = self.mode_vars();
         super::modes_of_rows(
             &out.prior_probs[..n * d.stoch()],
             v,
             d.latent_classes,
-            m,
+            if self.imagine_modes { v } else { m },
             &mut out.sample[..n * v],
         );
         if self.change_w.is_some() {

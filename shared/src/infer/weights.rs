@@ -224,6 +224,9 @@ pub struct RssmWeights {
     /// `[(C-1)*H*W, M*K]` the map variables' posterior logits from every plane but the last,
     /// if any (`model.map_vars`).
     pub post_map: Option<DenseWeights>,
+    /// `[H*W, (V-M)*K]` the other variables' posterior logits from the last plane alone, if
+    /// any (`model.agent_plane_posterior`).
+    pub post_agent: Option<DenseWeights>,
     /// `[M*K, (C-1)*H*W]` every plane but the last decoded from the map variables alone, if
     /// any (`model.map_decoder`).
     pub dec_map: Option<DenseWeights>,
@@ -240,6 +243,8 @@ pub struct RssmWeights {
     /// The reward category is read off the decoded observation instead of `reward1` and
     /// `reward2` (`model.plane_reward`).
     pub plane_reward: bool,
+    /// Imagined steps take the prior's mode of every variable (`model.imagine_modes`).
+    pub imagine_modes: bool,
     /// Ensemble members.
     pub ensemble: Vec<MemberWeights>,
 }
@@ -310,6 +315,7 @@ impl RssmWeights {
             prior_copy: None,
             keep_gate: None,
             post_map: None,
+            post_agent: None,
             dec_map: None,
             post1,
             post2,
@@ -317,6 +323,7 @@ impl RssmWeights {
             reward1,
             reward2,
             plane_reward: false,
+            imagine_modes: false,
             ensemble,
         }
     }
@@ -408,6 +415,7 @@ impl RssmWeights {
         Ok(Self {
             obs_shape: m.shape().input.obs_shape,
             plane_reward: m.shape().plane_reward,
+            imagine_modes: m.shape().imagine_modes,
             encoder,
             decoder,
             img_in: read_linear("img_in", &m.img_in)?,
@@ -425,6 +433,7 @@ impl RssmWeights {
                 .transpose()?,
             keep_gate: read_opt("keep_gate", &m.keep_gate)?,
             post_map: read_opt("post_map", &m.post_map)?,
+            post_agent: read_opt("post_agent", &m.post_agent)?,
             dec_map: read_opt("dec_map", &m.dec_map)?,
             post1: read_linear("post1", &m.post1)?,
             post2: read_linear("post2", &m.post2)?,

@@ -163,6 +163,22 @@ pub struct ModelConfig {
     /// (the prior still reads `h`). Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub posterior_without_h: bool,
+    /// With `map_vars`: the other variables' (the agent's) posterior is a linear code of the
+    /// agent plane alone, `post_agent(obs[:, O - H*W:])`, as the map variables' is of the tile
+    /// planes: it reads neither `h` nor the map, so a cell has one code whatever the history
+    /// and the map, and the prior need only learn the move. The encoder then feeds the
+    /// ensemble's targets only. Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub agent_plane_posterior: bool,
+    /// Imagination takes every variable's most probable class under the prior at each
+    /// imagined step instead of a draw (the planner's roll-outs and the quality report's open
+    /// loop; the prior's probabilities, which the expected free energy reads, are the same).
+    /// FrozenLake's moves are deterministic, so the most probable path is the imagined one;
+    /// a draw that changes a few of many agent variables moves the recurrent state off the
+    /// codes it was trained on. Training is unchanged. Left out of the serialised form when
+    /// false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub imagine_modes: bool,
 }
 
 impl Default for ModelConfig {
@@ -188,6 +204,8 @@ impl Default for ModelConfig {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         }
     }
 }
@@ -269,6 +287,14 @@ impl ModelConfig {
                 "model.dynamics_without_map",
                 true,
                 "false without model.map_vars (it leaves the map variables out of the GRU input)",
+            ));
+        }
+        if self.agent_plane_posterior && self.map_vars.is_none_or(|m| m >= self.latent_vars) {
+            return Err(ConfigError::new(
+                "model.agent_plane_posterior",
+                true,
+                "false without model.map_vars below model.latent_vars (it codes the variables \
+                 after the map's)",
             ));
         }
         if !self.agent_decoder.is_joint() && !self.map_decoder {

@@ -149,6 +149,8 @@ pub struct RssmShape {
     /// The first posterior layer's weights from `h` are held at zero
     /// (`model.posterior_without_h`).
     pub posterior_without_h: bool,
+    /// Imagined steps take the prior's mode of every variable (`model.imagine_modes`).
+    pub imagine_modes: bool,
 }
 
 impl RssmShape {
@@ -168,6 +170,7 @@ impl RssmShape {
             agent_decoder: cfg.agent_decoder,
             dynamics_without_map: cfg.dynamics_without_map,
             posterior_without_h: cfg.posterior_without_h,
+            imagine_modes: cfg.imagine_modes,
         }
     }
 
@@ -519,6 +522,9 @@ pub struct Rssm {
     /// Linear((C - 1) * H * W, M * K): the map variables' posterior logits from every plane
     /// but the last (`model.map_vars`).
     pub post_map: Option<Linear>,
+    /// Linear(H * W, (V - M) * K): the other variables' posterior logits from the last plane,
+    /// the agent's, alone (`model.agent_plane_posterior`).
+    pub post_agent: Option<Linear>,
     /// Linear(M * K, (C - 1) * H * W): every plane but the last decoded from the map
     /// variables alone (`model.map_decoder`).
     pub dec_map: Option<Linear>,
@@ -724,6 +730,20 @@ impl Rssm {
                         dev,
                     )
                 }),
+            post_agent: cfg
+                .map_vars
+                .filter(|&m| {
+                    cfg.agent_plane_posterior
+                        && input.encoder == EncoderKind::Mlp
+                        && m < cfg.latent_vars
+                })
+                .map(|m| {
+                    linear(
+                        input.obs_shape[1] * input.obs_shape[2],
+                        (cfg.latent_vars - m) * cfg.latent_classes,
+                        dev,
+                    )
+                }),
             dec_map: cfg
                 .map_vars
                 .filter(|_| cfg.map_decoder && input.encoder == EncoderKind::Mlp)
@@ -876,6 +896,23 @@ impl Rssm {
         }
     }
 
+    /// obs: [B, O] -> the embedding [B, E] as training needs it: [`Self::encode`] when the
+    /// posterior reads it; with `model.agent_plane_posterior` (the embedding then feeds only
+    /// the ensemble's detached targets) through an untracked copy of the encoder, since an
+    /// autodiff graph that no loss consumes stays alive beside the parameters.
+    pub fn encode_for_training(&self, obs: Tensor<2>) -> Tensor<2> {
+        if self.post_agent.is_none() {
+            return self.encode(obs);
+        }
+        if let Some(enc) = &self.enc_mlp {
+            enc.clone()
+                .no_grad()
+                .forward(obs, self.shape.input.obs_shape)
+        } else {
+            self.encode(obs)
+        }
+    }
+
     /// a: [B, A], change: [B] (the map's change at the last step, [`crate::infer::map_change`])
     /// -> the action part of the GRU input: `cat(a, change)` [B, A + 1] with
     /// `model.change_input`, else `a` unchanged.
@@ -909,6 +946,17 @@ impl Rssm {
     /// else 0.
     pub fn mode_vars(&self) -> usize {
         self.keep_gate.as_ref().map_or(0, |g| g.weight.dims()[1])
+    }
+
+    /// How many leading variables an imagined step sets to the prior's mode instead of a
+    /// draw: all of them with `model.imagine_modes`, else the map variables with the keep
+    /// gate ([`Self::mode_vars`]).
+    pub fn imagined_mode_vars(&self) -> usize {
+        if self.shape.imagine_modes {
+            self.shape.latent_vars
+        } else {
+            self.mode_vars()
+        }
     }
 
     /// Whether the prior reads `s_{t-1}` (`model.prior_copy` or `model.map_keep`).
@@ -971,17 +1019,32 @@ impl Rssm {
     }
 
     /// obs: [B, O] -> the map variables' posterior logits [B, M*K] from every plane but the
-    /// last, `post_map(obs[:, :O - H*W])` (`None` without `model.map_vars`).
+    /// last, `post_map(obs[:, :O - H*W])` (`None` without `model.map_vars`); with
+    /// `model.agent_plane_posterior` followed by the other variables' from the last plane,
+    /// `post_agent(obs[:, O - H*W:])`, so `[B, V*K]` in all.
     pub fn map_logits(&self, obs: Tensor<2>) -> Option<Tensor<2>> {
         let lin = self.post_map.as_ref()?;
         let [_, h, w] = self.shape.input.obs_shape;
         let [_, o] = obs.dims();
-        Some(lin.forward(obs.narrow(1, 0, o - h * w)))
+        let map = lin.forward(obs.clone().narrow(1, 0, o - h * w));
+        Some(match &self.post_agent {
+            Some(agent) => {
+                Tensor::cat(vec![map, agent.forward(obs.narrow(1, o - h * w, h * w))], 1)
+            }
+            None => map,
+        })
     }
 
     /// [`Rssm::post_logits`] with the map variables' logits `map: [B, M*K]` (from
-    /// [`Rssm::map_logits`]) in place of the first M variables' -> [B, V, K].
+    /// [`Rssm::map_logits`]) in place of the first M variables' -> [B, V, K]. When `map`
+    /// covers every variable (`model.agent_plane_posterior`) it is the posterior, and `h`
+    /// and `e` are not read.
     pub fn post_logits_map(&self, h: Tensor<2>, e: Tensor<2>, map: Option<Tensor<2>>) -> Tensor<3> {
+        let (v, k) = (self.shape.latent_vars, self.shape.latent_classes);
+        if let Some(map) = map.as_ref().filter(|m| m.dims()[1] >= v * k) {
+            let b = map.dims()[0];
+            return map.clone().reshape([b, v, k]);
+        }
         let post = self.post_logits(h, e);
         match map {
             Some(map) => {
@@ -1463,6 +1526,8 @@ mod tests {
             agent_decoder: Default::default(),
             dynamics_without_map: false,
             posterior_without_h: false,
+            agent_plane_posterior: false,
+            imagine_modes: false,
         }
     }
 
@@ -1651,6 +1716,56 @@ mod tests {
             ..tiny_cfg()
         };
         assert_eq!(bad.validate().unwrap_err().field, "model.map_keep");
+    }
+
+    #[test]
+    fn an_agent_plane_posterior_reads_the_agent_plane_only() {
+        let dev = Device::flex();
+        let cfg = ModelConfig {
+            map_vars: Some(2),
+            agent_plane_posterior: true,
+            ..tiny_cfg()
+        };
+        let m = Rssm::with_seed(&cfg, mlp_dims(), &dev, 5).unwrap();
+        let post = |obs: &[f32], h: f32| {
+            let o = Tensor::<2>::from_data(TensorData::new(obs.to_vec(), [1, 30]), &dev);
+            let h = Tensor::<2>::full([1, 8], h, &dev);
+            vec_of(m.post_logits_map(h, m.encode(o.clone()), m.map_logits(o)))
+        };
+        // Tiles: the first 24 of 30 values; the agent plane: the last 6.
+        let base: Vec<f32> = (0..30).map(|i| ((i * 7) % 3 == 0) as u8 as f32).collect();
+        let a = post(&base, 0.0);
+        assert_eq!(a.len(), 12);
+        // Another h and other tiles leave the agent's variable (logits 8..12) where it was;
+        // the tiles move the map's.
+        let mut tiles = base.clone();
+        tiles[3] = 1.0 - tiles[3];
+        let b = post(&tiles, 0.7);
+        assert_eq!(a[8..], b[8..]);
+        assert_ne!(a[..8], b[..8]);
+        // Moving the agent moves its variable only.
+        let mut moved = base.clone();
+        moved[24..].iter_mut().for_each(|v| *v = 1.0 - *v);
+        let c = post(&moved, 0.0);
+        assert_eq!(a[..8], c[..8]);
+        assert_ne!(a[8..], c[8..]);
+        // The planner's fast inference takes the layer (equality: infer::burn_ref).
+        let w = crate::infer::weights::RssmWeights::from_rssm(&m).unwrap();
+        assert_eq!(
+            w.post_agent.as_ref().map(|l| (l.d_in, l.d_out)),
+            Some((6, 4))
+        );
+        // It needs map variables below the variable count.
+        for map_vars in [None, Some(3)] {
+            let bad = ModelConfig {
+                map_vars,
+                ..cfg.clone()
+            };
+            assert_eq!(
+                bad.validate().unwrap_err().field,
+                "model.agent_plane_posterior"
+            );
+        }
     }
 
     #[test]
