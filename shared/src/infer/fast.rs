@@ -701,11 +701,7 @@ impl FastModel {
             prior_copy: w.prior_copy.clone(),
             keep_gate: w.keep_gate.as_ref().map(Layer::from),
             post_map: w.post_map.as_ref().map(Layer::from),
-            post_agent: w
-                .post_map
-                .as_ref()
-                .and(w.post_agent.as_ref())
-                .map(Layer::from),
+            post_agent: w.post_agent.as_ref().map(Layer::from),
             dec_map: w.dec_map.as_ref().map(Layer::from),
             post2: Layer::from(&w.post2),
             post_skip: w.post_skip.as_ref().map(Layer::from),
@@ -760,6 +756,16 @@ impl FastModel {
     /// with the keep gate (`model.map_keep`), as burn's `Rssm::mode_vars`.
     fn mode_vars(&self) -> usize {
         self.keep_gate.as_ref().map_or(0, |g| g.d_out)
+    }
+
+    /// How many leading variables an imagined step sets to the prior's mode: all of them with
+    /// `model.imagine_modes`, else [`Self::mode_vars`] (as burn's `Rssm::imagined_mode_vars`).
+    fn imagined_mode_vars(&self) -> usize {
+        if self.imagine_modes {
+            self.dims.latent_vars
+        } else {
+            self.mode_vars()
+        }
     }
 
     /// The same model with `gemm` using `threads`.
@@ -1417,7 +1423,7 @@ impl Imagination for FastModel {
             &out.prior_probs[..n * d.stoch()],
             v,
             d.latent_classes,
-            if self.imagine_modes { v } else { m },
+            self.imagined_mode_vars(),
             &mut out.sample[..n * v],
         );
         if self.change_w.is_some() {

@@ -901,15 +901,12 @@ impl Rssm {
     /// the ensemble's detached targets) through an untracked copy of the encoder, since an
     /// autodiff graph that no loss consumes stays alive beside the parameters.
     pub fn encode_for_training(&self, obs: Tensor<2>) -> Tensor<2> {
-        if self.post_agent.is_none() {
-            return self.encode(obs);
-        }
-        if let Some(enc) = &self.enc_mlp {
-            enc.clone()
+        match (&self.post_agent, &self.enc_mlp) {
+            (Some(_), Some(enc)) => enc
+                .clone()
                 .no_grad()
-                .forward(obs, self.shape.input.obs_shape)
-        } else {
-            self.encode(obs)
+                .forward(obs, self.shape.input.obs_shape),
+            _ => self.encode(obs),
         }
     }
 
@@ -1041,21 +1038,18 @@ impl Rssm {
     /// and `e` are not read.
     pub fn post_logits_map(&self, h: Tensor<2>, e: Tensor<2>, map: Option<Tensor<2>>) -> Tensor<3> {
         let (v, k) = (self.shape.latent_vars, self.shape.latent_classes);
-        if let Some(map) = map.as_ref().filter(|m| m.dims()[1] >= v * k) {
-            let b = map.dims()[0];
-            return map.clone().reshape([b, v, k]);
-        }
-        let post = self.post_logits(h, e);
         match map {
+            Some(map) if map.dims()[1] >= v * k => {
+                let b = map.dims()[0];
+                map.reshape([b, v, k])
+            }
             Some(map) => {
-                let [b, v, k] = post.dims();
+                let post = self.post_logits(h, e);
+                let [b, _, _] = post.dims();
                 let m = map.dims()[1] / k;
-                if m >= v {
-                    return map.reshape([b, v, k]);
-                }
                 Tensor::cat(vec![map.reshape([b, m, k]), post.narrow(1, m, v - m)], 1)
             }
-            None => post,
+            None => self.post_logits(h, e),
         }
     }
 
