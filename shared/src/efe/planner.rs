@@ -903,8 +903,43 @@ mod tests {
     /// A seeded FastModel of small sizes on `obs_shape` planes (MLP encoder; with the
     /// standardisation and local front-end if `local`).
     fn fast_model(obs_shape: [usize; 3], local: bool) -> crate::infer::fast::FastModel {
-        use crate::model::{EncoderKind, InputDims, ModelConfig, Rssm};
-        let cfg = ModelConfig {
+        fast_model_of(obs_shape, small_cfg(local))
+    }
+
+    /// [`fast_model`]'s sizes with map variables: 4 of the 6 variables code the tile planes,
+    /// are decoded back to them on their own and kept by the gate, and the reward category
+    /// is read off the decoded planes.
+    fn fast_map_model() -> crate::infer::fast::FastModel {
+        let cfg = crate::model::ModelConfig {
+            latent_classes: 4,
+            skips: true,
+            map_vars: Some(4),
+            map_decoder: true,
+            map_keep: true,
+            plane_reward: true,
+            ..small_cfg(true)
+        };
+        fast_model_of([5, 4, 4], cfg)
+    }
+
+    fn fast_model_of(
+        obs_shape: [usize; 3],
+        cfg: crate::model::ModelConfig,
+    ) -> crate::infer::fast::FastModel {
+        use crate::model::{EncoderKind, InputDims, Rssm};
+        let input = InputDims {
+            obs_shape,
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        };
+        let rssm = Rssm::with_seed(&cfg, input, &burn::tensor::Device::flex(), 7).unwrap();
+        let dims = Dims::of(&rssm.shape());
+        crate::infer::fast::FastModel::from_rssm(&rssm, &cfg, dims).unwrap()
+    }
+
+    fn small_cfg(local: bool) -> crate::model::ModelConfig {
+        crate::model::ModelConfig {
             latent_vars: 6,
             latent_classes: 8,
             deter: 24,
@@ -927,16 +962,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
-        };
-        let input = InputDims {
-            obs_shape,
-            num_actions: 4,
-            reward_cats: 4,
-            encoder: EncoderKind::Mlp,
-        };
-        let rssm = Rssm::with_seed(&cfg, input, &burn::tensor::Device::flex(), 7).unwrap();
-        let dims = Dims::of(&rssm.shape());
-        crate::infer::fast::FastModel::from_rssm(&rssm, &cfg, dims).unwrap()
+        }
     }
 
     /// A belief after three filtered random observations.
@@ -964,7 +990,7 @@ mod tests {
                         if i % d.latent_classes == 2 {
                             0.5
                         } else {
-                            0.5 / 7.0
+                            0.5 / (d.latent_classes - 1) as f32
                         }
                     })
                     .collect();
@@ -1011,7 +1037,13 @@ mod tests {
 
     #[test]
     fn decisions_are_bit_identical_whatever_the_thread_count() {
-        let models = [fast_model([5, 4, 4], false), fast_model([5, 5, 5], true)];
+        // The third model's imagined map codes go through the fast model's memo, which holds
+        // 3 codes in tests, so that rollouts may also meet codes it has no room for.
+        let models = [
+            fast_model([5, 4, 4], false),
+            fast_model([5, 5, 5], true),
+            fast_map_model(),
+        ];
         for (mi, model) in models.iter().enumerate() {
             let belief = filtered_belief(model);
             for objective in [Objective::Efe, Objective::Reward, Objective::State] {

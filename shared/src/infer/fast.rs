@@ -220,6 +220,78 @@ pub struct FastScratch {
     enc_in: Vec<f32>,
     /// `[N, M]` keep gates of the map variables (`model.map_keep`).
     gate: Vec<f32>,
+    /// The imagined map codes of these rollouts met so far, decoded and re-encoded once each.
+    memo: MapMemo,
+    /// `[N]` each rollout's entry of `memo` at the last imagined step.
+    memo_row: Vec<usize>,
+}
+
+/// Most distinct imagined map codes one set of rollouts memoises; rollouts with further codes
+/// are decoded and re-encoded on their own (the same values, not kept). Tests hold 3, so that
+/// they meet both cases.
+const MAP_MEMO_ENTRIES: usize = if cfg!(test) { 3 } else { 64 };
+
+/// The map part of imagined observations, memoised by the map variables' classes: the tile
+/// logits `T = b + sum_{v < M} dec_map[v*K + s_v]` (`model.map_decoder`) and the map
+/// variables' posterior logits `b + sigmoid(T) @ post_map` (`model.map_vars`) are functions of
+/// those `M` classes alone, and an imagined map rarely changes (the keep gate's mode is the
+/// kept class), so each distinct code is computed once per decision, not once per rollout and
+/// step. The values are the same whichever rollouts (and so whichever thread's block) meet a
+/// code first: the tile logits are summed in the same order as without the memo, and the
+/// posterior logits by [`MapMemo::post_of`] alone.
+#[derive(Debug, Clone, Default)]
+struct MapMemo {
+    entries: Vec<MapEntry>,
+}
+
+/// One memoised map code.
+#[derive(Debug, Clone)]
+struct MapEntry {
+    /// `[M]` the map variables' classes.
+    key: Vec<u16>,
+    /// `[T]` tile logits.
+    tiles: Vec<f32>,
+    /// `[M*K]` the map variables' posterior logits, once a posterior has read them.
+    post: Option<Vec<f32>>,
+}
+
+/// No memo entry: the rollout's code was met after the memo was full.
+const NO_ENTRY: usize = usize::MAX;
+
+impl MapMemo {
+    /// The entry of `key`, trying `hint` (the rollout's entry at the previous step) first;
+    /// `None` if absent.
+    fn find(&self, key: &[u16], hint: usize) -> Option<usize> {
+        if self.entries.get(hint).is_some_and(|e| e.key == key) {
+            return Some(hint);
+        }
+        self.entries.iter().rposition(|e| e.key == key)
+    }
+
+    /// `logits = b + sigmoid(tiles) @ W` for `post_map` (`W: [T, M*K]`), one row, summed over
+    /// the tiles in order with the scalar sigmoid, so the result depends on `tiles` alone.
+    fn post_of(pm: &Layer, tiles: &[f32]) -> Vec<f32> {
+        let mut out = pm.b.clone();
+        for (&t, w) in tiles.iter().zip(pm.w.chunks_exact(pm.d_out)) {
+            let x = super::kernels::sigmoid(t);
+            out.iter_mut().zip(w).for_each(|(o, &w)| *o += x * w);
+        }
+        out
+    }
+}
+
+/// `model.map_decoder`, one row: `dst = b + sum_{v < M} w[v*K + key_v]` (`dst: [T]`, the
+/// tile planes' logits; `key: [M]` the map variables' classes, clamped to `K - 1`), summed in
+/// variable order.
+fn tile_logits(dm: &Layer, key: &[u16], k: usize, dst: &mut [f32]) {
+    let tiles = dm.d_out;
+    dst.copy_from_slice(&dm.b);
+    for (j, &cls) in key.iter().enumerate() {
+        let at = (j * k + (cls as usize).min(k - 1)) * tiles;
+        dst.iter_mut()
+            .zip(&dm.w[at..at + tiles])
+            .for_each(|(d, w)| *d += w);
+    }
 }
 
 /// `model.plane_reward`: one row of decoder logits `[(C+1)*P]` (C tile planes, then the
@@ -824,10 +896,15 @@ impl FastModel {
         if needs.reward && !self.plane_reward {
             v.push((n, d.reward_cats, hid));
         }
+        // The map variables' posterior logits of an imagined step are memoised per map code
+        // with `model.map_decoder` (`MapMemo`): no product per step.
+        let map_product = self.dec_map.is_none();
         if needs.posterior
             && let (Some(pm), Some(pa)) = (&self.post_map, &self.post_agent)
         {
-            v.push((n, pm.d_out, pm.d_in));
+            if map_product {
+                v.push((n, pm.d_out, pm.d_in));
+            }
             v.push((n, pa.d_out, pa.d_in));
         } else if needs.posterior {
             match &self.encoder {
@@ -852,12 +929,14 @@ impl FastModel {
                     v.push((n, d.embed, out.d_in));
                 }
             }
+            // Posterior logits of the variables other than the map's (all without map_vars).
+            let others = d.stoch() - self.post_map.as_ref().map_or(0, |pm| pm.d_out);
             v.push((n, hid, d.embed)); // post1, embedding rows
-            v.push((n, d.stoch(), hid)); // posterior logits
+            v.push((n, others, hid)); // posterior logits
             if self.post_skip.is_some() {
-                v.push((n, d.stoch(), d.embed));
+                v.push((n, others, d.embed));
             }
-            if let Some(pm) = &self.post_map {
+            if let Some(pm) = self.post_map.as_ref().filter(|_| map_product) {
                 v.push((n, pm.d_out, pm.d_in));
             }
         }
@@ -918,6 +997,8 @@ impl FastModel {
                 f.enc_in = vec![0.0; n * l1.d_in];
             }
             f.gate = vec![0.0; n * self.mode_vars()];
+            f.memo = MapMemo::default();
+            f.memo_row = vec![NO_ENTRY; n];
         }
         f
     }
@@ -1145,17 +1226,28 @@ impl FastModel {
             }
         }
         if let Some(dm) = &self.dec_map {
-            // logits[:, :T] = b + sum_{v < M} dec_map[v*K + s_v] (`model.map_decoder`).
+            // logits[:, :T] = b + sum_{v < M} dec_map[v*K + s_v] (`model.map_decoder`), once
+            // per distinct map code (`MapMemo`).
             let (v, k, tiles) = (self.dims.latent_vars, self.dims.latent_classes, dm.d_out);
             let m = dm.d_in / k;
-            for (row, s_row) in obs.chunks_exact_mut(o).zip(s.chunks_exact(v)).take(n) {
-                let dst = &mut row[..tiles];
-                dst.copy_from_slice(&dm.b);
-                for (j, &cls) in s_row[..m].iter().enumerate() {
-                    let at = (j * k + (cls as usize).min(k - 1)) * tiles;
-                    dst.iter_mut()
-                        .zip(&dm.w[at..at + tiles])
-                        .for_each(|(d, w)| *d += w);
+            let (memo, hints) = (&mut f.memo, &mut f.memo_row);
+            let rows = obs.chunks_exact_mut(o).zip(s.chunks_exact(v)).zip(hints);
+            for ((row, s_row), hint) in rows.take(n) {
+                let (key, dst) = (&s_row[..m], &mut row[..tiles]);
+                if let Some(e) = memo.find(key, *hint) {
+                    dst.copy_from_slice(&memo.entries[e].tiles);
+                    *hint = e;
+                    continue;
+                }
+                tile_logits(dm, key, k, dst);
+                *hint = NO_ENTRY;
+                if memo.entries.len() < MAP_MEMO_ENTRIES {
+                    memo.entries.push(MapEntry {
+                        key: key.to_vec(),
+                        tiles: dst.to_vec(),
+                        post: None,
+                    });
+                    *hint = memo.entries.len() - 1;
                 }
             }
         }
@@ -1171,15 +1263,25 @@ impl FastModel {
 
     /// Encoder and posterior from `obs: [n, O]` (CHW):
     /// `emb = enc(obs)`, `post_probs = softmax_K(ELU(heads[:, post..] + emb @ post1_e) @ post2 + b)`,
-    /// `[n, V*K]`.
-    fn posterior(&self, f: &mut FastScratch, n: usize, obs: &[f32], post: &mut [f32]) {
+    /// `[n, V*K]`; with `model.map_vars` the first `M*K` logits are the map variables' own,
+    /// `obs[:, :T] @ post_map + b`, and `post2` computes the others only. With `imagined`
+    /// (`obs` decoded by [`Self::decode`], whose memo entries `f.memo_row` name) the map
+    /// variables' logits come from the memo ([`MapMemo::post_of`]).
+    fn posterior(
+        &self,
+        f: &mut FastScratch,
+        n: usize,
+        obs: &[f32],
+        post: &mut [f32],
+        imagined: Option<&[u16]>,
+    ) {
         let d = &self.dims;
         let (t, hid) = (self.threads, self.hid);
         if let (Some(pm), Some(pa)) = (&self.post_map, &self.post_agent) {
             // post = softmax_K(cat(obs[:, :T] @ post_map, obs[:, T:] @ post_agent) + b)
             // (`model.agent_plane_posterior`): no encoder, no h.
             let (o, s, mk) = (d.obs_len, d.stoch(), pm.d_out);
-            pm.forward(t, n, obs, o, post, s);
+            self.map_posterior(f, n, obs, post, imagined);
             pa.forward(t, n, &obs[pm.d_in..], o, &mut post[mk..], s);
             softmax_groups_inplace(&mut post[..n * s], d.latent_classes);
             return;
@@ -1289,15 +1391,70 @@ impl FastModel {
             hid,
         );
         elu_rows(heads, wh, n, hid);
-        self.post2.forward(t, n, heads, wh, post, d.stoch());
+        // post[:, c..] = heads @ post2[:, c..] + b[c..] (+ emb @ skip[:, c..] + b_skip[c..]),
+        // from column c = M*K on with `model.map_vars` (the map variables' logits are their own).
+        let sd = d.stoch();
+        let c = self.post_map.as_ref().map_or(0, |pm| pm.d_out);
+        let (p2, dst) = (&self.post2, &mut post[c..]);
+        fill_rows(dst, sd, n, &p2.b[c..]);
+        matmul(t, n, sd - c, hid, dst, sd, true, heads, wh, &p2.w[c..], sd);
         if let Some(ps) = &self.post_skip {
-            ps.apply(t, n, &f.emb, d.embed, post, d.stoch(), true);
+            add_rows(dst, sd, n, &ps.b[c..]);
+            matmul(
+                t,
+                n,
+                sd - c,
+                d.embed,
+                dst,
+                sd,
+                true,
+                &f.emb,
+                d.embed,
+                &ps.w[c..],
+                sd,
+            );
         }
-        if let Some(pm) = &self.post_map {
-            // post[:, :M*K] = obs[:, :T] @ post_map + b (`model.map_vars`, raw planes).
-            pm.forward(t, n, obs, d.obs_len, post, d.stoch());
+        if self.post_map.is_some() {
+            self.map_posterior(f, n, obs, post, imagined);
         }
-        softmax_groups_inplace(&mut post[..n * d.stoch()], d.latent_classes);
+        softmax_groups_inplace(&mut post[..n * sd], d.latent_classes);
+    }
+
+    /// `post[:, :M*K] = obs[:, :T] @ post_map + b` (`model.map_vars`, raw planes). With
+    /// `imagined` (the rollouts' classes `[n*V]`) each row's logits are its map code's
+    /// [`MapMemo::post_of`] (memoised in the entry `f.memo_row` names, recomputed from the
+    /// code where the memo was full).
+    fn map_posterior(
+        &self,
+        f: &mut FastScratch,
+        n: usize,
+        obs: &[f32],
+        post: &mut [f32],
+        imagined: Option<&[u16]>,
+    ) {
+        let Some(pm) = &self.post_map else { return };
+        let (d, sd) = (&self.dims, self.dims.stoch());
+        let (Some(s), Some(dm)) = (imagined, &self.dec_map) else {
+            pm.forward(self.threads, n, obs, d.obs_len, post, sd);
+            return;
+        };
+        let (v, k, mk) = (d.latent_vars, d.latent_classes, pm.d_out);
+        let m = mk / k;
+        let mut tiles = Vec::new();
+        for (i, dst) in post.chunks_exact_mut(sd).take(n).enumerate() {
+            let dst = &mut dst[..mk];
+            match f.memo.entries.get_mut(f.memo_row[i]) {
+                Some(e) => {
+                    let logits = e.post.get_or_insert_with(|| MapMemo::post_of(pm, &e.tiles));
+                    dst.copy_from_slice(logits);
+                }
+                None => {
+                    tiles.resize(dm.d_out, 0.0);
+                    tile_logits(dm, &s[i * v..i * v + m], k, &mut tiles);
+                    dst.copy_from_slice(&MapMemo::post_of(pm, &tiles));
+                }
+            }
+        }
     }
 }
 
@@ -1341,7 +1498,7 @@ impl Imagination for FastModel {
         let m = self.mode_vars();
         super::modes_into(&prior_probs, d.latent_classes, &mut prior_sample[..m]);
         let mut post_probs = vec![0.0; d.stoch()];
-        self.posterior(f, 1, &o, &mut post_probs);
+        self.posterior(f, 1, &o, &mut post_probs, None);
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
         super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
@@ -1475,7 +1632,8 @@ impl Imagination for FastModel {
         }
         // Posterior from re-encoding the decoder mean.
         if needs.posterior {
-            self.posterior(f, n, &out.obs_probs[..n * d.obs_len], &mut out.post_probs);
+            let obs = &out.obs_probs[..n * d.obs_len];
+            self.posterior(f, n, obs, &mut out.post_probs, Some(&r.s[..n * v]));
         }
         r.scratch = scratch;
     }
