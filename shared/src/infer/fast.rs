@@ -67,13 +67,43 @@ impl Layer {
         dst_rs: usize,
         add: bool,
     ) {
+        self.apply_from(0, t, n, x, x_rs, dst, dst_rs, add);
+    }
+
+    /// [`Layer::apply`] on the output columns from `c` on: `dst[:, c..] (+)= x @ W[:, c..] +
+    /// b[c..]`, `dst[:, ..c]` untouched.
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn apply_from(
+        &self,
+        c: usize,
+        t: Threads,
+        n: usize,
+        x: &[f32],
+        x_rs: usize,
+        dst: &mut [f32],
+        dst_rs: usize,
+        add: bool,
+    ) {
+        let (dst, b) = (&mut dst[c..], &self.b[c..]);
         if add {
-            add_rows(dst, dst_rs, n, &self.b);
+            add_rows(dst, dst_rs, n, b);
         } else {
-            fill_rows(dst, dst_rs, n, &self.b);
+            fill_rows(dst, dst_rs, n, b);
         }
+        let w = &self.w[c..];
         matmul(
-            t, n, self.d_out, self.d_in, dst, dst_rs, true, x, x_rs, &self.w, self.d_out,
+            t,
+            n,
+            self.d_out - c,
+            self.d_in,
+            dst,
+            dst_rs,
+            true,
+            x,
+            x_rs,
+            w,
+            self.d_out,
         );
     }
 
@@ -1395,24 +1425,9 @@ impl FastModel {
         // from column c = M*K on with `model.map_vars` (the map variables' logits are their own).
         let sd = d.stoch();
         let c = self.post_map.as_ref().map_or(0, |pm| pm.d_out);
-        let (p2, dst) = (&self.post2, &mut post[c..]);
-        fill_rows(dst, sd, n, &p2.b[c..]);
-        matmul(t, n, sd - c, hid, dst, sd, true, heads, wh, &p2.w[c..], sd);
+        self.post2.apply_from(c, t, n, heads, wh, post, sd, false);
         if let Some(ps) = &self.post_skip {
-            add_rows(dst, sd, n, &ps.b[c..]);
-            matmul(
-                t,
-                n,
-                sd - c,
-                d.embed,
-                dst,
-                sd,
-                true,
-                &f.emb,
-                d.embed,
-                &ps.w[c..],
-                sd,
-            );
+            ps.apply_from(c, t, n, &f.emb, d.embed, post, sd, true);
         }
         if self.post_map.is_some() {
             self.map_posterior(f, n, obs, post, imagined);
