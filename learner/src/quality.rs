@@ -1282,6 +1282,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1458,6 +1459,7 @@ mod tests {
                 posterior_without_h: false,
                 agent_plane_posterior: false,
                 imagine_modes: false,
+                map_prior_bias: false,
             },
             train: TrainConfig {
                 batch: 8,

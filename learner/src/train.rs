@@ -1497,6 +1497,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         }
     }
 
@@ -2176,6 +2177,57 @@ mod tests {
             ..cfg
         });
         assert!(rows(&joint, 0, hd).iter().any(|&w| w != 0.0));
+    }
+
+    #[test]
+    fn a_map_prior_bias_keeps_the_prior_weights_into_the_map_at_zero() {
+        use pepper_shared::model::loss::tensor_values;
+        // prior2 [Hh, S] and prior_skip [Hd, S]: columns 0..16 are the 4 map variables' logits
+        // (4 classes), 16..24 the agent's.
+        let dev = Device::flex();
+        let (base, trained) = map_corridor();
+        let cfg = ModelConfig {
+            map_keep: true,
+            map_prior_bias: true,
+            ..base
+        };
+        let (hd, mk, s) = (cfg.deter, 16, 24);
+        let cols = |m: &Rssm, from: usize, len: usize| {
+            let mut v = tensor_values(m.prior2.weight.val().narrow(1, from, len));
+            let skip = m.prior_skip.as_ref().unwrap().weight.val();
+            v.extend(tensor_values(skip.narrow(1, from, len)));
+            v
+        };
+        let m = trained(&cfg);
+        assert!(cols(&m, 0, mk).iter().all(|&w| w == 0.0));
+        assert!(cols(&m, mk, s - mk).iter().any(|&w| w != 0.0));
+        // Two recurrent states give the same new-map logits and different agent logits.
+        let prior = |f: f32| {
+            let h = (0..hd).map(|i| (i as f32 * f).sin()).collect::<Vec<_>>();
+            let h = Tensor::<2>::from_data(TensorData::new(h, [1, hd]), &dev);
+            tensor_values(m.prior_logits(h, None))
+        };
+        let (a, b) = (prior(0.37), prior(1.3));
+        assert_eq!(a[..mk], b[..mk]);
+        assert_ne!(a[mk..], b[mk..]);
+        // The biases are trained: the constant is not the initial one.
+        let init = Rssm::with_seed(&cfg, m.shape().input, &dev, 5).unwrap();
+        let zero_h = Tensor::<2>::zeros([1, hd], &dev);
+        assert_ne!(
+            tensor_values(init.prior_logits(zero_h.clone(), None))[..mk],
+            tensor_values(m.prior_logits(zero_h, None))[..mk]
+        );
+        // Without the option the same training moves those weights.
+        let free = trained(&ModelConfig {
+            map_prior_bias: false,
+            ..cfg.clone()
+        });
+        assert!(cols(&free, 0, mk).iter().any(|&w| w != 0.0));
+        let bad = ModelConfig {
+            map_keep: false,
+            ..cfg
+        };
+        assert_eq!(bad.validate().unwrap_err().field, "model.map_prior_bias");
     }
 
     #[test]

@@ -256,6 +256,9 @@ pub(crate) struct Ctx<'a> {
     pub(crate) bar: &'a ProgressBar,
     /// The PyTorch peer, if Python with torch is there.
     pub(crate) peer: Option<&'a peer::Peer>,
+    /// The model W1 times beside the paper dims (`--w1-model`; default the shipped 16x16
+    /// configs').
+    pub(crate) chosen: &'a pepper_shared::model::ModelConfig,
 }
 
 pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
@@ -271,10 +274,10 @@ pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     };
     let report = bench_w1(&cfg)?;
     w1_split_and_peer(ctx, r, &cfg, &report, &threads)?;
-    // The shipped 16x16 model's sizes, right after the paper's: its decision time over the
-    // paper dims' (target <= 1/4).
+    // The shipped 16x16 model's sizes (or `--w1-model`'s), right after the paper's: its
+    // decision time over the paper dims' (target <= 1/4).
     let chosen = bench_w1(&W1Config {
-        model: crate::bench::planner::chosen_frozen_lake_model(),
+        model: ctx.chosen.clone(),
         burn_decisions: 0,
         split: Vec::new(),
         ..cfg.clone()

@@ -251,6 +251,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         posterior_without_h: false,
         agent_plane_posterior: false,
         imagine_modes: false,
+        map_prior_bias: false,
     }
 }
 

@@ -34,6 +34,30 @@ pub struct BenchArgs {
     /// default: a temporary directory removed at the end.
     #[arg(long, value_name = "DIR")]
     pub keep: Option<PathBuf>,
+    /// W1's "chosen dims" from this FrozenLake 16x16 config's `[model]` (with its `extends`),
+    /// timed beside the paper dims; default: the shipped 16x16 configs' model.
+    #[arg(long, value_name = "CONFIG")]
+    pub w1_model: Option<PathBuf>,
+}
+
+/// The model W1 times beside the paper dims: `path`'s `[model]` (a FrozenLake config of
+/// the 16x16 lake, the planes W1 plans on), or the shipped 16x16 configs' model.
+pub fn w1_chosen_model(path: Option<&Path>) -> anyhow::Result<pepper_shared::model::ModelConfig> {
+    let Some(path) = path else {
+        return Ok(crate::bench::planner::chosen_frozen_lake_model());
+    };
+    let inputs = crate::training::load_inputs(path)?;
+    let env = &inputs.env;
+    if env.kind != pepper_shared::env::EnvKind::FrozenLake || env.frozen_lake.size != 16 {
+        anyhow::bail!(
+            "--w1-model {}: env is {} of size {}; allowed: a frozen_lake config with \
+             env.frozen_lake.size = 16 (W1 plans on the 16x16 lake)",
+            path.display(),
+            env.kind,
+            env.frozen_lake.size
+        );
+    }
+    Ok(inputs.model)
 }
 
 /// `pepper bench`: runs the workloads, prints the table and the targets, writes the JSON.
@@ -48,6 +72,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     };
     workloads.sort();
     workloads.dedup();
+    let chosen = w1_chosen_model(args.w1_model.as_deref())?;
     let work = WorkDir::create(args.keep.as_deref())?;
     let peer = peer_status(&workloads);
     if let Some(line) = peer.line() {
@@ -84,6 +109,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
                 work: &work.path,
                 bar: &bar,
                 peer: peer_ref,
+                chosen: &chosen,
             };
             match w {
                 Workload::W1 => w1(&ctx, &mut r),
@@ -176,5 +202,33 @@ impl Drop for WorkDir {
         if !self.keep {
             let _ = std::fs::remove_dir_all(&self.path);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs")
+            .join(name)
+    }
+
+    #[test]
+    fn w1_times_the_shipped_model_or_a_16x16_configs() {
+        let shipped = crate::bench::planner::chosen_frozen_lake_model();
+        assert_eq!(w1_chosen_model(None).unwrap(), shipped);
+        let paper = w1_chosen_model(Some(&config("frozenlake-paper-dims.toml"))).unwrap();
+        assert_eq!(paper.latent_vars, 50);
+        assert_ne!(paper, shipped);
+        // The quickstart's lake is 8x8: W1 plans on 16x16 planes.
+        let err = w1_chosen_model(Some(&config("quickstart.toml"))).unwrap_err();
+        assert!(
+            err.to_string().contains("env.frozen_lake.size = 16"),
+            "{err}"
+        );
+        let err = w1_chosen_model(Some(&config("tileworld.toml"))).unwrap_err();
+        assert!(err.to_string().contains("tile_world"), "{err}");
     }
 }

@@ -962,6 +962,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         }
     }
 

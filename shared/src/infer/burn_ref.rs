@@ -244,6 +244,8 @@ mod tests {
             0.05,
             dev.clone(),
         ));
+        // The weights held at zero stay there (so biases are perturbed, the zero blocks not).
+        rssm.zero_held_rows();
         // A standardisation far from the identity (FrozenLake-like: the agent plane x16).
         let c = input.obs_shape[0];
         let shift: Vec<f32> = (0..c).map(|i| 0.1 * i as f32).collect();
@@ -431,6 +433,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -542,6 +545,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -571,6 +575,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         }
     }
 
@@ -671,6 +676,29 @@ mod tests {
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         compare(
             ModelConfig {
+                change_input: false,
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
+        // The new-map prior a learnt constant (the fast prior computes the other variables'
+        // logits only), with and without the agent plane's posterior and imagined modes.
+        compare(
+            ModelConfig {
+                map_prior_bias: true,
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
+        compare(
+            ModelConfig {
+                map_prior_bias: true,
+                agent_plane_posterior: true,
+                imagine_modes: true,
                 change_input: false,
                 ..cfg.clone()
             },

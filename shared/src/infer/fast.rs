@@ -199,6 +199,10 @@ pub struct FastModel {
     prior_copy: Option<Vec<f32>>,
     /// `[Hd, M]` keep-gate logits of the map variables (`model.map_keep`).
     keep_gate: Option<Layer>,
+    /// `[M*K]` the map variables' new-map prior probabilities, `softmax_K(b_prior2 +
+    /// b_prior_skip)` over their columns (`model.map_prior_bias`: the weights into those
+    /// columns are zero, so the logits do not depend on `h`), computed once.
+    map_prior: Option<Vec<f32>>,
     /// `[T, M*K]` the map variables' posterior logits from the first `T = (C-1)*H*W`
     /// observation values (`model.map_vars`).
     post_map: Option<Layer>,
@@ -767,6 +771,30 @@ impl FastModel {
             let m = map_vars("keep_gate.d_out", g.d_out * k)?;
             g.check("keep_gate", hd, m)?;
         }
+        // map_prior = softmax_K(b_prior2[..M*K] + b_prior_skip[..M*K]) (`model.map_prior_bias`).
+        let map_prior = match (&w.keep_gate, w.map_prior_bias) {
+            (Some(g), true) => {
+                if w.prior_copy.is_some() {
+                    return Err(FastError::Unsupported(
+                        "map_prior_bias with prior_copy".to_string(),
+                    ));
+                }
+                let mk = g.d_out * k;
+                let mut p = vec![0.0f32; mk];
+                let biases = [Some(&w.prior2), w.prior_skip.as_ref()];
+                for b in biases.into_iter().flatten().filter_map(|l| l.b.as_deref()) {
+                    p.iter_mut().zip(&b[..mk]).for_each(|(x, b)| *x += b);
+                }
+                softmax_groups_inplace(&mut p, k);
+                Some(p)
+            }
+            (None, true) => {
+                return Err(FastError::Unsupported(
+                    "map_prior_bias without the keep gate (model.map_keep)".to_string(),
+                ));
+            }
+            (_, false) => None,
+        };
         if w.plane_reward
             && (!matches!(decoder, Decoder::Mlp { .. }) || w.obs_shape[0] != dims.reward_cats + 1)
         {
@@ -802,6 +830,7 @@ impl FastModel {
             prior_skip: w.prior_skip.as_ref().map(Layer::from),
             prior_copy: w.prior_copy.clone(),
             keep_gate: w.keep_gate.as_ref().map(Layer::from),
+            map_prior,
             post_map: w.post_map.as_ref().map(Layer::from),
             post_agent: w.post_agent.as_ref().map(Layer::from),
             dec_map: w.dec_map.as_ref().map(Layer::from),
@@ -895,10 +924,19 @@ impl FastModel {
             (n, d.ensemble * he, hd),  // ensemble first layers, h rows
             (n, 3 * hd, hid + hd),     // GRU
             (n, self.heads.width, hd), // heads
-            (n, d.stoch(), hid),       // prior logits
+            // Prior logits, without the map variables' with `model.map_prior_bias`.
+            (
+                n,
+                d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len),
+                hid,
+            ),
         ];
         if self.prior_skip.is_some() {
-            v.push((n, d.stoch(), hd));
+            v.push((
+                n,
+                d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len),
+                hd,
+            ));
         }
         if let Some(g) = &self.keep_gate {
             v.push((n, g.d_out, hd));
@@ -1163,10 +1201,17 @@ impl FastModel {
             wh,
         );
         elu_rows(&mut f.heads, wh, n, hid);
+        // With `map_prior_bias` the map variables' columns (the first c0) are the constant
+        // `map_prior`, so only the others are computed.
+        let (sd, c0) = (
+            self.dims.stoch(),
+            self.map_prior.as_ref().map_or(0, Vec::len),
+        );
+        let t = self.threads;
         self.prior2
-            .forward(self.threads, n, &f.heads, wh, prior, self.dims.stoch());
+            .apply_from(c0, t, n, &f.heads, wh, prior, sd, false);
         if let Some(ps) = &self.prior_skip {
-            ps.apply(self.threads, n, h, hd, prior, self.dims.stoch(), true);
+            ps.apply_from(c0, t, n, h, hd, prior, sd, true);
         }
         if let (Some(c), Some(s)) = (&self.prior_copy, s_prev) {
             // logits[i, v*K + s_iv] += c[v*K + s_iv].
@@ -1178,15 +1223,19 @@ impl FastModel {
                 }
             }
         }
-        softmax_groups_inplace(
-            &mut prior[..n * self.dims.stoch()],
-            self.dims.latent_classes,
-        );
+        match &self.map_prior {
+            Some(mp) => {
+                for row in prior[..n * sd].chunks_exact_mut(sd) {
+                    row[..c0].copy_from_slice(mp);
+                    softmax_groups_inplace(&mut row[c0..], self.dims.latent_classes);
+                }
+            }
+            None => softmax_groups_inplace(&mut prior[..n * sd], self.dims.latent_classes),
+        }
         if let (Some(gate), Some(s)) = (&self.keep_gate, s_prev) {
             let (v, k, m) = (self.dims.latent_vars, self.dims.latent_classes, gate.d_out);
             gate.forward(self.threads, n, h, hd, &mut f.gate, m);
             sigmoid(&mut f.gate[..n * m]);
-            let sd = self.dims.stoch();
             for i in 0..n {
                 let (g_row, s_row) = (&f.gate[i * m..(i + 1) * m], &s[i * v..i * v + m]);
                 let p_row = &mut prior[i * sd..i * sd + m * k];

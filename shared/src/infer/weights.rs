@@ -245,6 +245,9 @@ pub struct RssmWeights {
     pub plane_reward: bool,
     /// Imagined steps take the prior's mode of every variable (`model.imagine_modes`).
     pub imagine_modes: bool,
+    /// The map variables' new-map prior logits are the biases of `prior2` and `prior_skip`
+    /// alone, their weights into those columns zero (`model.map_prior_bias`).
+    pub map_prior_bias: bool,
     /// Ensemble members.
     pub ensemble: Vec<MemberWeights>,
 }
@@ -324,6 +327,7 @@ impl RssmWeights {
             reward2,
             plane_reward: false,
             imagine_modes: false,
+            map_prior_bias: false,
             ensemble,
         }
     }
@@ -416,6 +420,7 @@ impl RssmWeights {
             obs_shape: m.shape().input.obs_shape,
             plane_reward: m.shape().plane_reward,
             imagine_modes: m.shape().imagine_modes,
+            map_prior_bias: m.shape().map_prior_bias,
             encoder,
             decoder,
             img_in: read_linear("img_in", &m.img_in)?,

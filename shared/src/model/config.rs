@@ -179,6 +179,15 @@ pub struct ModelConfig {
     /// false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub imagine_modes: bool,
+    /// With `map_keep`: the map variables' prior where the gate does not keep is a learnt
+    /// constant, `l_m = b_m` (the biases of `prior2` and `prior_skip`), not a function of
+    /// `h`: a map change brings a fresh random map, which the history cannot predict, so the
+    /// best guess for it is the tiles' marginal per cell. The weights of `prior2` and
+    /// `prior_skip` into the map variables' logits start at zero and their gradients are
+    /// held at zero; the planner then computes the prior of the other variables alone.
+    /// Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub map_prior_bias: bool,
 }
 
 impl Default for ModelConfig {
@@ -206,6 +215,7 @@ impl Default for ModelConfig {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         }
     }
 }
@@ -280,6 +290,21 @@ impl ModelConfig {
                 "model.map_decoder",
                 true,
                 "false without model.map_vars (it decodes the map variables)",
+            ));
+        }
+        if self.map_prior_bias && !self.map_keep {
+            return Err(ConfigError::new(
+                "model.map_prior_bias",
+                true,
+                "false without model.map_keep (it sets the gated map prior's new-map logits)",
+            ));
+        }
+        if self.map_prior_bias && self.prior_copy.is_some() {
+            return Err(ConfigError::new(
+                "model.map_prior_bias",
+                true,
+                "false with model.prior_copy (the sticky term would add h-free weights to the \
+                 map variables' constant logits)",
             ));
         }
         if self.dynamics_without_map && self.map_vars.is_none() {

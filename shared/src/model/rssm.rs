@@ -151,6 +151,9 @@ pub struct RssmShape {
     pub posterior_without_h: bool,
     /// Imagined steps take the prior's mode of every variable (`model.imagine_modes`).
     pub imagine_modes: bool,
+    /// The map variables' new-map prior logits are the prior layers' biases alone
+    /// (`model.map_prior_bias`).
+    pub map_prior_bias: bool,
 }
 
 impl RssmShape {
@@ -171,6 +174,7 @@ impl RssmShape {
             dynamics_without_map: cfg.dynamics_without_map,
             posterior_without_h: cfg.posterior_without_h,
             imagine_modes: cfg.imagine_modes,
+            map_prior_bias: cfg.map_prior_bias,
         }
     }
 
@@ -573,10 +577,19 @@ fn detach_prefix(x: Tensor<2>, cols: usize) -> Tensor<2> {
 
 /// Sets rows `rows` of a weight matrix to zero, keeping its id.
 fn zero_rows(p: &mut Param<Tensor<2>>, rows: std::ops::Range<usize>) {
+    let [_, cols] = p.val().dims();
+    zero_block(p, rows, 0..cols);
+}
+
+/// Sets the block `rows x cols` of a weight matrix to zero, keeping its id.
+fn zero_block(
+    p: &mut Param<Tensor<2>>,
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+) {
     let w = p.val();
-    let [_, cols] = w.dims();
-    let zeros = Tensor::<2>::zeros([rows.len(), cols], &w.device());
-    let mut fresh = Param::from_tensor(w.slice_assign([rows, 0..cols], zeros).detach());
+    let zeros = Tensor::<2>::zeros([rows.len(), cols.len()], &w.device());
+    let mut fresh = Param::from_tensor(w.slice_assign([rows, cols], zeros).detach());
     fresh.id = p.id;
     *p = fresh;
 }
@@ -812,11 +825,28 @@ impl Rssm {
             .then_some(0..self.shape.deter)
     }
 
+    /// The columns of `prior2` (`[Hh, S]`) and `prior_skip` (`[Hd, S]`) that make the map
+    /// variables' prior logits (`model.map_prior_bias`): columns `0 .. M*K`, or `None`
+    /// without the option.
+    fn map_prior_cols(&self) -> Option<std::ops::Range<usize>> {
+        let mk = self.post_map.as_ref()?.weight.dims()[1];
+        self.shape.map_prior_bias.then_some(0..mk)
+    }
+
     /// Zeroes the weights held at zero: the agent plane's decoder weights from the map
     /// variables (`model.agent_decoder = "without_map"`), the GRU input layer's
-    /// (`model.dynamics_without_map`) and the posterior's from `h`
-    /// (`model.posterior_without_h`); no effect without any. Keeps the parameter ids.
-    fn zero_held_rows(&mut self) {
+    /// (`model.dynamics_without_map`), the posterior's from `h`
+    /// (`model.posterior_without_h`) and the prior's into the map variables
+    /// (`model.map_prior_bias`); no effect without any. Keeps the parameter ids.
+    pub(crate) fn zero_held_rows(&mut self) {
+        if let Some(cols) = self.map_prior_cols() {
+            let rows = self.prior2.weight.dims()[0];
+            zero_block(&mut self.prior2.weight, 0..rows, cols.clone());
+            if let Some(skip) = self.prior_skip.as_mut() {
+                let rows = skip.weight.dims()[0];
+                zero_block(&mut skip.weight, 0..rows, cols);
+            }
+        }
         if let Some(rows) = self.dynamics_map_rows() {
             zero_rows(&mut self.img_in.weight, rows);
         }
@@ -839,8 +869,19 @@ impl Rssm {
     /// Holds the weights of [`Self::zero_held_rows`] at zero: their gradients in
     /// `grads` (of this model's parameters) are zeroed, so Adam leaves them where they
     /// started, at zero. No effect without `model.agent_decoder = "without_map"`,
-    /// `model.dynamics_without_map` or `model.posterior_without_h`.
+    /// `model.dynamics_without_map`, `model.posterior_without_h` or `model.map_prior_bias`.
     pub fn mask_held_grads(&self, grads: &mut GradientsParams) {
+        if let Some(cols) = self.map_prior_cols() {
+            let prior = std::iter::once(&self.prior2.weight)
+                .chain(self.prior_skip.as_ref().map(|s| &s.weight));
+            for w in prior {
+                if let Some(g) = grads.remove::<2>(w.id) {
+                    let [rows, _] = g.dims();
+                    let zeros = Tensor::<2>::zeros([rows, cols.len()], &g.device());
+                    grads.register(w.id, g.slice_assign([0..rows, cols.clone()], zeros));
+                }
+            }
+        }
         let mut held = Vec::new();
         if let Some(rows) = self.dynamics_map_rows() {
             held.push((&self.img_in.weight, rows));
@@ -1522,6 +1563,7 @@ mod tests {
             posterior_without_h: false,
             agent_plane_posterior: false,
             imagine_modes: false,
+            map_prior_bias: false,
         }
     }
 
