@@ -532,7 +532,7 @@ fn filter(
         .iter()
         .map(|x| *x as f64)
         .sum::<f64>();
-        let s_next = sample_flat_modes(post, model.mode_vars(), rng);
+        let s_next = sample_flat_modes(post, model.posterior_mode_vars(), rng);
         if t > 0 {
             change = change_between(model, &s, &s_next);
         }
@@ -1283,6 +1283,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1460,6 +1461,7 @@ mod tests {
                 agent_plane_posterior: false,
                 imagine_modes: false,
                 map_prior_bias: false,
+                posterior_modes: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -334,7 +334,7 @@ fn filter_window(
         );
         // s_t ~ q(s | h_t, e_t) by Gumbel-max (the map variables' mode with `model.map_keep`);
         // straight-through to p = softmax(post).
-        let idx = sample_with_modes(&post, model.mode_vars(), noise);
+        let idx = sample_with_modes(&post, model.posterior_mode_vars(), noise);
         let p = softmax(post.clone(), 2).reshape([b, s_len]);
         let s = OneHotLatent::new(&idx, b, v, k, Some(p.clone()), dev);
         if step == 0 {
@@ -1498,6 +1498,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         }
     }
 
@@ -2220,6 +2221,7 @@ mod tests {
         // Without the option the same training moves those weights.
         let free = trained(&ModelConfig {
             map_prior_bias: false,
+            posterior_modes: false,
             ..cfg.clone()
         });
         assert!(cols(&free, 0, mk).iter().any(|&w| w != 0.0));

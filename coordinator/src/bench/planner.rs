@@ -252,6 +252,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         agent_plane_posterior: false,
         imagine_modes: false,
         map_prior_bias: false,
+        posterior_modes: false,
     }
 }
 

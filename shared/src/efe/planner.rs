@@ -963,6 +963,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         }
     }
 

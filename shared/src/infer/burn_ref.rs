@@ -130,7 +130,8 @@ impl Imagination for BurnModel {
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
         let m = self.rssm.mode_vars();
-        super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
+        let pm = self.rssm.posterior_mode_vars();
+        super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..pm]);
         copy_into(h, &mut belief.h);
         let mut change = [0.0];
         if prev_action.is_some() && self.rssm.shape().change_input {
@@ -434,6 +435,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -546,6 +548,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -576,6 +579,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         }
     }
 
@@ -694,6 +698,17 @@ mod tests {
             7,
             3,
         );
+        // Every variable filtered to its posterior's mode.
+        compare(
+            ModelConfig {
+                posterior_modes: true,
+                imagine_modes: true,
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
         compare(
             ModelConfig {
                 map_prior_bias: true,
@@ -746,17 +761,22 @@ mod tests {
         );
     }
 
-    /// Three imagined steps of 16 roll-outs under `cfg` (6 variables, 4 of them map
-    /// variables), by the fast model and by burn's: for each, whether each drawn class is the
-    /// prior's most probable one, `[step][rollout][variable]` flattened.
-    fn drawn_is_mode(cfg: &ModelConfig) -> [Vec<bool>; 2] {
+    /// The fast and burn models of `cfg` on five 4x4 planes (seed 13).
+    fn planes_models(cfg: &ModelConfig) -> (FastModel, BurnModel) {
         let input = InputDims {
             obs_shape: [5, 4, 4],
             num_actions: 4,
             reward_cats: 4,
             encoder: EncoderKind::Mlp,
         };
-        let (fast, burn) = models(cfg, input, 13);
+        models(cfg, input, 13)
+    }
+
+    /// Three imagined steps of 16 roll-outs under `cfg` (6 variables, 4 of them map
+    /// variables), by the fast model and by burn's: for each, whether each drawn class is the
+    /// prior's most probable one, `[step][rollout][variable]` flattened.
+    fn drawn_is_mode(cfg: &ModelConfig) -> [Vec<bool>; 2] {
+        let (fast, burn) = planes_models(cfg);
         let d = fast.dims();
         let (n, k) = (16, d.latent_classes);
         let models: [&dyn Imagination; 2] = [&fast, &burn];
@@ -816,6 +836,48 @@ mod tests {
         };
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         for is_mode in drawn_is_mode(&cfg) {
+            assert!(is_mode.iter().all(|&m| m));
+        }
+    }
+
+    /// Twenty filtered steps under `cfg` (6 variables, 4 of them map variables) by the fast
+    /// model and by burn's: whether each filtered class is the posterior's most probable
+    /// one, `[step][variable]` flattened.
+    fn filtered_is_mode(cfg: &ModelConfig) -> [Vec<bool>; 2] {
+        let (fast, burn) = planes_models(cfg);
+        let d = fast.dims();
+        let k = d.latent_classes;
+        let models: [&dyn Imagination; 2] = [&fast, &burn];
+        models.map(|model| {
+            let mut belief = Belief::initial(&d);
+            let mut rng = stream(9, 0, 0, Purpose::Latent);
+            let mut is_mode = Vec::new();
+            for t in 0..20 {
+                let obs: Vec<f32> = (0..d.obs_len)
+                    .map(|i| f32::from(u8::from((i * 7 + t * 3) % 5 == 0)))
+                    .collect();
+                let o = model.observe(&mut belief, (t > 0).then_some(t % 4), &obs, &mut rng);
+                for (j, &got) in o.post_sample.iter().enumerate() {
+                    let p = &o.post_probs[j * k..][..k];
+                    is_mode.push(got == crate::model::loss::argmax_u16(p));
+                }
+            }
+            is_mode
+        })
+    }
+
+    #[test]
+    fn posterior_modes_filters_every_variable_to_its_mode() {
+        // Without the option the map variables take the mode and the others are drawn.
+        for is_mode in filtered_is_mode(&map_model()) {
+            assert!(is_mode.iter().enumerate().all(|(j, &m)| m || j % 6 >= 4));
+            assert!(is_mode.iter().any(|&m| !m), "the other variables are drawn");
+        }
+        let cfg = ModelConfig {
+            posterior_modes: true,
+            ..map_model()
+        };
+        for is_mode in filtered_is_mode(&cfg) {
             assert!(is_mode.iter().all(|&m| m));
         }
     }

@@ -220,6 +220,8 @@ pub struct FastModel {
     plane_reward: bool,
     /// Imagined steps take the prior's mode of every variable (`model.imagine_modes`).
     imagine_modes: bool,
+    /// Filtering takes every variable's posterior mode (`model.posterior_modes`).
+    posterior_modes: bool,
     encoder: Encoder,
     decoder: Decoder,
     ens2: Vec<Layer>,
@@ -839,6 +841,7 @@ impl FastModel {
             reward2: Layer::from(&w.reward2),
             plane_reward: w.plane_reward,
             imagine_modes: w.imagine_modes,
+            posterior_modes: w.posterior_modes,
             encoder,
             decoder,
             ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
@@ -887,6 +890,17 @@ impl FastModel {
     /// with the keep gate (`model.map_keep`), as burn's `Rssm::mode_vars`.
     fn mode_vars(&self) -> usize {
         self.keep_gate.as_ref().map_or(0, |g| g.d_out)
+    }
+
+    /// How many leading variables the filter sets to the posterior's mode: all of them with
+    /// `model.posterior_modes`, else [`Self::mode_vars`] (as burn's
+    /// `Rssm::posterior_mode_vars`).
+    fn posterior_mode_vars(&self) -> usize {
+        if self.posterior_modes {
+            self.dims.latent_vars
+        } else {
+            self.mode_vars()
+        }
     }
 
     /// How many leading variables an imagined step sets to the prior's mode: all of them with
@@ -1565,7 +1579,8 @@ impl Imagination for FastModel {
         self.posterior(f, 1, &o, &mut post_probs, None);
         let mut post_sample = vec![0; d.latent_vars];
         sample_categorical(&post_probs, d.latent_classes, rng, &mut post_sample);
-        super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..m]);
+        let pm = self.posterior_mode_vars();
+        super::modes_into(&post_probs, d.latent_classes, &mut post_sample[..pm]);
         // The map's change feeds the next step only with `model.change_input`.
         let mut change = [0.0];
         if prev_action.is_some() && self.change_w.is_some() {

@@ -248,6 +248,8 @@ pub struct RssmWeights {
     /// The map variables' new-map prior logits are the biases of `prior2` and `prior_skip`
     /// alone, their weights into those columns zero (`model.map_prior_bias`).
     pub map_prior_bias: bool,
+    /// Filtering takes every variable's posterior mode (`model.posterior_modes`).
+    pub posterior_modes: bool,
     /// Ensemble members.
     pub ensemble: Vec<MemberWeights>,
 }
@@ -328,6 +330,7 @@ impl RssmWeights {
             plane_reward: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
             ensemble,
         }
     }
@@ -421,6 +424,7 @@ impl RssmWeights {
             plane_reward: m.shape().plane_reward,
             imagine_modes: m.shape().imagine_modes,
             map_prior_bias: m.shape().map_prior_bias,
+            posterior_modes: m.shape().posterior_modes,
             encoder,
             decoder,
             img_in: read_linear("img_in", &m.img_in)?,

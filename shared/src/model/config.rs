@@ -188,6 +188,13 @@ pub struct ModelConfig {
     /// Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub map_prior_bias: bool,
+    /// Every variable's latent in training and in filtering is its posterior's most probable
+    /// class (straight-through to its probabilities), not a draw, as the map variables' is
+    /// with `map_keep`; the KL term of the other variables stays the full KL. The recurrent
+    /// state is then trained on the deterministic codes that imagination with
+    /// `imagine_modes` feeds it. Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub posterior_modes: bool,
 }
 
 impl Default for ModelConfig {
@@ -216,6 +223,7 @@ impl Default for ModelConfig {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         }
     }
 }

@@ -154,6 +154,8 @@ pub struct RssmShape {
     /// The map variables' new-map prior logits are the prior layers' biases alone
     /// (`model.map_prior_bias`).
     pub map_prior_bias: bool,
+    /// Training and filtering take every variable's posterior mode (`model.posterior_modes`).
+    pub posterior_modes: bool,
 }
 
 impl RssmShape {
@@ -175,6 +177,7 @@ impl RssmShape {
             posterior_without_h: cfg.posterior_without_h,
             imagine_modes: cfg.imagine_modes,
             map_prior_bias: cfg.map_prior_bias,
+            posterior_modes: cfg.posterior_modes,
         }
     }
 
@@ -986,6 +989,16 @@ impl Rssm {
         self.keep_gate.as_ref().map_or(0, |g| g.weight.dims()[1])
     }
 
+    /// How many leading variables take their posterior's mode instead of a draw in training
+    /// and filtering: all of them with `model.posterior_modes`, else [`Self::mode_vars`].
+    pub fn posterior_mode_vars(&self) -> usize {
+        if self.shape.posterior_modes {
+            self.shape.latent_vars
+        } else {
+            self.mode_vars()
+        }
+    }
+
     /// How many leading variables an imagined step sets to the prior's mode instead of a
     /// draw: all of them with `model.imagine_modes`, else the map variables with the keep
     /// gate ([`Self::mode_vars`]).
@@ -1564,6 +1577,7 @@ mod tests {
             agent_plane_posterior: false,
             imagine_modes: false,
             map_prior_bias: false,
+            posterior_modes: false,
         }
     }
 
