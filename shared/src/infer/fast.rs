@@ -934,23 +934,16 @@ impl FastModel {
     pub fn step_matmul_shapes(&self, n: usize, needs: Needs) -> Vec<(usize, usize, usize)> {
         let d = &self.dims;
         let (hid, he, hd) = (self.hid, self.ens_hid, d.deter);
+        // Prior logits, without the map variables' with `model.map_prior_bias`.
+        let prior_cols = d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len);
         let mut v = vec![
             (n, d.ensemble * he, hd),  // ensemble first layers, h rows
             (n, 3 * hd, hid + hd),     // GRU
             (n, self.heads.width, hd), // heads
-            // Prior logits, without the map variables' with `model.map_prior_bias`.
-            (
-                n,
-                d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len),
-                hid,
-            ),
+            (n, prior_cols, hid),      // prior logits
         ];
         if self.prior_skip.is_some() {
-            v.push((
-                n,
-                d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len),
-                hd,
-            ));
+            v.push((n, prior_cols, hd));
         }
         if let Some(g) = &self.keep_gate {
             v.push((n, g.d_out, hd));
