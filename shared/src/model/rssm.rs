@@ -874,35 +874,33 @@ impl Rssm {
     /// started, at zero. No effect without `model.agent_decoder = "without_map"`,
     /// `model.dynamics_without_map`, `model.posterior_without_h` or `model.map_prior_bias`.
     pub fn mask_held_grads(&self, grads: &mut GradientsParams) {
+        // (weight, rows, columns) held at zero; `None` is every row or column.
+        type Range = Option<std::ops::Range<usize>>;
+        let mut held: Vec<(&Param<Tensor<2>>, Range, Range)> = Vec::new();
         if let Some(cols) = self.map_prior_cols() {
-            let prior = std::iter::once(&self.prior2.weight)
-                .chain(self.prior_skip.as_ref().map(|s| &s.weight));
-            for w in prior {
-                if let Some(g) = grads.remove::<2>(w.id) {
-                    let [rows, _] = g.dims();
-                    let zeros = Tensor::<2>::zeros([rows, cols.len()], &g.device());
-                    grads.register(w.id, g.slice_assign([0..rows, cols.clone()], zeros));
-                }
+            held.push((&self.prior2.weight, None, Some(cols.clone())));
+            if let Some(skip) = self.prior_skip.as_ref() {
+                held.push((&skip.weight, None, Some(cols)));
             }
         }
-        let mut held = Vec::new();
         if let Some(rows) = self.dynamics_map_rows() {
-            held.push((&self.img_in.weight, rows));
+            held.push((&self.img_in.weight, Some(rows), None));
         }
         if let Some(rows) = self.posterior_h_rows() {
-            held.push((&self.post1.weight, rows));
+            held.push((&self.post1.weight, Some(rows), None));
         }
         if let (Some(rows), Some(dec)) = (self.agent_decoder_map_rows(), self.dec_mlp.as_ref()) {
-            held.push((&dec.l1.weight, rows.clone()));
+            held.push((&dec.l1.weight, Some(rows.clone()), None));
             if let Some(skip) = dec.skip.as_ref() {
-                held.push((&skip.weight, rows));
+                held.push((&skip.weight, Some(rows), None));
             }
         }
-        for (w, rows) in held {
+        for (w, rows, cols) in held {
             if let Some(g) = grads.remove::<2>(w.id) {
-                let [_, cols] = g.dims();
-                let zeros = Tensor::<2>::zeros([rows.len(), cols], &g.device());
-                grads.register(w.id, g.slice_assign([rows.clone(), 0..cols], zeros));
+                let [r, c] = g.dims();
+                let (rows, cols) = (rows.unwrap_or(0..r), cols.unwrap_or(0..c));
+                let zeros = Tensor::<2>::zeros([rows.len(), cols.len()], &g.device());
+                grads.register(w.id, g.slice_assign([rows, cols], zeros));
             }
         }
     }
