@@ -597,7 +597,8 @@ fn filter(
 
 /// Imagines `horizon` steps from the filtered state at `t0` of every episode with the real
 /// actions, each latent drawn from the prior (or with `mode` its most probable class per
-/// variable); returns per k the reward predictions' hits, the position hits and the decoded
+/// variable); with `model.imagine_reencode` each next step starts from
+/// [`Rssm::reencoded_state`] of the step's decoded probabilities; returns per k the reward predictions' hits, the position hits and the decoded
 /// probabilities `[B*O]`.
 #[allow(clippy::too_many_arguments)]
 fn open_loop(
@@ -629,7 +630,11 @@ fn open_loop(
         change = change_between(model, &s, &s_next);
         s = s_next;
         let (c, r) = rows(model.reward_logits(h.clone(), s.clone()));
-        let recon = tensor_values(sigmoid(model.decode_logits(h.clone(), s.clone())));
+        let probs = sigmoid(model.decode_logits(h.clone(), s.clone()));
+        let recon = tensor_values(probs.clone());
+        if sh.imagine_reencode {
+            s = model.reencoded_state(h.clone(), s, probs);
+        }
         let mut reward_hits = 0;
         let mut pos_hits = 0;
         for (i, e) in eps.iter().enumerate() {
@@ -1284,6 +1289,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1462,6 +1468,7 @@ mod tests {
                 imagine_modes: false,
                 map_prior_bias: false,
                 posterior_modes: false,
+                imagine_reencode: false,
             },
             train: TrainConfig {
                 batch: 8,

@@ -1499,6 +1499,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         }
     }
 
@@ -2222,6 +2223,7 @@ mod tests {
         let free = trained(&ModelConfig {
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
             ..cfg.clone()
         });
         assert!(cols(&free, 0, mk).iter().any(|&w| w != 0.0));

@@ -727,7 +727,7 @@ mod tests {
     }
 
     #[test]
-    fn the_shipped_configs_that_extend_another_resolve_to_their_base_plus_their_changes() {
+    fn the_short_term_config_extends_the_long_term_one_and_paper_dims_runs_its_experiment() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
         let long = ExperimentConfig::load(&dir.join("frozenlake-long-term.toml"), &[]).unwrap();
         let short = ExperimentConfig::load(&dir.join("frozenlake-short-term.toml"), &[]).unwrap();
@@ -741,10 +741,14 @@ mod tests {
             (long.train.clone(), long.planner.clone())
         );
         assert_eq!(short.sweep.objectives, vec![Objective::State]);
+        // The paper-dims config stands alone (its recipe is the earlier one, without map
+        // variables) but runs the same experiment: environment, agent, planner and sweep.
         assert_eq!(
-            (dims.env.clone(), dims.train.clone()),
-            (long.env.clone(), long.train.clone())
+            (dims.env.clone(), dims.planner.clone()),
+            (long.env.clone(), long.planner.clone())
         );
+        assert_eq!(dims.agent, long.agent);
+        assert_ne!(dims.train, long.train);
         assert_eq!(
             (
                 dims.model.latent_vars,

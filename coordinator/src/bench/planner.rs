@@ -18,7 +18,7 @@ use pepper_shared::infer::burn_ref::BurnModel;
 use pepper_shared::infer::fast::{FastError, FastModel};
 use pepper_shared::infer::kernels::{Threads, matmul};
 use pepper_shared::infer::{Belief, Dims, Imagination, Needs};
-use pepper_shared::model::{EncoderKind, InputDims, ModelConfig, ModelError, Rssm};
+use pepper_shared::model::{AgentDecoder, EncoderKind, InputDims, ModelConfig, ModelError, Rssm};
 use pepper_shared::rng::{Purpose, stream};
 
 /// What W1 runs.
@@ -229,30 +229,31 @@ pub fn w1_model() -> Result<(Rssm, ModelConfig, InputDims), BenchError> {
 /// on a CPU and for planning cost.
 pub fn chosen_frozen_lake_model() -> ModelConfig {
     ModelConfig {
-        latent_vars: 16,
-        latent_classes: 16,
-        deter: 128,
+        latent_vars: 576,
+        latent_classes: 4,
+        deter: 256,
         hidden: 128,
         embed: 128,
         ensemble: 5,
-        ensemble_hidden: 128,
+        ensemble_hidden: 64,
         encoder: None,
         standardise: true,
         local_channels: Some([32, 16]),
-        skips: false,
+        skips: true,
         prior_copy: None,
-        map_vars: None,
-        map_decoder: false,
-        map_keep: false,
+        map_vars: Some(512),
+        map_decoder: true,
+        map_keep: true,
         change_input: false,
-        plane_reward: false,
-        agent_decoder: Default::default(),
-        dynamics_without_map: false,
-        posterior_without_h: false,
+        plane_reward: true,
+        agent_decoder: AgentDecoder::MapDetached,
+        dynamics_without_map: true,
+        posterior_without_h: true,
         agent_plane_posterior: false,
-        imagine_modes: false,
+        imagine_modes: true,
         map_prior_bias: false,
         posterior_modes: false,
+        imagine_reencode: true,
     }
 }
 
@@ -669,13 +670,14 @@ mod tests {
         assert_eq!(r.sgemm[0].shapes.len(), 11 + 2 * 5);
         assert!(r.step_flops > 0.0);
         assert!(r.table().contains("state"));
-        // The chosen dims: the local front-end adds its two convolutions to the re-encoding.
+        // The chosen dims: the local front-end adds its two convolutions to the re-encoding,
+        // the skips and the keep gate four more products (the map's posterior is memoised).
         let chosen = bench_w1(&W1Config {
             model: chosen_frozen_lake_model(),
             ..cfg
         })
         .unwrap();
-        assert_eq!(chosen.sgemm[0].shapes.len(), 11 + 2 + 2 * 5);
+        assert_eq!(chosen.sgemm[0].shapes.len(), 11 + 2 + 4 + 2 * 5);
         assert!(chosen.step_flops < r.step_flops);
     }
 }

@@ -964,6 +964,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         }
     }
 

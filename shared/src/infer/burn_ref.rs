@@ -13,7 +13,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 
 use super::kernels::sample_categorical;
-use super::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
+use super::{Belief, Dims, Imagination, ImaginedStep, Needs, Observed, Rollouts};
 use crate::model::Rssm;
 
 /// The RSSM's burn forward behind [`Imagination`].
@@ -192,7 +192,10 @@ impl Imagination for BurnModel {
         }
         r.s.copy_from_slice(&out.sample);
         let s_flat = self.one_hot_latent(&r.s, n);
-        let needs = out.needs;
+        let needs = Needs {
+            posterior: out.needs.posterior || self.rssm.shape().imagine_reencode,
+            ..out.needs
+        };
         if needs.reward {
             let reward = self.rssm.reward_logits(h.clone(), s_flat.clone());
             copy_into(softmax(reward, 1), &mut out.reward_probs);
@@ -209,6 +212,10 @@ impl Imagination for BurnModel {
                 );
             }
         }
+        // `model.imagine_reencode`: the next step starts from the re-encoded state.
+        if self.rssm.shape().imagine_reencode {
+            super::reencoded_modes(&out.post_probs, v, k, m, &mut r.s);
+        }
         copy_into(h, &mut r.h);
     }
 }
@@ -218,6 +225,7 @@ mod tests {
     use super::*;
     use crate::infer::Needs;
     use crate::infer::fast::FastModel;
+    use crate::model::loss::tensor_values;
     use crate::model::{EncoderKind, InputDims, ModelConfig};
     use crate::rng::{Purpose, stream};
     use burn::module::{Module, ModuleMapper, Param};
@@ -376,10 +384,15 @@ mod tests {
                 max_diff(&of.prior_probs, &ob.prior_probs) < tol,
                 "prior, step {t}"
             );
-            // Outputs after sampling are compared where both drew the same s'.
+            // Outputs after sampling are compared where both drew the same s' (and, with
+            // `model.imagine_reencode`, continue from the same re-encoded state).
             let v = d.latent_vars;
             let keep: Vec<bool> = (0..n)
-                .map(|i| of.sample[i * v..(i + 1) * v] == ob.sample[i * v..(i + 1) * v])
+                .map(|i| {
+                    let row = i * v..(i + 1) * v;
+                    of.sample[row.clone()] == ob.sample[row.clone()]
+                        && rf.s[row.clone()] == rb.s[row]
+                })
                 .collect();
             rows += n;
             same += keep.iter().filter(|&&k| k).count();
@@ -436,6 +449,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -549,6 +563,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -580,6 +595,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         }
     }
 
@@ -692,6 +708,18 @@ mod tests {
         compare(
             ModelConfig {
                 map_prior_bias: true,
+                ..cfg.clone()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
+        // Imagined steps continuing from the re-encoded observation's posterior modes.
+        compare(
+            ModelConfig {
+                imagine_reencode: true,
+                imagine_modes: true,
+                posterior_without_h: true,
                 ..cfg.clone()
             },
             [5, 4, 4],
@@ -837,6 +865,76 @@ mod tests {
         compare(cfg.clone(), [5, 4, 4], 7, 3);
         for is_mode in drawn_is_mode(&cfg) {
             assert!(is_mode.iter().all(|&m| m));
+        }
+    }
+
+    #[test]
+    fn imagine_reencode_continues_from_the_reencoded_decoded_observation() {
+        // Without map variables every variable is re-encoded; with them the map keeps the
+        // prior's mode. Only the rollout's next state changes, not the step's outputs.
+        compare(
+            ModelConfig {
+                imagine_reencode: true,
+                ..with_skips()
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
+        let cfg = ModelConfig {
+            imagine_reencode: true,
+            imagine_modes: true,
+            ..map_model()
+        };
+        let (fast, burn) = planes_models(&cfg);
+        let d = fast.dims();
+        let (n, v, k) = (8, d.latent_vars, d.latent_classes);
+        let models: [&dyn Imagination; 2] = [&fast, &burn];
+        for (which, model) in models.into_iter().enumerate() {
+            let mut r = model.begin(&Belief::initial(&d), n);
+            let mut out = ImaginedStep::new(&d, n);
+            // The re-encoding is needed even where the caller reads no posterior.
+            out.needs = Needs {
+                posterior: false,
+                observation: false,
+                reward: false,
+            };
+            let (mut agree, mut moved) = (0, 0);
+            for t in 0..3 {
+                let actions: Vec<usize> = (0..n).map(|i| (i + t) % 4).collect();
+                let mut rng = stream(8, 0, t as u64, Purpose::Latent);
+                model.step(&mut r, &actions, &mut rng, &mut out);
+                // Burn's own reading: decode (h', s'), re-encode the means, take the modes.
+                let h = burn.tensor(r.h.clone(), n, d.deter);
+                let s = burn.one_hot_latent(&out.sample[..n * v], n);
+                let obs = sigmoid(burn.rssm.decode_logits(h.clone(), s.clone()));
+                let want: Vec<u16> = tensor_values(burn.rssm.reencoded_state(h, s, obs))
+                    .chunks_exact(k)
+                    .map(crate::model::loss::argmax_u16)
+                    .collect();
+                for (i, (&got, &drawn)) in r.s.iter().zip(&out.sample[..n * v]).enumerate() {
+                    if i % v < 4 {
+                        assert_eq!(got, drawn, "map variables keep the prior's mode");
+                    }
+                    agree += usize::from(got == want[i]);
+                    moved += usize::from(got != drawn);
+                }
+            }
+            // Burn exactly; the fast model's sums may flip a near tie.
+            let need = if which == 1 {
+                3 * n * v
+            } else {
+                3 * n * v * 95 / 100
+            };
+            assert!(
+                agree >= need,
+                "model {which}: {agree} of {} agree",
+                3 * n * v
+            );
+            assert!(
+                moved > 0,
+                "model {which}: the re-encoded state differs from the draw"
+            );
         }
     }
 

@@ -222,6 +222,9 @@ pub struct FastModel {
     imagine_modes: bool,
     /// Filtering takes every variable's posterior mode (`model.posterior_modes`).
     posterior_modes: bool,
+    /// Imagined steps continue from the posterior's modes of their re-encoded decoded
+    /// observation (`model.imagine_reencode`).
+    imagine_reencode: bool,
     encoder: Encoder,
     decoder: Decoder,
     ens2: Vec<Layer>,
@@ -842,6 +845,7 @@ impl FastModel {
             plane_reward: w.plane_reward,
             imagine_modes: w.imagine_modes,
             posterior_modes: w.posterior_modes,
+            imagine_reencode: w.imagine_reencode,
             encoder,
             decoder,
             ens2: w.ensemble.iter().map(|mw| Layer::from(&mw.l2)).collect(),
@@ -934,6 +938,11 @@ impl FastModel {
     pub fn step_matmul_shapes(&self, n: usize, needs: Needs) -> Vec<(usize, usize, usize)> {
         let d = &self.dims;
         let (hid, he, hd) = (self.hid, self.ens_hid, d.deter);
+        // `model.imagine_reencode` re-encodes every step's decoded observation.
+        let needs = Needs {
+            posterior: needs.posterior || self.imagine_reencode,
+            ..needs
+        };
         // Prior logits, without the map variables' with `model.map_prior_bias`.
         let prior_cols = d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len);
         let mut v = vec![
@@ -1661,7 +1670,11 @@ impl Imagination for FastModel {
         r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
 
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.
-        let needs = out.needs;
+        // `model.imagine_reencode` needs the decoded observation and its posterior.
+        let needs = Needs {
+            posterior: out.needs.posterior || self.imagine_reencode,
+            ..out.needs
+        };
         let plane_reward = needs.reward && self.plane_reward;
         let mlp_reward = needs.reward && !self.plane_reward;
         let decode = needs.observation || needs.posterior || plane_reward;
@@ -1706,6 +1719,12 @@ impl Imagination for FastModel {
         if needs.posterior {
             let obs = &out.obs_probs[..n * d.obs_len];
             self.posterior(f, n, obs, &mut out.post_probs, Some(&r.s[..n * v]));
+        }
+        // The next step starts from the posterior's modes of the re-encoded observation
+        // (the map variables of `map_keep` keep the prior's mode).
+        if self.imagine_reencode {
+            let (k, post) = (d.latent_classes, &out.post_probs[..n * d.stoch()]);
+            super::reencoded_modes(post, v, k, m, &mut r.s[..n * v]);
         }
         r.scratch = scratch;
     }

@@ -158,7 +158,9 @@ pub struct Scratch {
 pub struct ImaginedStep {
     /// `[N*V*K]` prior `p(s' | h')`.
     pub prior_probs: Vec<f32>,
-    /// `[N*V]` `s' ~ p(s' | h')`, the new rollout state.
+    /// `[N*V]` `s' ~ p(s' | h')`, the new rollout state (with `model.imagine_reencode` the
+    /// rollout continues from the re-encoded state in [`Rollouts::s`] instead; see
+    /// [`reencoded_modes`]).
     pub sample: Vec<u16>,
     /// `[N*V*K]` posterior `q(s' | h', enc(o_hat))` with `o_hat` the decoder's Bernoulli means.
     pub post_probs: Vec<f32>,
@@ -258,6 +260,20 @@ pub fn modes_of_rows(probs: &[f32], v: usize, k: usize, m: usize, classes: &mut 
     }
     for (p, c) in probs.chunks_exact(v * k).zip(classes.chunks_exact_mut(v)) {
         modes_into(p, k, &mut c[..m.min(v)]);
+    }
+}
+
+/// The re-encoded state of `model.imagine_reencode`: in each row of `post_probs` (`[N, V*K]`,
+/// the posterior of the re-encoded decoder mean) and `classes` (`[N, V]`), the variables from
+/// `first` on (the map variables of `map_keep` before it) take the posterior's most probable
+/// class, `s_v = argmax_k q(k | h', enc(o_hat))`.
+pub fn reencoded_modes(post_probs: &[f32], v: usize, k: usize, first: usize, classes: &mut [u16]) {
+    let first = first.min(v);
+    for (p, c) in post_probs
+        .chunks_exact(v * k)
+        .zip(classes.chunks_exact_mut(v))
+    {
+        modes_into(&p[first * k..], k, &mut c[first..]);
     }
 }
 

@@ -250,6 +250,9 @@ pub struct RssmWeights {
     pub map_prior_bias: bool,
     /// Filtering takes every variable's posterior mode (`model.posterior_modes`).
     pub posterior_modes: bool,
+    /// Imagined steps continue from the posterior's modes of their re-encoded decoded
+    /// observation (`model.imagine_reencode`).
+    pub imagine_reencode: bool,
     /// Ensemble members.
     pub ensemble: Vec<MemberWeights>,
 }
@@ -331,6 +334,7 @@ impl RssmWeights {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
             ensemble,
         }
     }
@@ -425,6 +429,7 @@ impl RssmWeights {
             imagine_modes: m.shape().imagine_modes,
             map_prior_bias: m.shape().map_prior_bias,
             posterior_modes: m.shape().posterior_modes,
+            imagine_reencode: m.shape().imagine_reencode,
             encoder,
             decoder,
             img_in: read_linear("img_in", &m.img_in)?,

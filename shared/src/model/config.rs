@@ -195,6 +195,19 @@ pub struct ModelConfig {
     /// `imagine_modes` feeds it. Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub posterior_modes: bool,
+    /// Each imagined step observes its own prediction: the decoder's Bernoulli means
+    /// `o_hat = sigmoid(dec(h', s'))` are re-encoded and the variables other than the map
+    /// variables of `map_keep` take the posterior's most probable class,
+    /// `s_next,v = argmax_k q(k | h', enc(o_hat))` (the map variables keep the prior's mode),
+    /// and the roll-out's next step starts from that state. The step's own outputs (prior,
+    /// sample, decoded observation, reward) are those of `(h', s')` as without the option.
+    /// A prior that leaves a few of many agent variables off the codes the posterior gives a
+    /// cell would otherwise carry that error into every later step; the re-encoded state is
+    /// the code the posterior gives the imagined observation. Training is unchanged (the
+    /// planner's expected free energy already re-encodes `o_hat` for the state information
+    /// gain). Left out of the serialised form when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub imagine_reencode: bool,
 }
 
 impl Default for ModelConfig {
@@ -224,6 +237,7 @@ impl Default for ModelConfig {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         }
     }
 }

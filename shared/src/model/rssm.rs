@@ -156,6 +156,9 @@ pub struct RssmShape {
     pub map_prior_bias: bool,
     /// Training and filtering take every variable's posterior mode (`model.posterior_modes`).
     pub posterior_modes: bool,
+    /// Imagined steps continue from the posterior's modes of their re-encoded decoded
+    /// observation (`model.imagine_reencode`).
+    pub imagine_reencode: bool,
 }
 
 impl RssmShape {
@@ -178,6 +181,7 @@ impl RssmShape {
             imagine_modes: cfg.imagine_modes,
             map_prior_bias: cfg.map_prior_bias,
             posterior_modes: cfg.posterior_modes,
+            imagine_reencode: cfg.imagine_reencode,
         }
     }
 
@@ -1105,6 +1109,24 @@ impl Rssm {
         }
     }
 
+    /// The state an imagined step continues from with `model.imagine_reencode`: the decoder
+    /// means `obs` of `(h, s)` are re-encoded, the first [`Self::mode_vars`] variables keep
+    /// `s`'s classes and every other variable takes the posterior's most probable class,
+    /// `s_v = argmax_k q(k | h, enc(obs))` (the first of ties).
+    /// h: [B, Hd], s_flat: [B, S] one-hot, obs: [B, O] -> [B, S] one-hot.
+    pub fn reencoded_state(&self, h: Tensor<2>, s_flat: Tensor<2>, obs: Tensor<2>) -> Tensor<2> {
+        let (v, k) = (self.shape.latent_vars, self.shape.latent_classes);
+        let (b, dev) = (obs.dims()[0], obs.device());
+        let post = self.post_logits_map(h, self.encode(obs.clone()), self.map_logits(obs));
+        let mut idx: Vec<u16> = super::loss::tensor_values(s_flat.reshape([b, v, k]))
+            .chunks_exact(k)
+            .map(super::loss::argmax_u16)
+            .collect();
+        let post = super::loss::tensor_values(post);
+        crate::infer::reencoded_modes(&post, v, k, self.mode_vars(), &mut idx);
+        super::loss::one_hot(&idx, b, v, k, &dev).reshape([b, v * k])
+    }
+
     /// h: [B, Hd], s_flat: [B, S] -> cat(h, s): [B, Hd+S].
     pub fn features(h: Tensor<2>, s_flat: Tensor<2>) -> Tensor<2> {
         Tensor::cat(vec![h, s_flat], 1)
@@ -1576,6 +1598,7 @@ mod tests {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            imagine_reencode: false,
         }
     }
 
