@@ -186,6 +186,11 @@ pub struct Targets {
     /// Absent from reports written before it (read as `false`; their `all` is as written).
     #[serde(default)]
     pub volatile_prior_1step_reward: bool,
+    /// Posterior reward accuracy >= 0.98 and (FrozenLake) position accuracy >= 0.95 on
+    /// volatile maps too. Absent from reports written before it (read as `false`; their `all`
+    /// is as written).
+    #[serde(default)]
+    pub volatile_posterior: bool,
     /// Open-loop reward accuracy after the horizon on static maps >= 0.90 (FrozenLake) or
     /// >= 0.85 (TileWorld). Absent from older reports (read as `false`).
     #[serde(default)]
@@ -1020,21 +1025,25 @@ pub fn targets_of(q: &SettingQuality) -> Targets {
         prior_1step_reward,
         position,
         volatile_prior_1step_reward: true,
+        volatile_posterior: true,
         open_loop: true,
         all: posterior_reward && prior_1step_reward && position,
     }
 }
 
 /// Every target of a report: [`targets_of`] on the static maps, the volatile 1-step prior
-/// (FrozenLake) and the static open loop after the horizon. FrozenLake is told by its
-/// position accuracy (FrozenLake reports have one).
+/// (FrozenLake), the posterior reward and position on volatile maps, and the static open
+/// loop after the horizon. FrozenLake is told by its position accuracy (FrozenLake reports
+/// have one).
 pub fn report_targets(static_map: &SettingQuality, volatile: &SettingQuality) -> Targets {
     let mut t = targets_of(static_map);
     let frozen_lake = static_map.position_acc.is_some();
     t.volatile_prior_1step_reward =
         !frozen_lake || volatile.prior_1step_reward_acc >= TARGET_VOLATILE_PRIOR_REWARD;
+    let v = targets_of(volatile);
+    t.volatile_posterior = v.posterior_reward && v.position;
     t.open_loop = static_map.open_loop_final_reward_acc >= open_loop_target(frozen_lake);
-    t.all = t.all && t.volatile_prior_1step_reward && t.open_loop;
+    t.all = t.all && t.volatile_prior_1step_reward && t.volatile_posterior && t.open_loop;
     t
 }
 
@@ -1601,7 +1610,7 @@ mod tests {
     }
 
     #[test]
-    fn report_targets_add_the_volatile_prior_and_the_open_loop() {
+    fn report_targets_add_the_volatile_prior_posterior_and_position_and_the_open_loop() {
         let good = SettingQuality {
             posterior_reward_acc: 0.99,
             prior_1step_reward_acc: 0.96,
@@ -1631,6 +1640,21 @@ mod tests {
         };
         let t = report_targets(&drift, &vol);
         assert!(!t.open_loop && !t.all && t.prior_1step_reward);
+        // The posterior and the position are held to their targets on volatile maps too.
+        for lost in [
+            SettingQuality {
+                posterior_reward_acc: 0.97,
+                ..vol.clone()
+            },
+            SettingQuality {
+                position_acc: Some(0.9),
+                ..vol.clone()
+            },
+        ] {
+            let t = report_targets(&good, &lost);
+            assert!(!t.volatile_posterior && !t.all && t.volatile_prior_1step_reward);
+        }
+        assert!(report_targets(&good, &vol).volatile_posterior);
         // TileWorld (no position): open loop against 0.85, no volatile prior target.
         let tile = SettingQuality {
             position_acc: None,

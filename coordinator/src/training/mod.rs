@@ -797,6 +797,21 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
             quality::TARGET_VOLATILE_PRIOR_REWARD
         ));
     }
+    if !t.volatile_posterior {
+        let vq = &q.volatile;
+        let mut v = format!(
+            "posterior reward accuracy on volatile maps {:.3} (target {})",
+            vq.posterior_reward_acc,
+            quality::TARGET_POSTERIOR_REWARD
+        );
+        if let Some(p) = vq.position_acc {
+            v.push_str(&format!(
+                ", agent position there {p:.3} (target {})",
+                quality::TARGET_POSITION
+            ));
+        }
+        parts.push(v);
+    }
     if !t.open_loop {
         parts.push(format!(
             "{}-step open loop {:.3} (target {})",
@@ -1128,6 +1143,7 @@ mod tests {
                 prior_1step_reward: all,
                 position: all,
                 volatile_prior_1step_reward: all,
+                volatile_posterior: all,
                 open_loop: all,
                 all,
             };
@@ -1155,6 +1171,13 @@ mod tests {
             w.contains("1-step prior on volatile maps 0.799 (target 0.9)"),
             "{w}"
         );
+        assert!(
+            w.contains(
+                "posterior reward accuracy on volatile maps 0.803 (target 0.98), agent \
+                 position there 0.004 (target 0.95)"
+            ),
+            "{w}"
+        );
         assert!(w.contains("1-step open loop 0.800 (target 0.9)"), "{w}");
         assert!(w.contains("--model tabular"), "{w}");
         // TileWorld reports have no position, and TileWorld has no perfect model.
@@ -1174,6 +1197,7 @@ mod tests {
                 prior_1step_reward: true,
                 position: true,
                 volatile_prior_1step_reward: true,
+                volatile_posterior: true,
                 open_loop: false,
                 all: false,
             },
