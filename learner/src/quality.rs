@@ -603,7 +603,8 @@ fn filter(
 /// Imagines `horizon` steps from the filtered state at `t0` of every episode with the real
 /// actions, each latent drawn from the prior (or with `mode` its most probable class per
 /// variable); with `model.imagine_reencode` each next step starts from
-/// [`Rssm::reencoded_state`] of the step's decoded probabilities; returns per k the reward predictions' hits, the position hits and the decoded
+/// [`Rssm::reencoded_state`] of the step's decoded probabilities; returns per k the reward
+/// predictions' hits, the position hits and the decoded
 /// probabilities `[B*O]`.
 #[allow(clippy::too_many_arguments)]
 fn open_loop(

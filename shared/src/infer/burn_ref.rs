@@ -13,7 +13,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use rand_chacha::ChaCha8Rng;
 
 use super::kernels::sample_categorical;
-use super::{Belief, Dims, Imagination, ImaginedStep, Needs, Observed, Rollouts};
+use super::{Belief, Dims, Imagination, ImaginedStep, Observed, Rollouts};
 use crate::model::Rssm;
 
 /// The RSSM's burn forward behind [`Imagination`].
@@ -192,10 +192,7 @@ impl Imagination for BurnModel {
         }
         r.s.copy_from_slice(&out.sample);
         let s_flat = self.one_hot_latent(&r.s, n);
-        let needs = Needs {
-            posterior: out.needs.posterior || self.rssm.shape().imagine_reencode,
-            ..out.needs
-        };
+        let needs = out.needs.computed(self.rssm.shape().imagine_reencode);
         if needs.reward {
             let reward = self.rssm.reward_logits(h.clone(), s_flat.clone());
             copy_into(softmax(reward, 1), &mut out.reward_probs);

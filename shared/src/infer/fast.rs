@@ -938,11 +938,7 @@ impl FastModel {
     pub fn step_matmul_shapes(&self, n: usize, needs: Needs) -> Vec<(usize, usize, usize)> {
         let d = &self.dims;
         let (hid, he, hd) = (self.hid, self.ens_hid, d.deter);
-        // `model.imagine_reencode` re-encodes every step's decoded observation.
-        let needs = Needs {
-            posterior: needs.posterior || self.imagine_reencode,
-            ..needs
-        };
+        let needs = needs.computed(self.imagine_reencode);
         // Prior logits, without the map variables' with `model.map_prior_bias`.
         let prior_cols = d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len);
         let mut v = vec![
@@ -1670,11 +1666,7 @@ impl Imagination for FastModel {
         r.s[..n * v].copy_from_slice(&out.sample[..n * v]);
 
         // Decoder and reward first layers: add the latent rows of dec1 | reward1.
-        // `model.imagine_reencode` needs the decoded observation and its posterior.
-        let needs = Needs {
-            posterior: out.needs.posterior || self.imagine_reencode,
-            ..out.needs
-        };
+        let needs = out.needs.computed(self.imagine_reencode);
         let plane_reward = needs.reward && self.plane_reward;
         let mlp_reward = needs.reward && !self.plane_reward;
         let decode = needs.observation || needs.posterior || plane_reward;

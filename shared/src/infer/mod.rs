@@ -187,6 +187,18 @@ pub struct Needs {
     pub reward: bool,
 }
 
+impl Needs {
+    /// What an imagined step computes for these needs: with `model.imagine_reencode`
+    /// (`reencode`) the posterior of the decoded observation too, whose modes the roll-out
+    /// continues from.
+    pub fn computed(self, reencode: bool) -> Self {
+        Self {
+            posterior: self.posterior || reencode,
+            ..self
+        }
+    }
+}
+
 impl Default for Needs {
     fn default() -> Self {
         Self {
