@@ -238,7 +238,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         ensemble_hidden: 64,
         encoder: None,
         standardise: true,
-        local_channels: Some([32, 16]),
+        local_channels: None,
         skips: true,
         prior_copy: None,
         map_vars: Some(512),
@@ -251,7 +251,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         posterior_without_h: true,
         agent_plane_posterior: false,
         imagine_modes: true,
-        map_prior_bias: false,
+        map_prior_bias: true,
         posterior_modes: false,
         imagine_reencode: true,
     }
@@ -670,14 +670,15 @@ mod tests {
         assert_eq!(r.sgemm[0].shapes.len(), 11 + 2 * 5);
         assert!(r.step_flops > 0.0);
         assert!(r.table().contains("state"));
-        // The chosen dims: the local front-end adds its two convolutions to the re-encoding,
-        // the skips and the keep gate four more products (the map's posterior is memoised).
+        // The chosen dims: the skips and the keep gate add four products (no local
+        // detectors; the map's posterior and the tile planes' share of the encoder are
+        // memoised).
         let chosen = bench_w1(&W1Config {
             model: chosen_frozen_lake_model(),
             ..cfg
         })
         .unwrap();
-        assert_eq!(chosen.sgemm[0].shapes.len(), 11 + 2 + 4 + 2 * 5);
+        assert_eq!(chosen.sgemm[0].shapes.len(), 11 + 4 + 2 * 5);
         assert!(chosen.step_flops < r.step_flops);
     }
 }

@@ -723,6 +723,30 @@ mod tests {
             7,
             3,
         );
+        // The shipped 16x16 combination: no local detectors (the fast planner then memoises
+        // the tile planes' share of the encoder), the constant new-map prior, modes and the
+        // re-encoded state; and the same on raw planes.
+        let shipped = ModelConfig {
+            local_channels: None,
+            map_prior_bias: true,
+            imagine_reencode: true,
+            imagine_modes: true,
+            posterior_without_h: true,
+            dynamics_without_map: true,
+            agent_decoder: crate::model::AgentDecoder::MapDetached,
+            change_input: false,
+            ..cfg.clone()
+        };
+        compare(shipped.clone(), [5, 4, 4], 7, 3);
+        compare(
+            ModelConfig {
+                standardise: false,
+                ..shipped
+            },
+            [5, 4, 4],
+            7,
+            3,
+        );
         // Every variable filtered to its posterior's mode.
         compare(
             ModelConfig {

@@ -188,6 +188,11 @@ pub struct FastModel {
     heads_w: Vec<f32>,
     /// `[width]` their biases.
     heads_b: Vec<f32>,
+    /// How many leading columns of the heads the `h` product computes: all but `reward1` where
+    /// the category is read off the planes (`model.plane_reward`: nothing reads it) and
+    /// `post1` where its `h` rows are all zero (`model.posterior_without_h`: its columns are
+    /// the bias alone).
+    heads_h_cols: usize,
     /// `[S, dec_w + Hh]`: the latent rows of `dec1 | reward1`.
     heads_s: Vec<f32>,
     /// `[E, Hh]`: the embedding rows of `post1`.
@@ -259,6 +264,9 @@ pub struct FastScratch {
     enc_in: Vec<f32>,
     /// `[N, M]` keep gates of the map variables (`model.map_keep`).
     gate: Vec<f32>,
+    /// `[N, E]` the tile planes' share of the encoder's skip on imagined observations
+    /// ([`FastModel::encode_imagined`]).
+    enc_skip: Vec<f32>,
     /// The imagined map codes of these rollouts met so far, decoded and re-encoded once each.
     memo: MapMemo,
     /// `[N]` each rollout's entry of `memo` at the last imagined step.
@@ -270,28 +278,44 @@ pub struct FastScratch {
 /// they meet both cases.
 const MAP_MEMO_ENTRIES: usize = if cfg!(test) { 3 } else { 64 };
 
-/// The map part of imagined observations, memoised by the map variables' classes: the tile
-/// logits `T = b + sum_{v < M} dec_map[v*K + s_v]` (`model.map_decoder`) and the map
-/// variables' posterior logits `b + sigmoid(T) @ post_map` (`model.map_vars`) are functions of
-/// those `M` classes alone, and an imagined map rarely changes (the keep gate's mode is the
-/// kept class), so each distinct code is computed once per decision, not once per rollout and
-/// step. The values are the same whichever rollouts (and so whichever thread's block) meet a
-/// code first: the tile logits are summed in the same order as without the memo, and the
-/// posterior logits by [`MapMemo::post_of`] alone.
+/// The map part of imagined steps, memoised by the map variables' classes. With
+/// `model.map_decoder` these are functions of the `M` classes alone:
+/// - the tile logits `T = b + sum_{v < M} dec_map[v*K + s_v]`;
+/// - the map variables' posterior probabilities `softmax_K(b + sigmoid(T) @ post_map)`
+///   (`model.map_vars`);
+/// - the map variables' share of every product of a one-hot latent input: the sums
+///   `sum_{v < M} W[v*K + s_v]` of the rows of the pre-step block, of the decoder and reward
+///   heads' latent rows and of the decoder's skip.
+///
+/// An imagined map rarely changes (the keep gate's mode is the kept class), so each distinct
+/// code is computed once per decision, not once per rollout and step. Each value is computed
+/// by one function of the code, the same where the memo is full (then for the rollout alone),
+/// so the values are the same whichever rollouts (and so whichever thread's block) meet a code
+/// first.
 #[derive(Debug, Clone, Default)]
 struct MapMemo {
     entries: Vec<MapEntry>,
 }
 
-/// One memoised map code.
-#[derive(Debug, Clone)]
+/// One memoised map code; each value is computed the first time a step needs it.
+#[derive(Debug, Clone, Default)]
 struct MapEntry {
     /// `[M]` the map variables' classes.
     key: Vec<u16>,
     /// `[T]` tile logits.
-    tiles: Vec<f32>,
-    /// `[M*K]` the map variables' posterior logits, once a posterior has read them.
+    tiles: Option<Vec<f32>>,
+    /// `[M*K]` the map variables' posterior probabilities.
     post: Option<Vec<f32>>,
+    /// `[Hh + M*He]` the map variables' rows of the pre-step block, summed.
+    pre: Option<Vec<f32>>,
+    /// `[dec_w + Hh]` the map variables' latent rows of `dec1 | reward1`, summed.
+    heads: Option<Vec<f32>>,
+    /// `[O - T]` the map variables' rows of the decoder's skip (its columns after the tiles),
+    /// summed.
+    skip: Option<Vec<f32>>,
+    /// `[Hh + E]` the tile planes' share of the dense encoder's first layer and of its skip
+    /// ([`enc_of`]).
+    enc: Option<Vec<f32>>,
 }
 
 /// No memo entry: the rollout's code was met after the memo was full.
@@ -307,15 +331,118 @@ impl MapMemo {
         self.entries.iter().rposition(|e| e.key == key)
     }
 
-    /// `logits = b + sigmoid(tiles) @ W` for `post_map` (`W: [T, M*K]`), one row, summed over
-    /// the tiles in order with the scalar sigmoid, so the result depends on `tiles` alone.
-    fn post_of(pm: &Layer, tiles: &[f32]) -> Vec<f32> {
+    /// The entry of `key` (found as [`Self::find`], else added with nothing computed yet), or
+    /// [`NO_ENTRY`] where the memo is full.
+    fn slot(&mut self, key: &[u16], hint: usize) -> usize {
+        if let Some(e) = self.find(key, hint) {
+            return e;
+        }
+        if self.entries.len() >= MAP_MEMO_ENTRIES {
+            return NO_ENTRY;
+        }
+        self.entries.push(MapEntry {
+            key: key.to_vec(),
+            ..MapEntry::default()
+        });
+        self.entries.len() - 1
+    }
+
+    /// `probs = softmax_K(b + sigmoid(tiles) @ W)` for `post_map` (`W: [T, M*K]`), one row,
+    /// summed over the tiles in order with the scalar sigmoid, so the result depends on
+    /// `tiles` alone.
+    fn post_of(pm: &Layer, tiles: &[f32], k: usize) -> Vec<f32> {
         let mut out = pm.b.clone();
         for (&t, w) in tiles.iter().zip(pm.w.chunks_exact(pm.d_out)) {
             let x = super::kernels::sigmoid(t);
             out.iter_mut().zip(w).for_each(|(o, &w)| *o += x * w);
         }
+        softmax_groups_inplace(&mut out, k);
         out
+    }
+}
+
+/// The map variables' share of a one-hot product, one row: `sum_{v < M} w[(v*K + key_v) *
+/// w_rs + c ..][..d]` (`key: [M]`, classes clamped to `K - 1`), summed from zero in variable
+/// order, so the result depends on `key` alone.
+fn map_rows_sum(w: &[f32], w_rs: usize, c: usize, d: usize, key: &[u16], k: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; d];
+    for (j, &cls) in key.iter().enumerate() {
+        let at = (j * k + (cls as usize).min(k - 1)) * w_rs + c;
+        out.iter_mut()
+            .zip(&w[at..at + d])
+            .for_each(|(o, w)| *o += w);
+    }
+    out
+}
+
+/// `field` of memo entry `row`, computed by `make` the first time; where the rollout has no
+/// entry ([`NO_ENTRY`]), `make`'s value for it alone, kept in `tmp`.
+fn memo_value<'a>(
+    memo: &'a mut MapMemo,
+    row: usize,
+    field: fn(&mut MapEntry) -> &mut Option<Vec<f32>>,
+    tmp: &'a mut Vec<f32>,
+    make: impl FnOnce() -> Vec<f32>,
+) -> &'a [f32] {
+    match memo.entries.get_mut(row) {
+        Some(e) => field(e).get_or_insert_with(make),
+        None => {
+            *tmp = make();
+            tmp
+        }
+    }
+}
+
+/// Which columns of a one-hot product [`gather_add_memo`] adds: `w: [V*K, w_rs]`, the memo
+/// field `field` holding the map variables' sum of columns `c .. c + full`, of which the
+/// `d` columns from `c + lo` on are added.
+struct MemoCols<'a> {
+    w: &'a [f32],
+    w_rs: usize,
+    c: usize,
+    full: usize,
+    lo: usize,
+    d: usize,
+    field: fn(&mut MapEntry) -> &mut Option<Vec<f32>>,
+}
+
+/// `dst[i, :d] += sum_v w[v*K + s_iv, c + lo ..][..d]` for the `n` rows of `dst` (row stride
+/// `dst_rs`) and `s: [n*V]`: the first `M` variables' share from each row's memo entry
+/// (`memo_row`; [`map_rows_sum`], computed for the row alone where it has none), the others
+/// gathered.
+#[allow(clippy::too_many_arguments)]
+fn gather_add_memo(
+    memo: &mut MapMemo,
+    memo_row: &[usize],
+    cols: &MemoCols<'_>,
+    dst: &mut [f32],
+    dst_rs: usize,
+    s: &[u16],
+    (v, k, m): (usize, usize, usize),
+    n: usize,
+) {
+    let MemoCols {
+        w,
+        w_rs,
+        c,
+        full,
+        lo,
+        d,
+        field,
+    } = *cols;
+    let agent_w = &w[m * k * w_rs + c + lo..];
+    let mut tmp = Vec::new();
+    let rows = dst.chunks_mut(dst_rs).zip(s.chunks_exact(v));
+    for (i, (row, s_row)) in rows.enumerate().take(n) {
+        let (key, rest) = s_row.split_at(m);
+        let sum = memo_value(memo, memo_row[i], field, &mut tmp, || {
+            map_rows_sum(w, w_rs, c, full, key, k)
+        });
+        row[..d]
+            .iter_mut()
+            .zip(&sum[lo..lo + d])
+            .for_each(|(x, &y)| *x += y);
+        gather_add(row, dst_rs, rest, v - m, k, agent_w, w_rs, d);
     }
 }
 
@@ -331,6 +458,49 @@ fn tile_logits(dm: &Layer, key: &[u16], k: usize, dst: &mut [f32]) {
             .zip(&dm.w[at..at + tiles])
             .for_each(|(d, w)| *d += w);
     }
+}
+
+/// [`tile_logits`] into a new vector.
+fn tile_logits_of(dm: &Layer, key: &[u16], k: usize) -> Vec<f32> {
+    let mut t = vec![0.0; dm.d_out];
+    tile_logits(dm, key, k, &mut t);
+    t
+}
+
+/// The map part of the dense encoder's first layer and of its skip, one row: `cat(b1 + x'
+/// W1[:T], b_skip + x' skip[:T])` (`[Hh + E]`, `E = 0` without a skip), `x'_j =
+/// (sigmoid(tiles_j) - shift_c) * scale_c` with `c = j / per` (the scalar sigmoid; no
+/// standardisation without `norm`), summed over the tiles in order, so the result depends on
+/// `tiles` alone.
+fn enc_of(
+    l1: &Layer,
+    skip: Option<&Layer>,
+    norm: Option<&(Vec<f32>, Vec<f32>)>,
+    tiles: &[f32],
+    per: usize,
+) -> Vec<f32> {
+    let hid = l1.d_out;
+    let mut out = l1.b.clone();
+    if let Some(sk) = skip {
+        out.extend_from_slice(&sk.b);
+    }
+    let (a, b) = out.split_at_mut(hid);
+    for (j, &t) in tiles.iter().enumerate() {
+        let mut x = super::kernels::sigmoid(t);
+        if let Some((shift, scale)) = norm {
+            let c = j / per.max(1);
+            x = (x - shift[c]) * scale[c];
+        }
+        let w1 = &l1.w[j * hid..(j + 1) * hid];
+        a.iter_mut().zip(w1).for_each(|(o, &w)| *o += x * w);
+        if let Some(sk) = skip {
+            let e = sk.d_out;
+            b.iter_mut()
+                .zip(&sk.w[j * e..(j + 1) * e])
+                .for_each(|(o, &w)| *o += x * w);
+        }
+    }
+    out
 }
 
 /// `model.plane_reward`: one row of decoder logits `[(C+1)*P]` (C tile planes, then the
@@ -731,6 +901,12 @@ impl FastModel {
         };
         let (pre_w, pre_b, ens1_h) = pack_pre_step(w, &dims, hid, ens_hid);
         let (heads_w, heads_b, heads_s) = pack_heads(w, &dims, heads, dec1, &dec_perm);
+        let post_h_zero = (0..hd).all(|r| w.post1.rows(r, r + 1).iter().all(|&x| x == 0.0));
+        let heads_h_cols = match (post_h_zero, w.plane_reward) {
+            (true, true) => heads.reward,
+            (true, false) => heads.post,
+            (false, _) => heads.width,
+        };
         if let Some(ps) = &w.post_skip {
             ps.check("post_skip", e, dims.stoch())?;
         }
@@ -827,6 +1003,7 @@ impl FastModel {
             ln_beta: w.gru_norm_beta.clone(),
             ln_eps: w.gru_norm_eps,
             heads,
+            heads_h_cols,
             heads_w,
             heads_b,
             heads_s,
@@ -917,6 +1094,28 @@ impl FastModel {
         }
     }
 
+    /// How many leading variables make up the map code the memo is keyed by
+    /// (`model.map_decoder`: [`MapMemo`]), or `None` without a map decoder (no memo).
+    fn map_code_vars(&self) -> Option<usize> {
+        self.dec_map
+            .as_ref()
+            .map(|dm| dm.d_in / self.dims.latent_classes.max(1))
+    }
+
+    /// Sets each rollout's memo entry `f.memo_row[i]` to that of its map code in `s: [n*V]`
+    /// (added where new and the memo has room, else [`NO_ENTRY`]); nothing without a map
+    /// decoder.
+    fn memo_rows(&self, f: &mut FastScratch, n: usize, s: &[u16]) {
+        let Some(m) = self.map_code_vars() else {
+            return;
+        };
+        let v = self.dims.latent_vars;
+        let FastScratch { memo, memo_row, .. } = f;
+        for (hint, s_row) in memo_row.iter_mut().zip(s.chunks_exact(v)).take(n) {
+            *hint = memo.slot(&s_row[..m], *hint);
+        }
+    }
+
     /// The same model with `gemm` using `threads`.
     pub fn with_threads(mut self, threads: Threads) -> Self {
         self.threads = threads;
@@ -942,10 +1141,10 @@ impl FastModel {
         // Prior logits, without the map variables' with `model.map_prior_bias`.
         let prior_cols = d.stoch() - self.map_prior.as_ref().map_or(0, Vec::len);
         let mut v = vec![
-            (n, d.ensemble * he, hd),  // ensemble first layers, h rows
-            (n, 3 * hd, hid + hd),     // GRU
-            (n, self.heads.width, hd), // heads
-            (n, prior_cols, hid),      // prior logits
+            (n, d.ensemble * he, hd),   // ensemble first layers, h rows
+            (n, 3 * hd, hid + hd),      // GRU
+            (n, self.heads_h_cols, hd), // heads (the columns read)
+            (n, prior_cols, hid),       // prior logits
         ];
         if self.prior_skip.is_some() {
             v.push((n, prior_cols, hd));
@@ -995,10 +1194,16 @@ impl FastModel {
                         let g = cv.g;
                         v.push((n * g.h_out * g.w_out, g.c_out, g.kh * g.kw * g.c_in));
                     }
-                    v.push((n, hid, l1.d_in));
+                    // Without local detectors the tile planes' share is memoised per map
+                    // code (`encode_imagined`): the products read the other columns.
+                    let memo_cols = match (&self.dec_map, local) {
+                        (Some(dm), None) => dm.d_out,
+                        _ => 0,
+                    };
+                    v.push((n, hid, l1.d_in - memo_cols));
                     v.push((n, d.embed, hid));
                     if skip.is_some() {
-                        v.push((n, d.embed, l1.d_in));
+                        v.push((n, d.embed, l1.d_in - memo_cols));
                     }
                 }
                 Encoder::Conv { convs, out } => {
@@ -1071,11 +1276,12 @@ impl FastModel {
             if let Encoder::Mlp {
                 l1, norm, local, ..
             } = &self.encoder
-                && (norm.is_some() || local.is_some())
+                && (norm.is_some() || local.is_some() || self.dec_map.is_some())
             {
                 f.norm_obs = vec![0.0; n * d.obs_len];
                 f.enc_in = vec![0.0; n * l1.d_in];
             }
+            f.enc_skip = vec![0.0; n * d.embed];
             f.gate = vec![0.0; n * self.mode_vars()];
             f.memo = MapMemo::default();
             f.memo_row = vec![NO_ENTRY; n];
@@ -1086,7 +1292,9 @@ impl FastModel {
     /// The pre-step block for `n` rollouts: `pre = ELU(b + gather(s) + row(a) [+ c w_c]
     /// [+ h @ ens1_h])`, `[n, Hh + M*He]`, the change term in the `img_in` columns only
     /// (`model.change_input`). `s: [n*V]`, `actions: [n]` (missing actions add nothing) and
-    /// `change: [n]`, or `None` for zero vectors.
+    /// `change: [n]`, or `None` for zero vectors. With `imagined` (an imagined step, whose
+    /// rollouts' memo entries `f.memo_row` names: [`Self::memo_rows`]) the map variables' rows
+    /// come from the memo.
     #[allow(clippy::too_many_arguments)]
     fn pre_step(
         &self,
@@ -1097,15 +1305,34 @@ impl FastModel {
         actions: Option<&[usize]>,
         change: Option<&[f32]>,
         ensemble: bool,
+        imagined: bool,
     ) {
         let d = &self.dims;
         let (hid, hd, sdim) = (self.hid, d.deter, d.stoch());
         let wpre = hid + d.ensemble * self.ens_hid;
         let cols = if ensemble { wpre } else { hid };
         fill_rows(&mut f.pre, wpre, n, &self.pre_b[..cols]);
-        if let Some(s) = s {
-            let (v, k) = (d.latent_vars, d.latent_classes);
-            gather_add(&mut f.pre, wpre, &s[..n * v], v, k, &self.pre_w, wpre, cols);
+        match (s, self.map_code_vars().filter(|_| imagined)) {
+            (Some(s), Some(m)) => {
+                // pre += sum_{v < M} W[v*K + s_v] (memoised per map code) + sum_{v >= M} ...
+                let cols = MemoCols {
+                    w: &self.pre_w,
+                    w_rs: wpre,
+                    c: 0,
+                    full: wpre,
+                    lo: 0,
+                    d: cols,
+                    field: |e| &mut e.pre,
+                };
+                let vkm = (d.latent_vars, d.latent_classes, m);
+                let (memo, rows) = (&mut f.memo, &f.memo_row);
+                gather_add_memo(memo, rows, &cols, &mut f.pre, wpre, s, vkm, n);
+            }
+            (Some(s), None) => {
+                let (v, k) = (d.latent_vars, d.latent_classes);
+                gather_add(&mut f.pre, wpre, &s[..n * v], v, k, &self.pre_w, wpre, cols);
+            }
+            (None, _) => {}
         }
         if let Some(a) = actions {
             let a = &a[..n.min(a.len())];
@@ -1202,7 +1429,7 @@ impl FastModel {
         matmul(
             self.threads,
             n,
-            wh,
+            self.heads_h_cols,
             hd,
             &mut f.heads,
             wh,
@@ -1291,16 +1518,24 @@ impl FastModel {
                     let (hd, d) = (self.dims.deter, &self.dims);
                     add_rows(out, o, n, &sk.b[c0..]);
                     matmul(t, n, w, hd, out, o, true, hs, hd, &sk.w[c0..hd * o], o);
-                    gather_add(
-                        out,
-                        o,
-                        &s[..n * d.latent_vars],
-                        d.latent_vars,
-                        d.latent_classes,
-                        &sk.w[hd * o + c0..],
-                        o,
-                        w,
-                    );
+                    let (v, k, ws) = (d.latent_vars, d.latent_classes, &sk.w[hd * o..]);
+                    match self.map_code_vars() {
+                        Some(m) => {
+                            // The map variables' rows summed once per map code (`MapMemo`).
+                            let cols = MemoCols {
+                                w: ws,
+                                w_rs: o,
+                                c: c0,
+                                full: w,
+                                lo: 0,
+                                d: w,
+                                field: |e| &mut e.skip,
+                            };
+                            let (memo, rows) = (&mut f.memo, &f.memo_row);
+                            gather_add_memo(memo, rows, &cols, out, o, s, (v, k, m), n);
+                        }
+                        None => gather_add(out, o, &s[..n * v], v, k, &ws[c0..], o, w),
+                    }
                 }
             }
             Decoder::Conv { deconvs } => {
@@ -1321,25 +1556,23 @@ impl FastModel {
             // per distinct map code (`MapMemo`).
             let (v, k, tiles) = (self.dims.latent_vars, self.dims.latent_classes, dm.d_out);
             let m = dm.d_in / k;
-            let (memo, hints) = (&mut f.memo, &mut f.memo_row);
-            let rows = obs.chunks_exact_mut(o).zip(s.chunks_exact(v)).zip(hints);
-            for ((row, s_row), hint) in rows.take(n) {
-                let (key, dst) = (&s_row[..m], &mut row[..tiles]);
-                if let Some(e) = memo.find(key, *hint) {
-                    dst.copy_from_slice(&memo.entries[e].tiles);
-                    *hint = e;
-                    continue;
-                }
-                tile_logits(dm, key, k, dst);
-                *hint = NO_ENTRY;
-                if memo.entries.len() < MAP_MEMO_ENTRIES {
-                    memo.entries.push(MapEntry {
-                        key: key.to_vec(),
-                        tiles: dst.to_vec(),
-                        post: None,
-                    });
-                    *hint = memo.entries.len() - 1;
-                }
+            let FastScratch { memo, memo_row, .. } = &mut *f;
+            let mut tmp = Vec::new();
+            let rows = obs.chunks_exact_mut(o).zip(s.chunks_exact(v));
+            for (i, (row, s_row)) in rows.enumerate().take(n) {
+                let key = &s_row[..m];
+                let logits = memo_value(
+                    memo,
+                    memo_row[i],
+                    |e| &mut e.tiles,
+                    &mut tmp,
+                    || {
+                        let mut t = vec![0.0; tiles];
+                        tile_logits(dm, key, k, &mut t);
+                        t
+                    },
+                );
+                row[..tiles].copy_from_slice(logits);
             }
         }
         if let Some(r) = reward {
@@ -1372,12 +1605,53 @@ impl FastModel {
             // post = softmax_K(cat(obs[:, :T] @ post_map, obs[:, T:] @ post_agent) + b)
             // (`model.agent_plane_posterior`): no encoder, no h.
             let (o, s, mk) = (d.obs_len, d.stoch(), pm.d_out);
-            self.map_posterior(f, n, obs, post, imagined);
+            let map_probs = self.map_posterior(f, n, obs, post, imagined);
             pa.forward(t, n, &obs[pm.d_in..], o, &mut post[mk..], s);
-            softmax_groups_inplace(&mut post[..n * s], d.latent_classes);
+            self.posterior_softmax(n, post, map_probs.then_some(mk));
             return;
         }
+        let mut skip_done = false;
         match &self.encoder {
+            Encoder::Mlp {
+                l1,
+                l2,
+                norm,
+                local: None,
+                skip,
+            } if imagined.is_some() && self.dec_map.is_some() => {
+                self.encode_imagined(f, n, obs, l1, norm.as_ref(), skip.as_ref(), imagined);
+                elu(&mut f.tmp[..n * hid]);
+                l2.forward(t, n, &f.tmp, hid, &mut f.emb, d.embed);
+                elu(&mut f.emb[..n * d.embed]);
+                if let Some(sk) = skip {
+                    // emb += the skip's map part (in `f.enc_skip`) + x'[:, T:] skip[T:].
+                    let (o, e) = (d.obs_len, d.embed);
+                    let c0 = self.dec_map.as_ref().map_or(0, |dm| dm.d_out);
+                    for (dst, src) in f
+                        .emb
+                        .chunks_exact_mut(e)
+                        .zip(f.enc_skip.chunks_exact(e))
+                        .take(n)
+                    {
+                        dst.iter_mut().zip(src).for_each(|(x, &y)| *x += y);
+                    }
+                    let x = &f.norm_obs[c0..];
+                    matmul(
+                        t,
+                        n,
+                        e,
+                        o - c0,
+                        &mut f.emb,
+                        e,
+                        true,
+                        x,
+                        o,
+                        &sk.w[c0 * e..],
+                        e,
+                    );
+                }
+                skip_done = true;
+            }
             Encoder::Mlp {
                 l1,
                 l2,
@@ -1449,7 +1723,9 @@ impl FastModel {
                 out.forward(t, n, &f.img_a, out.d_in, &mut f.emb, d.embed);
             }
         }
-        elu(&mut f.emb[..n * d.embed]);
+        if !skip_done {
+            elu(&mut f.emb[..n * d.embed]);
+        }
         if let Encoder::Mlp {
             l1,
             norm,
@@ -1457,6 +1733,7 @@ impl FastModel {
             skip: Some(sk),
             ..
         } = &self.encoder
+            && !skip_done
         {
             // emb += cat(x', f) skip + b, over the dense encoder's input.
             let (x, rs) = if norm.is_none() && local.is_none() {
@@ -1490,16 +1767,104 @@ impl FastModel {
         if let Some(ps) = &self.post_skip {
             ps.apply_from(c, t, n, &f.emb, d.embed, post, sd, true);
         }
-        if self.post_map.is_some() {
-            self.map_posterior(f, n, obs, post, imagined);
-        }
-        softmax_groups_inplace(&mut post[..n * sd], d.latent_classes);
+        let map_probs = self.map_posterior(f, n, obs, post, imagined);
+        self.posterior_softmax(n, post, map_probs.then_some(c));
     }
 
-    /// `post[:, :M*K] = obs[:, :T] @ post_map + b` (`model.map_vars`, raw planes). With
-    /// `imagined` (the rollouts' classes `[n*V]`) each row's logits are its map code's
-    /// [`MapMemo::post_of`] (memoised in the entry `f.memo_row` names, recomputed from the
-    /// code where the memo was full).
+    /// `post: [n, V*K]` logits -> probabilities, per variable; with `done = Some(c)` the
+    /// first `c` columns of each row are probabilities already (the memo's map part).
+    fn posterior_softmax(&self, n: usize, post: &mut [f32], done: Option<usize>) {
+        let (sd, k) = (self.dims.stoch(), self.dims.latent_classes);
+        match done {
+            Some(c) => post
+                .chunks_exact_mut(sd)
+                .take(n)
+                .for_each(|row| softmax_groups_inplace(&mut row[c..], k)),
+            None => softmax_groups_inplace(&mut post[..n * sd], k),
+        }
+    }
+
+    /// The dense encoder's first layer on imagined observations `obs: [n, O]`, whose tile
+    /// planes (the first `T` columns) are decoded from the map code: `f.tmp = b1 + x'[:, :T]
+    /// W1[:T] + x'[:, T:] W1[T:]` (`[n, Hh]`), the first two terms memoised per map code
+    /// ([`enc_of`]) with the skip's `f.enc_skip = b_skip + x'[:, :T] skip[:T]` (`[n, E]`);
+    /// `x' = (o - shift_c) * scale_c` per plane (with `norm`), written to `f.norm_obs` from
+    /// column `T` on. `imagined: [n*V]` the rollouts' classes (memo entries in `f.memo_row`).
+    #[allow(clippy::too_many_arguments)]
+    fn encode_imagined(
+        &self,
+        f: &mut FastScratch,
+        n: usize,
+        obs: &[f32],
+        l1: &Layer,
+        norm: Option<&(Vec<f32>, Vec<f32>)>,
+        skip: Option<&Layer>,
+        imagined: Option<&[u16]>,
+    ) {
+        let (Some(dm), Some(s)) = (&self.dec_map, imagined) else {
+            return;
+        };
+        let d = &self.dims;
+        let (o, hid, v, k) = (d.obs_len, self.hid, d.latent_vars, d.latent_classes);
+        let (c0, m, e) = (dm.d_out, dm.d_in / k, skip.map_or(0, |sk| sk.d_out));
+        let per = norm.map_or(o, |(shift, _)| o / shift.len().max(1));
+        let FastScratch {
+            memo,
+            memo_row,
+            tmp,
+            enc_skip,
+            norm_obs,
+            ..
+        } = f;
+        let rows = norm_obs.chunks_exact_mut(o).zip(obs.chunks_exact(o));
+        for (dst, src) in rows.take(n) {
+            dst[c0..].copy_from_slice(&src[c0..]);
+            if let Some((shift, scale)) = norm {
+                for (j, x) in dst[c0..].iter_mut().enumerate() {
+                    let c = (c0 + j) / per;
+                    *x = (*x - shift[c]) * scale[c];
+                }
+            }
+        }
+        let mut alone: Vec<f32>;
+        for i in 0..n {
+            let key = &s[i * v..i * v + m];
+            let val: &[f32] = match memo.entries.get_mut(memo_row[i]) {
+                Some(en) => match &mut en.enc {
+                    Some(p) => p,
+                    slot @ None => {
+                        let t = en.tiles.get_or_insert_with(|| tile_logits_of(dm, key, k));
+                        slot.insert(enc_of(l1, skip, norm, t, per))
+                    }
+                },
+                None => {
+                    alone = enc_of(l1, skip, norm, &tile_logits_of(dm, key, k), per);
+                    &alone
+                }
+            };
+            tmp[i * hid..(i + 1) * hid].copy_from_slice(&val[..hid]);
+            enc_skip[i * e..(i + 1) * e].copy_from_slice(&val[hid..]);
+        }
+        let x = &norm_obs[c0..];
+        matmul(
+            self.threads,
+            n,
+            hid,
+            o - c0,
+            tmp,
+            hid,
+            true,
+            x,
+            o,
+            &l1.w[c0 * hid..],
+            hid,
+        );
+    }
+
+    /// `post[:, :M*K] = obs[:, :T] @ post_map + b` (`model.map_vars`, raw planes): logits,
+    /// and `false`. With `imagined` (the rollouts' classes `[n*V]`) and a map decoder each
+    /// row's map part is its map code's probabilities [`MapMemo::post_of`] (memoised in the
+    /// entry `f.memo_row` names, computed from the code where the memo was full), and `true`.
     fn map_posterior(
         &self,
         f: &mut FastScratch,
@@ -1507,30 +1872,45 @@ impl FastModel {
         obs: &[f32],
         post: &mut [f32],
         imagined: Option<&[u16]>,
-    ) {
-        let Some(pm) = &self.post_map else { return };
+    ) -> bool {
+        let Some(pm) = &self.post_map else {
+            return false;
+        };
         let (d, sd) = (&self.dims, self.dims.stoch());
         let (Some(s), Some(dm)) = (imagined, &self.dec_map) else {
             pm.forward(self.threads, n, obs, d.obs_len, post, sd);
-            return;
+            return false;
         };
         let (v, k, mk) = (d.latent_vars, d.latent_classes, pm.d_out);
         let m = mk / k;
+        let FastScratch { memo, memo_row, .. } = f;
         let mut tiles = Vec::new();
         for (i, dst) in post.chunks_exact_mut(sd).take(n).enumerate() {
+            let key = &s[i * v..i * v + m];
             let dst = &mut dst[..mk];
-            match f.memo.entries.get_mut(f.memo_row[i]) {
+            match memo.entries.get_mut(memo_row[i]) {
                 Some(e) => {
-                    let logits = e.post.get_or_insert_with(|| MapMemo::post_of(pm, &e.tiles));
-                    dst.copy_from_slice(logits);
+                    let probs = match &mut e.post {
+                        Some(p) => p,
+                        slot @ None => {
+                            let t = e.tiles.get_or_insert_with(|| {
+                                let mut t = vec![0.0; dm.d_out];
+                                tile_logits(dm, key, k, &mut t);
+                                t
+                            });
+                            slot.insert(MapMemo::post_of(pm, t, k))
+                        }
+                    };
+                    dst.copy_from_slice(probs);
                 }
                 None => {
                     tiles.resize(dm.d_out, 0.0);
-                    tile_logits(dm, &s[i * v..i * v + m], k, &mut tiles);
-                    dst.copy_from_slice(&MapMemo::post_of(pm, &tiles));
+                    tile_logits(dm, key, k, &mut tiles);
+                    dst.copy_from_slice(&MapMemo::post_of(pm, &tiles, k));
                 }
             }
         }
+        true
     }
 }
 
@@ -1562,8 +1942,9 @@ impl Imagination for FastModel {
                 Some(&[a]),
                 Some(&[belief.change]),
                 false,
+                false,
             ),
-            None => self.pre_step(f, 1, &belief.h, None, None, None, false),
+            None => self.pre_step(f, 1, &belief.h, None, None, None, false, false),
         }
         self.gru(f, 1, &mut belief.h);
         let mut prior_probs = vec![0.0; d.stoch()];
@@ -1624,7 +2005,17 @@ impl Imagination for FastModel {
 
         // Ensemble members from (h, s, a): l1 (fused in pre), l2, out.
         r.change.resize(n, 0.0);
-        self.pre_step(f, n, &r.h, Some(&r.s), Some(actions), Some(&r.change), true);
+        self.memo_rows(f, n, &r.s);
+        self.pre_step(
+            f,
+            n,
+            &r.h,
+            Some(&r.s),
+            Some(actions),
+            Some(&r.change),
+            true,
+            true,
+        );
         let wpre = hid + d.ensemble * he;
         let mh = d.ensemble * he;
         for (m, (l2, l3)) in self.ens2.iter().zip(&self.ens3).enumerate() {
@@ -1644,12 +2035,18 @@ impl Imagination for FastModel {
         // h' and the prior; s' ~ p(s'|h').
         self.gru(f, n, &mut r.h);
         self.heads_and_prior(f, n, &r.h, Some(&r.s[..n * v]), &mut out.prior_probs);
-        sample_categorical(
-            &out.prior_probs[..n * d.stoch()],
-            d.latent_classes,
-            rng,
-            &mut out.sample[..n * v],
-        );
+        if self.imagined_mode_vars() < v {
+            sample_categorical(
+                &out.prior_probs[..n * d.stoch()],
+                d.latent_classes,
+                rng,
+                &mut out.sample[..n * v],
+            );
+        } else {
+            // Every draw would be replaced by the mode: the stream skips the one word per
+            // variable the draws take, so that later draws are the same as with them.
+            rng.set_word_pos(rng.get_word_pos() + (n * v) as u128);
+        }
         // The map variables take the prior's mode (`model.map_keep`), every variable with
         // `model.imagine_modes`.
         let m = self.mode_vars();
@@ -1674,7 +2071,26 @@ impl Imagination for FastModel {
         let wh = h.width;
         let c0 = if decode { h.dec } else { h.reward };
         let c1 = if mlp_reward { h.post } else { h.reward };
-        if c1 > c0 {
+        let k = d.latent_classes;
+        if let Some(m) = self.map_code_vars() {
+            self.memo_rows(f, n, &r.s);
+            if c1 > c0 {
+                // heads += sum_{v < M} W_s[v*K + s_v] (memoised per map code) + the others'.
+                let ws = h.dec_w + hid;
+                let cols = MemoCols {
+                    w: &self.heads_s,
+                    w_rs: ws,
+                    c: 0,
+                    full: ws,
+                    lo: c0 - h.dec,
+                    d: c1 - c0,
+                    field: |e| &mut e.heads,
+                };
+                let (memo, rows) = (&mut f.memo, &f.memo_row);
+                let dst = &mut f.heads[c0..];
+                gather_add_memo(memo, rows, &cols, dst, wh, &r.s, (v, k, m), n);
+            }
+        } else if c1 > c0 {
             let ws = h.dec_w + hid;
             let heads_s = &self.heads_s[c0 - h.dec..];
             gather_add(
@@ -1682,7 +2098,7 @@ impl Imagination for FastModel {
                 wh,
                 &r.s[..n * v],
                 v,
-                d.latent_classes,
+                k,
                 heads_s,
                 ws,
                 c1 - c0,
@@ -1735,5 +2151,98 @@ impl Imagination for FastModel {
             words_per_rollout: self.dims.latent_vars,
             min_block,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Device;
+    use rand::Rng;
+
+    use super::*;
+    use crate::model::{EncoderKind, InputDims};
+    use crate::rng::{Purpose, stream};
+
+    /// Three imagined steps of 8 rollouts of a map-variable model, as (every output's bits,
+    /// the rollouts' `h` bits and classes, the memo's entry count); with `full` the memo is
+    /// filled with codes no rollout has before the first step, so every value is computed for
+    /// its rollout alone.
+    fn steps(fast: &FastModel, belief: &Belief, full: bool) -> (Vec<u32>, Vec<u16>, usize) {
+        let d = fast.dims();
+        let mut r = fast.begin(belief, 8);
+        if full {
+            let f = r.scratch.fast.as_mut().unwrap();
+            let m = fast.map_code_vars().unwrap();
+            f.memo.entries = (0..MAP_MEMO_ENTRIES)
+                .map(|j| MapEntry {
+                    key: vec![100 + j as u16; m],
+                    ..MapEntry::default()
+                })
+                .collect();
+        }
+        let mut out = ImaginedStep::new(&d, 8);
+        let mut rng = stream(2, 0, 0, Purpose::Planner);
+        let mut bits = Vec::new();
+        for t in 0..3 {
+            let actions: Vec<usize> = (0..8).map(|i| (i + t) % 4).collect();
+            fast.step(&mut r, &actions, &mut rng, &mut out);
+            for x in [
+                &out.prior_probs,
+                &out.post_probs,
+                &out.obs_probs,
+                &out.reward_probs,
+                &out.ensemble_pred,
+                &r.h,
+            ] {
+                bits.extend(x.iter().map(|v| v.to_bits()));
+            }
+        }
+        let used = r.scratch.fast.as_ref().unwrap().memo.entries.len();
+        (bits, r.s.clone(), used)
+    }
+
+    /// The memo's values (tile logits, the map posterior and the map variables' rows of each
+    /// one-hot product) are those computed without it, bit for bit, so results do not depend
+    /// on which rollouts meet a code first or on the memo being full.
+    #[test]
+    fn a_full_memo_gives_the_same_bits_as_the_memo() {
+        let cfg = ModelConfig {
+            latent_vars: 6,
+            latent_classes: 4,
+            map_vars: Some(4),
+            map_decoder: true,
+            map_keep: true,
+            map_prior_bias: true,
+            plane_reward: true,
+            skips: true,
+            standardise: true,
+            posterior_without_h: true,
+            imagine_modes: true,
+            imagine_reencode: true,
+            ..ModelConfig::default()
+        };
+        let input = InputDims {
+            obs_shape: [5, 4, 4],
+            num_actions: 4,
+            reward_cats: 4,
+            encoder: EncoderKind::Mlp,
+        };
+        let rssm = Rssm::with_seed(&cfg, input, &Device::flex(), 7).unwrap();
+        let fast = FastModel::from_rssm(&rssm, &cfg, Dims::of(&rssm.shape())).unwrap();
+        let d = fast.dims();
+        let mut belief = Belief::initial(&d);
+        let mut orng = stream(4, 0, 0, Purpose::Misc);
+        for t in 0..2 {
+            let obs: Vec<f32> = (0..d.obs_len)
+                .map(|_| f32::from(orng.random_bool(0.3)))
+                .collect();
+            let mut rng = stream(5, 0, t, Purpose::Latent);
+            fast.observe(&mut belief, (t > 0).then_some(1), &obs, &mut rng);
+        }
+        let (memo_bits, memo_s, used) = steps(&fast, &belief, false);
+        let (alone_bits, alone_s, full) = steps(&fast, &belief, true);
+        assert!(used >= 1 && full == MAP_MEMO_ENTRIES, "{used} {full}");
+        assert_eq!(memo_s, alone_s);
+        assert!(memo_bits == alone_bits, "the memo changed a value");
     }
 }

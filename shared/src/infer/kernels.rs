@@ -399,6 +399,24 @@ mod tests {
     use super::*;
     use crate::rng::{Purpose, stream};
 
+    /// The fast planner skips the draws that modes replace by moving the stream on one word
+    /// per variable: that is what `sample_categorical` takes.
+    #[test]
+    fn sample_categorical_takes_one_word_per_variable() {
+        use rand::RngCore;
+        let probs: Vec<f32> = (0..7 * 4).map(|i| 0.1 + (i % 4) as f32).collect();
+        let mut drawn = stream(3, 1, 2, Purpose::Planner);
+        let mut skipped = drawn.clone();
+        let mut out = vec![0u16; 7];
+        sample_categorical(&probs, 4, &mut drawn, &mut out);
+        skipped.set_word_pos(skipped.get_word_pos() + 7);
+        assert_eq!(drawn.next_u64(), skipped.next_u64());
+        assert_ne!(
+            drawn.next_u64(),
+            stream(3, 1, 2, Purpose::Planner).next_u64()
+        );
+    }
+
     #[test]
     fn exp_matches_std() {
         let mut worst = 0.0_f32;

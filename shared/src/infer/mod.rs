@@ -293,6 +293,19 @@ pub fn reencoded_modes(post_probs: &[f32], v: usize, k: usize, first: usize, cla
 /// its group of `k` in `probs` (`[V*K]`, the first of ties): the map variables' deterministic
 /// code with `model.map_keep`.
 pub fn modes_into(probs: &[f32], k: usize, classes: &mut [u16]) {
+    if k == 4 {
+        // The same comparisons as `argmax_u16`, unrolled for the 4-class latents.
+        for (c, g) in classes.iter_mut().zip(probs.chunks_exact(4)) {
+            let (mut best, mut top) = (0u16, g[0]);
+            for (i, &x) in (1u16..).zip(&g[1..]) {
+                if x > top {
+                    (best, top) = (i, x);
+                }
+            }
+            *c = best;
+        }
+        return;
+    }
     for (c, group) in classes.iter_mut().zip(probs.chunks_exact(k)) {
         *c = crate::model::loss::argmax_u16(group);
     }
@@ -355,6 +368,25 @@ pub trait Imagination: Send + Sync {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The unrolled 4-class modes are `argmax_u16`'s, ties (to the first) and NaN included.
+    #[test]
+    fn four_class_modes_are_argmax_u16() {
+        use rand::Rng;
+        let mut rng = crate::rng::stream(1, 0, 0, crate::rng::Purpose::Misc);
+        let vals = [0.0, 0.25, 0.5, 1.0, f32::NAN, -1.0];
+        let probs: Vec<f32> = (0..4 * 500)
+            .map(|_| vals[rng.random_range(0..vals.len())])
+            .collect();
+        let mut got = vec![0u16; 500];
+        modes_into(&probs, 4, &mut got);
+        let want: Vec<u16> = probs
+            .chunks_exact(4)
+            .map(crate::model::loss::argmax_u16)
+            .collect();
+        assert_eq!(got, want);
+        assert!(got.contains(&3) && got.contains(&0));
+    }
 
     fn dims() -> Dims {
         Dims {
