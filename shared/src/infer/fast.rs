@@ -12,6 +12,11 @@
 //! - after the step, from `h'`: `prior1 | dec1 | reward1 | post1` as one product, and from `s'`:
 //!   the latent rows of `dec1 | reward1` (gathered).
 //!
+//! With a map decoder (`model.map_decoder`) everything an imagined step computes from the map
+//! variables alone (their rows of the one-hot products, the decoded tile planes and their share
+//! of the re-encoding, the map posterior) is computed once per distinct imagined map code
+//! (`MapMemo`), not per rollout and step.
+//!
 //! Both encoder/decoder kinds are supported: the MLP (FrozenLake) and the conv (TileWorld) one,
 //! whose convolutions run as im2col / col2im products ([`super::conv`]) on channels-last
 //! activations (the conv decoder's first layer and the encoder's output layer are permuted once,
@@ -285,7 +290,10 @@ const MAP_MEMO_ENTRIES: usize = if cfg!(test) { 3 } else { 64 };
 ///   (`model.map_vars`);
 /// - the map variables' share of every product of a one-hot latent input: the sums
 ///   `sum_{v < M} W[v*K + s_v]` of the rows of the pre-step block, of the decoder and reward
-///   heads' latent rows and of the decoder's skip.
+///   heads' latent rows and of the decoder's skip;
+/// - the tile planes' share of the dense encoder's first layer and skip on the re-encoded
+///   observation (without local detectors), and each cell's tile category probabilities
+///   (`model.plane_reward`).
 ///
 /// An imagined map rarely changes (the keep gate's mode is the kept class), so each distinct
 /// code is computed once per decision, not once per rollout and step. Each value is computed
@@ -316,6 +324,8 @@ struct MapEntry {
     /// `[Hh + E]` the tile planes' share of the dense encoder's first layer and of its skip
     /// ([`enc_of`]).
     enc: Option<Vec<f32>>,
+    /// `[P*C]` each cell's tile category probabilities ([`tile_probs`], `model.plane_reward`).
+    tile_probs: Option<Vec<f32>>,
 }
 
 /// No memo entry: the rollout's code was met after the memo was full.
@@ -503,27 +513,34 @@ fn enc_of(
     out
 }
 
-/// `model.plane_reward`: one row of decoder logits `[(C+1)*P]` (C tile planes, then the
-/// agent's; P cells) -> the category probabilities of the tile under the agent `[C]`,
-/// `p(c) = sum_i softmax_i(a)_i softmax_c(t_i)_c` (`a` the agent plane's logits, `t_i` the
-/// tile logits at cell `i`), as burn's `Rssm::reward_of_planes` (in log space there).
-/// `tile: [C]` is working space.
-fn reward_of_planes(logits: &[f32], c: usize, tile: &mut [f32], out: &mut [f32]) {
-    let p = logits.len() / (c + 1);
-    let agent = &logits[c * p..(c + 1) * p];
+/// `model.plane_reward`, the tiles' part of [`reward_of_tiles`]: the tile logits `[C*P]` (C
+/// planes of P cells) -> each cell's category probabilities `softmax_c(t_i)`, `[P*C]`
+/// cell-major. A function of the tile logits alone (memoised per map code).
+fn tile_probs(tiles: &[f32], c: usize) -> Vec<f32> {
+    let p = tiles.len() / c.max(1);
+    let mut out = vec![0.0f32; p * c];
+    for (i, cell) in out.chunks_exact_mut(c).enumerate() {
+        for (j, t) in cell.iter_mut().enumerate() {
+            *t = tiles[j * p + i];
+        }
+    }
+    softmax_groups_inplace(&mut out, c);
+    out
+}
+
+/// `model.plane_reward`: the category probabilities of the tile under the agent `[C]`,
+/// `p(c) = sum_i softmax_i(a)_i softmax_c(t_i)_c` (`agent: [P]` the agent plane's logits,
+/// `probs: [P*C]` the cells' [`tile_probs`]), as burn's `Rssm::reward_of_planes` (in log space
+/// there).
+fn reward_of_tiles(agent: &[f32], probs: &[f32], out: &mut [f32]) {
+    let c = out.len();
     let top = agent.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
     out.fill(0.0);
     let mut z = 0.0f32;
-    for (i, &a) in agent.iter().enumerate() {
+    for (&a, cell) in agent.iter().zip(probs.chunks_exact(c.max(1))) {
         let wa = (a - top).exp();
         z += wa;
-        for (j, t) in tile.iter_mut().enumerate() {
-            *t = logits[j * p + i];
-        }
-        softmax_groups_inplace(tile, c);
-        out.iter_mut()
-            .zip(tile.iter())
-            .for_each(|(o, &t)| *o += wa * t);
+        out.iter_mut().zip(cell).for_each(|(o, &t)| *o += wa * t);
     }
     out.iter_mut().for_each(|o| *o /= z);
 }
@@ -1491,7 +1508,7 @@ impl FastModel {
     /// Bernoulli means `obs: [n, O]` (CHW). `hs: [n, Hd]` and `s: [n*V]` are the decoder's
     /// input `cat(h, s)`, read by the skip connection only. With `reward` (`[n, C]`,
     /// `model.plane_reward`) the reward categories are read off the logits first
-    /// ([`reward_of_planes`]).
+    /// ([`reward_of_tiles`]).
     fn decode(
         &self,
         f: &mut FastScratch,
@@ -1576,10 +1593,29 @@ impl FastModel {
             }
         }
         if let Some(r) = reward {
+            // The category under the agent ([`reward_of_tiles`]); the cells' tile probabilities
+            // once per map code with the map decoder (`MapMemo`).
             let c = self.dims.reward_cats;
-            let mut tile = vec![0.0f32; c];
-            for (row, dst) in obs.chunks_exact(o).zip(r.chunks_exact_mut(c)).take(n) {
-                reward_of_planes(row, c, &mut tile, dst);
+            let t = c * (o / (c + 1));
+            let memo = self.dec_map.is_some();
+            let mut alone = Vec::new();
+            let rows = obs.chunks_exact(o).zip(r.chunks_exact_mut(c));
+            for (i, (row, dst)) in rows.enumerate().take(n) {
+                let (tiles, agent) = row.split_at(t);
+                let probs: &[f32] = if memo {
+                    let (memo, at) = (&mut f.memo, f.memo_row[i]);
+                    memo_value(
+                        memo,
+                        at,
+                        |e| &mut e.tile_probs,
+                        &mut alone,
+                        || tile_probs(tiles, c),
+                    )
+                } else {
+                    alone = tile_probs(tiles, c);
+                    &alone
+                };
+                reward_of_tiles(agent, probs, dst);
             }
         }
         sigmoid(&mut obs[..n * o]);
