@@ -741,6 +741,24 @@ mod tests {
             (long.train.clone(), long.planner.clone())
         );
         assert_eq!(short.sweep.objectives, vec![Objective::State]);
+        // The control condition (static maps, random starts) shares the long-term world model
+        // (the same seed, environment, model and training) and plans the same way.
+        let control =
+            ExperimentConfig::load(&dir.join("frozenlake-long-term-control.toml"), &[]).unwrap();
+        assert_eq!(
+            (control.seed, &control.env, &control.model, &control.train),
+            (long.seed, &long.env, &long.model, &long.train)
+        );
+        assert_eq!(
+            (&control.agent, &control.planner),
+            (&long.agent, &long.planner)
+        );
+        assert_eq!(control.sweep.volatility, vec![0]);
+        assert_eq!(
+            control.sweep.grid.get("env.random_start"),
+            Some(&vec![toml::Value::Boolean(true)])
+        );
+        assert_eq!(control.sweep.objectives, long.sweep.objectives);
         // The paper-dims config stands alone (its recipe is the earlier one, without map
         // variables) but runs the same experiment: environment, agent, planner and sweep.
         assert_eq!(
