@@ -1583,11 +1583,7 @@ impl FastModel {
                     memo_row[i],
                     |e| &mut e.tiles,
                     &mut tmp,
-                    || {
-                        let mut t = vec![0.0; tiles];
-                        tile_logits(dm, key, k, &mut t);
-                        t
-                    },
+                    || tile_logits_of(dm, key, k),
                 );
                 row[..tiles].copy_from_slice(logits);
             }
@@ -1920,7 +1916,6 @@ impl FastModel {
         let (v, k, mk) = (d.latent_vars, d.latent_classes, pm.d_out);
         let m = mk / k;
         let FastScratch { memo, memo_row, .. } = f;
-        let mut tiles = Vec::new();
         for (i, dst) in post.chunks_exact_mut(sd).take(n).enumerate() {
             let key = &s[i * v..i * v + m];
             let dst = &mut dst[..mk];
@@ -1929,21 +1924,13 @@ impl FastModel {
                     let probs = match &mut e.post {
                         Some(p) => p,
                         slot @ None => {
-                            let t = e.tiles.get_or_insert_with(|| {
-                                let mut t = vec![0.0; dm.d_out];
-                                tile_logits(dm, key, k, &mut t);
-                                t
-                            });
+                            let t = e.tiles.get_or_insert_with(|| tile_logits_of(dm, key, k));
                             slot.insert(MapMemo::post_of(pm, t, k))
                         }
                     };
                     dst.copy_from_slice(probs);
                 }
-                None => {
-                    tiles.resize(dm.d_out, 0.0);
-                    tile_logits(dm, key, k, &mut tiles);
-                    dst.copy_from_slice(&MapMemo::post_of(pm, &tiles, k));
-                }
+                None => dst.copy_from_slice(&MapMemo::post_of(pm, &tile_logits_of(dm, key, k), k)),
             }
         }
         true
