@@ -2,7 +2,8 @@
 //! counts) joined by `pepper merge` give the records (`agents/`) and tables (`report/*.csv`) of
 //! one unsharded `pepper sweep`, byte for byte (how episodes were executed is only in
 //! `timings/`, which the merge copies from each shard); a shard run again resumes; `pepper merge`
-//! refuses gaps, overlaps and shards of other sweeps or snapshots with one line.
+//! refuses gaps (unless `--partial`, which merges the given shards' agents only), overlaps and
+//! shards of other sweeps or snapshots with one line.
 
 use std::path::Path;
 use std::process::{Command, Output};
@@ -126,9 +127,41 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
     let o = out_dir.to_str().expect("utf-8");
     let e = refused(root, &["merge", s[0], s[1], "--out", o]);
     assert!(
-        e.starts_with("error: shard 2/3 of sweep") && e.contains("missing (given: 0/3, 1/3)"),
+        e.starts_with("error: shard 2/3 of sweep") && e.contains("missing (given: 0/3, 1/3;"),
         "{e}"
     );
+    // `--partial`: the finished shards given, their agents only, rows as in the whole sweep;
+    // a merge of every shard into the same directory then replaces it.
+    let part = root.join("partial");
+    let p = part.to_str().expect("utf-8");
+    let out = ok(root, &["merge", s[2], s[0], "--out", p, "--partial"]);
+    assert!(
+        out.contains("merged 2 shards") && out.contains("partial: shard 1/3 missing"),
+        "{out}"
+    );
+    let rows = |dir: &Path| -> Vec<String> {
+        std::fs::read_to_string(dir.join("report/episodes.csv"))
+            .expect("episodes.csv")
+            .lines()
+            .map(str::to_string)
+            .collect()
+    };
+    let agent_of = |row: &str| row.split(',').next().and_then(|a| a.parse::<u32>().ok());
+    let expected: Vec<String> = rows(&whole)
+        .into_iter()
+        .filter(|r| agent_of(r).is_none_or(|a| a % 3 != 1))
+        .collect();
+    assert_eq!(rows(&part), expected, "the partial merge's rows");
+    assert!(!part.join("agents/agent-00001.jsonl").exists());
+    let merge_json = std::fs::read_to_string(part.join("merge.json")).expect("merge.json");
+    assert!(
+        merge_json.contains("\"missing\"") && merge_json.contains("1/3"),
+        "{merge_json}"
+    );
+    ok(root, &["merge", s[0], s[1], s[2], "--out", p]);
+    if let Err(diff) = compare_runs(&whole, &part) {
+        panic!("the full merge over a partial one differs from the unsharded run: {diff}");
+    }
     let e = refused(root, &["merge", s[0], s[1], s[1], s[2], "--out", o]);
     assert!(e.starts_with("error: shard 1/3 given twice"), "{e}");
     let other = printed_run_dir(&ok(

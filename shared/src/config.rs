@@ -138,6 +138,10 @@ pub struct SweepConfig {
     /// sweep.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<Shard>,
+    /// The agents of several shards of the grid: the config of a partial merge
+    /// (`pepper merge --partial`) of the shards that have finished; absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub merged_shards: Option<ShardSet>,
 }
 
 impl Default for SweepConfig {
@@ -148,6 +152,7 @@ impl Default for SweepConfig {
             seeds: 1,
             grid: BTreeMap::new(),
             shard: None,
+            merged_shards: None,
         }
     }
 }
@@ -189,6 +194,35 @@ impl Shard {
 impl fmt::Display for Shard {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+/// Several shards of one split, `indices` of `count` (agent `id` belongs when `id % count` is
+/// one of them): what a partial merge of the finished shards of a sweep holds.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShardSet {
+    /// The shard indices, ascending, each `< count`.
+    pub indices: Vec<u32>,
+    /// How many parts the sweep is split into.
+    pub count: u32,
+}
+
+impl ShardSet {
+    /// Whether agent `id` belongs to one of the shards.
+    pub fn contains(&self, id: u32) -> bool {
+        self.count > 0 && self.indices.contains(&(id % self.count))
+    }
+}
+
+impl fmt::Display for ShardSet {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let parts: Vec<String> = self
+            .indices
+            .iter()
+            .map(|i| format!("{i}/{}", self.count))
+            .collect();
+        write!(f, "{}", parts.join(", "))
     }
 }
 
@@ -420,6 +454,27 @@ impl ExperimentConfig {
                 ));
             }
         }
+        if let Some(set) = &self.sweep.merged_shards {
+            let agents = self.agents_unchecked().len();
+            let ascending = set.indices.windows(2).all(|w| w[0] < w[1]);
+            let in_range = set.indices.iter().all(|&i| i < set.count);
+            if self.sweep.shard.is_some()
+                || set.count == 0
+                || set.count as usize > agents
+                || set.indices.is_empty()
+                || !ascending
+                || !in_range
+            {
+                return Err(ConfigError::new(
+                    "sweep.merged_shards",
+                    set,
+                    format!(
+                        "ascending, distinct shard indices below count (1 <= count <= {agents}), \
+                         at least one, and no sweep.shard beside it"
+                    ),
+                ));
+            }
+        }
         // Every grid cell must itself be a valid config.
         for spec in self.agents_unchecked() {
             self.for_agent_inner(&spec).map_err(|e| match e {
@@ -490,13 +545,14 @@ impl ExperimentConfig {
         out
     }
 
-    /// Every agent (cell x seed) of the sweep, ids dense from 0; with `sweep.shard`, only the
-    /// shard's agents (keeping their ids).
+    /// Every agent (cell x seed) of the sweep, ids dense from 0; with `sweep.shard` (or
+    /// `sweep.merged_shards`), only the shard's (shards') agents, keeping their ids.
     pub fn agents(&self) -> Vec<AgentSpec> {
         let all = self.agents_unchecked();
-        match self.sweep.shard {
-            Some(shard) => all.into_iter().filter(|s| shard.contains(s.id)).collect(),
-            None => all,
+        match (self.sweep.shard, &self.sweep.merged_shards) {
+            (Some(shard), _) => all.into_iter().filter(|s| shard.contains(s.id)).collect(),
+            (None, Some(set)) => all.into_iter().filter(|s| set.contains(s.id)).collect(),
+            (None, None) => all,
         }
     }
 
@@ -510,6 +566,7 @@ impl ExperimentConfig {
     pub fn unsharded(&self) -> ExperimentConfig {
         let mut cfg = self.clone();
         cfg.sweep.shard = None;
+        cfg.sweep.merged_shards = None;
         cfg
     }
 
@@ -931,6 +988,43 @@ seeds = 3
         assert!(err.to_string().contains("at most 8 shards"), "{err}");
         let err = load(text, &["sweep.shard={index = 3, count = 3}"]).unwrap_err();
         assert!(err.to_string().contains("sweep.shard"), "{err}");
+    }
+
+    #[test]
+    fn merged_shards_hold_the_union_of_their_shards_and_refuse_bad_sets() {
+        let text = "name = \"s\"\n[sweep]\nobjectives = [\"efe\", \"state\"]\nvolatility = [0, 1]\nseeds = 2\n";
+        let whole = load(text, &[]).unwrap();
+        let set = load(text, &["sweep.merged_shards={indices = [0, 2], count = 4}"]).unwrap();
+        let ids: Vec<u32> = set.agents().iter().map(|a| a.id).collect();
+        assert_eq!(ids, vec![0, 2, 4, 6]);
+        assert_eq!(set.unsharded(), whole);
+        assert_eq!(load(&set.to_toml_string(), &[]).unwrap(), set);
+        for bad in [
+            "sweep.merged_shards={indices = [], count = 4}",
+            "sweep.merged_shards={indices = [2, 0], count = 4}",
+            "sweep.merged_shards={indices = [1, 1], count = 4}",
+            "sweep.merged_shards={indices = [4], count = 4}",
+            "sweep.merged_shards={indices = [0], count = 9}",
+            "sweep.merged_shards={indices = [0], count = 0}",
+        ] {
+            let err = load(text, &[bad]).unwrap_err();
+            assert!(
+                err.to_string().contains("sweep.merged_shards"),
+                "{bad}: {err}"
+            );
+        }
+        let both = load(
+            text,
+            &[
+                "sweep.shard={index = 0, count = 2}",
+                "sweep.merged_shards={indices = [0], count = 2}",
+            ],
+        )
+        .unwrap_err();
+        assert!(
+            both.to_string().contains("no sweep.shard beside it"),
+            "{both}"
+        );
     }
 
     #[test]

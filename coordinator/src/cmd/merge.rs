@@ -5,8 +5,10 @@
 //! pepper merge runs/s-0 runs/s-1 runs/s-2 --out runs/s
 //!     every dir: run.json with a shard (i/n, sweep hash, snapshot sha256), config.toml, records
 //!     refused (one line, nothing written): shards of different sweeps, splits, models or
-//!     snapshots; a shard given twice; a missing shard; an unfinished shard
-//!     -> out/config.toml (the whole sweep's config), out/run.json, out/merge.json (the shards)
+//!     snapshots; a shard given twice; a missing shard (unless --partial); an unfinished shard
+//!     -> out/config.toml (the whole sweep's config; with --partial and shards missing, the
+//!        sweep with sweep.merged_shards naming the given ones), out/run.json,
+//!        out/merge.json (the shards, and the missing ones)
 //!     -> out/agents/, out/checkpoints/: each agent's files copied byte for byte from its shard
 //!     -> out/timings/: each agent's timing side file copied from its shard (where it has one)
 //!     -> out/traces/shard-<i>-<role>.jsonl (so `pepper trace out` shows every shard's processes)
@@ -26,7 +28,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use pepper_shared::config::ExperimentConfig;
+use pepper_shared::config::{ExperimentConfig, ShardSet};
 use pepper_shared::rundir::{CONFIG_FILE, MANIFEST_FILE, read_config};
 use pepper_shared::runtime::{RunManifest, ShardOrigin};
 use serde::{Deserialize, Serialize};
@@ -51,6 +53,11 @@ pub struct MergeArgs {
     /// No report (records, config and summary only).
     #[arg(long)]
     pub no_report: bool,
+    /// Merge the finished shards given even if others are missing: the merged run holds their
+    /// agents only (every condition with the seeds of those shards), and `merge.json` lists the
+    /// missing shards. A later merge into the same `--out` replaces it.
+    #[arg(long)]
+    pub partial: bool,
 }
 
 /// `merge.json`: which shards a merged run came from.
@@ -63,6 +70,10 @@ pub struct MergeRecord {
     pub snapshot_sha256: String,
     /// The shards, by index.
     pub shards: Vec<MergedShard>,
+    /// The sweep's shards that a partial merge (`--partial`) left out, `i/n`; empty for a
+    /// merge of the whole sweep.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub missing: Vec<String>,
 }
 
 /// One shard of a merged run.
@@ -127,9 +138,9 @@ fn read_shard(dir: &Path) -> anyhow::Result<ShardDir> {
     })
 }
 
-/// Checks that `shards` are every shard of one sweep, each once, all finished; returns them by
-/// index.
-fn check(shards: Vec<ShardDir>) -> anyhow::Result<Vec<ShardDir>> {
+/// Checks that `shards` are every shard of one sweep (with `partial`, some of them), each once,
+/// all finished; returns them by index and the missing ones (`i/n`).
+fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>, Vec<String>)> {
     let Some(first) = shards.first() else {
         bail!("no shard directories given");
     };
@@ -185,9 +196,9 @@ fn check(shards: Vec<ShardDir>) -> anyhow::Result<Vec<ShardDir>> {
         .filter(|i| !by_index.contains_key(i))
         .map(|i| format!("{i}/{}", o0.count))
         .collect();
-    if !missing.is_empty() {
+    if !missing.is_empty() && !partial {
         bail!(
-            "shard{} {} of sweep {} missing (given: {})",
+            "shard{} {} of sweep {} missing (given: {}; --partial merges the given ones only)",
             if missing.len() == 1 { "" } else { "s" },
             missing.join(", "),
             o0.sweep_hash,
@@ -212,7 +223,7 @@ fn check(shards: Vec<ShardDir>) -> anyhow::Result<Vec<ShardDir>> {
             );
         }
     }
-    Ok(by_index.into_values().collect())
+    Ok((by_index.into_values().collect(), missing))
 }
 
 /// Refuses an output directory that holds something else than an earlier merge of this sweep.
@@ -254,6 +265,27 @@ fn check_out(out: &Path, sweep: &ExperimentConfig, sweep_hash: &str) -> anyhow::
     Ok(())
 }
 
+/// Removes the records, timings and checkpoints that an earlier merge into `out` copied for
+/// agents outside `merged` (an earlier partial merge of other shards).
+fn remove_others(out: &Path, merged: &ExperimentConfig) -> anyhow::Result<()> {
+    let keep: std::collections::BTreeSet<u32> = merged.agents().iter().map(|a| a.id).collect();
+    for id in 0..merged.agent_id_bound() as u32 {
+        if keep.contains(&id) {
+            continue;
+        }
+        for f in [
+            pepper_shared::rundir::records_file(out, id),
+            pepper_shared::rundir::timings_file(out, id),
+            pepper_shared::rundir::checkpoint_file(out, id),
+        ] {
+            if f.is_file() {
+                std::fs::remove_file(&f).with_context(|| format!("removing {}", f.display()))?;
+            }
+        }
+    }
+    Ok(())
+}
+
 fn copy(from: &Path, to: &Path) -> anyhow::Result<()> {
     std::fs::copy(from, to)
         .map(|_| ())
@@ -267,13 +299,22 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
         .iter()
         .map(|d| read_shard(d))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let shards = check(shards)?;
+    let (shards, missing) = check(shards, args.partial)?;
     let first = &shards[0];
     let sweep = first.cfg.unsharded();
     let sweep_hash = first.origin.sweep_hash.clone();
     let out = &args.out;
     check_out(out, &sweep, &sweep_hash)?;
+    // The merged run's config: the whole sweep, or (a partial merge) its given shards' agents.
+    let mut merged = sweep.clone();
+    if !missing.is_empty() {
+        merged.sweep.merged_shards = Some(ShardSet {
+            indices: shards.iter().map(|s| s.origin.index).collect(),
+            count: first.origin.count,
+        });
+    }
     pepper_shared::rundir::create_folders(out)?;
+    remove_others(out, &merged)?;
     pepper_shared::telemetry::init(Some(&pepper_shared::rundir::trace_file(out, "merge")))?;
     tracing::info!(
         shards = shards.len(),
@@ -285,6 +326,7 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
         sweep_hash: sweep_hash.clone(),
         snapshot_sha256: first.origin.snapshot_sha256.clone(),
         shards: Vec::new(),
+        missing: missing.clone(),
     };
     for s in &shards {
         let agents: Vec<u32> = s.cfg.agents().iter().map(|a| a.id).collect();
@@ -330,9 +372,14 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
             agents,
         });
     }
-    pepper_shared::rundir::write_config(out, &sweep)?;
+    pepper_shared::rundir::write_config(out, &merged)?;
     let mut manifest = first.manifest.clone();
-    manifest.run_id = format!("{}-{sweep_hash}-merged", sweep.name);
+    let kind = if missing.is_empty() {
+        "merged"
+    } else {
+        "partial"
+    };
+    manifest.run_id = format!("{}-{sweep_hash}-{kind}", sweep.name);
     manifest.shard = None;
     if !manifest.snapshot.is_absolute() {
         copy(
@@ -344,13 +391,20 @@ pub fn run(args: &MergeArgs) -> anyhow::Result<PathBuf> {
     let text = serde_json::to_string_pretty(&record).context("encoding merge.json")? + "\n";
     std::fs::write(out.join(MERGE_FILE), text)
         .with_context(|| format!("writing {}", out.join(MERGE_FILE).display()))?;
-    let records = read_records(out, &sweep)?;
+    let records = read_records(out, &merged)?;
     let episodes: usize = records.values().map(Vec::len).sum();
     println!(
         "merged {} shards of sweep {sweep_hash}: {} agents, {episodes} episodes",
         shards.len(),
         records.len()
     );
+    if !missing.is_empty() {
+        println!(
+            "partial: shard{} {} missing; the records and the report hold the given shards' agents only",
+            if missing.len() == 1 { "" } else { "s" },
+            missing.join(", ")
+        );
+    }
     print!("{}", summary_table(&records));
     println!("run directory: {}", out.display());
     if !args.no_report {
@@ -403,7 +457,23 @@ mod tests {
     }
 
     fn checked(dirs: &[PathBuf]) -> anyhow::Result<Vec<ShardDir>> {
-        check(dirs.iter().map(|d| read_shard(d).unwrap()).collect())
+        check(dirs.iter().map(|d| read_shard(d).unwrap()).collect(), false).map(|(s, _)| s)
+    }
+
+    #[test]
+    fn a_partial_check_accepts_missing_shards_and_names_them() {
+        let tmp = tempfile::tempdir().unwrap();
+        let s = |i, n| Shard { index: i, count: n };
+        let a0 = fake_shard(tmp.path(), s(0, 4), SWEEP, "aa");
+        let a2 = fake_shard(tmp.path(), s(2, 4), SWEEP, "aa");
+        let dirs = [a2, a0];
+        let (ok, missing) =
+            check(dirs.iter().map(|d| read_shard(d).unwrap()).collect(), true).unwrap();
+        let given: Vec<u32> = ok.iter().map(|s| s.origin.index).collect();
+        assert_eq!(given, vec![0, 2]);
+        assert_eq!(missing, vec!["1/4".to_string(), "3/4".to_string()]);
+        let e = format!("{:#}", checked(&dirs).unwrap_err());
+        assert!(e.contains("missing") && e.contains("--partial"), "{e}");
     }
 
     #[test]
@@ -494,6 +564,7 @@ mod tests {
             sweep_hash: "h1".into(),
             snapshot_sha256: "aa".into(),
             shards: vec![],
+            missing: vec![],
         };
         std::fs::write(
             out.join(MERGE_FILE),
