@@ -31,7 +31,11 @@
 //!   6. `reward_simplex_<group>`: 500 Thompson samples of the reward preferences on the
 //!      2-simplex (FrozenLake's goal and sub-goal merged), reward-preference groups only.
 //!   7. `colour_shares`: TileWorld red / green / wall shares of the view by objective.
-//!   8. `latent_pca`: PCA of one-hot posterior latents with k-means centroids.
+//!   8. `latent_pca`: PCA of one-hot posterior latents with k-means centroids, and
+//!      `latent_clusters`: each cluster's representative episode on its map with its reward
+//!      profile (paper Figure 2D-E).
+//!   9. `destinations_<group>`: where each agent's episodes end (the shares of end cells on its
+//!      map, start cells marked), the lowest seeds of the least and most volatile condition.
 //!
 //!   Figures that do not apply (no reward agents, not TileWorld, no posterior samples) are listed
 //!   in [`ReportSummary::skipped`] and on the page.

@@ -297,6 +297,9 @@ fn frozen_lake_run_produces_every_applicable_file() {
         "trajectories_state",
         "reward_simplex_reward",
         "latent_pca",
+        "latent_clusters",
+        "destinations_reward",
+        "destinations_state",
     ]
     .map(String::from)
     .into();

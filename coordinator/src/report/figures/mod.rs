@@ -6,6 +6,7 @@
 //! blue (25 %), green (50 %), black (75 %) and red (100 %).
 
 mod colours;
+mod destinations;
 mod heatmap;
 mod lines;
 mod pca;
@@ -50,6 +51,7 @@ pub(crate) const BUILDERS: &[(&str, Builder)] = &[
     ("reward_simplex", simplex::build),
     ("colour_shares", colours::build),
     ("latent_pca", pca::build),
+    ("destinations", destinations::build),
 ];
 
 /// A drawing failure, as text (the two backends have different error types).

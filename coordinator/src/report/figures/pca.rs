@@ -7,6 +7,11 @@
 //!
 //! The points are a deterministic, evenly strided subsample of all recorded steps (agents in id
 //! order, then episodes, then steps), at most [`ReportOptions::pca_max_points`] of them.
+//!
+//! `latent_clusters` (the graphics beside paper Figure 2D-E): for each panel's k-means cluster,
+//! the representative episode (the agent x episode with the most of the cluster's points; ties to
+//! the lowest agent, then episode) drawn on its agent's map, visited tiles marked, the title
+//! holding its reward profile (steps on each tile category).
 
 use std::path::Path;
 
@@ -16,6 +21,7 @@ use pepper_shared::rng::{self, Purpose};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
+use super::trajectories::{TrajPanel, TrajPlot, TrajRow, map_view, tile_legend};
 use super::{
     FONT, LegendEntry, Mark, Outcome, Plot, PlotFail, legend_height, legend_strip, padded, render,
     skipped, tick,
@@ -157,6 +163,10 @@ struct Point {
     group: usize,
     category: usize,
     sample: Vec<u16>,
+    /// Index into `RunData::agents`.
+    agent: usize,
+    /// Episode index of the agent.
+    episode: usize,
 }
 
 /// (agent, episode, step) of one recorded posterior sample.
@@ -205,6 +215,8 @@ fn subsample(run: &RunData, steps: &[StepIndex], max: usize) -> Vec<Point> {
                 group: group_of[i],
                 category: usize::from(r.categories[t]),
                 sample: r.post_samples[t].clone(),
+                agent: i,
+                episode: e,
             }
         })
         .collect()
@@ -222,22 +234,36 @@ fn one_hot(points: &[Point], classes: usize, d: usize) -> Vec<f32> {
     data
 }
 
+/// One panel's clustering: its group, the points it holds (indices into the subsample) and
+/// each one's k-means cluster.
+struct Clustering {
+    group: usize,
+    members: Vec<usize>,
+    labels: Vec<usize>,
+    clusters: usize,
+}
+
 /// One panel per objective group with points: its projected points and the k-means centroids
-/// of them (k = `opts.pca_clusters`, at most the panel's points; seeded per group).
+/// of them (k = `opts.pca_clusters`, at most the panel's points; seeded per group), and the
+/// clustering behind each.
 fn panels(
     run: &RunData,
     opts: &ReportOptions,
     points: &[Point],
     pca: &metrics::Pca,
     metric: impl Fn(metrics::MetricsError) -> ReportError,
-) -> Result<Vec<PcaPanel>, ReportError> {
+) -> Result<Vec<(PcaPanel, Clustering)>, ReportError> {
     let mut panels = Vec::new();
     for (g, group) in run.groups.iter().enumerate() {
-        let pts: Vec<(f64, f64, usize)> = points
+        let members: Vec<usize> = (0..points.len())
+            .filter(|&j| points[j].group == g)
+            .collect();
+        let pts: Vec<(f64, f64, usize)> = members
             .iter()
-            .zip(&pca.projected)
-            .filter(|(p, _)| p.group == g)
-            .map(|(p, q)| (f64::from(q[0]), f64::from(q[1]), p.category))
+            .map(|&j| {
+                let q = &pca.projected[j];
+                (f64::from(q[0]), f64::from(q[1]), points[j].category)
+            })
             .collect();
         if pts.is_empty() {
             continue;
@@ -246,17 +272,135 @@ fn panels(
         let k = opts.pca_clusters.clamp(1, xy.len());
         let mut stream = rng::stream(run.cfg.seed, g as u64, 0, Purpose::Misc);
         let km = metrics::kmeans(&xy, k, &mut stream, 100).map_err(&metric)?;
-        panels.push(PcaPanel {
-            title: format!("{} ({} points)", group.label, pts.len()),
-            points: pts,
-            centroids: km
-                .centroids
-                .iter()
-                .map(|c| (f64::from(c[0]), f64::from(c[1])))
-                .collect(),
-        });
+        panels.push((
+            PcaPanel {
+                title: format!("{} ({} points)", group.label, pts.len()),
+                points: pts,
+                centroids: km
+                    .centroids
+                    .iter()
+                    .map(|c| (f64::from(c[0]), f64::from(c[1])))
+                    .collect(),
+            },
+            Clustering {
+                group: g,
+                members,
+                labels: km.labels,
+                clusters: k,
+            },
+        ));
     }
     Ok(panels)
+}
+
+/// The representative episode of each cluster: `(cluster, points in it, (agent, episode) with
+/// the most of them, how many)`, for the clusters that have points; ties go to the lowest
+/// agent, then episode.
+fn representatives(c: &Clustering, points: &[Point]) -> Vec<(usize, usize, (usize, usize), usize)> {
+    use std::collections::BTreeMap;
+    let mut out = Vec::new();
+    for cluster in 0..c.clusters {
+        let mut counts: BTreeMap<(usize, usize), usize> = BTreeMap::new();
+        let mut total = 0;
+        for (&j, &l) in c.members.iter().zip(&c.labels) {
+            if l == cluster {
+                *counts
+                    .entry((points[j].agent, points[j].episode))
+                    .or_default() += 1;
+                total += 1;
+            }
+        }
+        // The first maximum in (agent, episode) order.
+        let best = counts.iter().fold(
+            None::<(&(usize, usize), usize)>,
+            |best, (key, &n)| match best {
+                Some((_, m)) if m >= n => best,
+                _ => Some((key, n)),
+            },
+        );
+        if let Some((&key, n)) = best {
+            out.push((cluster, total, key, n));
+        }
+    }
+    out
+}
+
+/// Steps on each tile category of one episode, e.g. `frozen 41, hole 1`.
+fn reward_profile(kind: EnvKind, categories: &[u8]) -> String {
+    let names = kind.category_names();
+    let mut counts = vec![0usize; names.len()];
+    for &c in categories {
+        if let Some(n) = counts.get_mut(usize::from(c)) {
+            *n += 1;
+        }
+    }
+    names
+        .iter()
+        .zip(&counts)
+        .filter(|(_, n)| **n > 0)
+        .map(|(name, n)| format!("{} {n}", name.replace('_', "-")))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The `latent_clusters` figure: one row per panel, one map per cluster's representative
+/// episode.
+fn clusters_figure(
+    run: &RunData,
+    points: &[Point],
+    clusterings: &[Clustering],
+    dir: &Path,
+) -> Result<Outcome, ReportError> {
+    let name = "latent_clusters";
+    let mut rows = Vec::new();
+    for c in clusterings {
+        let mut panels = Vec::new();
+        for (cluster, total, (agent, episode), n) in representatives(c, points) {
+            let a = &run.agents[agent];
+            let r = &a.records[episode];
+            let (map, _) = map_view(a, run.cfg.seed);
+            panels.push(TrajPanel {
+                title: format!(
+                    "{} cluster {} ({total} points): agent {}, episode {episode} ({n})\n{}",
+                    run.groups[c.group].label,
+                    cluster + 1,
+                    a.spec.id,
+                    reward_profile(run.env_kind, &r.categories)
+                ),
+                points: r
+                    .trajectory
+                    .iter()
+                    .map(|p| (f64::from(p[0]), f64::from(p[1])))
+                    .collect(),
+                map: Some(map),
+            });
+        }
+        if let Some(first) = panels.first().and_then(|p| p.map.clone()) {
+            rows.push(TrajRow { map: first, panels });
+        }
+    }
+    if rows.is_empty() {
+        return Ok(skipped(name, "no cluster holds a point"));
+    }
+    let plot = TrajPlot {
+        title: "A representative episode of each latent cluster".into(),
+        rows,
+        tiles: tile_legend(run.env_kind),
+    };
+    let caption = "For each objective's k-means clusters of the latent PCA (latent_pca), the \
+                   episode with the most of the cluster's points, on the map its agent starts \
+                   that episode on (volatile conditions replace it during the episode). Orange \
+                   circle: start; blue triangles: visited tiles along the pink path; green \
+                   cross: final position. The title's second line is the episode's reward \
+                   profile: steps on each tile category."
+        .to_string();
+    Ok(Outcome::Drawn(render(
+        &plot,
+        dir,
+        name,
+        &plot.title,
+        caption,
+    )?))
 }
 
 /// The PCA figure (skipped when the records hold no posterior samples).
@@ -285,7 +429,10 @@ pub(crate) fn build(
         source,
     };
     let pca = metrics::pca2(&data, n, d).map_err(metric)?;
-    let panels = panels(run, opts, &points, &pca, metric)?;
+    let (panels, clusterings): (Vec<PcaPanel>, Vec<Clustering>) =
+        panels(run, opts, &points, &pca, metric)?
+            .into_iter()
+            .unzip();
     let share = |i: usize| {
         if pca.total_variance > 0.0 {
             100.0 * f64::from(pca.explained_variance[i]) / f64::from(pca.total_variance)
@@ -311,13 +458,11 @@ pub(crate) fn build(
         steps.len(),
         opts.pca_clusters
     );
-    Ok(vec![Outcome::Drawn(render(
-        &plot,
-        dir,
-        name,
-        &plot.title,
-        caption,
-    )?)])
+    let scatter = Outcome::Drawn(render(&plot, dir, name, &plot.title, caption)?);
+    Ok(vec![
+        scatter,
+        clusters_figure(run, &points, &clusterings, dir)?,
+    ])
 }
 
 #[cfg(test)]
@@ -332,6 +477,56 @@ mod tests {
         for total in [1, 7, 100, 1001] {
             assert!(strided(total, 50).count() <= 50);
         }
+    }
+
+    fn point(agent: usize, episode: usize) -> Point {
+        Point {
+            group: 0,
+            category: 0,
+            sample: vec![],
+            agent,
+            episode,
+        }
+    }
+
+    #[test]
+    fn each_cluster_is_represented_by_its_most_frequent_episode() {
+        let points = vec![
+            point(0, 0),
+            point(0, 1),
+            point(0, 1),
+            point(1, 0),
+            point(1, 0),
+        ];
+        let c = Clustering {
+            group: 0,
+            members: vec![0, 1, 2, 3, 4],
+            labels: vec![0, 0, 0, 1, 1],
+            clusters: 3,
+        };
+        // Cluster 0: (0, 1) twice beats (0, 0) once; cluster 1: (1, 0); cluster 2 is empty.
+        assert_eq!(
+            representatives(&c, &points),
+            vec![(0, 3, (0, 1), 2), (1, 2, (1, 0), 2)]
+        );
+        // A tie goes to the lowest agent, then episode.
+        let tie = Clustering {
+            labels: vec![1, 0, 1, 0, 0],
+            ..c
+        };
+        assert_eq!(representatives(&tie, &points)[0], (0, 3, (1, 0), 2));
+        assert_eq!(representatives(&tie, &points)[1], (1, 2, (0, 0), 1));
+    }
+
+    #[test]
+    fn a_reward_profile_counts_the_steps_on_each_category() {
+        let names = EnvKind::FrozenLake.category_names();
+        let text = reward_profile(EnvKind::FrozenLake, &[0, 0, 2, 0]);
+        assert_eq!(
+            text,
+            format!("{} 3, {} 1", names[0], names[2].replace('_', "-"))
+        );
+        assert_eq!(reward_profile(EnvKind::FrozenLake, &[]), "");
     }
 
     #[test]

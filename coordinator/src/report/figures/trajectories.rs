@@ -15,6 +15,7 @@ use pepper_shared::env::render::{lake_tile_rgb, to_u8};
 use pepper_shared::env::{EnvKind, FrozenLake, TileWorld};
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::{
     FONT, LegendEntry, Mark, Outcome, Plot, PlotFail, Ticks, chosen_episodes, legend_height,
@@ -118,10 +119,12 @@ fn plain(a: &AgentRun, cols: usize, rows: usize, offset: f64, axes: [&'static st
 /// One panel: one episode's positions.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct TrajPanel {
-    /// Panel title.
+    /// Panel title (a `\n` splits it into two lines).
     pub title: String,
     /// Positions in map coordinates (x right, y down).
     pub points: Vec<(f64, f64)>,
+    /// The panel's own map (an episode of another agent than the row's); `None`: the row's.
+    pub map: Option<MapView>,
 }
 
 /// One agent: its map and the panels of the chosen episodes.
@@ -220,26 +223,42 @@ impl Plot for TrajPlot {
         let cells = plots.split_evenly((self.rows.len().max(1), cols));
         for (r, row) in self.rows.iter().enumerate() {
             for (c, panel) in row.panels.iter().enumerate() {
-                draw_panel(&row.map, panel, &cells[r * cols + c])?;
+                let map = panel.map.as_ref().unwrap_or(&row.map);
+                draw_panel(map, panel, &cells[r * cols + c])?;
             }
         }
         Ok(())
     }
 }
 
-fn draw_panel<DB: DrawingBackend>(
+/// A chart over `map`'s tiles (x right, rows downward: plot y' = rows - y) with its axes drawn
+/// and `title` above it (a `\n` splits it into two lines: the first above the chart's caption).
+pub(crate) fn map_chart<'a, DB: DrawingBackend>(
     map: &MapView,
-    p: &TrajPanel,
-    area: &DrawingArea<DB, Shift>,
-) -> Result<(), PlotFail> {
+    title: &str,
+    area: &'a DrawingArea<DB, Shift>,
+) -> Result<ChartContext<'a, DB, Cartesian2d<Ticks, Ticks>>, PlotFail> {
     let (w, h) = (map.cols.max(1) as f64, map.rows.max(1) as f64);
-    // Rows grow downward: plot y' = rows - y.
     let step = (map.cols.max(map.rows) / 8).max(1);
     let x_keys: Vec<f64> = (0..=map.cols).step_by(step).map(|c| c as f64).collect();
     let y_keys: Vec<f64> = (0..=map.rows).step_by(step).map(|r| h - r as f64).collect();
-    let mut chart = ChartBuilder::on(area)
-        .caption(&p.title, (FONT, 14))
-        .margin(6)
+    let (caption, size, top) = match title.split_once('\n') {
+        Some((first, second)) => (second, 12, Some(first)),
+        None => (title, 14, None),
+    };
+    let mut builder = ChartBuilder::on(area);
+    builder.margin(6);
+    if let Some(first) = top {
+        // The first line sits above the caption, in the area's top margin.
+        builder.margin_top(26);
+        area.draw_text(
+            first,
+            &TextStyle::from((FONT, 14)).pos(Pos::new(HPos::Center, VPos::Top)),
+            (area.dim_in_pixel().0 as i32 / 2, 4),
+        )?;
+    }
+    let mut chart = builder
+        .caption(caption, (FONT, size))
         .x_label_area_size(38)
         .y_label_area_size(44)
         .build_cartesian_2d(Ticks::new(0f64, w, x_keys), Ticks::new(0f64, h, y_keys))?;
@@ -253,6 +272,16 @@ fn draw_panel<DB: DrawingBackend>(
         .label_style((FONT, 11))
         .axis_desc_style((FONT, 12))
         .draw()?;
+    Ok(chart)
+}
+
+fn draw_panel<DB: DrawingBackend>(
+    map: &MapView,
+    p: &TrajPanel,
+    area: &DrawingArea<DB, Shift>,
+) -> Result<(), PlotFail> {
+    let h = map.rows.max(1) as f64;
+    let mut chart = map_chart(map, &p.title, area)?;
     let grid_line = RGBColor(150, 160, 175);
     chart.draw_series((0..map.rows).flat_map(|r| {
         (0..map.cols).map(move |c| {
@@ -336,6 +365,7 @@ pub(crate) fn build(
                             .iter()
                             .map(|p| (f64::from(p[0]), f64::from(p[1])))
                             .collect(),
+                        map: None,
                     }
                 })
                 .collect();
