@@ -212,7 +212,7 @@ pub fn wait_for(mut cond: impl FnMut() -> bool) -> bool {
 /// iceoryx2) with the tabular model, in its own directory and under its own run id.
 #[derive(Debug)]
 pub struct ProcessRun {
-    /// Run id (`pt<test pid>-<name>`; iceoryx2 prefix `pepper_<run id>_`).
+    /// Run id (`pt<test pid>-<name>`; iceoryx2 prefix `iox_prefix(run id)`).
     pub run_id: String,
     /// Run directory.
     pub dir: PathBuf,
@@ -587,10 +587,11 @@ impl Drop for ProcessRun {
 }
 
 /// What a finished run must not leave behind: shared-memory files of its iceoryx2 prefix
-/// (`pepper_<run_id>_`) in `/dev/shm` or under `/tmp/iceoryx2`, processes whose command line
-/// names its directory, zombies among its `pids`. Each finding is one line.
+/// ([`iox_prefix`](pepper_shared::transport::iceoryx2::iox_prefix)) in `/dev/shm` or under
+/// `/tmp/iceoryx2`, processes whose command line names its directory, zombies among its
+/// `pids`. Each finding is one line.
 pub fn leftovers(run_id: &str, dir: &Path, pids: &[u32]) -> Vec<String> {
-    let prefix = format!("pepper_{run_id}_");
+    let prefix = pepper_shared::transport::iceoryx2::iox_prefix(run_id);
     let mut found = Vec::new();
     let mut stack = vec![PathBuf::from("/dev/shm"), PathBuf::from("/tmp/iceoryx2")];
     while let Some(d) = stack.pop() {

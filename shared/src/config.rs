@@ -816,6 +816,26 @@ mod tests {
             Some(&vec![toml::Value::Boolean(true)])
         );
         assert_eq!(control.sweep.objectives, long.sweep.objectives);
+        let short_control =
+            ExperimentConfig::load(&dir.join("frozenlake-short-term-control.toml"), &[]).unwrap();
+        assert_eq!(
+            (
+                &short_control.env,
+                &short_control.model,
+                &short_control.train
+            ),
+            (&short.env, &short.model, &short.train)
+        );
+        assert_eq!(
+            (&short_control.agent, &short_control.planner),
+            (&short.agent, &short.planner)
+        );
+        assert_eq!(
+            (&short_control.sweep.objectives, short_control.sweep.seeds),
+            (&short.sweep.objectives, short.sweep.seeds)
+        );
+        assert_eq!(short_control.sweep.volatility, vec![0]);
+        assert_eq!(short_control.sweep.grid, control.sweep.grid);
         // The paper-dims config stands alone (its recipe is the earlier one, without map
         // variables) but runs the same experiment: environment, agent, planner and sweep.
         assert_eq!(

@@ -4,7 +4,8 @@
 //! # Configuration
 //! The iceoryx2 configuration is built explicitly ([`run_config`]): iceoryx2's defaults (or a file
 //! given to [`Iceoryx2Transport::with_config_file`]), never a file found through `$PWD/config`, with
-//! `global.prefix = pepper_<run_id>_` so that two runs (or two tests) never share a resource, and
+//! `global.prefix = ` [`iox_prefix`]`(run_id)` (`pp_<head>_<hash>_`, at most 29 bytes whatever the
+//! run id's length) so that two runs (or two tests) never share a resource, and
 //! the default port limits raised for the run's actors. Nodes are named after their role
 //! (`coordinator`, `learner`, `actor-3`); they ignore signals (the process's own handlers decide).
 //!
@@ -117,11 +118,32 @@ fn sizing(channel: Channel, settings: &TransportSettings) -> Sizing {
     }
 }
 
+/// Longest run-id head kept readable in [`iox_prefix`].
+const PREFIX_HEAD: usize = 12;
+
+/// The iceoryx2 prefix of run `run_id`: `pp_<head>_<hash>_`, `head` the run id's first 12
+/// characters that are ASCII letters, digits or `-`, `hash` the first 12 hex digits of the
+/// SHA-256 of the whole run id. Its length is bounded (at most 29 bytes) because iceoryx2 names
+/// every event listener's Unix socket `<root>/<prefix><34-digit id>.event`, and a socket path
+/// has at most 108 bytes (`sun_path`): with the run id itself in the prefix, a config name of
+/// about 25 characters or more made listener creation fail (`ResourceCreationFailed`), on
+/// some starts only, as the id's digit count varies.
+pub fn iox_prefix(run_id: &str) -> String {
+    let head: String = run_id
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric() || *c == '-')
+        .take(PREFIX_HEAD)
+        .collect();
+    let mut hash = crate::digest::sha256_hex(run_id.as_bytes());
+    hash.truncate(12);
+    format!("pp_{head}_{hash}_")
+}
+
 /// Builds the iceoryx2 configuration of a run from `base`: per-run prefix, raised port limits.
 pub fn run_config(settings: &TransportSettings, base: &Config) -> Result<Config, TransportError> {
     settings.validate()?;
     let mut config = base.clone();
-    let prefix = format!("pepper_{}_", settings.run_id);
+    let prefix = iox_prefix(&settings.run_id);
     config.global.prefix = FileName::new(prefix.as_bytes())
         .map_err(|e| TransportError::iox(format!("prefix {prefix:?}"), e))?;
     let worst = Channel::ALL.iter().map(|&c| sizing(c, settings)).fold(
@@ -868,12 +890,51 @@ mod tests {
     fn run_config_isolates_and_sizes() {
         let settings = TransportSettings::new("cfg-test", 150, 16);
         let c = run_config(&settings, &Config::default()).unwrap();
-        assert_eq!(c.global.prefix.as_bytes(), b"pepper_cfg-test_");
+        assert_eq!(
+            c.global.prefix.as_bytes(),
+            iox_prefix("cfg-test").as_bytes()
+        );
+        assert!(iox_prefix("cfg-test").starts_with("pp_cfg-test_"));
         assert!(c.defaults.publish_subscribe.max_publishers >= 18);
         assert!(c.defaults.publish_subscribe.max_subscribers >= 19);
         assert!(c.defaults.event.max_listeners >= 22);
         assert_eq!(sizing(Channel::Prefs, &settings).buffer, 166);
         assert_eq!(sizing(Channel::Model, &settings).history, 1);
+    }
+
+    #[test]
+    fn prefixes_are_short_distinct_and_stable() {
+        let long = "frozenlake-short-term-control-20261224-104049-28429";
+        let p = iox_prefix(long);
+        assert_eq!(
+            p,
+            iox_prefix(long),
+            "every process of a run computes the same prefix"
+        );
+        assert!(p.starts_with("pp_frozenlake-s_"), "{p}");
+        assert_eq!(p.len(), 29);
+        assert!(iox_prefix(&"x".repeat(500)).len() <= 29);
+        assert_ne!(
+            iox_prefix(long),
+            iox_prefix(&long.replace("28429", "28430"))
+        );
+        assert_eq!(
+            iox_prefix("a/b c"),
+            format!("pp_abc_{}_", &crate::digest::sha256_hex(b"a/b c")[..12])
+        );
+    }
+
+    #[test]
+    fn a_run_with_a_long_name_opens_every_endpoint() {
+        // The run id of a long config name: with the run id in the prefix, the listeners'
+        // socket paths went past 108 bytes and creating them failed.
+        let name = format!(
+            "{}-long-config-name-control-20261224-104049-28429",
+            run_id("l")
+        );
+        let t = Iceoryx2Transport::new(TransportSettings::new(name, 3, 2)).unwrap();
+        crate::transport::suite::every_message_kind_round_trips(&t);
+        finish(&t);
     }
 
     #[test]
