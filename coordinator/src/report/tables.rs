@@ -26,6 +26,8 @@
 //! | `efe_param_info_gain` | mean over steps of the parameter information gain term |
 //! | `efe_reward_pref` | mean over steps of the reward preference term |
 //! | `efe_state_pref` | mean over steps of the state preference term |
+//! | `entropy_map_vars` | state preferences of a model with map variables (`model.map_vars`, the first rows): `entropy` over those rows only; empty otherwise |
+//! | `entropy_agent_vars` | likewise over the other rows (the variables that carry the agent) |
 //!
 //! Every cell depends only on the run seed, the agent and the episode, so two runs of one sweep
 //! (on any number of actors, sharded and merged, restarted or resumed) write the same bytes. How
@@ -67,6 +69,7 @@ use std::path::{Path, PathBuf};
 
 use csv::{QuoteStyle, Terminator};
 
+use pepper_learner::store::EpisodeRecord;
 use pepper_shared::metrics::{self, Summary};
 use pepper_shared::prefs::PrefKind;
 
@@ -139,6 +142,14 @@ pub const EPISODES_COLUMNS: &[(&str, &str)] = &[
     (
         "efe_state_pref",
         "mean over steps of the state preference term",
+    ),
+    (
+        "entropy_map_vars",
+        "state preferences of a model with map variables (model.map_vars, the first rows): entropy over those rows only; empty otherwise",
+    ),
+    (
+        "entropy_agent_vars",
+        "likewise over the other rows (the variables that carry the agent)",
     ),
 ];
 
@@ -248,11 +259,31 @@ fn episode_rows(run: &RunData) -> Vec<Vec<String>> {
                 r.efe_terms[2].to_string(),
                 r.efe_terms[3].to_string(),
             ];
+            let mut cells = cells;
+            let split = split_entropy(r, a.cfg.model.map_vars.unwrap_or(0));
+            cells.push(opt(split.map(|s| s.0)));
+            cells.push(opt(split.map(|s| s.1)));
             debug_assert_eq!(cells.len(), EPISODES_COLUMNS.len());
             rows.push(cells);
         }
     }
     rows
+}
+
+/// The state-preference entropy split into the map variables (the first `map_vars` rows) and
+/// the other rows: `(mean_{i < M} H_i, mean_{i >= M} H_i)`, `H_i` the entropy of row `i`'s
+/// expected preferences; `None` for reward preferences, without map variables, or when the
+/// record's shape does not hold both parts.
+fn split_entropy(r: &EpisodeRecord, map_vars: usize) -> Option<(f64, f64)> {
+    let [rows, cols] = r.pref_shape.map(|x| x as usize);
+    if r.pref_kind != PrefKind::State || map_vars == 0 || rows <= map_vars {
+        return None;
+    }
+    let h = pepper_shared::prefs::entropy_of_mean_rows(&r.concentrations, cols).ok()?;
+    if h.len() != rows {
+        return None;
+    }
+    Some((mean(&h[..map_vars])?, mean(&h[map_vars..])?))
 }
 
 fn mean(xs: &[f64]) -> Option<f64> {
@@ -392,6 +423,47 @@ mod tests {
             .map(|r| r.unwrap().iter().map(String::from).collect())
             .collect();
         assert_eq!(rows, [&fields[..2], &fields[1..]]);
+    }
+
+    fn state_record(shape: [u32; 2], concentrations: Vec<f32>, kind: PrefKind) -> EpisodeRecord {
+        EpisodeRecord {
+            agent: 0,
+            condition: "state/K=0".into(),
+            objective: "state".into(),
+            volatility_every: 0,
+            seed_index: 0,
+            episode: 0,
+            trajectory: vec![],
+            categories: vec![],
+            actions: vec![],
+            map_changes: vec![],
+            post_samples: vec![],
+            pref_kind: kind,
+            pref_shape: shape,
+            concentrations,
+            entropy: 0.0,
+            log_marginal_likelihood: 0.0,
+            lml_per_step: 0.0,
+            hausdorff_prev: None,
+            task_reward: 0.0,
+            colour_shares: None,
+            efe_terms: [0.0; 4],
+        }
+    }
+
+    #[test]
+    fn the_entropy_splits_into_map_and_agent_variables() {
+        // Rows 0-1 (map): uniform (ln 2) and certain-ish; row 2 (agent): uniform.
+        let conc = vec![1.0, 1.0, 99.0, 1.0, 5.0, 5.0];
+        let r = state_record([3, 2], conc, PrefKind::State);
+        let (map, agent) = split_entropy(&r, 2).unwrap();
+        let h = |p: f64| -(p * p.ln() + (1.0 - p) * (1.0 - p).ln());
+        assert!((map - (h(0.5) + h(0.99)) / 2.0).abs() < 1e-9, "{map}");
+        assert!((agent - h(0.5)).abs() < 1e-9, "{agent}");
+        assert_eq!(split_entropy(&r, 0), None, "no map variables");
+        assert_eq!(split_entropy(&r, 3), None, "no agent rows");
+        let reward = state_record([1, 2], vec![1.0, 1.0], PrefKind::Reward);
+        assert_eq!(split_entropy(&reward, 1), None, "reward preferences");
     }
 
     #[test]
