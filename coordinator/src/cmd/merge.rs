@@ -53,9 +53,10 @@ pub struct MergeArgs {
     /// No report (records, config and summary only).
     #[arg(long)]
     pub no_report: bool,
-    /// Merge the finished shards given even if others are missing: the merged run holds their
-    /// agents only (every condition with the seeds of those shards), and `merge.json` lists the
-    /// missing shards. A later merge into the same `--out` replaces it.
+    /// Merge the finished shards given even if others are missing or unfinished (those are left
+    /// out): the merged run holds the finished shards' agents only (every condition with the
+    /// seeds of those shards), and `merge.json` lists the left-out shards. A later merge into
+    /// the same `--out` replaces it.
     #[arg(long)]
     pub partial: bool,
 }
@@ -138,8 +139,9 @@ fn read_shard(dir: &Path) -> anyhow::Result<ShardDir> {
     })
 }
 
-/// Checks that `shards` are every shard of one sweep (with `partial`, some of them), each once,
-/// all finished; returns them by index and the missing ones (`i/n`).
+/// Checks that `shards` are every shard of one sweep, each once, all finished (with `partial`,
+/// some of them: missing and unfinished shards are left out, at least one must have finished);
+/// returns the merged ones by index and the left-out ones (`i/n`, ascending).
 fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>, Vec<String>)> {
     let Some(first) = shards.first() else {
         bail!("no shard directories given");
@@ -209,13 +211,26 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
                 .join(", ")
         );
     }
-    for s in by_index.values() {
+    let mut missing = missing;
+    let mut finished = Vec::new();
+    for s in by_index.into_values() {
         let total = s.cfg.agents().len() as u64 * u64::from(s.cfg.agent.episodes);
         let done = episodes_done(&s.dir, &s.cfg);
-        if done < total {
+        if done >= total {
+            finished.push(s);
+        } else if partial {
+            // A partial merge leaves an unfinished shard out, as if it had not been given.
+            println!(
+                "left out: shard {}/{} in {} is not finished ({done} of {total} episodes)",
+                s.origin.index,
+                s.origin.count,
+                s.dir.display()
+            );
+            missing.push(format!("{}/{}", s.origin.index, s.origin.count));
+        } else {
             bail!(
                 "shard {}/{} in {} is not finished: {done} of {total} episodes; continue it with \
-                 pepper sweep --resume {}",
+                 pepper sweep --resume {} (or merge the finished ones with --partial)",
                 s.origin.index,
                 s.origin.count,
                 s.dir.display(),
@@ -223,7 +238,18 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
             );
         }
     }
-    Ok((by_index.into_values().collect(), missing))
+    if finished.is_empty() {
+        bail!(
+            "none of the shards given has finished (sweep {}); nothing to merge",
+            o0.sweep_hash
+        );
+    }
+    missing.sort_by_key(|m| {
+        m.split_once('/')
+            .and_then(|(i, _)| i.parse::<u32>().ok())
+            .unwrap_or(u32::MAX)
+    });
+    Ok((finished, missing))
 }
 
 /// Refuses an output directory that holds something else than an earlier merge of this sweep.
@@ -474,6 +500,25 @@ mod tests {
         assert_eq!(missing, vec!["1/4".to_string(), "3/4".to_string()]);
         let e = format!("{:#}", checked(&dirs).unwrap_err());
         assert!(e.contains("missing") && e.contains("--partial"), "{e}");
+        // An unfinished shard is left out of a partial merge (and refused by a full one).
+        let a1 = fake_shard(tmp.path(), s(1, 4), SWEEP, "aa");
+        let rec = std::fs::read_dir(a1.join("agents"))
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        std::fs::write(&rec, "{}\n").unwrap();
+        let all = [dirs[0].clone(), dirs[1].clone(), a1.clone()];
+        let (ok, missing) =
+            check(all.iter().map(|d| read_shard(d).unwrap()).collect(), true).unwrap();
+        assert_eq!(ok.len(), 2);
+        assert_eq!(missing, vec!["1/4".to_string(), "3/4".to_string()]);
+        let e = format!(
+            "{:#}",
+            check(vec![read_shard(&a1).unwrap()], true).unwrap_err()
+        );
+        assert!(e.contains("none of the shards given has finished"), "{e}");
     }
 
     #[test]
