@@ -8,9 +8,10 @@
 //! The points are a deterministic, evenly strided subsample of all recorded steps (agents in id
 //! order, then episodes, then steps), at most [`ReportOptions::pca_max_points`] of them.
 //!
-//! `latent_clusters` (the graphics beside paper Figure 2D-E): for each panel's k-means cluster,
-//! the representative episode (the agent x episode with the most of the cluster's points; ties to
-//! the lowest agent, then episode) drawn on its agent's map, visited tiles marked, the title
+//! `latent_clusters` (the graphics beside paper Figure 2D-E): every recorded step of a panel's
+//! agents projected and given its nearest centroid; for each cluster, the representative
+//! episode (the agent x episode with the most of the cluster's steps; ties to the lowest agent,
+//! then episode) drawn on its agent's map, visited tiles marked, the title
 //! holding its reward profile (steps on each tile category).
 
 use std::path::Path;
@@ -163,10 +164,6 @@ struct Point {
     group: usize,
     category: usize,
     sample: Vec<u16>,
-    /// Index into `RunData::agents`.
-    agent: usize,
-    /// Episode index of the agent.
-    episode: usize,
 }
 
 /// (agent, episode, step) of one recorded posterior sample.
@@ -215,8 +212,6 @@ fn subsample(run: &RunData, steps: &[StepIndex], max: usize) -> Vec<Point> {
                 group: group_of[i],
                 category: usize::from(r.categories[t]),
                 sample: r.post_samples[t].clone(),
-                agent: i,
-                episode: e,
             }
         })
         .collect()
@@ -234,13 +229,18 @@ fn one_hot(points: &[Point], classes: usize, d: usize) -> Vec<f32> {
     data
 }
 
-/// One panel's clustering: its group, the points it holds (indices into the subsample) and
-/// each one's k-means cluster.
+/// One panel's clustering: its group and the number of k-means clusters.
 struct Clustering {
     group: usize,
-    members: Vec<usize>,
-    labels: Vec<usize>,
     clusters: usize,
+}
+
+/// What the cluster figure needs of the PCA: every recorded step, the fitted projection and the
+/// number of classes per variable.
+struct Fit<'a> {
+    steps: &'a [StepIndex],
+    pca: &'a metrics::Pca,
+    classes: usize,
 }
 
 /// One panel per objective group with points: its projected points and the k-means centroids
@@ -284,8 +284,6 @@ fn panels(
             },
             Clustering {
                 group: g,
-                members,
-                labels: km.labels,
                 clusters: k,
             },
         ));
@@ -293,20 +291,21 @@ fn panels(
     Ok(panels)
 }
 
-/// The representative episode of each cluster: `(cluster, points in it, (agent, episode) with
-/// the most of them, how many)`, for the clusters that have points; ties go to the lowest
-/// agent, then episode.
-fn representatives(c: &Clustering, points: &[Point]) -> Vec<(usize, usize, (usize, usize), usize)> {
+/// The representative episode of each cluster: `(cluster, steps in it, (agent, episode) with
+/// the most of them, how many)`, for the clusters that have steps; `labelled` holds one
+/// `(agent, episode, cluster)` per step; ties go to the lowest agent, then episode.
+fn representatives(
+    labelled: &[(usize, usize, usize)],
+    clusters: usize,
+) -> Vec<(usize, usize, (usize, usize), usize)> {
     use std::collections::BTreeMap;
     let mut out = Vec::new();
-    for cluster in 0..c.clusters {
+    for cluster in 0..clusters {
         let mut counts: BTreeMap<(usize, usize), usize> = BTreeMap::new();
         let mut total = 0;
-        for (&j, &l) in c.members.iter().zip(&c.labels) {
+        for &(agent, episode, l) in labelled {
             if l == cluster {
-                *counts
-                    .entry((points[j].agent, points[j].episode))
-                    .or_default() += 1;
+                *counts.entry((agent, episode)).or_default() += 1;
                 total += 1;
             }
         }
@@ -321,6 +320,53 @@ fn representatives(c: &Clustering, points: &[Point]) -> Vec<(usize, usize, (usiz
         if let Some((&key, n)) = best {
             out.push((cluster, total, key, n));
         }
+    }
+    out
+}
+
+/// Every recorded step of `group`'s agents as `(agent, episode, nearest centroid)`: its
+/// one-hot sample projected on the PCA without building the one-hot row,
+/// `p_k = sum_v c_k[v*K + s_v] - sum_d mean_d c_k[d]`, then the centroid nearest to `(p_0, p_1)`.
+fn label_steps(
+    run: &RunData,
+    fit: &Fit<'_>,
+    group_of: &[usize],
+    group: usize,
+    centroids: &[(f64, f64)],
+) -> Vec<(usize, usize, usize)> {
+    let offset: [f64; 2] = std::array::from_fn(|k| {
+        fit.pca
+            .mean
+            .iter()
+            .zip(&fit.pca.components[k])
+            .map(|(&m, &c)| f64::from(m) * f64::from(c))
+            .sum()
+    });
+    let mut out = Vec::new();
+    for &(i, e, t) in fit.steps {
+        if group_of[i] != group {
+            continue;
+        }
+        let sample = &run.agents[i].records[e].post_samples[t];
+        let p: [f64; 2] = std::array::from_fn(|k| {
+            let c = &fit.pca.components[k];
+            let dot: f64 = sample
+                .iter()
+                .enumerate()
+                .filter_map(|(v, &s)| c.get(v * fit.classes + usize::from(s)))
+                .map(|&x| f64::from(x))
+                .sum();
+            dot - offset[k]
+        });
+        let nearest = centroids
+            .iter()
+            .enumerate()
+            .min_by(|a, b| {
+                let d = |c: &(f64, f64)| (c.0 - p[0]).powi(2) + (c.1 - p[1]).powi(2);
+                d(a.1).total_cmp(&d(b.1))
+            })
+            .map_or(0, |(j, _)| j);
+        out.push((i, e, nearest));
     }
     out
 }
@@ -347,21 +393,28 @@ fn reward_profile(kind: EnvKind, categories: &[u8]) -> String {
 /// episode.
 fn clusters_figure(
     run: &RunData,
-    points: &[Point],
-    clusterings: &[Clustering],
+    fit: &Fit<'_>,
+    panels_of: &[(PcaPanel, Clustering)],
     dir: &Path,
 ) -> Result<Outcome, ReportError> {
     let name = "latent_clusters";
+    let mut group_of = vec![0; run.agents.len()];
+    for cond in &run.conditions {
+        for &i in &cond.agents {
+            group_of[i] = cond.group;
+        }
+    }
     let mut rows = Vec::new();
-    for c in clusterings {
+    for (panel, c) in panels_of {
+        let labelled = label_steps(run, fit, &group_of, c.group, &panel.centroids);
         let mut panels = Vec::new();
-        for (cluster, total, (agent, episode), n) in representatives(c, points) {
+        for (cluster, total, (agent, episode), n) in representatives(&labelled, c.clusters) {
             let a = &run.agents[agent];
             let r = &a.records[episode];
             let (map, _) = map_view(a, run.cfg.seed);
             panels.push(TrajPanel {
                 title: format!(
-                    "{} cluster {} ({total} points): agent {}, episode {episode} ({n})\n{}",
+                    "{} cluster {} ({total} steps): agent {}, episode {episode} ({n})\n{}",
                     run.groups[c.group].label,
                     cluster + 1,
                     a.spec.id,
@@ -387,8 +440,10 @@ fn clusters_figure(
         rows,
         tiles: tile_legend(run.env_kind),
     };
-    let caption = "For each objective's k-means clusters of the latent PCA (latent_pca), the \
-                   episode with the most of the cluster's points, on the map its agent starts \
+    let caption = "For each objective's k-means clusters of the latent PCA (latent_pca), every \
+                   recorded step of the objective's agents projected and given its nearest \
+                   centroid, and the episode with the most of the cluster's steps, on the map \
+                   its agent starts \
                    that episode on (volatile conditions replace it during the episode). Orange \
                    circle: start; blue triangles: visited tiles along the pink path; green \
                    cross: final position. The title's second line is the episode's reward \
@@ -429,10 +484,8 @@ pub(crate) fn build(
         source,
     };
     let pca = metrics::pca2(&data, n, d).map_err(metric)?;
-    let (panels, clusterings): (Vec<PcaPanel>, Vec<Clustering>) =
-        panels(run, opts, &points, &pca, metric)?
-            .into_iter()
-            .unzip();
+    let panels_of = panels(run, opts, &points, &pca, metric)?;
+    let panels: Vec<PcaPanel> = panels_of.iter().map(|(p, _)| p.clone()).collect();
     let share = |i: usize| {
         if pca.total_variance > 0.0 {
             100.0 * f64::from(pca.explained_variance[i]) / f64::from(pca.total_variance)
@@ -461,7 +514,16 @@ pub(crate) fn build(
     let scatter = Outcome::Drawn(render(&plot, dir, name, &plot.title, caption)?);
     Ok(vec![
         scatter,
-        clusters_figure(run, &points, &clusterings, dir)?,
+        clusters_figure(
+            run,
+            &Fit {
+                steps: &steps,
+                pca: &pca,
+                classes,
+            },
+            &panels_of,
+            dir,
+        )?,
     ])
 }
 
@@ -479,43 +541,18 @@ mod tests {
         }
     }
 
-    fn point(agent: usize, episode: usize) -> Point {
-        Point {
-            group: 0,
-            category: 0,
-            sample: vec![],
-            agent,
-            episode,
-        }
-    }
-
     #[test]
     fn each_cluster_is_represented_by_its_most_frequent_episode() {
-        let points = vec![
-            point(0, 0),
-            point(0, 1),
-            point(0, 1),
-            point(1, 0),
-            point(1, 0),
-        ];
-        let c = Clustering {
-            group: 0,
-            members: vec![0, 1, 2, 3, 4],
-            labels: vec![0, 0, 0, 1, 1],
-            clusters: 3,
-        };
+        // (agent, episode, cluster) per step.
+        let steps = [(0, 0, 0), (0, 1, 0), (0, 1, 0), (1, 0, 1), (1, 0, 1)];
         // Cluster 0: (0, 1) twice beats (0, 0) once; cluster 1: (1, 0); cluster 2 is empty.
         assert_eq!(
-            representatives(&c, &points),
+            representatives(&steps, 3),
             vec![(0, 3, (0, 1), 2), (1, 2, (1, 0), 2)]
         );
         // A tie goes to the lowest agent, then episode.
-        let tie = Clustering {
-            labels: vec![1, 0, 1, 0, 0],
-            ..c
-        };
-        assert_eq!(representatives(&tie, &points)[0], (0, 3, (1, 0), 2));
-        assert_eq!(representatives(&tie, &points)[1], (1, 2, (0, 0), 1));
+        let tie = [(1, 0, 0), (0, 2, 0), (0, 1, 0), (1, 0, 0), (0, 2, 0)];
+        assert_eq!(representatives(&tie, 1), vec![(0, 5, (0, 2), 2)]);
     }
 
     #[test]
