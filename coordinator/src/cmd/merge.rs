@@ -194,15 +194,19 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
         }
         by_index.insert(s.origin.index, s);
     }
-    let missing: Vec<String> = (0..o0.count)
+    let name = |i: u32| format!("{i}/{}", o0.count);
+    let mut missing: Vec<u32> = (0..o0.count)
         .filter(|i| !by_index.contains_key(i))
-        .map(|i| format!("{i}/{}", o0.count))
         .collect();
     if !missing.is_empty() && !partial {
         bail!(
             "shard{} {} of sweep {} missing (given: {}; --partial merges the given ones only)",
             if missing.len() == 1 { "" } else { "s" },
-            missing.join(", "),
+            missing
+                .iter()
+                .map(|&i| name(i))
+                .collect::<Vec<_>>()
+                .join(", "),
             o0.sweep_hash,
             by_index
                 .keys()
@@ -211,7 +215,6 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
                 .join(", ")
         );
     }
-    let mut missing = missing;
     let mut finished = Vec::new();
     for s in by_index.into_values() {
         let total = s.cfg.agents().len() as u64 * u64::from(s.cfg.agent.episodes);
@@ -226,7 +229,7 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
                 s.origin.count,
                 s.dir.display()
             );
-            missing.push(format!("{}/{}", s.origin.index, s.origin.count));
+            missing.push(s.origin.index);
         } else {
             bail!(
                 "shard {}/{} in {} is not finished: {done} of {total} episodes; continue it with \
@@ -244,12 +247,8 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
             o0.sweep_hash
         );
     }
-    missing.sort_by_key(|m| {
-        m.split_once('/')
-            .and_then(|(i, _)| i.parse::<u32>().ok())
-            .unwrap_or(u32::MAX)
-    });
-    Ok((finished, missing))
+    missing.sort_unstable();
+    Ok((finished, missing.into_iter().map(name).collect()))
 }
 
 /// Refuses an output directory that holds something else than an earlier merge of this sweep.

@@ -78,7 +78,8 @@ pub(crate) fn destinations<'a>(
     let mut sorted: Vec<f64> = shares.values().copied().collect();
     sorted.sort_by(|a, b| b.total_cmp(a));
     let top = |i: usize| sorted.get(i).copied().unwrap_or(0.0);
-    (shares.clone(), starts, (shares.len(), top(0), top(1)))
+    let summary = (shares.len(), top(0), top(1));
+    (shares, starts, summary)
 }
 
 const START: RGBColor = RGBColor(255, 140, 0);
