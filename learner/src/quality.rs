@@ -20,7 +20,8 @@ use std::path::{Path, PathBuf};
 use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor, TensorData};
 use pepper_shared::env::render::RgbImage;
-use pepper_shared::env::{EnvError, EnvKind};
+use pepper_shared::env::tile_world::ViewMemory;
+use pepper_shared::env::{EnvConfig, EnvError, EnvKind, Environment, TileWorld};
 use pepper_shared::infer::map_change;
 use pepper_shared::model::Rssm;
 use pepper_shared::model::loss::{one_hot, sample_with_modes, tensor_values};
@@ -36,6 +37,12 @@ pub const AGENT_PLANE: usize = 4;
 
 /// Targets of the FrozenLake paper configuration, on static-map episodes.
 pub const TARGET_POSTERIOR_REWARD: f64 = 0.98;
+/// TileWorld: posterior reward-accuracy target on static maps.
+pub const TARGET_POSTERIOR_REWARD_TILE_WORLD: f64 = 0.95;
+/// TileWorld: on volatile maps the posterior reward target is this far below the setting's
+/// memory bound ([`memory_bounds`]; random starts and map changes leave about a quarter of the
+/// tiles under the agent never in view, so 0.95 cannot be reached there).
+pub const TILE_WORLD_VOLATILE_MARGIN: f64 = 0.05;
 /// 1-step prior reward-accuracy target.
 pub const TARGET_PRIOR_REWARD: f64 = 0.95;
 /// Agent-position accuracy target.
@@ -166,6 +173,17 @@ pub struct SettingQuality {
     /// steps after the first (how often the prior expects a map variable to keep its class).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keep_gate_mean: Option<f64>,
+    /// TileWorld: the posterior reward accuracy an observer reaches that knows its pose and
+    /// remembers every frame ([`memory_bounds`]): no frame shows the tile under the agent, so
+    /// a tile never in view is unknowable and the most frequent category is named for it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory_bound_posterior: Option<f64>,
+    /// TileWorld: the same bound for the 1-step prior (frames before the step only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory_bound_prior_1step: Option<f64>,
+    /// TileWorld: the same bound for the open loop after the horizon (frames up to its start).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory_bound_open_loop: Option<f64>,
     /// Share of the most frequent category among the open loop's targets after the horizon:
     /// the accuracy of always naming it there (`reward_base_rate` counts every step).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -828,6 +846,9 @@ pub fn evaluate_setting_with(
         open_loop_decoded_reward_acc: frozen_lake.then(|| per(&decoded_hits)),
         open_loop_mode_reward_acc: Some(per(&mode_hits)),
         open_loop_base_rate: Some(Tally::top_share(&final_cats)),
+        memory_bound_posterior: None,
+        memory_bound_prior_1step: None,
+        memory_bound_open_loop: None,
         posterior_class_changes: Some(
             tally.class_changes as f64 / (tally.steps.saturating_sub(eps.len())).max(1) as f64,
         ),
@@ -914,6 +935,95 @@ fn position_probe(
     hits as f64 / y_test.len().max(1) as f64
 }
 
+/// TileWorld accuracies of an ideal observer on `eps`, see [`SettingQuality`]'s
+/// `memory_bound_*` fields.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct MemoryBounds {
+    /// Posterior (frames up to and including `t`).
+    pub posterior: f64,
+    /// 1-step prior (frames before `t`, for `t >= 1`).
+    pub prior_1step: f64,
+    /// Open loop after `horizon` steps from `t0 = context, context + 5, ...` (frames up to
+    /// `t0`), as the report's roll-outs.
+    pub open_loop: f64,
+}
+
+/// What an observer that knows its pose and remembers every frame can know of the category
+/// under the agent in TileWorld episodes `eps`, which [`collect::collect_spread`] collected
+/// from `cfg`, `seed` and `agent0`: the episodes are replayed with their actions and
+/// [`ViewMemory`] tells, for every observation, whether the tile under the agent has been in
+/// view on the floor in force. The observer names it then, and the most frequent category of
+/// `eps` otherwise. An episode whose replay does not give its recorded categories is an error.
+pub fn memory_bounds(
+    cfg: &EnvConfig,
+    seed: u64,
+    agent0: u64,
+    eps: &[Episode],
+    context: usize,
+    horizon: usize,
+) -> Result<MemoryBounds, QualityError> {
+    let mut counts = [0usize; 256];
+    for e in eps {
+        for &c in &e.categories {
+            counts[c as usize] += 1;
+        }
+    }
+    let guess = argmax(&counts.map(|n| n as f32)) as u8;
+    // (right, all) for the posterior, the 1-step prior and the open loop.
+    let (mut post, mut prior, mut open) = ((0usize, 0usize), (0usize, 0usize), (0usize, 0usize));
+    for (i, e) in eps.iter().enumerate() {
+        let mut env = TileWorld::new(cfg, seed, agent0 + i as u64)?;
+        let first = env.reset(0);
+        let mut mem = ViewMemory::new(&env);
+        let mut known = vec![mem.observe(&env, true, false)];
+        // The memory as it stood after each frame, and where the floor changed.
+        let mut memories = vec![mem.clone()];
+        let mut changed = vec![false];
+        let mut cats = vec![first.category];
+        let mut envs = vec![env.clone()];
+        for &a in &e.actions {
+            let step = env.step(a as usize);
+            known.push(mem.observe(&env, false, step.map_changed));
+            memories.push(mem.clone());
+            changed.push(step.map_changed);
+            cats.push(step.category);
+            envs.push(env.clone());
+        }
+        if cats
+            .iter()
+            .map(|&c| c as u8)
+            .ne(e.categories.iter().copied())
+        {
+            return Err(QualityError::Episodes(format!(
+                "episode {i} does not replay to its recorded categories"
+            )));
+        }
+        for (t, k) in known.iter().enumerate() {
+            let right = |knew: bool| (knew || e.categories[t] == guess) as usize;
+            post.0 += right(k.now);
+            post.1 += 1;
+            if t > 0 {
+                prior.0 += right(k.before);
+                prior.1 += 1;
+            }
+        }
+        let mut t0 = context;
+        while t0 + horizon <= e.len() {
+            let t = t0 + horizon;
+            let drawn_since = changed[t0 + 1..=t].iter().any(|c| *c);
+            let knew = memories[t0].knows(&envs[t], drawn_since);
+            open.0 += (knew || e.categories[t] == guess) as usize;
+            open.1 += 1;
+            t0 += 5;
+        }
+    }
+    Ok(MemoryBounds {
+        posterior: ratio(post),
+        prior_1step: ratio(prior),
+        open_loop: ratio(open),
+    })
+}
+
 /// The static-map and volatile held-out episodes of the report.
 pub fn eval_episodes(inputs: &TrainInputs) -> Result<(Vec<Episode>, Vec<Episode>), QualityError> {
     let ev = &inputs.train.eval;
@@ -966,13 +1076,35 @@ pub fn report_with(
         seed: inputs.seed,
         probe: true,
     };
-    let static_map = evaluate_setting_with(model, &statics, spec, dev, beat)?;
+    let mut static_map = evaluate_setting_with(model, &statics, spec, dev, beat)?;
     let spec = SettingSpec {
         name: "volatile",
         volatility_every: inputs.train.volatility_every,
         ..spec
     };
-    let vol = evaluate_setting_with(model, &volatile, spec, dev, beat)?;
+    let mut vol = evaluate_setting_with(model, &volatile, spec, dev, beat)?;
+    if !frozen_lake {
+        let settings = [
+            (
+                &mut static_map,
+                &inputs.static_env(),
+                EVAL_STATIC_AGENT,
+                &statics,
+            ),
+            (
+                &mut vol,
+                &inputs.train_env(),
+                EVAL_VOLATILE_AGENT,
+                &volatile,
+            ),
+        ];
+        for (q, cfg, agent0, eps) in settings {
+            let b = memory_bounds(cfg, inputs.seed, agent0, eps, ev.context, ev.open_loop)?;
+            q.memory_bound_posterior = Some(b.posterior);
+            q.memory_bound_prior_1step = Some(b.prior_1step);
+            q.memory_bound_open_loop = Some(b.open_loop);
+        }
+    }
     let targets = report_targets(&static_map, &vol);
     let mut figures = Vec::new();
     if ev.figures {
@@ -1015,11 +1147,24 @@ pub fn report_with(
     })
 }
 
+/// The posterior reward-accuracy target of one setting: FrozenLake's 0.98; TileWorld's 0.95,
+/// on volatile maps at most its memory bound less [`TILE_WORLD_VOLATILE_MARGIN`].
+/// FrozenLake is told by its position accuracy (FrozenLake reports have one).
+pub fn posterior_reward_target(q: &SettingQuality) -> f64 {
+    match (q.position_acc, q.memory_bound_posterior) {
+        (Some(_), _) => TARGET_POSTERIOR_REWARD,
+        (None, Some(bound)) if q.volatility_every > 0 => {
+            (bound - TILE_WORLD_VOLATILE_MARGIN).min(TARGET_POSTERIOR_REWARD_TILE_WORLD)
+        }
+        (None, _) => TARGET_POSTERIOR_REWARD_TILE_WORLD,
+    }
+}
+
 /// The static-map targets checked on one setting's numbers (the report's last two fields are
 /// left `true`; [`report_targets`] fills them).
 pub fn targets_of(q: &SettingQuality) -> Targets {
     let position = q.position_acc.is_none_or(|p| p >= TARGET_POSITION);
-    let posterior_reward = q.posterior_reward_acc >= TARGET_POSTERIOR_REWARD;
+    let posterior_reward = q.posterior_reward_acc >= posterior_reward_target(q);
     let prior_1step_reward = q.prior_1step_reward_acc >= TARGET_PRIOR_REWARD;
     Targets {
         posterior_reward,
@@ -1664,5 +1809,87 @@ mod tests {
         };
         let t = report_targets(&tile, &weak);
         assert!(t.open_loop && t.volatile_prior_1step_reward && t.all);
+    }
+
+    #[test]
+    fn tile_world_posterior_targets_are_095_static_and_below_the_memory_bound_volatile() {
+        let stat = SettingQuality {
+            posterior_reward_acc: 0.96,
+            prior_1step_reward_acc: 0.96,
+            open_loop_final_reward_acc: 0.86,
+            memory_bound_posterior: Some(1.0),
+            ..SettingQuality::default()
+        };
+        assert_eq!(posterior_reward_target(&stat), 0.95);
+        assert!(
+            targets_of(&stat).all,
+            "0.96 meets TileWorld's 0.95 (FrozenLake's is 0.98)"
+        );
+        let fl = SettingQuality {
+            position_acc: Some(1.0),
+            ..stat.clone()
+        };
+        assert_eq!(posterior_reward_target(&fl), TARGET_POSTERIOR_REWARD);
+        assert!(!targets_of(&fl).posterior_reward);
+        // Volatile maps: 0.05 below what an ideal observer reaches, 0.95 at most.
+        let vol = |acc: f64, bound: f64| SettingQuality {
+            volatility_every: 10,
+            posterior_reward_acc: acc,
+            memory_bound_posterior: Some(bound),
+            ..stat.clone()
+        };
+        assert!((posterior_reward_target(&vol(0.0, 0.93)) - 0.88).abs() < 1e-12);
+        assert_eq!(posterior_reward_target(&vol(0.0, 1.0)), 0.95);
+        assert!(report_targets(&stat, &vol(0.89, 0.93)).volatile_posterior);
+        assert!(!report_targets(&stat, &vol(0.87, 0.93)).volatile_posterior);
+        // Without a bound (a report written before it) the static target stands.
+        let old = SettingQuality {
+            memory_bound_posterior: None,
+            ..vol(0.9, 0.93)
+        };
+        assert!(!report_targets(&stat, &old).volatile_posterior);
+    }
+
+    #[test]
+    fn memory_bounds_are_exact_on_fixed_starts_and_below_one_on_volatile_maps() {
+        let tile = |k: u32| EnvConfig {
+            kind: EnvKind::TileWorld,
+            volatility_every: k,
+            ..EnvConfig::default()
+        };
+        let (statics, volatile) = (tile(0), tile(10));
+        let eps_s = collect::collect_spread(&statics, 9, 100, 12, 40).unwrap();
+        let eps_v = collect::collect_spread(&volatile, 9, 200, 12, 40).unwrap();
+        let s = memory_bounds(&statics, 9, 100, &eps_s, 5, 15).unwrap();
+        let v = memory_bounds(&volatile, 9, 200, &eps_v, 5, 15).unwrap();
+        // From the room's centre facing +x the first frame shows the start tile, and on a
+        // static floor dead reckoning keeps every later tile known once seen.
+        assert!(s.posterior > 0.99, "{s:?}");
+        assert!(s.prior_1step > 0.9 && s.prior_1step <= s.posterior, "{s:?}");
+        // Random starts and fresh floors leave tiles never in view.
+        let base = {
+            let cats: Vec<u8> = eps_v.iter().flat_map(|e| e.categories.clone()).collect();
+            let top = (0..3)
+                .map(|c| cats.iter().filter(|&&x| x == c).count())
+                .max();
+            top.unwrap() as f64 / cats.len() as f64
+        };
+        assert!(
+            v.posterior < 0.99 && v.posterior > base,
+            "{v:?}, base rate {base}"
+        );
+        assert!(v.prior_1step <= v.posterior && v.open_loop <= 1.0, "{v:?}");
+        // An episode that does not replay (its actions changed) is an error.
+        let mut bad = eps_v.clone();
+        let e = &mut bad[3];
+        for a in e.actions.iter_mut() {
+            *a = 2;
+        }
+        assert!(matches!(
+            memory_bounds(&volatile, 9, 200, &bad, 5, 15),
+            Err(QualityError::Episodes(_))
+        ));
+        // Another config's episodes do not replay either.
+        assert!(memory_bounds(&volatile, 10, 200, &eps_v, 5, 15).is_err());
     }
 }

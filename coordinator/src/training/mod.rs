@@ -674,6 +674,22 @@ fn finish(
     Ok(())
 }
 
+/// TileWorld: `", memory bound: posterior P, 1-step prior Q, N-step open loop R"` (what an
+/// observer that knows its pose and remembers every frame reaches); empty elsewhere.
+fn memory_bounds(s: &quality::SettingQuality) -> String {
+    match (
+        s.memory_bound_posterior,
+        s.memory_bound_prior_1step,
+        s.memory_bound_open_loop,
+    ) {
+        (Some(p), Some(q), Some(o)) => format!(
+            ", memory bound: posterior {p:.4}, 1-step prior {q:.4}, {}-step open loop {o:.4}",
+            s.open_loop_reward_acc.len()
+        ),
+        _ => String::new(),
+    }
+}
+
 fn print_report(r: &QualityReport) {
     let opt = |v: Option<f64>| v.map_or("n/a".to_string(), |p| format!("{p:.4}"));
     for s in [&r.static_map, &r.volatile] {
@@ -682,7 +698,7 @@ fn print_report(r: &QualityReport) {
              (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell {}, linear probe {}, of h alone {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
              after the open loop {}), open loop read off the decoder {}, with the prior's modes {}, \
-             posterior classes changed per step {}{}",
+             posterior classes changed per step {}{}{}",
             s.setting,
             s.posterior_reward_acc,
             s.prior_1step_reward_acc,
@@ -717,6 +733,7 @@ fn print_report(r: &QualityReport) {
                 .map_or("n/a".to_string(), |c| format!("{c:.1}")),
             s.keep_gate_mean
                 .map_or(String::new(), |g| format!(", map keep gate {g:.3}")),
+            memory_bounds(s),
         );
     }
     if let Some([map, rest]) = r.prior_copy_mean {
@@ -774,7 +791,7 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
         parts.push(format!(
             "posterior reward accuracy {:.3} (target {})",
             s.posterior_reward_acc,
-            quality::TARGET_POSTERIOR_REWARD
+            quality::posterior_reward_target(s)
         ));
     }
     if !t.prior_1step_reward {
@@ -802,7 +819,8 @@ pub fn quality_warning(snapshot: &Path) -> Option<String> {
         let mut v = format!(
             "posterior reward accuracy on volatile maps {:.3} (target {})",
             vq.posterior_reward_acc,
-            quality::TARGET_POSTERIOR_REWARD
+            // The bound-derived TileWorld target to three places, FrozenLake's 0.98 as is.
+            (quality::posterior_reward_target(vq) * 1000.0).round() / 1000.0
         );
         if let Some(p) = vq.position_acc {
             v.push_str(&format!(

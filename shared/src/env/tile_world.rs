@@ -165,10 +165,16 @@ impl FloorMap {
         (col < self.cols && row < self.rows).then(|| self.tiles[row * self.cols + col])
     }
 
-    /// The tile containing the floor point (`x`, `z`), clamped into the room.
-    pub fn at_point(&self, x: f32, z: f32) -> Floor {
+    /// `(col, row)` of the tile containing the floor point (`x`, `z`), clamped into the room.
+    pub fn cell_of(&self, x: f32, z: f32) -> (usize, usize) {
         let col = (x.floor().max(0.0) as usize).min(self.cols.saturating_sub(1));
         let row = (z.floor().max(0.0) as usize).min(self.rows.saturating_sub(1));
+        (col, row)
+    }
+
+    /// The tile containing the floor point (`x`, `z`), clamped into the room.
+    pub fn at_point(&self, x: f32, z: f32) -> Floor {
+        let (col, row) = self.cell_of(x, z);
         self.tiles
             .get(row * self.cols + col)
             .copied()
@@ -223,22 +229,28 @@ fn shade(base: f32, fog: f32, depth: f32) -> f32 {
     (base / (1.0 + fog * depth)).clamp(SHADE_MIN, 1.0)
 }
 
-/// Renders the first-person view of `floor` from `pose` into `out` (`[3, R, R]`, CHW, RGB in
-/// `[0, 1]`); does nothing if `out.len() != 3 * R * R`.
-///
-/// One ray per column `c`: with `u = ((c + 0.5) / (R/2) - 1) * tan(fov/2)`, the ray is
-/// `d = forward + u * right` (`right = (-sin θ, cos θ)`), so its parameter `t` is the depth along
-/// `forward`. The room box gives the wall depth `t_w = min` over the axes of
-/// `(wall - p) / d`. Pixel row `r` has vertical slope `v = (R/2 - r - 0.5) / (R/2) * tan(fov/2)`;
-/// at depth `t` its ray is at height `eye + v t`. If `v < 0` and the floor depth
-/// `t_f = eye / -v` is below `t_w`, the pixel shows the floor tile at `p + t_f d`; else if
-/// `eye + v t_w <= wall_height` it shows the wall; else the sky.
-pub fn render_view(floor: &FloorMap, pose: &Pose, view: &View, out: &mut [f32]) {
+/// What the ray of one pixel meets first.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Hit {
+    /// The floor at depth `t_floor`, in tile `(col, row)` (clamped into the room).
+    Floor {
+        /// Column of the tile.
+        col: usize,
+        /// Row of the tile.
+        row: usize,
+        /// Depth along the view direction.
+        depth: f32,
+    },
+    /// A wall, with its shading factor.
+    Wall(f32),
+    /// The sky above the walls.
+    Sky,
+}
+
+/// Casts the ray of every pixel of the view of `floor` from `pose` and calls
+/// `each(row, col, hit)` in column-major order (the ray geometry of [`render_view`]).
+fn cast(floor: &FloorMap, pose: &Pose, view: &View, mut each: impl FnMut(usize, usize, Hit)) {
     let r = view.resolution;
-    let plane = r * r;
-    if out.len() != 3 * plane || r == 0 {
-        return;
-    }
     let half = r as f32 / 2.0;
     let tan_half = (view.fov_deg.to_radians() / 2.0).tan();
     let [fx, fz] = pose.direction();
@@ -271,25 +283,142 @@ pub fn render_view(floor: &FloorMap, pose: &Pose, view: &View, out: &mut [f32]) 
         for row in 0..r {
             let v = (half - row as f32 - 0.5) / half * tan_half;
             let height_at_wall = view.eye_height + v * t_wall;
-            let rgb = if v < 0.0 && height_at_wall < 0.0 {
-                let t_floor = view.eye_height / -v;
-                let tile = floor.at_point(pose.x + t_floor * dx, pose.z + t_floor * dz);
-                let f = shade(1.0, view.fog, t_floor);
+            let hit = if v < 0.0 && height_at_wall < 0.0 {
+                let depth = view.eye_height / -v;
+                let (col, row) = floor.cell_of(pose.x + depth * dx, pose.z + depth * dz);
+                Hit::Floor { col, row, depth }
+            } else if height_at_wall <= view.wall_height {
+                Hit::Wall(wall_shade)
+            } else {
+                Hit::Sky
+            };
+            each(row, c, hit);
+        }
+    }
+}
+
+/// Renders the first-person view of `floor` from `pose` into `out` (`[3, R, R]`, CHW, RGB in
+/// `[0, 1]`); does nothing if `out.len() != 3 * R * R`.
+///
+/// One ray per column `c`: with `u = ((c + 0.5) / (R/2) - 1) * tan(fov/2)`, the ray is
+/// `d = forward + u * right` (`right = (-sin θ, cos θ)`), so its parameter `t` is the depth along
+/// `forward`. The room box gives the wall depth `t_w = min` over the axes of
+/// `(wall - p) / d`. Pixel row `r` has vertical slope `v = (R/2 - r - 0.5) / (R/2) * tan(fov/2)`;
+/// at depth `t` its ray is at height `eye + v t`. If `v < 0` and the floor depth
+/// `t_f = eye / -v` is below `t_w`, the pixel shows the floor tile at `p + t_f d`; else if
+/// `eye + v t_w <= wall_height` it shows the wall; else the sky.
+pub fn render_view(floor: &FloorMap, pose: &Pose, view: &View, out: &mut [f32]) {
+    let r = view.resolution;
+    let plane = r * r;
+    if out.len() != 3 * plane || r == 0 {
+        return;
+    }
+    cast(floor, pose, view, |row, c, hit| {
+        let rgb = match hit {
+            Hit::Floor { col, row, depth } => {
+                let tile = floor.get(col, row).unwrap_or_default();
+                let f = shade(1.0, view.fog, depth);
                 let base = tile.rgb();
                 [base[0] * f, base[1] * f, base[2] * f]
-            } else if height_at_wall <= view.wall_height {
-                [
-                    WALL_RGB[0] * wall_shade,
-                    WALL_RGB[1] * wall_shade,
-                    WALL_RGB[2] * wall_shade,
-                ]
-            } else {
-                SKY_RGB
-            };
-            let i = row * r + c;
-            out[i] = rgb[0];
-            out[plane + i] = rgb[1];
-            out[2 * plane + i] = rgb[2];
+            }
+            Hit::Wall(f) => [WALL_RGB[0] * f, WALL_RGB[1] * f, WALL_RGB[2] * f],
+            Hit::Sky => SKY_RGB,
+        };
+        let i = row * r + c;
+        out[i] = rgb[0];
+        out[plane + i] = rgb[1];
+        out[2 * plane + i] = rgb[2];
+    });
+}
+
+/// Marks in `seen` (row-major, `cols * rows` entries) every floor tile that at least one pixel
+/// of the view from `pose` shows; does nothing if `seen` has the wrong length.
+pub fn mark_tiles_in_view(floor: &FloorMap, pose: &Pose, view: &View, seen: &mut [bool]) {
+    let cols = floor.cols();
+    if seen.len() != cols * floor.rows() || view.resolution == 0 {
+        return;
+    }
+    cast(floor, pose, view, |_, _, hit| {
+        if let Hit::Floor { col, row, .. } = hit {
+            seen[row * cols + col] = true;
+        }
+    });
+}
+
+/// Which floor tiles an episode has shown, for the bound on what a world model can know of the
+/// tile under the agent, which no frame shows directly (the lowest pixel row meets the floor
+/// about 0.9 tiles ahead).
+///
+/// An observer that knows its pose and remembers every frame knows the category under it
+/// exactly when that tile has been in view while the floor now in force was shown: for the
+/// original floor, in any frame of the episode that showed it (it comes back after each
+/// random one); for a random floor, since it was drawn. [`ViewMemory::observe`] answers that
+/// after each frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ViewMemory {
+    original: Vec<bool>,
+    random: Vec<bool>,
+}
+
+/// What [`ViewMemory::observe`] found about the tile under the agent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TileKnown {
+    /// In view in an earlier frame of the floor in force (what a 1-step prediction can know).
+    pub before: bool,
+    /// In view in this frame or an earlier one of the floor in force (what a posterior can
+    /// know).
+    pub now: bool,
+}
+
+impl ViewMemory {
+    /// An empty memory for `env`'s floor size; call [`ViewMemory::observe`] after its reset.
+    pub fn new(env: &TileWorld) -> Self {
+        let n = env.floor().cols() * env.floor().rows();
+        Self {
+            original: vec![false; n],
+            random: vec![false; n],
+        }
+    }
+
+    /// Whether this memory (as it stood at an earlier frame) holds the tile under `env`'s agent
+    /// on the floor in force now: the original's frames always count; a random floor's only if
+    /// it was in force then too (`drawn_since`: the floor changed after that frame).
+    pub fn knows(&self, env: &TileWorld, drawn_since: bool) -> bool {
+        let floor = env.floor();
+        let (col, row) = floor.cell_of(env.pose().x, env.pose().z);
+        let cell = row * floor.cols() + col;
+        if env.showing_original() {
+            self.original.get(cell).copied().unwrap_or(false)
+        } else {
+            !drawn_since && self.random.get(cell).copied().unwrap_or(false)
+        }
+    }
+
+    /// Records `env`'s current frame. Call it after `reset` with `reset = true` and after each
+    /// step with `reset = false` and the step's `map_changed`.
+    pub fn observe(&mut self, env: &TileWorld, reset: bool, map_changed: bool) -> TileKnown {
+        if reset {
+            self.original.fill(false);
+            self.random.fill(false);
+        }
+        let original = env.showing_original();
+        if map_changed && !original {
+            self.random.fill(false);
+        }
+        let seen = if original {
+            &mut self.original
+        } else {
+            &mut self.random
+        };
+        let pose = env.pose();
+        let floor = env.floor();
+        let (col, row) = floor.cell_of(pose.x, pose.z);
+        let cell = row * floor.cols() + col;
+        let before = seen.get(cell).copied().unwrap_or(false);
+        mark_tiles_in_view(floor, &pose, &env.view(), seen);
+        TileKnown {
+            before,
+            now: seen.get(cell).copied().unwrap_or(false),
         }
     }
 }
@@ -593,6 +722,11 @@ impl TileWorld {
         &self.floor
     }
 
+    /// Whether the floor in force is the original (not a random one of the volatility).
+    pub fn showing_original(&self) -> bool {
+        self.showing_original
+    }
+
     /// The agent's pose.
     pub fn pose(&self) -> Pose {
         self.pose
@@ -722,6 +856,7 @@ impl Environment for TileWorld {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
 
     fn world(rows: &[&str]) -> TileWorld {
         let mut cfg = EnvConfig {
@@ -955,6 +1090,91 @@ mod tests {
             assert!(!env.step(t % 3).map_changed);
         }
         assert_eq!(env.floor(), env.original());
+    }
+
+    #[test]
+    fn the_tiles_marked_in_view_are_the_tiles_the_frame_shows() {
+        // One red tile on a neutral floor: it is marked iff some pixel of the frame is red.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (mut shown, mut hidden) = (0, 0);
+        for _ in 0..300 {
+            let (col, row) = (rng.random_range(0..8usize), rng.random_range(0..8usize));
+            let mut rows = PLAIN.map(String::from);
+            rows[row].replace_range(col..col + 1, "R");
+            let rows: Vec<&str> = rows.iter().map(|s| s.as_str()).collect();
+            let mut env = world(&rows);
+            env.set_pose(Pose {
+                x: rng.random_range(0.2..7.8),
+                z: rng.random_range(0.2..7.8),
+                heading_deg: rng.random_range(0.0..360.0),
+            });
+            let mut seen = vec![false; 64];
+            mark_tiles_in_view(env.floor(), &env.pose(), &env.view(), &mut seen);
+            let red = colour_shares(&env.frame(), 32)[0] > 0.0;
+            assert_eq!(
+                seen[row * 8 + col],
+                red,
+                "tile ({col}, {row}) at {:?}",
+                env.pose()
+            );
+            if red { shown += 1 } else { hidden += 1 }
+        }
+        assert!(
+            shown > 30 && hidden > 30,
+            "both cases drawn: {shown} / {hidden}"
+        );
+    }
+
+    #[test]
+    fn the_view_memory_knows_a_tile_once_it_was_in_view_on_the_floor_in_force() {
+        let cfg = EnvConfig {
+            kind: super::super::EnvKind::TileWorld,
+            volatility_every: 2,
+            random_start: Some(false),
+            ..EnvConfig::default()
+        };
+        let mut env = TileWorld::new(&cfg, 3, 0).unwrap();
+        env.reset(0);
+        env.set_pose(Pose {
+            x: 1.5,
+            z: 4.5,
+            heading_deg: 0.0,
+        });
+        let mut mem = ViewMemory::new(&env);
+        // The agent's own tile (1, 4) lies below the lowest pixel row (0.9 tiles ahead).
+        let k = mem.observe(&env, true, false);
+        assert_eq!((k.before, k.now), (false, false));
+        // One step forward puts it on (2, 4), which the first frame showed.
+        let s = env.step(FORWARD);
+        assert!(!s.map_changed);
+        assert_eq!(env.floor().cell_of(env.pose().x, env.pose().z), (2, 4));
+        let k = mem.observe(&env, false, s.map_changed);
+        assert_eq!((k.before, k.now), (true, true));
+        // A random floor at step 2: nothing of it has been seen before this frame.
+        let s = env.step(TURN_LEFT);
+        assert!(s.map_changed && !env.showing_original());
+        assert!(!mem.observe(&env, false, true).before);
+        env.step(TURN_RIGHT);
+        // The original floor comes back at step 4: what its frames showed is remembered.
+        let s = env.step(TURN_RIGHT);
+        assert!(s.map_changed && env.showing_original());
+        env.set_pose(Pose {
+            x: 2.5,
+            z: 4.5,
+            heading_deg: 300.0,
+        });
+        assert!(
+            mem.observe(&env, false, true).before,
+            "(2, 4) was seen at step 0"
+        );
+        // A reset forgets everything.
+        env.reset(1);
+        env.set_pose(Pose {
+            x: 2.5,
+            z: 4.5,
+            heading_deg: 180.0,
+        });
+        assert!(!mem.observe(&env, true, false).before);
     }
 
     #[test]
