@@ -568,7 +568,11 @@ fn filter(
             .then(|| tensor_values(sigmoid(model.decode_logits(h.clone(), s_prior.clone()))));
         let (_, prior_r) = rows(model.reward_logits(h.clone(), s_prior));
         let logits = model.decode_logits(h.clone(), s.clone());
-        let ll = pepper_shared::model::loss::bernoulli_log_lik(logits.clone(), obs_t);
+        let ll = pepper_shared::model::loss::image_log_lik(
+            logits.clone(),
+            obs_t,
+            model.shape().image_sd,
+        );
         tally.image_ll += tensor_values(ll).iter().map(|x| *x as f64).sum::<f64>();
         let recon = tensor_values(sigmoid(logits));
         if frozen_lake {
@@ -1445,6 +1449,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1624,6 +1629,7 @@ mod tests {
                 map_prior_bias: false,
                 posterior_modes: false,
                 imagine_reencode: false,
+                image_gaussian_sd: None,
             },
             train: TrainConfig {
                 batch: 8,

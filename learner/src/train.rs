@@ -42,7 +42,7 @@ use pepper_shared::config::ConfigError;
 use pepper_shared::env::{EnvConfig, EnvError};
 use pepper_shared::infer::map_change;
 use pepper_shared::model::loss::{
-    balanced_kl_map, bernoulli_log_lik, categorical_log_lik, sample_with_modes,
+    balanced_kl_map, categorical_log_lik, image_log_lik, sample_with_modes,
 };
 use pepper_shared::model::rssm::OneHotLatent;
 use pepper_shared::model::{InputDims, ModelConfig, ModelError, Rssm, TrainConfig, input_dims};
@@ -366,6 +366,7 @@ fn filter_window(
 /// logits, obs: `[N, O]`; `image` is the plain mean log-likelihood.
 fn fitted_image(
     cfg: &TrainConfig,
+    sd: Option<f32>,
     logits: Tensor<2>,
     obs: Tensor<2>,
     image: Tensor<1>,
@@ -380,9 +381,10 @@ fn fitted_image(
     let mut fit = image;
     for (p, w) in weights.enumerate() {
         if w != 1.0 {
-            let ll = bernoulli_log_lik(
+            let ll = image_log_lik(
                 logits.clone().narrow(1, p * plane, plane),
                 obs.clone().narrow(1, p * plane, plane),
+                sd,
             );
             fit = fit + ll.mean() * (w - 1.0);
         }
@@ -433,16 +435,18 @@ fn image_fit(
     obs: Tensor<2>,
 ) -> Tensor<1> {
     let logits = model.decode_sparse(hs, lat);
-    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
-    fitted_image(cfg, logits, obs, image)
+    let sd = model.shape().image_sd;
+    let image = image_log_lik(logits.clone(), obs.clone(), sd).mean();
+    fitted_image(cfg, sd, logits, obs, image)
 }
 
 /// The fitted image term of the recurrent state alone, `dec(h, 0)` (the latent sample replaced
 /// by zeros), against `obs` ([`fitted_image`]). hs: `[N, Hd]`, obs: `[N, O]`.
 fn deter_fit(model: &Rssm, cfg: &TrainConfig, hs: Tensor<2>, obs: Tensor<2>) -> Tensor<1> {
     let logits = model.decode_deter(hs);
-    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
-    fitted_image(cfg, logits, obs, image)
+    let sd = model.shape().image_sd;
+    let image = image_log_lik(logits.clone(), obs.clone(), sd).mean();
+    fitted_image(cfg, sd, logits, obs, image)
 }
 
 /// The open-loop terms from `(h_0, s_0)` along the window's actions:
@@ -554,14 +558,14 @@ fn elbo(
     let prior = model.prior_logits(f.hs.clone(), prev);
 
     let logits = model.decode_sparse(f.hs.clone(), &f.lat);
-    let image = bernoulli_log_lik(logits.clone(), obs.clone()).mean();
+    let image = image_log_lik(logits.clone(), obs.clone(), sh.image_sd).mean();
     // With `model.plane_reward` the reward is read off these same logits (not decoded twice).
     let reward_logits = if sh.plane_reward {
         model.reward_of_planes(logits.clone())
     } else {
         model.reward_sparse(f.hs.clone(), &f.lat)
     };
-    let fit = fitted_image(cfg, logits, obs.clone(), image.clone());
+    let fit = fitted_image(cfg, sh.image_sd, logits, obs.clone(), image.clone());
     let reward = categorical_log_lik(reward_logits, cats.clone()).mean();
     let prior_fit = prior_terms(
         model,
@@ -1500,6 +1504,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         }
     }
 
@@ -1939,6 +1944,48 @@ mod tests {
     }
 
     #[test]
+    fn a_gaussian_image_likelihood_is_fitted_around_the_decoded_means() {
+        let dev = Device::flex();
+        let (bern, batch) = corridor_model_and_batch(&dev);
+        let sd = 0.2f32;
+        let cfg = ModelConfig {
+            image_gaussian_sd: Some(sd as f64),
+            ..tiny_model()
+        };
+        let gauss = Rssm::with_seed(&cfg, corridor_dims(), &dev, 3).unwrap();
+        assert_eq!(gauss.shape().image_sd, Some(sd));
+        let image = |m: &Rssm| {
+            let l = elbo(
+                m,
+                &batch,
+                &tiny_train(),
+                &mut ChaCha8Rng::seed_from_u64(2),
+                &dev,
+            );
+            scalar(l.image)
+        };
+        // The same weights and posterior draws; the Gaussian term of the same decoded means.
+        let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
+        let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), &dev);
+        let act = onehot_rows(&batch.actions, gauss.shape().num_actions(), &dev);
+        let embed = gauss.encode(obs.clone());
+        let mut noise = ChaCha8Rng::seed_from_u64(2);
+        let f = filter_window(&gauss, (&embed, None), &act, (t, b), &mut noise, &dev);
+        let logits = gauss.decode_sparse(f.hs, &f.lat);
+        let want = scalar(
+            pepper_shared::model::loss::gaussian_log_lik(logits.clone(), obs.clone(), sd).mean(),
+        );
+        let got = image(&gauss);
+        assert!((got - want).abs() < 1e-3 * want.abs(), "{got} vs {want}");
+        let bernoulli = scalar(pepper_shared::model::loss::bernoulli_log_lik(logits, obs).mean());
+        assert!((image(&bern) - bernoulli).abs() < 1e-3 * bernoulli.abs());
+        assert!(
+            (got - bernoulli).abs() > 1.0,
+            "the likelihoods differ: {got} / {bernoulli}"
+        );
+    }
+
+    #[test]
     fn the_deter_image_term_is_the_decoder_on_h_alone_and_off_at_zero() {
         let dev = Device::flex();
         let (m, batch) = corridor_model_and_batch(&dev);
@@ -1959,7 +2006,9 @@ mod tests {
         let mut noise = ChaCha8Rng::seed_from_u64(2);
         let f = filter_window(&m, (&embed, None), &act, (t, b), &mut noise, &dev);
         let zeros = Tensor::<2>::zeros([t * b, m.shape().stoch()], &dev);
-        let want = scalar(bernoulli_log_lik(m.decode_logits(f.hs, zeros), obs).mean());
+        let want = scalar(
+            pepper_shared::model::loss::bernoulli_log_lik(m.decode_logits(f.hs, zeros), obs).mean(),
+        );
         let got = (off - on) / 10.0;
         assert!(
             (got - want).abs() < 1e-3 * want.abs(),

@@ -254,6 +254,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         map_prior_bias: true,
         posterior_modes: false,
         imagine_reencode: true,
+        image_gaussian_sd: None,
     }
 }
 

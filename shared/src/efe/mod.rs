@@ -100,6 +100,13 @@ pub fn ambiguity(obs_probs: &[f32]) -> f32 {
     simd::bernoulli_entropy_sum(obs_probs, PROB_FLOOR)
 }
 
+/// Ambiguity (Eq. 5a) of a fixed-variance Gaussian image likelihood over `obs_len` values of
+/// standard deviation `sd` (`model.image_gaussian_sd`), the same for every state:
+/// `H[p(o|h,s)] = O (ln(2 pi e) / 2 + ln sd)`.
+pub fn gaussian_ambiguity(obs_len: usize, sd: f32) -> f32 {
+    obs_len as f32 * (0.5 * (2.0 * std::f32::consts::PI * std::f32::consts::E).ln() + sd.ln())
+}
+
 /// State risk (Eq. 5b) for the sampled state `s`, summed over variables:
 /// `R = sum_v [ln q(s_v | h) - ln D~_v(s_v)]`, with `q(s|h)` the prior of the imagined step and
 /// `D~_v ~ Dir(d_v)` a Thompson sample of the state preferences of variable `v`.

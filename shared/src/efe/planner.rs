@@ -272,9 +272,9 @@ impl Planner {
         let scoring = Scoring {
             dims,
             terms: self.terms(),
-            // H[p(o|h,s)] = 0 for a model whose observations are deterministic: no decoding
-            // needed.
-            amb_is_zero: model.observations_are_deterministic(),
+            // H[p(o|h,s)] is a constant for a model whose observations are deterministic (0)
+            // or Gaussian of fixed variance: no decoding needed for it.
+            amb_fixed: model.fixed_ambiguity(),
             ln_c,
             ln_d,
         };
@@ -404,7 +404,7 @@ impl Planner {
         let mut out = ImaginedStep::new(dims, nb);
         out.needs = Needs {
             posterior: want.state_ig,
-            observation: want.ambiguity && !scoring.amb_is_zero,
+            observation: want.ambiguity && scoring.amb_fixed.is_none(),
             reward: want.reward,
         };
         let mut g_sum = vec![0.0f32; nb];
@@ -491,8 +491,9 @@ struct Scoring<'p> {
     dims: Dims,
     /// The terms computed.
     terms: TermSet,
-    /// The model's observations are deterministic, so its ambiguity is zero (not computed).
-    amb_is_zero: bool,
+    /// The model's ambiguity where it is the same for every state (not computed per
+    /// candidate): [`Imagination::fixed_ambiguity`].
+    amb_fixed: Option<f32>,
     /// `ln C~ [C]` (empty unless the objective is [`Objective::Reward`]).
     ln_c: &'p [f32],
     /// `ln D~ [V*K]` (empty unless the objective is [`Objective::State`]).
@@ -522,8 +523,11 @@ impl Scoring<'_> {
         if want.reward {
             t.reward_utility = reward_utility(&out.reward_probs[i * c..(i + 1) * c], self.ln_c);
         }
-        if want.ambiguity && !self.amb_is_zero {
-            t.ambiguity = ambiguity(&out.obs_probs[i * o..(i + 1) * o]);
+        if want.ambiguity {
+            t.ambiguity = match self.amb_fixed {
+                Some(h) => h,
+                None => ambiguity(&out.obs_probs[i * o..(i + 1) * o]),
+            };
         }
         if want.risk {
             t.risk = state_risk(
@@ -841,6 +845,63 @@ mod tests {
     }
 
     #[test]
+    fn a_gaussian_image_likelihood_scores_a_constant_ambiguity_and_plans_as_without_it() {
+        use crate::efe::gaussian_ambiguity;
+        use crate::infer::burn_ref::BurnModel;
+        let sd = 0.5f32;
+        let gauss_cfg = crate::model::ModelConfig {
+            image_gaussian_sd: Some(sd as f64),
+            ..small_cfg(false)
+        };
+        // The same seed and sizes: the same weights, only the likelihood differs.
+        let gauss = fast_model_of([3, 4, 4], gauss_cfg.clone());
+        let bern = fast_model_of([3, 4, 4], small_cfg(false));
+        let dims = bern.dims();
+        let want = gaussian_ambiguity(dims.obs_len, sd);
+        let (pi, e) = (std::f32::consts::PI, std::f32::consts::E);
+        assert!((want - 48.0 * (0.5 * (2.0 * pi * e).ln() + sd.ln())).abs() < 1e-4);
+        assert_eq!(gauss.fixed_ambiguity(), Some(want));
+        assert_eq!(bern.fixed_ambiguity(), None);
+        let rssm = crate::model::Rssm::with_seed(
+            &gauss_cfg,
+            crate::model::InputDims {
+                obs_shape: [3, 4, 4],
+                num_actions: 4,
+                reward_cats: 4,
+                encoder: crate::model::EncoderKind::Mlp,
+            },
+            &burn::tensor::Device::flex(),
+            7,
+        )
+        .unwrap();
+        let burn = BurnModel::new(rssm, burn::tensor::Device::flex());
+        assert_eq!(burn.fixed_ambiguity(), Some(want));
+
+        let belief = filtered_belief(&bern);
+        let prefs = prefs_for(Objective::State, &dims);
+        let plan = |m: &dyn Imagination, p: &Planner| {
+            p.plan(m, &belief, &prefs, &mut stream(2, 0, 0, Purpose::Planner))
+                .unwrap()
+        };
+        let p = planner(Objective::State, 64);
+        let g = plan(&gauss, &p);
+        let amb = g.term_means.ambiguity.unwrap();
+        assert!((amb - want).abs() < 1e-3 * want.abs(), "{amb} vs {want}");
+        // The Bernoulli's ambiguity depends on the decoded means: it is not that constant.
+        let b = plan(&bern, &p);
+        assert!((b.term_means.ambiguity.unwrap() - want).abs() > 1.0);
+        // A constant added to every candidate's score leaves the choice where the Bernoulli
+        // model without its ambiguity term puts it.
+        let mut cfg = PlannerConfig {
+            candidates: 64,
+            ..PlannerConfig::default()
+        };
+        cfg.weights.ambiguity = 0.0;
+        let without = plan(&bern, &Planner::new(&cfg, Objective::State).unwrap());
+        assert_eq!(g.best_plan, without.best_plan);
+    }
+
+    #[test]
     fn bad_preferences_are_refused() {
         let model = TabularModel::from_map(&MAP).unwrap();
         let belief = Belief {
@@ -965,6 +1026,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         }
     }
 
@@ -1020,7 +1082,7 @@ mod tests {
         let scoring = Scoring {
             dims,
             terms: p.terms(),
-            amb_is_zero: model.observations_are_deterministic(),
+            amb_fixed: model.fixed_ambiguity(),
             ln_c,
             ln_d,
         };

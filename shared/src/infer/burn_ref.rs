@@ -83,6 +83,10 @@ fn probs(logits: Tensor<3>, len: usize) -> Vec<f32> {
 }
 
 impl Imagination for BurnModel {
+    fn fixed_ambiguity(&self) -> Option<f32> {
+        (self.rssm.shape().image_sd).map(|sd| crate::efe::gaussian_ambiguity(self.dims.obs_len, sd))
+    }
+
     fn dims(&self) -> Dims {
         self.dims
     }
@@ -447,6 +451,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -561,6 +566,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -593,6 +599,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         }
     }
 

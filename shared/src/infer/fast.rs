@@ -232,6 +232,8 @@ pub struct FastModel {
     imagine_modes: bool,
     /// Filtering takes every variable's posterior mode (`model.posterior_modes`).
     posterior_modes: bool,
+    /// The image likelihood's fixed standard deviation (`model.image_gaussian_sd`).
+    image_sd: Option<f32>,
     /// Imagined steps continue from the posterior's modes of their re-encoded decoded
     /// observation (`model.imagine_reencode`).
     imagine_reencode: bool,
@@ -1039,6 +1041,7 @@ impl FastModel {
             plane_reward: w.plane_reward,
             imagine_modes: w.imagine_modes,
             posterior_modes: w.posterior_modes,
+            image_sd: w.image_sd,
             imagine_reencode: w.imagine_reencode,
             encoder,
             decoder,
@@ -1938,6 +1941,11 @@ impl FastModel {
 }
 
 impl Imagination for FastModel {
+    fn fixed_ambiguity(&self) -> Option<f32> {
+        self.image_sd
+            .map(|sd| crate::efe::gaussian_ambiguity(self.dims.obs_len, sd))
+    }
+
     fn dims(&self) -> Dims {
         self.dims
     }

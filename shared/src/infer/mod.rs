@@ -357,11 +357,13 @@ pub trait Imagination: Send + Sync {
         None
     }
 
-    /// Whether `p(o | h, s)` puts all its mass on one observation, so that the ambiguity
-    /// `H[p(o | h, s)]` of every imagined state is exactly 0 and `obs_probs` need not be
-    /// computed for it. A learnt decoder says `false` (the default).
-    fn observations_are_deterministic(&self) -> bool {
-        false
+    /// The ambiguity `H[p(o | h, s)]` where it is the same for every imagined state, so that
+    /// `obs_probs` need not be computed for it: 0 where `p(o | h, s)` puts all its mass on one
+    /// observation (the tabular model), `O (ln(2 pi e) / 2 + ln sd)` for a fixed-variance
+    /// Gaussian image likelihood ([`crate::efe::gaussian_ambiguity`]). `None` (the default):
+    /// a Bernoulli decoder, whose entropy depends on the decoded means.
+    fn fixed_ambiguity(&self) -> Option<f32> {
+        None
     }
 }
 

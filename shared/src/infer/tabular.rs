@@ -391,8 +391,8 @@ impl Imagination for TabularModel {
     }
 
     /// The imagined observation is the one-hot agent plane (and the known tiles): no ambiguity.
-    fn observations_are_deterministic(&self) -> bool {
-        true
+    fn fixed_ambiguity(&self) -> Option<f32> {
+        Some(0.0)
     }
 
     /// Each rollout steps on its own and draws one uniform (the sample of its one variable).

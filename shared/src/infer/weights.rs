@@ -250,6 +250,9 @@ pub struct RssmWeights {
     pub map_prior_bias: bool,
     /// Filtering takes every variable's posterior mode (`model.posterior_modes`).
     pub posterior_modes: bool,
+    /// The image likelihood's fixed standard deviation (`model.image_gaussian_sd`; Bernoulli
+    /// without it).
+    pub image_sd: Option<f32>,
     /// Imagined steps continue from the posterior's modes of their re-encoded decoded
     /// observation (`model.imagine_reencode`).
     pub imagine_reencode: bool,
@@ -334,6 +337,7 @@ impl RssmWeights {
             imagine_modes: false,
             map_prior_bias: false,
             posterior_modes: false,
+            image_sd: None,
             imagine_reencode: false,
             ensemble,
         }
@@ -429,6 +433,7 @@ impl RssmWeights {
             imagine_modes: m.shape().imagine_modes,
             map_prior_bias: m.shape().map_prior_bias,
             posterior_modes: m.shape().posterior_modes,
+            image_sd: m.shape().image_sd,
             imagine_reencode: m.shape().imagine_reencode,
             encoder,
             decoder,

@@ -46,7 +46,7 @@ impl AgentDecoder {
 
 /// The input sizes follow the environment (see [`InputDims`](super::InputDims)); the
 /// encoder/decoder kind follows it too unless `encoder` names one.
-#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// V: number of categorical latent variables.
@@ -208,6 +208,16 @@ pub struct ModelConfig {
     /// gain). Left out of the serialised form when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub imagine_reencode: bool,
+    /// The image likelihood: without it (the default) independent Bernoulli values with means
+    /// `p = sigmoid(dec(h, s))`; with `sd` a Gaussian of fixed standard deviation `sd` around
+    /// the same means, `ln p(o | h, s) = sum_j [-(o_j - p_j)^2 / (2 sd^2) - ln sd - ln(2 pi) / 2]`
+    /// (DreamerV2's image likelihood, with `sd = 1`). A Bernoulli's entropy depends on the
+    /// decoded colour (a grey pixel near 0.5 has the most), so the ambiguity term of state
+    /// agents prefers some colours to others; the Gaussian's entropy,
+    /// `O (ln(2 pi e) / 2 + ln sd)`, is the same for every state. Left out of the serialised
+    /// form when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_gaussian_sd: Option<f64>,
 }
 
 impl Default for ModelConfig {
@@ -238,6 +248,7 @@ impl Default for ModelConfig {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         }
     }
 }
@@ -292,6 +303,9 @@ impl ModelConfig {
         }
         if let Some(m) = self.map_vars {
             in_range("model.map_vars", m, 1, self.latent_vars)?;
+        }
+        if let Some(sd) = self.image_gaussian_sd {
+            float_in("model.image_gaussian_sd", sd, 1e-3, 100.0)?;
         }
         if self.map_keep && self.map_vars.is_none() {
             return Err(ConfigError::new(
@@ -799,6 +813,24 @@ mod tests {
         .validate()
         .unwrap_err();
         assert_eq!(e.field, "model.prior_copy");
+    }
+
+    #[test]
+    fn the_gaussian_image_sd_is_positive_and_leaves_the_serialised_form_when_off() {
+        let text = toml::to_string(&ModelConfig::default()).unwrap();
+        assert!(!text.contains("image_gaussian_sd"), "{text}");
+        let on: ModelConfig = toml::from_str("image_gaussian_sd = 0.25\n").unwrap();
+        assert_eq!(on.image_gaussian_sd, Some(0.25));
+        on.validate().unwrap();
+        for bad in [0.0, -1.0, f64::NAN, 1e9] {
+            let e = ModelConfig {
+                image_gaussian_sd: Some(bad),
+                ..ModelConfig::default()
+            }
+            .validate()
+            .unwrap_err();
+            assert_eq!(e.field, "model.image_gaussian_sd");
+        }
     }
 
     #[test]

@@ -4,7 +4,7 @@
 //! Random draws never use burn's global RNG: Gumbel noise comes from a caller-supplied ChaCha
 //! stream, so a training run is reproducible from its seed.
 
-use burn::tensor::activation::{log_softmax, softmax, softplus};
+use burn::tensor::activation::{log_softmax, sigmoid, softmax, softplus};
 use burn::tensor::{Tensor, TensorData};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
@@ -224,6 +224,29 @@ pub fn bernoulli_log_lik(logits: Tensor<2>, targets: Tensor<2>) -> Tensor<1> {
     (targets * logits.clone() - softplus(logits, 1.0))
         .sum_dim(1)
         .reshape([n])
+}
+
+/// Gaussian log-likelihood of targets around the means `p = sigmoid(l)` with a fixed standard
+/// deviation `sd`, summed over the last axis:
+/// `ln p(x | l) = sum_i [-(x_i - p_i)^2 / (2 sd^2)] - O (ln sd + ln(2 pi) / 2)`.
+///
+/// logits, targets: [N, O] -> [N].
+pub fn gaussian_log_lik(logits: Tensor<2>, targets: Tensor<2>, sd: f32) -> Tensor<1> {
+    let [n, o] = logits.dims();
+    let d = targets - sigmoid(logits);
+    let norm = o as f32 * (sd.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln());
+    ((d.clone() * d).sum_dim(1).reshape([n]) * (-0.5 / (sd * sd))).sub_scalar(norm)
+}
+
+/// The image log-likelihood of a model whose likelihood is Bernoulli (`sd = None`,
+/// [`bernoulli_log_lik`]) or a fixed-variance Gaussian ([`gaussian_log_lik`]).
+///
+/// logits, targets: [N, O] -> [N].
+pub fn image_log_lik(logits: Tensor<2>, targets: Tensor<2>, sd: Option<f32>) -> Tensor<1> {
+    match sd {
+        None => bernoulli_log_lik(logits, targets),
+        Some(sd) => gaussian_log_lik(logits, targets, sd),
+    }
 }
 
 /// Categorical log-likelihood of one-hot targets: `ln p(c | l) = sum_c t_c log_softmax(l)_c`.
@@ -487,6 +510,21 @@ mod tests {
         let sig = |v: f32| 1.0 / (1.0 + (-v).exp());
         let want = sig(0.0).ln() + (1.0 - sig(2.0)).ln() + sig(-1.0).ln();
         assert!((got - want).abs() < 1e-5);
+        // The fixed-variance Gaussian around the same means, and its dispatch.
+        let sd = 0.3f32;
+        let got = tensor_values(gaussian_log_lik(l.clone(), x.clone(), sd))[0];
+        let want: f32 = [(0.0f32, 1.0f32), (2.0, 0.0), (-1.0, 1.0)]
+            .iter()
+            .map(|&(l, x)| {
+                let d = x - sig(l);
+                -d * d / (2.0 * sd * sd) - sd.ln() - 0.5 * (2.0 * std::f32::consts::PI).ln()
+            })
+            .sum();
+        assert!((got - want).abs() < 1e-4, "{got} vs {want}");
+        let g = tensor_values(image_log_lik(l.clone(), x.clone(), Some(sd)))[0];
+        assert_eq!(g, got);
+        let b = tensor_values(image_log_lik(l.clone(), x.clone(), None))[0];
+        assert_eq!(b, tensor_values(bernoulli_log_lik(l.clone(), x.clone()))[0]);
         let t = Tensor::<2>::from_data(TensorData::new(vec![0.0f32, 1.0, 0.0], [1, 3]), &dev);
         let got = tensor_values(categorical_log_lik(l, t))[0];
         let z = (0f32.exp() + 2f32.exp() + (-1f32).exp()).ln();

@@ -118,7 +118,7 @@ impl InputDims {
 }
 
 /// Every size of a built model, in one copyable value.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RssmShape {
     /// V.
     pub latent_vars: usize,
@@ -159,6 +159,9 @@ pub struct RssmShape {
     /// Imagined steps continue from the posterior's modes of their re-encoded decoded
     /// observation (`model.imagine_reencode`).
     pub imagine_reencode: bool,
+    /// The image likelihood's fixed standard deviation (`model.image_gaussian_sd`; Bernoulli
+    /// without it).
+    pub image_sd: Option<f32>,
 }
 
 impl RssmShape {
@@ -182,6 +185,7 @@ impl RssmShape {
             map_prior_bias: cfg.map_prior_bias,
             posterior_modes: cfg.posterior_modes,
             imagine_reencode: cfg.imagine_reencode,
+            image_sd: cfg.image_gaussian_sd.map(|sd| sd as f32),
         }
     }
 
@@ -1599,6 +1603,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         }
     }
 

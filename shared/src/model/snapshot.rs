@@ -326,6 +326,7 @@ mod tests {
             map_prior_bias: false,
             posterior_modes: false,
             imagine_reencode: false,
+            image_gaussian_sd: None,
         }
     }
 
