@@ -1943,6 +1943,18 @@ mod tests {
         }
     }
 
+    /// The ELBO's posterior pass over `batch` with noise seed 2, as `elbo` with that seed runs
+    /// it, and the observations `[T*B, O]`.
+    fn posterior_pass(m: &Rssm, batch: &Batch, dev: &Device) -> (Filtered, Tensor<2>) {
+        let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
+        let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), dev);
+        let act = onehot_rows(&batch.actions, m.shape().num_actions(), dev);
+        let embed = m.encode(obs.clone());
+        let mut noise = ChaCha8Rng::seed_from_u64(2);
+        let f = filter_window(m, (&embed, None), &act, (t, b), &mut noise, dev);
+        (f, obs)
+    }
+
     #[test]
     fn a_gaussian_image_likelihood_is_fitted_around_the_decoded_means() {
         let dev = Device::flex();
@@ -1965,12 +1977,7 @@ mod tests {
             scalar(l.image)
         };
         // The same weights and posterior draws; the Gaussian term of the same decoded means.
-        let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
-        let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), &dev);
-        let act = onehot_rows(&batch.actions, gauss.shape().num_actions(), &dev);
-        let embed = gauss.encode(obs.clone());
-        let mut noise = ChaCha8Rng::seed_from_u64(2);
-        let f = filter_window(&gauss, (&embed, None), &act, (t, b), &mut noise, &dev);
+        let (f, obs) = posterior_pass(&gauss, &batch, &dev);
         let logits = gauss.decode_sparse(f.hs, &f.lat);
         let want = scalar(
             pepper_shared::model::loss::gaussian_log_lik(logits.clone(), obs.clone(), sd).mean(),
@@ -1999,13 +2006,8 @@ mod tests {
         let (off, zero, on) = (run(None), run(Some(0.0)), run(Some(10.0)));
         assert_eq!(off, zero, "scale 0 is the plain objective");
         // The same posterior pass (the term draws no noise), then dec(h_t, 0) against o_t.
-        let (b, t, o) = (batch.batch, batch.seq_len, batch.obs_len);
-        let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), &dev);
-        let act = onehot_rows(&batch.actions, m.shape().num_actions(), &dev);
-        let embed = m.encode(obs.clone());
-        let mut noise = ChaCha8Rng::seed_from_u64(2);
-        let f = filter_window(&m, (&embed, None), &act, (t, b), &mut noise, &dev);
-        let zeros = Tensor::<2>::zeros([t * b, m.shape().stoch()], &dev);
+        let (f, obs) = posterior_pass(&m, &batch, &dev);
+        let zeros = Tensor::<2>::zeros([batch.seq_len * batch.batch, m.shape().stoch()], &dev);
         let want = scalar(
             pepper_shared::model::loss::bernoulli_log_lik(m.decode_logits(f.hs, zeros), obs).mean(),
         );
