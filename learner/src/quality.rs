@@ -980,18 +980,28 @@ pub fn memory_bounds(
         let first = env.reset(0);
         let mut mem = ViewMemory::new(&env);
         let mut known = vec![mem.observe(&env, true, false)];
-        // The memory as it stood after each frame, and where the floor changed.
-        let mut memories = vec![mem.clone()];
-        let mut changed = vec![false];
         let mut cats = vec![first.category];
-        let mut envs = vec![env.clone()];
-        for &a in &e.actions {
+        // The memory as it stood after each frame, and the step of the floor's last change.
+        let mut memories = vec![mem.clone()];
+        let mut last_change = 0;
+        for (step_t, &a) in e.actions.iter().enumerate() {
+            let t = step_t + 1;
             let step = env.step(a as usize);
+            if step.map_changed {
+                last_change = t;
+            }
             known.push(mem.observe(&env, false, step.map_changed));
             memories.push(mem.clone());
-            changed.push(step.map_changed);
             cats.push(step.category);
-            envs.push(env.clone());
+            // The open loop from t0 = t - horizon (t0 = context, context + 5, ...) ends here.
+            if let Some(t0) = t.checked_sub(horizon)
+                && t0 >= context
+                && (t0 - context).is_multiple_of(5)
+            {
+                let knew = memories[t0].knows(&env, last_change > t0);
+                open.0 += (knew || e.categories.get(t) == Some(&guess)) as usize;
+                open.1 += 1;
+            }
         }
         if cats
             .iter()
@@ -1010,15 +1020,6 @@ pub fn memory_bounds(
                 prior.0 += right(k.before);
                 prior.1 += 1;
             }
-        }
-        let mut t0 = context;
-        while t0 + horizon <= e.len() {
-            let t = t0 + horizon;
-            let drawn_since = changed[t0 + 1..=t].iter().any(|c| *c);
-            let knew = memories[t0].knows(&envs[t], drawn_since);
-            open.0 += (knew || e.categories[t] == guess) as usize;
-            open.1 += 1;
-            t0 += 5;
         }
     }
     Ok(MemoryBounds {

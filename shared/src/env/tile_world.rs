@@ -360,6 +360,12 @@ pub struct ViewMemory {
     random: Vec<bool>,
 }
 
+/// The row-major index of the tile under `env`'s agent.
+fn agent_cell(env: &TileWorld) -> usize {
+    let (col, row) = env.floor().cell_of(env.pose().x, env.pose().z);
+    row * env.floor().cols() + col
+}
+
 /// What [`ViewMemory::observe`] found about the tile under the agent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TileKnown {
@@ -384,9 +390,7 @@ impl ViewMemory {
     /// on the floor in force now: the original's frames always count; a random floor's only if
     /// it was in force then too (`drawn_since`: the floor changed after that frame).
     pub fn knows(&self, env: &TileWorld, drawn_since: bool) -> bool {
-        let floor = env.floor();
-        let (col, row) = floor.cell_of(env.pose().x, env.pose().z);
-        let cell = row * floor.cols() + col;
+        let cell = agent_cell(env);
         if env.showing_original() {
             self.original.get(cell).copied().unwrap_or(false)
         } else {
@@ -410,12 +414,9 @@ impl ViewMemory {
         } else {
             &mut self.random
         };
-        let pose = env.pose();
-        let floor = env.floor();
-        let (col, row) = floor.cell_of(pose.x, pose.z);
-        let cell = row * floor.cols() + col;
+        let cell = agent_cell(env);
         let before = seen.get(cell).copied().unwrap_or(false);
-        mark_tiles_in_view(floor, &pose, &env.view(), seen);
+        mark_tiles_in_view(env.floor(), &env.pose(), &env.view(), seen);
         TileKnown {
             before,
             now: seen.get(cell).copied().unwrap_or(false),
