@@ -245,6 +245,24 @@ impl Replay {
         Some(Self::assemble(&picks, t))
     }
 
+    /// Every episode's non-overlapping windows of `t` observations (and the `t` actions after
+    /// them), from its start: `(episode, start)` for `start = 0, t, 2t, ...` while
+    /// `start + t <= len`, episodes in order. Empty when no episode has `t` actions.
+    pub fn windows(&self, t: usize) -> Vec<(&Episode, usize)> {
+        if t == 0 {
+            return Vec::new();
+        }
+        self.episodes
+            .iter()
+            .flat_map(|e| {
+                (0..)
+                    .map(move |i| i * t)
+                    .take_while(move |s| s + t <= e.len())
+                    .map(move |s| (e, s))
+            })
+            .collect()
+    }
+
     /// The window `[start, start + t)` of each `(episode, start)`, time-major.
     pub fn assemble(picks: &[(&Episode, usize)], t: usize) -> Batch {
         let b = picks.len();
@@ -411,6 +429,22 @@ pub(crate) mod tests {
             }
         }
         assert!(replay.sample(2, 13, &mut rng).is_none());
+    }
+
+    #[test]
+    fn windows_cut_every_episode_into_non_overlapping_windows_from_its_start() {
+        let mut eps = corridor_episodes(2, 12);
+        eps.extend(corridor_episodes(1, 7));
+        let replay = Replay::new(eps);
+        let starts: Vec<(usize, usize)> = replay
+            .windows(5)
+            .iter()
+            .map(|(e, s)| (e.len(), *s))
+            .collect();
+        assert_eq!(starts, vec![(12, 0), (12, 5), (12, 0), (12, 5), (7, 0)]);
+        assert_eq!(replay.windows(12).len(), 2);
+        assert!(replay.windows(13).is_empty());
+        assert!(replay.windows(0).is_empty());
     }
 
     #[test]

@@ -1104,8 +1104,6 @@ pub struct ResumeState {
     pub batch_rng: String,
     /// Word position of the Gumbel-noise stream.
     pub noise_rng: String,
-    /// Word position of the held-out minibatch stream.
-    pub heldout_rng: String,
     /// Updates skipped for non-finite gradients, in all and in the current run.
     pub guard_skipped: u64,
     /// Of them, in a row at the checkpoint.
@@ -1330,7 +1328,6 @@ fn training_data(
 /// What the training loop carries between updates (and, through [`ResumeState`], across a
 /// stop and `--resume`).
 struct LoopState {
-    heldout_rng: ChaCha8Rng,
     curve: Vec<CurvePoint>,
     /// Sum of the losses since the last checkpoint, and their count.
     acc: Losses,
@@ -1352,7 +1349,6 @@ impl LoopState {
         resume: Option<&Resume>,
     ) -> Result<Self, TrainError> {
         let mut run = Self {
-            heldout_rng: rng::stream(inputs.seed, HELDOUT_AGENT, 0, Purpose::Train),
             curve: Vec::new(),
             acc: Losses::default(),
             acc_n: 0,
@@ -1369,8 +1365,6 @@ impl LoopState {
                 (&r.opt_model, &r.opt_ens),
                 &r.state,
             )?;
-            run.heldout_rng
-                .set_word_pos(ResumeState::word("heldout_rng", &r.state.heldout_rng)?);
             run.curve = r.state.curve.clone();
             run.update_s = r.state.update_s;
             run.elapsed0 = r.state.elapsed_s;
@@ -1385,8 +1379,9 @@ impl LoopState {
         self.elapsed0 + self.started.elapsed().as_secs_f64()
     }
 
-    /// The checkpoint after update `step`: a held-out minibatch's losses, a curve point, the
-    /// resume state and the hook (`true` from it stops training). Returns the held-out losses.
+    /// The checkpoint after update `step`: the held-out losses ([`heldout_losses`]), a curve
+    /// point, the resume state and the hook (`true` from it stops training). Returns the
+    /// held-out losses.
     fn checkpoint(
         &mut self,
         inputs: &TrainInputs,
@@ -1396,11 +1391,8 @@ impl LoopState {
         on_checkpoint: &mut dyn FnMut(&Checkpoint<'_>) -> bool,
     ) -> Result<(Losses, bool), TrainError> {
         let tc = &inputs.train;
-        let batch = heldout
-            .sample(tc.batch, tc.seq_len, &mut self.heldout_rng)
-            .ok_or(TrainError::NoData(tc.seq_len))?;
         let mut noise = rng::stream(inputs.seed, HELDOUT_AGENT, step, Purpose::Train);
-        let h = trainer.evaluate(&batch, &mut noise);
+        let h = heldout_losses(heldout, tc, &mut |b| trainer.evaluate(b, &mut noise))?;
         let train = scaled(&self.acc, 1.0 / self.acc_n as f32);
         let elapsed_s = self.elapsed_s();
         tracing::info!(
@@ -1428,7 +1420,6 @@ impl LoopState {
             step,
             batch_rng: batch_w.to_string(),
             noise_rng: noise_w.to_string(),
-            heldout_rng: self.heldout_rng.get_word_pos().to_string(),
             guard_skipped: guard.skipped,
             guard_in_a_row: guard.in_a_row,
             curve: self.curve.clone(),
@@ -1458,6 +1449,28 @@ fn add(acc: &mut Losses, l: &Losses) {
     acc.grad_norm += l.grad_norm;
 }
 
+/// The held-out losses: the mean over every window of [`Replay::windows`] (each held-out
+/// episode cut into non-overlapping windows of `train.seq_len` steps), evaluated in
+/// minibatches of `train.batch` windows by `eval`, each minibatch weighted by its windows:
+/// `L = sum_b n_b L_b / sum_b n_b`. One sampled minibatch (16 windows) was too noisy to tell
+/// overfitting from chance; every window is the same set at every checkpoint.
+fn heldout_losses(
+    heldout: &Replay,
+    tc: &TrainConfig,
+    eval: &mut dyn FnMut(&Batch) -> Losses,
+) -> Result<Losses, TrainError> {
+    let windows = heldout.windows(tc.seq_len);
+    if windows.is_empty() {
+        return Err(TrainError::NoData(tc.seq_len));
+    }
+    let mut acc = Losses::default();
+    for chunk in windows.chunks(tc.batch.max(1)) {
+        let l = eval(&Replay::assemble(chunk, tc.seq_len));
+        add(&mut acc, &scaled(&l, chunk.len() as f32));
+    }
+    Ok(scaled(&acc, 1.0 / windows.len() as f32))
+}
+
 fn scaled(l: &Losses, f: f32) -> Losses {
     Losses {
         total: l.total * f,
@@ -1476,6 +1489,39 @@ mod tests {
     use crate::collect::tests::corridor_episodes;
     use pepper_shared::model::{AgentDecoder, EncoderKind};
     use rand::SeedableRng;
+
+    #[test]
+    fn heldout_losses_are_the_window_weighted_mean_over_every_window() {
+        // 5 windows of 6 steps (two 12-step episodes, one 7-step) in minibatches of 2: 2, 2, 1.
+        let mut eps = corridor_episodes(2, 12);
+        eps.extend(corridor_episodes(1, 7));
+        let replay = Replay::new(eps);
+        let tc = TrainConfig {
+            batch: 2,
+            seq_len: 6,
+            ..TrainConfig::default()
+        };
+        let mut seen = Vec::new();
+        let h = heldout_losses(&replay, &tc, &mut |b| {
+            seen.push(b.batch);
+            Losses {
+                total: b.batch as f32,
+                ..Losses::default()
+            }
+        })
+        .unwrap();
+        assert_eq!(seen, vec![2, 2, 1]);
+        // (2 * 2 + 2 * 2 + 1 * 1) / 5
+        assert!((h.total - 1.8).abs() < 1e-6, "{h:?}");
+        let short = TrainConfig {
+            seq_len: 13,
+            ..tc.clone()
+        };
+        assert!(matches!(
+            heldout_losses(&replay, &short, &mut |_| Losses::default()),
+            Err(TrainError::NoData(13))
+        ));
+    }
 
     fn tiny_model() -> ModelConfig {
         ModelConfig {
