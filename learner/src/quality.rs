@@ -174,8 +174,9 @@ pub struct SettingQuality {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub keep_gate_mean: Option<f64>,
     /// TileWorld: the posterior reward accuracy an observer reaches that knows its pose and
-    /// remembers every frame ([`memory_bounds`]): no frame shows the tile under the agent, so
-    /// a tile never in view is unknowable and the most frequent category is named for it.
+    /// remembers every frame ([`memory_bounds`]): a frame shows the tile under the agent only
+    /// from near its edge, so a tile never in view is unknowable and the most frequent
+    /// category is named for it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub memory_bound_posterior: Option<f64>,
     /// TileWorld: the same bound for the 1-step prior (frames before the step only).
@@ -188,6 +189,82 @@ pub struct SettingQuality {
     /// the accuracy of always naming it there (`reward_base_rate` counts every step).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub open_loop_base_rate: Option<f64>,
+    /// TileWorld: the posterior reward accuracy split by how many frames ago the tile under
+    /// the agent was last in view on the floor in force ([`view_age_bins`]): whether the
+    /// model forgets what it saw, or never reads it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posterior_reward_acc_by_view_age: Option<Vec<ViewAgeBin>>,
+    /// Per episode and observation, whether the posterior named the category (not saved).
+    #[serde(skip)]
+    pub posterior_hits: Vec<Vec<bool>>,
+}
+
+/// The posterior reward accuracy over the observations whose tile under the agent was last in
+/// view `frames` frames earlier (TileWorld, [`ViewMemory`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ViewAgeBin {
+    /// Frames since the tile under the agent was last in view on the floor in force (`"0"`,
+    /// `"1-2"`, ..., `"11+"`), or `"never"`.
+    pub frames: String,
+    /// Observations in the bin.
+    pub observations: usize,
+    /// Posterior reward-category accuracy over them.
+    pub posterior_reward_acc: f64,
+    /// Share of their most frequent category (the accuracy of always naming it).
+    pub base_rate: f64,
+}
+
+/// The bins of [`ViewAgeBin`]: frames `lo..=hi` since the tile was last in view.
+const VIEW_AGE_BINS: [(u32, u32); 5] = [(0, 0), (1, 2), (3, 5), (6, 10), (11, u32::MAX)];
+
+/// [`ViewAgeBin`]s of `hits` (per episode and observation, whether the posterior named the
+/// category), `ago` ([`MemoryBounds::ago`], the same shape) and `eps`' categories: one per
+/// [`VIEW_AGE_BINS`] entry and one for the tiles never in view, empty bins left out.
+pub fn view_age_bins(
+    hits: &[Vec<bool>],
+    ago: &[Vec<Option<u32>>],
+    eps: &[Episode],
+) -> Vec<ViewAgeBin> {
+    // (label, hits, all, category counts) per bin; the last is "never".
+    let mut bins: Vec<(String, usize, usize, Vec<usize>)> = VIEW_AGE_BINS
+        .iter()
+        .map(|&(lo, hi)| {
+            let label = match (lo, hi) {
+                (lo, hi) if lo == hi => lo.to_string(),
+                (lo, u32::MAX) => format!("{lo}+"),
+                (lo, hi) => format!("{lo}-{hi}"),
+            };
+            (label, 0, 0, Vec::new())
+        })
+        .collect();
+    bins.push(("never".into(), 0, 0, Vec::new()));
+    for ((h, a), e) in hits.iter().zip(ago).zip(eps) {
+        for ((&hit, &age), &cat) in h.iter().zip(a).zip(&e.categories) {
+            let b = match age {
+                Some(age) => VIEW_AGE_BINS
+                    .iter()
+                    .position(|&(lo, hi)| (lo..=hi).contains(&age))
+                    .unwrap_or(VIEW_AGE_BINS.len() - 1),
+                None => VIEW_AGE_BINS.len(),
+            };
+            let bin = &mut bins[b];
+            bin.1 += hit as usize;
+            bin.2 += 1;
+            if bin.3.len() <= cat as usize {
+                bin.3.resize(cat as usize + 1, 0);
+            }
+            bin.3[cat as usize] += 1;
+        }
+    }
+    bins.into_iter()
+        .filter(|b| b.2 > 0)
+        .map(|(frames, hit, n, cats)| ViewAgeBin {
+            frames,
+            observations: n,
+            posterior_reward_acc: ratio((hit, n)),
+            base_rate: Tally::top_share(&cats),
+        })
+        .collect()
 }
 
 /// Pass/fail against the quality targets: the first three on static-map episodes (what
@@ -353,6 +430,8 @@ struct Tally {
     class_changes: usize,
     /// Sum and count of the map variables' keep gates after the first step.
     gate: (f64, usize),
+    /// Per episode, per observation in order: the posterior named the category.
+    post_hits: Vec<Vec<bool>>,
 }
 
 impl Tally {
@@ -422,6 +501,10 @@ impl Tally {
         let post_cat = argmax(&heads.post[i * c..(i + 1) * c]);
         self.post_reward.0 += (post_cat == cat) as usize;
         self.post_reward.1 += 1;
+        if self.post_hits.len() <= i {
+            self.post_hits.resize(i + 1, Vec::new());
+        }
+        self.post_hits[i].push(post_cat == cat);
         if let Some(row) = self.confusion.get_mut(cat) {
             row[post_cat] += 1;
         }
@@ -860,6 +943,8 @@ pub fn evaluate_setting_with(
             .keep_gate
             .as_ref()
             .map(|_| tally.gate.0 / tally.gate.1.max(1) as f64),
+        posterior_reward_acc_by_view_age: None,
+        posterior_hits: std::mem::take(&mut tally.post_hits),
     })
 }
 
@@ -941,7 +1026,7 @@ fn position_probe(
 
 /// TileWorld accuracies of an ideal observer on `eps`, see [`SettingQuality`]'s
 /// `memory_bound_*` fields.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct MemoryBounds {
     /// Posterior (frames up to and including `t`).
     pub posterior: f64,
@@ -950,6 +1035,9 @@ pub struct MemoryBounds {
     /// Open loop after `horizon` steps from `t0 = context, context + 5, ...` (frames up to
     /// `t0`), as the report's roll-outs.
     pub open_loop: f64,
+    /// Per episode and observation: frames since the tile under the agent was last in view
+    /// on the floor in force (0: this frame; `None`: never).
+    pub ago: Vec<Vec<Option<u32>>>,
 }
 
 /// What an observer that knows its pose and remembers every frame can know of the category
@@ -975,6 +1063,7 @@ pub fn memory_bounds(
     let guess = argmax(&counts.map(|n| n as f32)) as u8;
     // (right, all) for the posterior, the 1-step prior and the open loop.
     let (mut post, mut prior, mut open) = ((0usize, 0usize), (0usize, 0usize), (0usize, 0usize));
+    let mut ago = Vec::with_capacity(eps.len());
     for (i, e) in eps.iter().enumerate() {
         let mut env = TileWorld::new(cfg, seed, agent0 + i as u64)?;
         let first = env.reset(0);
@@ -1012,6 +1101,7 @@ pub fn memory_bounds(
                 "episode {i} does not replay to its recorded categories"
             )));
         }
+        ago.push(known.iter().map(|k| k.ago).collect());
         for (t, k) in known.iter().enumerate() {
             let right = |knew: bool| (knew || e.categories[t] == guess) as usize;
             post.0 += right(k.now);
@@ -1026,6 +1116,7 @@ pub fn memory_bounds(
         posterior: ratio(post),
         prior_1step: ratio(prior),
         open_loop: ratio(open),
+        ago,
     })
 }
 
@@ -1108,6 +1199,8 @@ pub fn report_with(
             q.memory_bound_posterior = Some(b.posterior);
             q.memory_bound_prior_1step = Some(b.prior_1step);
             q.memory_bound_open_loop = Some(b.open_loop);
+            q.posterior_reward_acc_by_view_age =
+                Some(view_age_bins(&q.posterior_hits, &b.ago, eps));
         }
     }
     let targets = report_targets(&static_map, &vol);
@@ -1760,6 +1853,46 @@ mod tests {
             ),
             Err(QualityError::Episodes(_))
         ));
+    }
+
+    #[test]
+    fn view_age_bins_split_the_posterior_hits_by_frames_since_the_tile_was_in_view() {
+        let ep = |cats: &[u8]| Episode {
+            obs_len: 1,
+            obs: vec![0; cats.len()],
+            actions: vec![0; cats.len() - 1],
+            categories: cats.to_vec(),
+            positions: vec![[0.0; 2]; cats.len()],
+            map_changed: vec![false; cats.len()],
+        };
+        let eps = [ep(&[0, 1, 1, 0]), ep(&[2, 0, 0])];
+        let hits = vec![vec![false, true, false, true], vec![true, true, false]];
+        let ago = vec![
+            vec![None, Some(1), Some(2), Some(12)],
+            vec![None, Some(4), Some(0)],
+        ];
+        let bins = view_age_bins(&hits, &ago, &eps);
+        let got: Vec<(&str, usize, f64, f64)> = bins
+            .iter()
+            .map(|b| {
+                (
+                    b.frames.as_str(),
+                    b.observations,
+                    b.posterior_reward_acc,
+                    b.base_rate,
+                )
+            })
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                ("0", 1, 0.0, 1.0),
+                ("1-2", 2, 0.5, 1.0),
+                ("3-5", 1, 1.0, 1.0),
+                ("11+", 1, 1.0, 1.0),
+                ("never", 2, 0.5, 0.5),
+            ]
+        );
     }
 
     #[test]

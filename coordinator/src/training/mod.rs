@@ -690,6 +690,26 @@ fn memory_bounds(s: &quality::SettingQuality) -> String {
     }
 }
 
+/// TileWorld: `"          posterior reward by frames since the tile was in view: 1-2 A
+/// (n N, base rate B), ..."` ([`quality::view_age_bins`]); `None` elsewhere.
+fn view_ages(s: &quality::SettingQuality) -> Option<String> {
+    let bins = s.posterior_reward_acc_by_view_age.as_ref()?;
+    let parts: Vec<String> = bins
+        .iter()
+        .map(|b| {
+            format!(
+                "{} {:.4} (n {}, base rate {:.4})",
+                b.frames, b.posterior_reward_acc, b.observations, b.base_rate
+            )
+        })
+        .collect();
+    Some(format!(
+        "{:>8}  posterior reward by frames since the tile under the agent was in view: {}",
+        "",
+        parts.join(", ")
+    ))
+}
+
 fn print_report(r: &QualityReport) {
     let opt = |v: Option<f64>| v.map_or("n/a".to_string(), |p| format!("{p:.4}"));
     for s in [&r.static_map, &r.volatile] {
@@ -735,6 +755,9 @@ fn print_report(r: &QualityReport) {
                 .map_or(String::new(), |g| format!(", map keep gate {g:.3}")),
             memory_bounds(s),
         );
+        if let Some(line) = view_ages(s) {
+            println!("{line}");
+        }
     }
     if let Some([map, rest]) = r.prior_copy_mean {
         println!("sticky-prior weights: map variables {map:.2}, others {rest:.2} (mean, nats)");

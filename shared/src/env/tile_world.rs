@@ -346,8 +346,8 @@ pub fn mark_tiles_in_view(floor: &FloorMap, pose: &Pose, view: &View, seen: &mut
 }
 
 /// Which floor tiles an episode has shown, for the bound on what a world model can know of the
-/// tile under the agent, which no frame shows directly (the lowest pixel row meets the floor
-/// about 0.9 tiles ahead).
+/// tile under the agent, which a frame shows only in part and only from near its edge (the
+/// lowest pixel row meets the floor about 0.9 tiles ahead).
 ///
 /// An observer that knows its pose and remembers every frame knows the category under it
 /// exactly when that tile has been in view while the floor now in force was shown: for the
@@ -356,8 +356,14 @@ pub fn mark_tiles_in_view(floor: &FloorMap, pose: &Pose, view: &View, seen: &mut
 /// after each frame.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ViewMemory {
-    original: Vec<bool>,
-    random: Vec<bool>,
+    /// Per tile, the last frame (counted from the reset, 0 first) that showed it on the
+    /// original floor, and on the random floor in force.
+    original: Vec<Option<u32>>,
+    random: Vec<Option<u32>>,
+    /// Frames observed since the reset, this one included.
+    frames: u32,
+    /// Scratch: the tiles of the current frame.
+    in_view: Vec<bool>,
 }
 
 /// The row-major index of the tile under `env`'s agent.
@@ -374,6 +380,9 @@ pub struct TileKnown {
     /// In view in this frame or an earlier one of the floor in force (what a posterior can
     /// know).
     pub now: bool,
+    /// Frames since the tile was last in view on the floor in force, this frame counting 0
+    /// (`None`: never, so `now` is false).
+    pub ago: Option<u32>,
 }
 
 impl ViewMemory {
@@ -381,8 +390,10 @@ impl ViewMemory {
     pub fn new(env: &TileWorld) -> Self {
         let n = env.floor().cols() * env.floor().rows();
         Self {
-            original: vec![false; n],
-            random: vec![false; n],
+            original: vec![None; n],
+            random: vec![None; n],
+            frames: 0,
+            in_view: vec![false; n],
         }
     }
 
@@ -391,10 +402,11 @@ impl ViewMemory {
     /// it was in force then too (`drawn_since`: the floor changed after that frame).
     pub fn knows(&self, env: &TileWorld, drawn_since: bool) -> bool {
         let cell = agent_cell(env);
+        let seen = |v: &[Option<u32>]| v.get(cell).is_some_and(Option::is_some);
         if env.showing_original() {
-            self.original.get(cell).copied().unwrap_or(false)
+            seen(&self.original)
         } else {
-            !drawn_since && self.random.get(cell).copied().unwrap_or(false)
+            !drawn_since && seen(&self.random)
         }
     }
 
@@ -402,12 +414,15 @@ impl ViewMemory {
     /// step with `reset = false` and the step's `map_changed`.
     pub fn observe(&mut self, env: &TileWorld, reset: bool, map_changed: bool) -> TileKnown {
         if reset {
-            self.original.fill(false);
-            self.random.fill(false);
+            self.original.fill(None);
+            self.random.fill(None);
+            self.frames = 0;
         }
+        let frame = self.frames;
+        self.frames += 1;
         let original = env.showing_original();
         if map_changed && !original {
-            self.random.fill(false);
+            self.random.fill(None);
         }
         let seen = if original {
             &mut self.original
@@ -415,11 +430,17 @@ impl ViewMemory {
             &mut self.random
         };
         let cell = agent_cell(env);
-        let before = seen.get(cell).copied().unwrap_or(false);
-        mark_tiles_in_view(env.floor(), &env.pose(), &env.view(), seen);
+        let before = seen.get(cell).is_some_and(Option::is_some);
+        self.in_view.fill(false);
+        mark_tiles_in_view(env.floor(), &env.pose(), &env.view(), &mut self.in_view);
+        for (at, _) in seen.iter_mut().zip(&self.in_view).filter(|(_, v)| **v) {
+            *at = Some(frame);
+        }
+        let last = seen.get(cell).copied().flatten();
         TileKnown {
             before,
-            now: seen.get(cell).copied().unwrap_or(false),
+            now: last.is_some(),
+            ago: last.map(|f| frame - f),
         }
     }
 }
@@ -1144,13 +1165,15 @@ mod tests {
         let mut mem = ViewMemory::new(&env);
         // The agent's own tile (1, 4) lies below the lowest pixel row (0.9 tiles ahead).
         let k = mem.observe(&env, true, false);
-        assert_eq!((k.before, k.now), (false, false));
-        // One step forward puts it on (2, 4), which the first frame showed.
+        assert_eq!((k.before, k.now, k.ago), (false, false, None));
+        // One step forward puts it on (2, 4) at x = 2.0, which the first frame showed; its far
+        // half is still in view (the lowest row meets the floor at x = 2.9), so it was last in
+        // view 0 frames ago.
         let s = env.step(FORWARD);
         assert!(!s.map_changed);
         assert_eq!(env.floor().cell_of(env.pose().x, env.pose().z), (2, 4));
         let k = mem.observe(&env, false, s.map_changed);
-        assert_eq!((k.before, k.now), (true, true));
+        assert_eq!((k.before, k.now, k.ago), (true, true, Some(0)));
         // A random floor at step 2: nothing of it has been seen before this frame.
         let s = env.step(TURN_LEFT);
         assert!(s.map_changed && !env.showing_original());
@@ -1164,9 +1187,12 @@ mod tests {
             z: 4.5,
             heading_deg: 300.0,
         });
-        assert!(
-            mem.observe(&env, false, true).before,
-            "(2, 4) was seen at step 0"
+        let k = mem.observe(&env, false, true);
+        // Frame 1 showed it last (frame 2 showed the random floor); this is frame 3.
+        assert_eq!(
+            (k.before, k.ago),
+            (true, Some(2)),
+            "(2, 4) was seen at frame 1"
         );
         // A reset forgets everything.
         env.reset(1);
