@@ -225,44 +225,36 @@ pub fn view_age_bins(
     ago: &[Vec<Option<u32>>],
     eps: &[Episode],
 ) -> Vec<ViewAgeBin> {
-    // (label, hits, all, category counts) per bin; the last is "never".
-    let mut bins: Vec<(String, usize, usize, Vec<usize>)> = VIEW_AGE_BINS
-        .iter()
-        .map(|&(lo, hi)| {
-            let label = match (lo, hi) {
-                (lo, hi) if lo == hi => lo.to_string(),
-                (lo, u32::MAX) => format!("{lo}+"),
-                (lo, hi) => format!("{lo}-{hi}"),
-            };
-            (label, 0, 0, Vec::new())
-        })
-        .collect();
-    bins.push(("never".into(), 0, 0, Vec::new()));
+    // Per bin (the last is "never"): (right, all) and the category counts.
+    let never = VIEW_AGE_BINS.len();
+    let mut hit_n = vec![(0usize, 0usize); never + 1];
+    let mut cats = vec![[0usize; 256]; never + 1];
     for ((h, a), e) in hits.iter().zip(ago).zip(eps) {
         for ((&hit, &age), &cat) in h.iter().zip(a).zip(&e.categories) {
-            let b = match age {
-                Some(age) => VIEW_AGE_BINS
-                    .iter()
+            // The last range ends at u32::MAX, so every age has a bin.
+            let b = age.map_or(never, |age| {
+                (VIEW_AGE_BINS.iter())
                     .position(|&(lo, hi)| (lo..=hi).contains(&age))
-                    .unwrap_or(VIEW_AGE_BINS.len() - 1),
-                None => VIEW_AGE_BINS.len(),
-            };
-            let bin = &mut bins[b];
-            bin.1 += hit as usize;
-            bin.2 += 1;
-            if bin.3.len() <= cat as usize {
-                bin.3.resize(cat as usize + 1, 0);
-            }
-            bin.3[cat as usize] += 1;
+                    .unwrap_or(never - 1)
+            });
+            hit_n[b].0 += hit as usize;
+            hit_n[b].1 += 1;
+            cats[b][cat as usize] += 1;
         }
     }
-    bins.into_iter()
-        .filter(|b| b.2 > 0)
-        .map(|(frames, hit, n, cats)| ViewAgeBin {
-            frames,
-            observations: n,
-            posterior_reward_acc: ratio((hit, n)),
-            base_rate: Tally::top_share(&cats),
+    let label = |b: usize| match VIEW_AGE_BINS.get(b) {
+        None => "never".to_string(),
+        Some(&(lo, hi)) if lo == hi => lo.to_string(),
+        Some(&(lo, u32::MAX)) => format!("{lo}+"),
+        Some(&(lo, hi)) => format!("{lo}-{hi}"),
+    };
+    (0..=never)
+        .filter(|&b| hit_n[b].1 > 0)
+        .map(|b| ViewAgeBin {
+            frames: label(b),
+            observations: hit_n[b].1,
+            posterior_reward_acc: ratio(hit_n[b]),
+            base_rate: Tally::top_share(&cats[b]),
         })
         .collect()
 }

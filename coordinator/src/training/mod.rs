@@ -704,8 +704,7 @@ fn view_ages(s: &quality::SettingQuality) -> Option<String> {
         })
         .collect();
     Some(format!(
-        "{:>8}  posterior reward by frames since the tile under the agent was in view: {}",
-        "",
+        "          posterior reward by frames since the tile under the agent was in view: {}",
         parts.join(", ")
     ))
 }

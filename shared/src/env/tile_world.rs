@@ -334,13 +334,22 @@ pub fn render_view(floor: &FloorMap, pose: &Pose, view: &View, out: &mut [f32]) 
 /// Marks in `seen` (row-major, `cols * rows` entries) every floor tile that at least one pixel
 /// of the view from `pose` shows; does nothing if `seen` has the wrong length.
 pub fn mark_tiles_in_view(floor: &FloorMap, pose: &Pose, view: &View, seen: &mut [bool]) {
+    if seen.len() != floor.cols() * floor.rows() {
+        return;
+    }
+    for_each_tile_in_view(floor, pose, view, |i| seen[i] = true);
+}
+
+/// Calls `each` with the row-major index of the floor tile of every pixel of the view from
+/// `pose` that shows the floor (a tile once per pixel that shows it).
+fn for_each_tile_in_view(floor: &FloorMap, pose: &Pose, view: &View, mut each: impl FnMut(usize)) {
     let cols = floor.cols();
-    if seen.len() != cols * floor.rows() || view.resolution == 0 {
+    if view.resolution == 0 {
         return;
     }
     cast(floor, pose, view, |_, _, hit| {
         if let Hit::Floor { col, row, .. } = hit {
-            seen[row * cols + col] = true;
+            each(row * cols + col);
         }
     });
 }
@@ -362,8 +371,6 @@ pub struct ViewMemory {
     random: Vec<Option<u32>>,
     /// Frames observed since the reset, this one included.
     frames: u32,
-    /// Scratch: the tiles of the current frame.
-    in_view: Vec<bool>,
 }
 
 /// The row-major index of the tile under `env`'s agent.
@@ -393,7 +400,6 @@ impl ViewMemory {
             original: vec![None; n],
             random: vec![None; n],
             frames: 0,
-            in_view: vec![false; n],
         }
     }
 
@@ -431,11 +437,11 @@ impl ViewMemory {
         };
         let cell = agent_cell(env);
         let before = seen.get(cell).is_some_and(Option::is_some);
-        self.in_view.fill(false);
-        mark_tiles_in_view(env.floor(), &env.pose(), &env.view(), &mut self.in_view);
-        for (at, _) in seen.iter_mut().zip(&self.in_view).filter(|(_, v)| **v) {
-            *at = Some(frame);
-        }
+        for_each_tile_in_view(env.floor(), &env.pose(), &env.view(), |i| {
+            if let Some(at) = seen.get_mut(i) {
+                *at = Some(frame);
+            }
+        });
         let last = seen.get(cell).copied().flatten();
         TileKnown {
             before,
