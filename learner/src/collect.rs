@@ -177,6 +177,8 @@ pub struct Batch {
     pub actions: Vec<usize>,
     /// Reward categories `[T*B]`.
     pub categories: Vec<usize>,
+    /// The simulator's agent positions `[T*B]` (targets of the training-only pose term).
+    pub positions: Vec<[f32; 2]>,
 }
 
 impl Batch {
@@ -189,11 +191,13 @@ impl Batch {
         let mut obs = Vec::with_capacity(self.seq_len * len * o);
         let mut actions = Vec::with_capacity(self.seq_len * len);
         let mut categories = Vec::with_capacity(self.seq_len * len);
+        let mut positions = Vec::with_capacity(self.seq_len * len);
         for t in 0..self.seq_len {
             let rows = t * b + start..t * b + end;
             obs.extend_from_slice(&self.obs[rows.start * o..rows.end * o]);
             actions.extend_from_slice(&self.actions[rows.clone()]);
-            categories.extend_from_slice(&self.categories[rows]);
+            categories.extend_from_slice(&self.categories[rows.clone()]);
+            positions.extend_from_slice(&self.positions[rows]);
         }
         Batch {
             batch: len,
@@ -202,6 +206,7 @@ impl Batch {
             obs,
             actions,
             categories,
+            positions,
         }
     }
 }
@@ -270,12 +275,14 @@ impl Replay {
         let mut obs = Vec::with_capacity(t * b * obs_len);
         let mut actions = Vec::with_capacity(t * b);
         let mut categories = Vec::with_capacity(t * b);
+        let mut positions = Vec::with_capacity(t * b);
         for step in 0..t {
             for (ep, start) in picks {
                 let i = start + step;
                 ep.obs_into(i, &mut obs);
                 actions.push(ep.actions.get(i).copied().unwrap_or(0) as usize);
                 categories.push(ep.categories[i] as usize);
+                positions.push(ep.positions[i]);
             }
         }
         Batch {
@@ -285,6 +292,7 @@ impl Replay {
             obs,
             actions,
             categories,
+            positions,
         }
     }
 }

@@ -119,15 +119,17 @@ pub struct SettingQuality {
     #[serde(default)]
     pub map_change_share: f64,
     /// FrozenLake: share of the most frequent true agent cell (the start cell in static
-    /// episodes): the position accuracy of always naming that cell.
+    /// episodes): the position accuracy of always naming that cell. TileWorld: the same for
+    /// the agent's tile, the baseline of its position probe.
     #[serde(default)]
     pub position_baseline: Option<f64>,
-    /// FrozenLake: held-out accuracy of a linear probe (softmax regression) of the agent's cell
-    /// from `(h_t, s_t)`, fitted on the first half of the episodes and tested on the second
-    /// (chance `1 / cells`).
+    /// Held-out accuracy of a linear probe (softmax regression) of the agent's cell (FrozenLake)
+    /// or tile (TileWorld, `floor(z) * cols + floor(x)`) from `(h_t, s_t)`, fitted on the first
+    /// half of the episodes and tested on the second (chance `1 / cells`; beside it
+    /// `position_baseline`).
     #[serde(default)]
     pub position_probe_acc: Option<f64>,
-    /// FrozenLake: the same probe from `h_t` alone, the recurrent state before `o_t` is seen:
+    /// The same probe from `h_t` alone, the recurrent state before `o_t` is seen:
     /// how much of the agent's current cell the dynamics carry (chance `1 / cells`). Where the
     /// posterior places the agent and this stays near chance, the prior has nothing to place it
     /// from.
@@ -767,9 +769,12 @@ pub struct SettingSpec<'a> {
     pub horizon: usize,
     /// Run seed (latent-sample streams).
     pub seed: u64,
-    /// FrozenLake: also fit the linear position probe (seconds at the paper dims; the final
-    /// report does, the probes during training do not).
+    /// Also fit the linear position probe (FrozenLake, and TileWorld with `tile_floor`; seconds
+    /// at the paper dims; the final report does, the probes during training do not).
     pub probe: bool,
+    /// TileWorld: the floor's `[cols, rows]`, the classes of the position probe (the agent's
+    /// tile `floor(z) * cols + floor(x)`); `None` elsewhere.
+    pub tile_floor: Option<[usize; 2]>,
 }
 
 /// Evaluates one setting on `eps` (equal lengths, at least `context + horizon` actions).
@@ -800,6 +805,7 @@ pub fn evaluate_setting_with(
         horizon,
         seed,
         probe,
+        tile_floor,
     } = spec;
     let Some(first) = eps.first() else {
         return Err(QualityError::Episodes("no episode".into()));
@@ -885,14 +891,26 @@ pub fn evaluate_setting_with(
         .map(|(ones, n)| (*ones).max(n - ones))
         .sum::<usize>() as f64
         / tally.tiles.1.max(1) as f64;
-    let (probe, probe_h) = if frozen_lake && probe {
-        let [_, hh, ww] = model.shape().input.obs_shape;
-        (
-            Some(position_probe(&filtered, eps, (hh * ww, ww), true, dev)),
-            Some(position_probe(&filtered, eps, (hh * ww, ww), false, dev)),
-        )
+    // The probe's classes: FrozenLake's cells (integer positions), TileWorld's tiles.
+    let [_, hh, ww] = model.shape().input.obs_shape;
+    let grid = if frozen_lake {
+        Some([ww, hh])
     } else {
-        (None, None)
+        tile_floor
+    };
+    let (probe, probe_h, probe_base) = match grid {
+        Some(grid) if probe => (
+            Some(position_probe(&filtered, eps, grid, true, dev)),
+            Some(position_probe(&filtered, eps, grid, false, dev)),
+            (!frozen_lake).then(|| {
+                let mut n = vec![0usize; grid[0] * grid[1]];
+                for e in eps {
+                    (e.positions.iter()).for_each(|p| n[Rssm::pose_class(*p, grid)] += 1);
+                }
+                Tally::top_share(&n)
+            }),
+        ),
+        _ => (None, None, None),
     };
     beat();
     Ok(SettingQuality {
@@ -914,7 +932,11 @@ pub fn evaluate_setting_with(
         reward_base_rate: Tally::top_share(&cats),
         reward_confusion: tally.confusion.clone(),
         map_change_share: tally.map_changes as f64 / tally.prior_reward.1.max(1) as f64,
-        position_baseline: frozen_lake.then(|| Tally::top_share(&tally.cells)),
+        position_baseline: if frozen_lake {
+            Some(Tally::top_share(&tally.cells))
+        } else {
+            probe_base
+        },
         position_probe_acc: probe,
         position_probe_h_acc: probe_h,
         tile_plane_acc: frozen_lake.then(|| ratio(tally.tiles)),
@@ -946,14 +968,16 @@ const PROBE_STEPS: usize = 300;
 /// Held-out accuracy of a softmax regression of the agent's cell from `cat(h_t, s_t)` (or from
 /// `h_t` alone when `with_s` is false): fitted (zero initial weights, Adam 1e-2,
 /// [`PROBE_STEPS`] full-batch steps, cross-entropy) on the filtered states of the first half
-/// of `eps`, scored on the second half. `(cells, width)` of the lake. Deterministic.
+/// of `eps`, scored on the second half. Classes: the places of the `[cols, rows]` grid
+/// ([`Rssm::pose_class`]). Deterministic.
 fn position_probe(
     filtered: &Filtered,
     eps: &[Episode],
-    (cells, width): (usize, usize),
+    grid: [usize; 2],
     with_s: bool,
     dev: &Device,
 ) -> f64 {
+    let cells = grid[0] * grid[1];
     use burn::module::Module;
     use burn::nn::{Initializer, LinearConfig};
     use burn::optim::{AdamConfig, GradientsParams};
@@ -978,7 +1002,7 @@ fn position_probe(
             ys.extend(
                 eps[lo..hi]
                     .iter()
-                    .map(|e| cell_index(e.positions[t], width)),
+                    .map(|e| Rssm::pose_class(e.positions[t], grid)),
             );
         }
         (Tensor::cat(xs, 0), ys)
@@ -1155,6 +1179,12 @@ pub fn report_with(
     let ev = &inputs.train.eval;
     let frozen_lake = inputs.env.kind == EnvKind::FrozenLake;
     let (statics, volatile) = eval_episodes(inputs)?;
+    let tile_floor = if frozen_lake {
+        None
+    } else {
+        let floor = TileWorld::new(&inputs.static_env(), inputs.seed, EVAL_STATIC_AGENT)?;
+        Some([floor.original().cols(), floor.original().rows()])
+    };
     let spec = SettingSpec {
         name: "static",
         volatility_every: 0,
@@ -1163,6 +1193,7 @@ pub fn report_with(
         horizon: ev.open_loop,
         seed: inputs.seed,
         probe: true,
+        tile_floor,
     };
     let mut static_map = evaluate_setting_with(model, &statics, spec, dev, beat)?;
     let spec = SettingSpec {
@@ -1505,6 +1536,7 @@ mod tests {
             horizon: 4,
             seed: 3,
             probe: true,
+            tile_floor: None,
         }
     }
 
@@ -1536,6 +1568,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         };
         let d = InputDims {
             obs_shape: [2, 1, 6],
@@ -1677,6 +1710,28 @@ mod tests {
             evaluate_setting_with(&tr.model(), &eval, spec(), &dev, &mut || beats += 1).unwrap();
         assert_eq!(beaten, after);
         assert_eq!(beats, 1 + 2 + 1);
+        assert_eq!(
+            after.position_probe_acc, None,
+            "no probe without a grid off FrozenLake"
+        );
+        // With the corridor as a 6 x 1 floor of places, as TileWorld's report passes its
+        // floor: a probe of the agent's cell, beside the most frequent cell's share.
+        let placed = SettingSpec {
+            tile_floor: Some([6, 1]),
+            ..spec()
+        };
+        let q = evaluate_setting(&tr.model(), &eval, placed, &dev).unwrap();
+        let mut n = [0usize; 6];
+        for e in &eval {
+            e.positions.iter().for_each(|p| n[p[0] as usize] += 1);
+        }
+        let top = *n.iter().max().unwrap() as f64 / n.iter().sum::<usize>() as f64;
+        assert_eq!(q.position_baseline, Some(top));
+        // The posterior sample must carry the cell to decode its one-hot plane.
+        let probe = q.position_probe_acc.unwrap();
+        assert!(probe > top + 0.2, "probe {probe}, most frequent cell {top}");
+        assert!(q.position_probe_h_acc.is_some());
+        assert_eq!((q.position_acc, q.tile_plane_acc), (None, None));
     }
 
     /// The 4x4 lake of the recipe test, with or without the input standardisation, the local
@@ -1716,6 +1771,7 @@ mod tests {
                 posterior_modes: false,
                 imagine_reencode: false,
                 image_gaussian_sd: None,
+                pose_grid: None,
             },
             train: TrainConfig {
                 batch: 8,
@@ -1760,6 +1816,7 @@ mod tests {
                 horizon: 5,
                 seed: inputs.seed,
                 probe: true,
+                tile_floor: None,
             };
             let s = evaluate_setting(&trained.model, &statics, spec, &dev).unwrap();
             let spec = SettingSpec {

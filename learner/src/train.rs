@@ -23,8 +23,12 @@
 //!         (only with `train.deter_image_scale` z; 0 otherwise)
 //! odimg = mean_{k=1..T-1} mean_b sum_o w_o ln Bernoulli(o_k | dec(h'_k, 0)),  the same roll-out
 //!         (only with `train.open_loop_deter_scale` q; 0 otherwise)
+//! pose  = mean_{t,b} ln Cat(place_t | pose(h_t, s_t)),  the simulator's place of the agent
+//!         (only with `train.pose_scale` g and `model.pose_grid`; 0 otherwise)
+//! opose = mean_{k=1..T-1} mean_b ln Cat(place_k | pose(h'_k, s'_k)),  the same roll-out
+//!         (only with `train.open_loop_pose_scale` j; 0 otherwise)
 //! loss  = -image - reward_scale * rew + kl_scale * kl - w * prew - x * pimg - u * orew - y * oimg
-//!         - z * dimg - q * odimg
+//!         - z * dimg - q * odimg - g * pose - j * opose
 //! ens   = sum_m mean (member_m(sg(h_t, s_t), a_t) - sg(e_{t+1}))^2     t < T-1
 //! ```
 //! The world model and the ensemble have their own Adam optimisers; each gradient is clipped to
@@ -119,7 +123,49 @@ impl TrainInputs {
             ))
             .into());
         }
+        let pose_on = self.train.pose_scale.is_some() || self.train.open_loop_pose_scale.is_some();
+        match self.model.pose_grid {
+            None if pose_on => {
+                return Err(ModelError::Config(ConfigError::new(
+                    "model.pose_grid",
+                    "absent",
+                    "[cols, rows] of the floor when train.pose_scale or \
+                     train.open_loop_pose_scale is set (the pose head's classes)",
+                ))
+                .into());
+            }
+            Some(grid) => {
+                let want = self.place_grid()?;
+                if grid != want {
+                    return Err(ModelError::Config(ConfigError::new(
+                        "model.pose_grid",
+                        format!("[{}, {}]", grid[0], grid[1]),
+                        format!(
+                            "[{}, {}], this environment's [cols, rows]",
+                            want[0], want[1]
+                        ),
+                    ))
+                    .into());
+                }
+            }
+            None => {}
+        }
         Ok(())
+    }
+
+    /// The environment's grid of agent places `[cols, rows]`: TileWorld's floor, FrozenLake's
+    /// lake.
+    pub fn place_grid(&self) -> Result<[usize; 2], TrainError> {
+        Ok(match self.env.kind {
+            pepper_shared::env::EnvKind::TileWorld => {
+                let tw = pepper_shared::env::TileWorld::new(&self.env, self.seed, 0)?;
+                [tw.original().cols(), tw.original().rows()]
+            }
+            pepper_shared::env::EnvKind::FrozenLake => {
+                let [_, rows, cols] = input_dims(&self.env, &self.model)?.obs_shape;
+                [cols, rows]
+            }
+        })
     }
 
     /// The first 8 hex digits of the sha256 of everything that changes the trained weights
@@ -145,11 +191,15 @@ impl TrainInputs {
 
     /// The environment of collected episode `index` (training or held-out): the training
     /// environment, without its map changes when `train.static_share` makes the episode static
-    /// (it keeps the random start, so static episodes visit the cells the volatile ones do).
+    /// (it keeps the random start, so static episodes visit the cells the volatile ones do,
+    /// unless `train.static_fixed_start` puts it at the environment's fixed start).
     pub fn episode_env(&self, index: u64) -> EnvConfig {
         let mut env = self.train_env();
         if self.train.is_static_episode(index) {
             env.volatility_every = 0;
+            if self.train.static_fixed_start {
+                env.random_start = Some(false);
+            }
         }
         env
     }
@@ -454,16 +504,19 @@ fn deter_fit(model: &Rssm, cfg: &TrainConfig, hs: Tensor<2>, obs: Tensor<2>) -> 
 ///   `open_reward = mean_{k=1..T-1} mean_b ln Cat(r_k | rew(h'_k, s'_k))` (weight u =
 ///   `open_loop_reward_scale`) and `open_image = mean_{k=1..T-1}` of the fitted image term of
 ///   `dec(h'_k, s'_k)` against `o_k` (weight y = `open_loop_image_scale`) and `open_deter`, the
-///   same of `dec(h'_k, 0)` (weight q = `open_loop_deter_scale`); returns
-///   `u * open_reward + y * open_image + q * open_deter` (an unset scale is 0).
-/// act, cats, obs: `[T*B, A]`, `[T*B, C]` one-hot, `[T*B, O]` (time-major, `b` windows).
+///   same of `dec(h'_k, 0)` (weight q = `open_loop_deter_scale`) and `open_pose =
+///   mean_{k=1..T-1} mean_b ln Cat(place_k | pose(h'_k, s'_k))` (weight j =
+///   `open_loop_pose_scale`, with `places`); returns `u * open_reward + y * open_image + q *
+///   open_deter + j * open_pose` (an unset scale is 0).
+/// act, cats, obs, places: `[T*B, A]`, `[T*B, C]` one-hot, `[T*B, O]`, `[T*B, cols * rows]`
+/// one-hot (time-major, `b` windows).
 #[allow(clippy::too_many_arguments)]
 fn open_loop_terms(
     model: &Rssm,
     cfg: &TrainConfig,
     ((h0, s0), s0_classes): ((Tensor<2>, OneHotLatent), &[u16]),
     act: &Tensor<2>,
-    (cats, obs): (&Tensor<2>, &Tensor<2>),
+    (cats, obs, places): (&Tensor<2>, &Tensor<2>, Option<&Tensor<2>>),
     (t, b): (usize, usize),
     noise: &mut ChaCha8Rng,
     dev: &Device,
@@ -496,6 +549,12 @@ fn open_loop_terms(
         }
         if let Some(q) = cfg.open_loop_deter_scale {
             sum = sum + deter_fit(model, cfg, hk.clone(), want()) * q;
+        }
+        if let (Some(j), Some(places)) = (cfg.open_loop_pose_scale, places)
+            && let Some(logits) = model.pose_sparse(hk.clone(), &sk)
+        {
+            let want = places.clone().narrow(0, step * b, b);
+            sum = sum + categorical_log_lik(logits, want).mean() * j;
         }
     }
     sum / (t.max(2) - 1) as f64
@@ -543,6 +602,16 @@ fn elbo(
     let obs = Tensor::<2>::from_data(TensorData::new(batch.obs.clone(), [t * b, o]), dev);
     let act = onehot_rows(&batch.actions, sh.num_actions(), dev);
     let cats = onehot_rows(&batch.categories, sh.reward_cats(), dev);
+    // The pose term's targets: the simulator's place of the agent, one-hot over the grid.
+    let places = sh
+        .pose_grid
+        .filter(|_| cfg.pose_scale.is_some() || cfg.open_loop_pose_scale.is_some())
+        .map(|grid| {
+            let idx: Vec<usize> = (batch.positions.iter())
+                .map(|p| Rssm::pose_class(*p, grid))
+                .collect();
+            onehot_rows(&idx, grid[0] * grid[1], dev)
+        });
     let embed = model.encode_for_training(obs.clone());
     let map = model.map_logits(obs.clone());
     let f = filter_window(model, (&embed, map.as_ref()), &act, (t, b), noise, dev);
@@ -578,18 +647,25 @@ fn elbo(
     );
     let open_on = cfg.open_loop_reward_scale.is_some()
         || cfg.open_loop_image_scale.is_some()
-        || cfg.open_loop_deter_scale.is_some();
+        || cfg.open_loop_deter_scale.is_some()
+        || (cfg.open_loop_pose_scale.is_some() && places.is_some());
     let open_fit = match f.first.clone() {
         Some(first) if open_on && t > 1 => Some(open_loop_terms(
             model,
             cfg,
             (first, &f.classes[..b * sh.latent_vars]),
             &act,
-            (&cats, &obs),
+            (&cats, &obs, places.as_ref()),
             (t, b),
             noise,
             dev,
         )),
+        _ => None,
+    };
+    let pose_term = match (cfg.pose_scale, places) {
+        (Some(g), Some(places)) => model
+            .pose_sparse(f.hs.clone(), &f.lat)
+            .map(|logits| categorical_log_lik(logits, places).mean() * g),
         _ => None,
     };
     let deter_term = cfg
@@ -603,7 +679,10 @@ fn elbo(
         cfg.free_nats,
     );
     let mut total = fit.neg() - reward.clone() * cfg.reward_scale + kl_loss.clone() * cfg.kl_scale;
-    for term in [prior_fit, open_fit, deter_term].into_iter().flatten() {
+    for term in [prior_fit, open_fit, deter_term, pose_term]
+        .into_iter()
+        .flatten()
+    {
         total = total - term;
     }
     let ensemble = ensemble_loss(model, &f, embed, act, (t, b), dev);
@@ -1551,6 +1630,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         }
     }
 
@@ -1584,6 +1664,42 @@ mod tests {
         );
     }
 
+    #[test]
+    fn a_fixed_static_start_puts_only_the_static_episodes_at_the_start_pose() {
+        let toml = "name = \"s\"\nseed = 4\n[env]\nkind = \"tile_world\"\n\
+                    [env.tile_world]\nroom = 4\nresolution = 8\n[train]\nepisode_len = 6\n\
+                    seq_len = 3\nvolatility_every = 3\nstatic_share = 0.5\nheldout_episodes = 4\n";
+        let cfg =
+            pepper_shared::config::ExperimentConfig::from_toml_str(toml, "test", &[]).unwrap();
+        let random = TrainInputs::of(&cfg);
+        let mut fixed = random.clone();
+        fixed.train.static_fixed_start = true;
+        for i in 0..6 {
+            let (r, f) = (
+                training_episode(&random, i).unwrap(),
+                training_episode(&fixed, i).unwrap(),
+            );
+            if i % 2 == 1 {
+                // Static: the room centre of a 4-tile room, whatever the episode.
+                assert_eq!(f.positions[0], [2.0, 2.0], "episode {i}");
+                assert_ne!(r.positions[0], [2.0, 2.0], "episode {i}: random start");
+            } else {
+                assert_eq!(
+                    f, r,
+                    "episode {i}: volatile episodes keep their random start"
+                );
+            }
+        }
+        let held = heldout_episodes(&fixed).unwrap();
+        assert_eq!(held[1].positions[0], [2.0, 2.0]);
+        assert_ne!(held[0].positions[0], [2.0, 2.0]);
+        assert_ne!(random.hash8(), fixed.hash8(), "a new snapshot name");
+        let plain = serde_json::to_string(&random.train).unwrap();
+        assert!(
+            !plain.contains("static_fixed_start"),
+            "unset: not serialised"
+        );
+    }
     fn corridor_dims() -> InputDims {
         InputDims {
             obs_shape: [2, 1, 6],
@@ -1987,6 +2103,99 @@ mod tests {
             let e = bad.validate().unwrap_err().to_string();
             assert!(e.contains(field), "{e}");
         }
+    }
+
+    #[test]
+    fn the_pose_terms_train_the_pose_head_and_are_off_without_a_scale() {
+        let dev = Device::flex().autodiff();
+        let (_, batch) = corridor_model_and_batch(&dev);
+        let with_head = ModelConfig {
+            pose_grid: Some([6, 1]),
+            ..tiny_model()
+        };
+        let m = Rssm::with_seed(&with_head, corridor_dims(), &dev, 3).unwrap();
+        let run = |pose: Option<f64>, open: Option<f64>| {
+            let cfg = TrainConfig {
+                kl_scale: 0.0,
+                pose_scale: pose,
+                open_loop_pose_scale: open,
+                ..tiny_train()
+            };
+            let l = elbo(&m, &batch, &cfg, &mut ChaCha8Rng::seed_from_u64(2), &dev);
+            let total = scalar(l.model.clone());
+            let g = l.model.backward();
+            let grad = |w: &Param<Tensor<2>>| w.val().grad(&g).map_or(0.0, l2);
+            let head = grad(&m.pose2.as_ref().unwrap().weight);
+            (total, head, grad(&m.prior2.weight), grad(&m.post2.weight))
+        };
+        let (off, head_off, prior_off, _) = run(None, None);
+        assert_eq!(
+            run(Some(0.0), Some(0.0)).0,
+            off,
+            "scale 0 is the plain objective"
+        );
+        assert_eq!((head_off, prior_off), (0.0, 0.0));
+        // On the posterior states: the head and the posterior learn, not the prior (no KL).
+        let (on, head, prior, post) = run(Some(10.0), None);
+        assert!(
+            on > off + 1.0,
+            "a weighted negative log-likelihood: {on} vs {off}"
+        );
+        assert!(head > 1e-4 && post > 0.0, "{head} {post}");
+        assert_eq!(prior, 0.0);
+        // On the open-loop states the prior learns to follow the moves.
+        let (open, head, prior, _) = run(None, Some(10.0));
+        assert!(
+            open > off && head > 1e-4 && prior > 1e-4,
+            "{open} {head} {prior}"
+        );
+        // The targets are the cells of the positions: a head that names each window's cells
+        // scores no loss. Cells run 0..6 in the corridor.
+        assert!(batch.positions.iter().all(|p| (0.0..6.0).contains(&p[0])));
+        let classes: Vec<usize> = (batch.positions.iter())
+            .map(|p| Rssm::pose_class(*p, [6, 1]))
+            .collect();
+        assert_eq!(
+            classes,
+            batch
+                .positions
+                .iter()
+                .map(|p| p[0] as usize)
+                .collect::<Vec<_>>()
+        );
+        // A model without the head cannot take the term, and the config names the field.
+        let mut bad = tiny_train();
+        bad.pose_scale = Some(-1.0);
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("train.pose_scale")
+        );
+    }
+
+    #[test]
+    fn the_pose_grid_must_be_the_environments_and_is_needed_by_the_pose_terms() {
+        let toml = "name = \"s\"\nseed = 4\n[env]\nkind = \"tile_world\"\n\
+                    [env.tile_world]\nroom = 5\nresolution = 8\n[train]\npose_scale = 1.0\n";
+        let cfg =
+            pepper_shared::config::ExperimentConfig::from_toml_str(toml, "test", &[]).unwrap();
+        let mut inputs = TrainInputs::of(&cfg);
+        assert_eq!(inputs.place_grid().unwrap(), [5, 5]);
+        let field = |i: &TrainInputs| match i.validate() {
+            Err(TrainError::Model(ModelError::Config(e))) => (e.field.clone(), e.to_string()),
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(field(&inputs).0, "model.pose_grid", "the head is needed");
+        inputs.model.pose_grid = Some([5, 4]);
+        let (f, msg) = field(&inputs);
+        assert_eq!(f, "model.pose_grid");
+        assert!(msg.contains("[5, 5]"), "{msg}");
+        inputs.model.pose_grid = Some([5, 5]);
+        inputs.validate().unwrap();
+        let plain = TrainInputs::of(&cfg);
+        let text = serde_json::to_string(&plain.model).unwrap();
+        assert!(!text.contains("pose_grid"), "unset: not serialised, {text}");
     }
 
     /// The ELBO's posterior pass over `batch` with noise seed 2, as `elbo` with that seed runs

@@ -255,6 +255,7 @@ pub fn chosen_frozen_lake_model() -> ModelConfig {
         posterior_modes: false,
         imagine_reencode: true,
         image_gaussian_sd: None,
+        pose_grid: None,
     }
 }
 

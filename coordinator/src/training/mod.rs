@@ -391,13 +391,19 @@ fn print_start(snap_path: &Path, tc: &pepper_shared::model::TrainConfig) {
 }
 
 /// How the training data's maps change, in words: `map change every 5` or, with
-/// `train.static_share`, `map change every 5 in 50 % of the episodes`.
+/// `train.static_share`, `map change every 5 in 50 % of the episodes` (and `, the static ones
+/// from the fixed start` with `train.static_fixed_start`).
 fn data_volatility(tc: &pepper_shared::model::TrainConfig) -> String {
     match (tc.volatility_every, tc.static_share.unwrap_or(0.0)) {
         (0, _) => "static maps".to_string(),
         (k, share) if share > 0.0 => format!(
-            "map change every {k} in {:.0} % of the episodes",
-            100.0 * (1.0 - share)
+            "map change every {k} in {:.0} % of the episodes{}",
+            100.0 * (1.0 - share),
+            if tc.static_fixed_start {
+                ", the static ones from the fixed start"
+            } else {
+                ""
+            }
         ),
         (k, _) => format!("map change every {k}"),
     }
@@ -433,6 +439,7 @@ impl Checkpoints<'_, '_> {
             horizon: tc.eval.open_loop,
             seed: self.inputs.seed,
             probe: false,
+            tile_floor: None,
         };
         let mut stop = false;
         match quality::evaluate_setting_with(model, &self.probe_eps, spec, self.device, beat) {
@@ -714,7 +721,7 @@ fn print_report(r: &QualityReport) {
     for s in [&r.static_map, &r.volatile] {
         println!(
             "{:>8}: posterior reward {:.4}, 1-step prior {:.4} (mode {:.4}, read off the decoder {}), {}-step open loop {:.4} \
-             (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell {}, linear probe {}, of h alone {}), \
+             (reward base rate {:.4}; of the open loop's targets {}), position {} (most frequent cell or tile {}, linear probe {}, of h alone {}), \
              image ll {:.2}, pixel acc {:.4}, tile planes {} (base rate {}; of h alone {}, \
              after the open loop {}), open loop read off the decoder {}, with the prior's modes {}, \
              posterior classes changed per step {}{}{}",
@@ -945,6 +952,11 @@ mod tests {
         assert_eq!(
             data_volatility(&tc),
             "map change every 5 in 75 % of the episodes"
+        );
+        tc.static_fixed_start = true;
+        assert_eq!(
+            data_volatility(&tc),
+            "map change every 5 in 75 % of the episodes, the static ones from the fixed start"
         );
     }
 

@@ -452,6 +452,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         };
         // With the reward read off the decoded planes too: then the reward alone decodes.
         for cfg in [
@@ -567,6 +568,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         };
         compare(cfg, [5, 2, 3], 9, 4);
     }
@@ -600,6 +602,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         }
     }
 

@@ -218,6 +218,14 @@ pub struct ModelConfig {
     /// form when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_gaussian_sd: Option<f64>,
+    /// A pose head for training only: an MLP from `(h_t, s_t)` to logits of the agent's place
+    /// on a `[cols, rows]` grid (TileWorld's tile `floor(z) * cols + floor(x)`, FrozenLake's
+    /// cell), fitted to the simulator's position with weight `train.pose_scale`. The agent never
+    /// observes its pose; the head only shapes the latent during training (an auxiliary
+    /// target), and neither the planner nor the quality report reads it. Left out of the
+    /// serialised form when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_grid: Option<[usize; 2]>,
 }
 
 impl Default for ModelConfig {
@@ -249,6 +257,7 @@ impl Default for ModelConfig {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         }
     }
 }
@@ -303,6 +312,15 @@ impl ModelConfig {
         }
         if let Some(m) = self.map_vars {
             in_range("model.map_vars", m, 1, self.latent_vars)?;
+        }
+        if let Some([cols, rows]) = self.pose_grid
+            && (!(1..=256).contains(&cols) || !(1..=256).contains(&rows))
+        {
+            return Err(ConfigError::new(
+                "model.pose_grid",
+                format!("[{cols}, {rows}]"),
+                "[cols, rows], each in 1..=256",
+            ));
         }
         if let Some(sd) = self.image_gaussian_sd {
             float_in("model.image_gaussian_sd", sd, 1e-3, 100.0)?;
@@ -531,6 +549,19 @@ pub struct TrainConfig {
     /// s'_k))`. `None` (absent from the serialised config, so snapshot names hold): off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub open_loop_image_scale: Option<f64>,
+    /// Weight of the pose term (needs `model.pose_grid`): `pose_scale * mean_{t,b} ln
+    /// Cat(place_t | pose(h_t, s_t))`, the agent's place (TileWorld's tile, FrozenLake's cell)
+    /// read off the simulator's position of each training observation. An auxiliary target of
+    /// training only: the agent never observes its pose. `None` (absent from the serialised
+    /// config, so snapshot names hold): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_scale: Option<f64>,
+    /// Weight of the pose term on the open-loop states of `open_loop_reward_scale` (the same
+    /// roll-out; this scale also turns it on): `open_loop_pose_scale * mean_{k=1..T-1} mean_b ln
+    /// Cat(place_k | pose(h'_k, s'_k))`, so the imagined state follows the agent's moves.
+    /// Needs `model.pose_grid`. `None` (absent from the serialised config): off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub open_loop_pose_scale: Option<f64>,
     /// Weight of an auxiliary image term on the deterministic state alone, fitted as the
     /// posterior's image term: `deter_image_scale * mean_{t,b} sum_o w_o ln Bernoulli(o_t |
     /// dec(h_t, 0))` (the latent sample replaced by zeros). `h_t` is a function of the past
@@ -568,6 +599,14 @@ pub struct TrainConfig {
     /// is 0: every episode volatile (when `volatility_every > 0`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub static_share: Option<f64>,
+    /// Whether the static episodes of `static_share` start at the configured start pose (the
+    /// environment's fixed start: TileWorld's room centre facing heading 0, FrozenLake's start
+    /// cell), as the static quality setting and the paper's static agents do, instead of a
+    /// random one. From a known start a random policy's pose follows from its actions alone.
+    /// `false` (absent from the serialised config, so snapshot names hold) keeps the random
+    /// start.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub static_fixed_start: bool,
     /// Held-out episodes collected (never trained on) for the loss curve on unseen data.
     pub heldout_episodes: usize,
     /// Directory of snapshots and quality reports.
@@ -617,6 +656,8 @@ impl Default for TrainConfig {
             deter_image_scale: None,
             open_loop_deter_scale: None,
             open_loop_image_scale: None,
+            pose_scale: None,
+            open_loop_pose_scale: None,
             lr_final: None,
             post_init_gain: 1.0,
             free_nats: 1.0,
@@ -624,6 +665,7 @@ impl Default for TrainConfig {
             episode_len: 100,
             volatility_every: 5,
             static_share: None,
+            static_fixed_start: false,
             heldout_episodes: 50,
             out_dir: "models".to_string(),
             log_every: 100,
@@ -711,6 +753,12 @@ impl TrainConfig {
         }
         if let Some(w) = self.open_loop_image_scale {
             float_in("train.open_loop_image_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.pose_scale {
+            float_in("train.pose_scale", w, 0.0, 1e6)?;
+        }
+        if let Some(w) = self.open_loop_pose_scale {
+            float_in("train.open_loop_pose_scale", w, 0.0, 1e6)?;
         }
         if let Some(lr) = self.lr_final {
             float_in("train.lr_final", lr, 0.0, self.lr)?;

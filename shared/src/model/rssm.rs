@@ -162,6 +162,8 @@ pub struct RssmShape {
     /// The image likelihood's fixed standard deviation (`model.image_gaussian_sd`; Bernoulli
     /// without it).
     pub image_sd: Option<f32>,
+    /// The training-only pose head's `[cols, rows]` (`model.pose_grid`).
+    pub pose_grid: Option<[usize; 2]>,
 }
 
 impl RssmShape {
@@ -186,6 +188,7 @@ impl RssmShape {
             posterior_modes: cfg.posterior_modes,
             imagine_reencode: cfg.imagine_reencode,
             image_sd: cfg.image_gaussian_sd.map(|sd| sd as f32),
+            pose_grid: cfg.pose_grid,
         }
     }
 
@@ -553,6 +556,10 @@ pub struct Rssm {
     pub reward2: Linear,
     /// M one-step predictors of the next embedding.
     pub ensemble: Vec<EnsembleMember>,
+    /// Linear(Hd + S, Hh) ELU: the training-only pose head's hidden layer (`model.pose_grid`).
+    pub pose1: Option<Linear>,
+    /// Linear(Hh, cols * rows): pose logits (`model.pose_grid`).
+    pub pose2: Option<Linear>,
     /// Sizes of this model.
     #[module(skip)]
     pub shape: RssmShape,
@@ -783,6 +790,10 @@ impl Rssm {
             reward1: linear(hd + s, hh, dev),
             reward2: linear(hh, c, dev),
             ensemble,
+            pose1: cfg.pose_grid.map(|_| linear(hd + s, hh, dev)),
+            pose2: cfg
+                .pose_grid
+                .map(|[cols, rows]| linear(hh, cols * rows, dev)),
             shape,
         };
         let mut init = DeterministicInit::new(seed, dev.clone());
@@ -1504,6 +1515,23 @@ impl Rssm {
         self.reward2.forward(elu(x, 1.0))
     }
 
+    /// The training-only pose head (`model.pose_grid`) for a one-hot latent:
+    /// `pose2(elu(pose1(cat(h, s))))`. h: [N, Hd] -> logits of the agent's place [N, cols * rows];
+    /// `None` without the head.
+    pub fn pose_sparse(&self, h: Tensor<2>, s: &OneHotLatent) -> Option<Tensor<2>> {
+        let (p1, p2) = (self.pose1.as_ref()?, self.pose2.as_ref()?);
+        let x = linear_sparse(p1, Some(h), Some(s), self.shape.stoch(), None);
+        Some(p2.forward(elu(x, 1.0)))
+    }
+
+    /// The place class of a position `(x, z)` on the pose grid `[cols, rows]`:
+    /// `floor(z) * cols + floor(x)`, each clamped into the grid (FrozenLake's integer cells map
+    /// to themselves, TileWorld's continuous positions to their tile).
+    pub fn pose_class(pos: [f32; 2], [cols, rows]: [usize; 2]) -> usize {
+        let clamp = |v: f32, n: usize| (v.max(0.0) as usize).min(n.saturating_sub(1));
+        clamp(pos[1], rows) * cols + clamp(pos[0], cols)
+    }
+
     /// [`Rssm::ensemble_preds`] for a one-hot latent. h: [N, Hd], a: [N, A] -> M x [N, E].
     pub fn ensemble_sparse(&self, h: Tensor<2>, s: &OneHotLatent, a: Tensor<2>) -> Vec<Tensor<2>> {
         let stoch = self.shape.stoch();
@@ -1604,6 +1632,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         }
     }
 

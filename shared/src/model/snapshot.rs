@@ -327,6 +327,7 @@ mod tests {
             posterior_modes: false,
             imagine_reencode: false,
             image_gaussian_sd: None,
+            pose_grid: None,
         }
     }
 
