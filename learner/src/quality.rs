@@ -977,10 +977,10 @@ fn position_probe(
     with_s: bool,
     dev: &Device,
 ) -> f64 {
-    let cells = grid[0] * grid[1];
     use burn::module::Module;
     use burn::nn::{Initializer, LinearConfig};
     use burn::optim::{AdamConfig, GradientsParams};
+    let cells = grid[0] * grid[1];
     let b = eps.len();
     let split = b / 2;
     if split == 0 || split == b {
@@ -1179,12 +1179,7 @@ pub fn report_with(
     let ev = &inputs.train.eval;
     let frozen_lake = inputs.env.kind == EnvKind::FrozenLake;
     let (statics, volatile) = eval_episodes(inputs)?;
-    let tile_floor = if frozen_lake {
-        None
-    } else {
-        let floor = TileWorld::new(&inputs.static_env(), inputs.seed, EVAL_STATIC_AGENT)?;
-        Some([floor.original().cols(), floor.original().rows()])
-    };
+    let tile_floor = (!frozen_lake).then(|| inputs.place_grid()).transpose()?;
     let spec = SettingSpec {
         name: "static",
         volatility_every: 0,

@@ -155,7 +155,7 @@ impl TrainInputs {
 
     /// The environment's grid of agent places `[cols, rows]`: TileWorld's floor, FrozenLake's
     /// lake.
-    pub fn place_grid(&self) -> Result<[usize; 2], TrainError> {
+    pub fn place_grid(&self) -> Result<[usize; 2], EnvError> {
         Ok(match self.env.kind {
             pepper_shared::env::EnvKind::TileWorld => {
                 let tw = pepper_shared::env::TileWorld::new(&self.env, self.seed, 0)?;
