@@ -26,7 +26,9 @@ use pepper_shared::infer::map_change;
 use pepper_shared::model::Rssm;
 use pepper_shared::model::loss::{one_hot, sample_with_modes, tensor_values};
 use pepper_shared::rng::{self, Purpose};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::collect::{self, Episode};
@@ -187,6 +189,11 @@ pub struct SettingQuality {
     /// TileWorld: the same bound for the open loop after the horizon (frames up to its start).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub memory_bound_open_loop: Option<f64>,
+    /// TileWorld: the posterior memory bound of an observer whose idea of its position is off
+    /// by isotropic Gaussian noise of `sd` tiles ([`MemoryBounds::pose_noise`]): how precisely
+    /// a model has to know where it stands to reach a given accuracy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory_bound_posterior_pose_noise: Option<Vec<PoseNoiseBound>>,
     /// Share of the most frequent category among the open loop's targets after the horizon:
     /// the accuracy of always naming it there (`reward_base_rate` counts every step).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -196,6 +203,11 @@ pub struct SettingQuality {
     /// model forgets what it saw, or never reads it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub posterior_reward_acc_by_view_age: Option<Vec<ViewAgeBin>>,
+    /// TileWorld: the posterior reward accuracy split by the agent's distance to the nearest
+    /// tile of another category on the floor in force ([`boundary_bins`]): how much of the
+    /// misses lie where the category turns on the agent's exact position.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub posterior_reward_acc_by_boundary_distance: Option<Vec<BoundaryBin>>,
     /// Per episode and observation, whether the posterior named the category (not saved).
     #[serde(skip)]
     pub posterior_hits: Vec<Vec<bool>>,
@@ -216,8 +228,47 @@ pub struct ViewAgeBin {
     pub base_rate: f64,
 }
 
+/// The posterior memory bound with a noisy position ([`MemoryBounds::pose_noise`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PoseNoiseBound {
+    /// Standard deviation of the position error per axis, in tiles.
+    pub sd: f64,
+    /// Expected accuracy of the observer.
+    pub posterior: f64,
+}
+
+/// Position-error standard deviations (tiles) of [`MemoryBounds::pose_noise`].
+pub const POSE_NOISE_SDS: [f32; 4] = [0.02, 0.05, 0.1, 0.2];
+
+/// Position draws per observation for [`MemoryBounds::pose_noise`].
+const POSE_NOISE_DRAWS: usize = 64;
+
 /// The bins of [`ViewAgeBin`]: frames `lo..=hi` since the tile was last in view.
 const VIEW_AGE_BINS: [(u32, u32); 5] = [(0, 0), (1, 2), (3, 5), (6, 10), (11, u32::MAX)];
+
+/// Per bin `0..bins` of `bin_of(episode, observation)`: (observations, the posterior's
+/// accuracy over them, the share of their most frequent category), from `hits` (per episode
+/// and observation, whether the posterior named the category) and `eps`' categories.
+fn split_hits(
+    hits: &[Vec<bool>],
+    eps: &[Episode],
+    bins: usize,
+    bin_of: impl Fn(usize, usize) -> usize,
+) -> Vec<(usize, f64, f64)> {
+    let mut hit_n = vec![(0usize, 0usize); bins];
+    let mut cats = vec![[0usize; 256]; bins];
+    for (i, (h, e)) in hits.iter().zip(eps).enumerate() {
+        for (t, (&hit, &cat)) in h.iter().zip(&e.categories).enumerate() {
+            let b = bin_of(i, t).min(bins - 1);
+            hit_n[b].0 += hit as usize;
+            hit_n[b].1 += 1;
+            cats[b][cat as usize] += 1;
+        }
+    }
+    (hit_n.iter().zip(&cats))
+        .map(|(&hn, c)| (hn.1, ratio(hn), Tally::top_share(c)))
+        .collect()
+}
 
 /// [`ViewAgeBin`]s of `hits` (per episode and observation, whether the posterior named the
 /// category), `ago` ([`MemoryBounds::ago`], the same shape) and `eps`' categories: one per
@@ -227,38 +278,89 @@ pub fn view_age_bins(
     ago: &[Vec<Option<u32>>],
     eps: &[Episode],
 ) -> Vec<ViewAgeBin> {
-    // Per bin (the last is "never"): (right, all) and the category counts.
+    // The last bin is "never"; the last range ends at u32::MAX, so every age has a bin.
     let never = VIEW_AGE_BINS.len();
-    let mut hit_n = vec![(0usize, 0usize); never + 1];
-    let mut cats = vec![[0usize; 256]; never + 1];
-    for ((h, a), e) in hits.iter().zip(ago).zip(eps) {
-        for ((&hit, &age), &cat) in h.iter().zip(a).zip(&e.categories) {
-            // The last range ends at u32::MAX, so every age has a bin.
-            let b = age.map_or(never, |age| {
-                (VIEW_AGE_BINS.iter())
-                    .position(|&(lo, hi)| (lo..=hi).contains(&age))
-                    .unwrap_or(never - 1)
-            });
-            hit_n[b].0 += hit as usize;
-            hit_n[b].1 += 1;
-            cats[b][cat as usize] += 1;
-        }
-    }
+    let bin_of = |i: usize, t: usize| {
+        let age = ago.get(i).and_then(|a| a.get(t).copied()).flatten();
+        age.map_or(never, |age| {
+            (VIEW_AGE_BINS.iter())
+                .position(|&(lo, hi)| (lo..=hi).contains(&age))
+                .unwrap_or(never - 1)
+        })
+    };
     let label = |b: usize| match VIEW_AGE_BINS.get(b) {
         None => "never".to_string(),
         Some(&(lo, hi)) if lo == hi => lo.to_string(),
         Some(&(lo, u32::MAX)) => format!("{lo}+"),
         Some(&(lo, hi)) => format!("{lo}-{hi}"),
     };
-    (0..=never)
-        .filter(|&b| hit_n[b].1 > 0)
-        .map(|b| ViewAgeBin {
-            frames: label(b),
-            observations: hit_n[b].1,
-            posterior_reward_acc: ratio(hit_n[b]),
-            base_rate: Tally::top_share(&cats[b]),
+    (split_hits(hits, eps, never + 1, bin_of)
+        .into_iter()
+        .enumerate())
+    .filter(|(_, (n, _, _))| *n > 0)
+    .map(|(b, (observations, acc, base_rate))| ViewAgeBin {
+        frames: label(b),
+        observations,
+        posterior_reward_acc: acc,
+        base_rate,
+    })
+    .collect()
+}
+
+/// The posterior reward accuracy over the observations whose agent stands `tiles` from the
+/// nearest tile of another category (TileWorld, [`FloorMap::boundary_distance`]).
+///
+/// [`FloorMap::boundary_distance`]: pepper_shared::env::tile_world::FloorMap::boundary_distance
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BoundaryBin {
+    /// Distance range in tiles (`"0-0.1"`, ..., `"1+"`), or `"none"` (one category only).
+    pub tiles: String,
+    /// Observations in the bin.
+    pub observations: usize,
+    /// Posterior reward-category accuracy over them.
+    pub posterior_reward_acc: f64,
+    /// Share of their most frequent category (the accuracy of always naming it).
+    pub base_rate: f64,
+}
+
+/// Upper ends (exclusive) of the [`BoundaryBin`]s, in tiles; the last bin is open.
+const BOUNDARY_BINS: [f32; 5] = [0.1, 0.25, 0.5, 1.0, f32::INFINITY];
+
+/// [`BoundaryBin`]s of `hits` (per episode and observation, whether the posterior named the
+/// category), `dist` ([`MemoryBounds::boundary`], the same shape) and `eps`' categories, empty
+/// bins left out.
+pub fn boundary_bins(
+    hits: &[Vec<bool>],
+    dist: &[Vec<Option<f32>>],
+    eps: &[Episode],
+) -> Vec<BoundaryBin> {
+    let none = BOUNDARY_BINS.len();
+    let bin_of = |i: usize, t: usize| {
+        let d = dist.get(i).and_then(|a| a.get(t).copied()).flatten();
+        d.map_or(none, |d| {
+            BOUNDARY_BINS
+                .iter()
+                .position(|&hi| d < hi)
+                .unwrap_or(none - 1)
         })
-        .collect()
+    };
+    let label = |b: usize| match b {
+        _ if b == none => "none".to_string(),
+        0 => format!("0-{}", BOUNDARY_BINS[0]),
+        _ if b == none - 1 => format!("{}+", BOUNDARY_BINS[b - 1]),
+        _ => format!("{}-{}", BOUNDARY_BINS[b - 1], BOUNDARY_BINS[b]),
+    };
+    (split_hits(hits, eps, none + 1, bin_of)
+        .into_iter()
+        .enumerate())
+    .filter(|(_, (n, _, _))| *n > 0)
+    .map(|(b, (observations, acc, base_rate))| BoundaryBin {
+        tiles: label(b),
+        observations,
+        posterior_reward_acc: acc,
+        base_rate,
+    })
+    .collect()
 }
 
 /// Pass/fail against the quality targets: the first three on static-map episodes (what
@@ -344,7 +446,6 @@ fn change_between(model: &Rssm, prev: &Tensor<2>, next: &Tensor<2>) -> Vec<f32> 
 /// The index of the maximum of `v`, ties broken uniformly at random (a reconstruction whose
 /// agent plane is flat must not score the first cell, which is the static start).
 fn argmax_fair(v: &[f32], rng: &mut ChaCha8Rng) -> usize {
-    use rand::Rng;
     let best = v.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let ties: Vec<usize> = (0..v.len()).filter(|&i| v[i] == best).collect();
     match ties.len() {
@@ -950,6 +1051,7 @@ pub fn evaluate_setting_with(
         memory_bound_posterior: None,
         memory_bound_prior_1step: None,
         memory_bound_open_loop: None,
+        memory_bound_posterior_pose_noise: None,
         posterior_class_changes: Some(
             tally.class_changes as f64 / (tally.steps.saturating_sub(eps.len())).max(1) as f64,
         ),
@@ -958,6 +1060,7 @@ pub fn evaluate_setting_with(
             .as_ref()
             .map(|_| tally.gate.0 / tally.gate.1.max(1) as f64),
         posterior_reward_acc_by_view_age: None,
+        posterior_reward_acc_by_boundary_distance: None,
         posterior_hits: std::mem::take(&mut tally.post_hits),
     })
 }
@@ -1054,6 +1157,17 @@ pub struct MemoryBounds {
     /// Per episode and observation: frames since the tile under the agent was last in view
     /// on the floor in force (0: this frame; `None`: never).
     pub ago: Vec<Vec<Option<u32>>>,
+    /// Per episode and observation: the agent's distance to the nearest tile of another
+    /// category on the floor in force ([`FloorMap::boundary_distance`]; `None`: one category).
+    ///
+    /// [`FloorMap::boundary_distance`]: pepper_shared::env::tile_world::FloorMap::boundary_distance
+    pub boundary: Vec<Vec<Option<f32>>>,
+    /// Per [`POSE_NOISE_SDS`] entry `sd`: the posterior bound of an observer that remembers
+    /// as the one of `posterior` but reads the floor in force at its position plus
+    /// `N(0, sd^2)` noise per axis (where it knows the tile; it names the most frequent
+    /// category elsewhere): the mean over observations of the share of
+    /// [`POSE_NOISE_DRAWS`] seeded draws whose point lies on a tile of the true category.
+    pub pose_noise: Vec<f64>,
 }
 
 /// What an observer that knows its pose and remembers every frame can know of the category
@@ -1080,9 +1194,32 @@ pub fn memory_bounds(
     // (right, all) for the posterior, the 1-step prior and the open loop.
     let (mut post, mut prior, mut open) = ((0usize, 0usize), (0usize, 0usize), (0usize, 0usize));
     let mut ago = Vec::with_capacity(eps.len());
+    let mut boundary = Vec::with_capacity(eps.len());
+    let dist = |env: &TileWorld| env.floor().boundary_distance(env.pose().x, env.pose().z);
+    // Per observation and sd: the share of noisy positions on a tile of the true category.
+    let noisy_hits = |env: &TileWorld, rng: &mut ChaCha8Rng| -> Vec<f64> {
+        let (p, floor) = (env.pose(), env.floor());
+        let here = floor.at_point(p.x, p.z).category();
+        (POSE_NOISE_SDS.iter())
+            .map(|&sd| {
+                let hits = (0..POSE_NOISE_DRAWS)
+                    .filter(|_| {
+                        let dx: f32 = rng.sample(StandardNormal);
+                        let dz: f32 = rng.sample(StandardNormal);
+                        floor.at_point(p.x + sd * dx, p.z + sd * dz).category() == here
+                    })
+                    .count();
+                hits as f64 / POSE_NOISE_DRAWS as f64
+            })
+            .collect()
+    };
+    let mut noisy = vec![0.0f64; POSE_NOISE_SDS.len()];
     for (i, e) in eps.iter().enumerate() {
         let mut env = TileWorld::new(cfg, seed, agent0 + i as u64)?;
         let first = env.reset(0);
+        let mut rng = rng::stream(seed, agent0 + i as u64, 0, Purpose::Misc);
+        let mut dists = vec![dist(&env)];
+        let mut reads = vec![noisy_hits(&env, &mut rng)];
         let mut mem = ViewMemory::new(&env);
         let mut known = vec![mem.observe(&env, true, false)];
         let mut cats = vec![first.category];
@@ -1096,6 +1233,8 @@ pub fn memory_bounds(
                 last_change = t;
             }
             known.push(mem.observe(&env, false, step.map_changed));
+            dists.push(dist(&env));
+            reads.push(noisy_hits(&env, &mut rng));
             memories.push(mem.clone());
             cats.push(step.category);
             // The open loop from t0 = t - horizon (t0 = context, context + 5, ...) ends here.
@@ -1118,10 +1257,18 @@ pub fn memory_bounds(
             )));
         }
         ago.push(known.iter().map(|k| k.ago).collect());
+        boundary.push(dists);
         for (t, k) in known.iter().enumerate() {
             let right = |knew: bool| (knew || e.categories[t] == guess) as usize;
             post.0 += right(k.now);
             post.1 += 1;
+            for (sum, &read) in noisy.iter_mut().zip(&reads[t]) {
+                *sum += if k.now {
+                    read
+                } else {
+                    (e.categories[t] == guess) as u8 as f64
+                };
+            }
             if t > 0 {
                 prior.0 += right(k.before);
                 prior.1 += 1;
@@ -1133,6 +1280,8 @@ pub fn memory_bounds(
         prior_1step: ratio(prior),
         open_loop: ratio(open),
         ago,
+        boundary,
+        pose_noise: noisy.iter().map(|&h| h / post.1.max(1) as f64).collect(),
     })
 }
 
@@ -1217,8 +1366,18 @@ pub fn report_with(
             q.memory_bound_posterior = Some(b.posterior);
             q.memory_bound_prior_1step = Some(b.prior_1step);
             q.memory_bound_open_loop = Some(b.open_loop);
+            q.memory_bound_posterior_pose_noise = Some(
+                (POSE_NOISE_SDS.iter().zip(&b.pose_noise))
+                    .map(|(&sd, &posterior)| PoseNoiseBound {
+                        sd: f64::from(sd),
+                        posterior,
+                    })
+                    .collect(),
+            );
             q.posterior_reward_acc_by_view_age =
                 Some(view_age_bins(&q.posterior_hits, &b.ago, eps));
+            q.posterior_reward_acc_by_boundary_distance =
+                Some(boundary_bins(&q.posterior_hits, &b.boundary, eps));
         }
     }
     let targets = report_targets(&static_map, &vol);
@@ -1899,8 +2058,9 @@ mod tests {
         ));
     }
 
-    #[test]
-    fn view_age_bins_split_the_posterior_hits_by_frames_since_the_tile_was_in_view() {
+    /// Two episodes of categories `[0, 1, 1, 0]` and `[2, 0, 0]` and the posterior's hits on
+    /// them, for the binning tests.
+    fn two_episodes_and_hits() -> ([Episode; 2], Vec<Vec<bool>>) {
         let ep = |cats: &[u8]| Episode {
             obs_len: 1,
             obs: vec![0; cats.len()],
@@ -1911,6 +2071,12 @@ mod tests {
         };
         let eps = [ep(&[0, 1, 1, 0]), ep(&[2, 0, 0])];
         let hits = vec![vec![false, true, false, true], vec![true, true, false]];
+        (eps, hits)
+    }
+
+    #[test]
+    fn view_age_bins_split_the_posterior_hits_by_frames_since_the_tile_was_in_view() {
+        let (eps, hits) = two_episodes_and_hits();
         let ago = vec![
             vec![None, Some(1), Some(2), Some(12)],
             vec![None, Some(4), Some(0)],
@@ -1937,6 +2103,32 @@ mod tests {
                 ("never", 2, 0.5, 0.5),
             ]
         );
+    }
+
+    #[test]
+    fn boundary_bins_split_the_posterior_hits_by_distance_to_another_category() {
+        let (eps, hits) = two_episodes_and_hits();
+        let dist = vec![
+            vec![Some(0.05), Some(0.1), Some(0.3), None],
+            vec![Some(0.0), Some(2.5), Some(0.99)],
+        ];
+        let got: Vec<(String, usize, f64, f64)> = boundary_bins(&hits, &dist, &eps)
+            .into_iter()
+            .map(|b| (b.tiles, b.observations, b.posterior_reward_acc, b.base_rate))
+            .collect();
+        let want = [
+            ("0-0.1", 2, 0.5, 0.5),
+            ("0.1-0.25", 1, 1.0, 1.0),
+            ("0.25-0.5", 1, 0.0, 1.0),
+            ("0.5-1", 1, 0.0, 1.0),
+            ("1+", 1, 1.0, 1.0),
+            ("none", 1, 1.0, 1.0),
+        ];
+        let want: Vec<(String, usize, f64, f64)> = want
+            .iter()
+            .map(|&(l, n, a, b)| (l.to_string(), n, a, b))
+            .collect();
+        assert_eq!(got, want);
     }
 
     #[test]
@@ -2063,6 +2255,24 @@ mod tests {
             "{v:?}, base rate {base}"
         );
         assert!(v.prior_1step <= v.posterior && v.open_loop <= 1.0, "{v:?}");
+        // A noisy position costs accuracy near tile boundaries, more the noisier it is, and
+        // the observations' distances to another category say where.
+        for b in [&s, &v] {
+            assert_eq!(b.pose_noise.len(), POSE_NOISE_SDS.len());
+            assert!(b.pose_noise[0] <= b.posterior + 1e-12, "{b:?}");
+            assert!(b.pose_noise.windows(2).all(|w| w[1] < w[0]), "{b:?}");
+            assert!(b.pose_noise[3] > base - 0.2, "{b:?}");
+            assert_eq!(b.boundary.len(), b.ago.len());
+        }
+        let near = s.boundary.iter().flatten().flatten().filter(|&&d| d < 0.1);
+        assert!(near.count() > 0, "the static walks cross tile boundaries");
+        // The same episodes give the same bounds.
+        assert_eq!(
+            memory_bounds(&statics, 9, 100, &eps_s, 5, 15)
+                .unwrap()
+                .pose_noise,
+            s.pose_noise
+        );
         // An episode that does not replay (its actions changed) is an error.
         let mut bad = eps_v.clone();
         let e = &mut bad[3];

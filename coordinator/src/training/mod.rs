@@ -689,30 +689,59 @@ fn memory_bounds(s: &quality::SettingQuality) -> String {
         s.memory_bound_prior_1step,
         s.memory_bound_open_loop,
     ) {
-        (Some(p), Some(q), Some(o)) => format!(
-            ", memory bound: posterior {p:.4}, 1-step prior {q:.4}, {}-step open loop {o:.4}",
-            s.open_loop_reward_acc.len()
-        ),
+        (Some(p), Some(q), Some(o)) => {
+            let noisy: Vec<String> = (s.memory_bound_posterior_pose_noise.iter().flatten())
+                .map(|b| format!("{:.4} at sd {}", b.posterior, b.sd))
+                .collect();
+            let noisy = if noisy.is_empty() {
+                String::new()
+            } else {
+                format!(" (with a noisy position: {})", noisy.join(", "))
+            };
+            format!(
+                ", memory bound: posterior {p:.4}{noisy}, 1-step prior {q:.4}, {}-step open loop {o:.4}",
+                s.open_loop_reward_acc.len()
+            )
+        }
         _ => String::new(),
     }
 }
 
-/// TileWorld: `"          posterior reward by frames since the tile was in view: 1-2 A
-/// (n N, base rate B), ..."` ([`quality::view_age_bins`]); `None` elsewhere.
+/// `"          posterior reward by TITLE: LABEL A (n N, base rate B), ..."` of `bins` (label,
+/// accuracy, observations, base rate).
+fn bins_line<'a>(title: &str, bins: impl Iterator<Item = (&'a str, f64, usize, f64)>) -> String {
+    let parts: Vec<String> = bins
+        .map(|(label, acc, n, base)| format!("{label} {acc:.4} (n {n}, base rate {base:.4})"))
+        .collect();
+    format!(
+        "          posterior reward by {title}: {}",
+        parts.join(", ")
+    )
+}
+
+/// TileWorld: the posterior reward by frames since the tile under the agent was in view
+/// ([`quality::view_age_bins`]); `None` elsewhere.
 fn view_ages(s: &quality::SettingQuality) -> Option<String> {
     let bins = s.posterior_reward_acc_by_view_age.as_ref()?;
-    let parts: Vec<String> = bins
-        .iter()
-        .map(|b| {
-            format!(
-                "{} {:.4} (n {}, base rate {:.4})",
-                b.frames, b.posterior_reward_acc, b.observations, b.base_rate
-            )
-        })
-        .collect();
-    Some(format!(
-        "          posterior reward by frames since the tile under the agent was in view: {}",
-        parts.join(", ")
+    Some(bins_line(
+        "frames since the tile under the agent was in view",
+        (bins.iter()).map(|b| {
+            let (acc, n) = (b.posterior_reward_acc, b.observations);
+            (b.frames.as_str(), acc, n, b.base_rate)
+        }),
+    ))
+}
+
+/// TileWorld: the posterior reward by the agent's distance to a tile of another category
+/// ([`quality::boundary_bins`]); `None` elsewhere.
+fn boundary_distances(s: &quality::SettingQuality) -> Option<String> {
+    let bins = s.posterior_reward_acc_by_boundary_distance.as_ref()?;
+    Some(bins_line(
+        "the agent's distance (tiles) to a tile of another category",
+        (bins.iter()).map(|b| {
+            let (acc, n) = (b.posterior_reward_acc, b.observations);
+            (b.tiles.as_str(), acc, n, b.base_rate)
+        }),
     ))
 }
 
@@ -762,6 +791,9 @@ fn print_report(r: &QualityReport) {
             memory_bounds(s),
         );
         if let Some(line) = view_ages(s) {
+            println!("{line}");
+        }
+        if let Some(line) = boundary_distances(s) {
             println!("{line}");
         }
     }

@@ -172,6 +172,21 @@ impl FloorMap {
         (col, row)
     }
 
+    /// Distance from the floor point (`x`, `z`) to the nearest tile whose category differs
+    /// from that of the tile containing it ([`FloorMap::at_point`]), in tiles; `None` when
+    /// every tile has that category. Per tile `[c, c+1] x [r, r+1]`:
+    /// `d = hypot(max(c - x, 0, x - c - 1), max(r - z, 0, z - r - 1))`, the minimum over the
+    /// differing tiles. Near 0 the category turns on where exactly the agent stands.
+    pub fn boundary_distance(&self, x: f32, z: f32) -> Option<f32> {
+        let here = self.at_point(x, z).category();
+        let gap = |p: f32, lo: f32| (lo - p).max(p - lo - 1.0).max(0.0);
+        (0..self.rows)
+            .flat_map(|r| (0..self.cols).map(move |c| (c, r)))
+            .filter(|&(c, r)| self.tiles[r * self.cols + c].category() != here)
+            .map(|(c, r)| gap(x, c as f32).hypot(gap(z, r as f32)))
+            .reduce(f32::min)
+    }
+
     /// The tile containing the floor point (`x`, `z`), clamped into the room.
     pub fn at_point(&self, x: f32, z: f32) -> Floor {
         let (col, row) = self.cell_of(x, z);
@@ -901,6 +916,26 @@ mod tests {
         let p = res * res;
         let i = row * res + col;
         [img[i], img[p + i], img[2 * p + i]]
+    }
+
+    #[test]
+    fn boundary_distance_is_the_distance_to_the_nearest_tile_of_another_category() {
+        let floor = FloorMap::parse(&["...", ".R.", "..."]).unwrap();
+        // Inside the red tile, 0.2 from its left edge: every neighbour is neutral.
+        assert!((floor.boundary_distance(1.2, 1.5).unwrap() - 0.2).abs() < 1e-6);
+        // On a neutral tile diagonal to the red one: the distance to its corner.
+        let d = floor.boundary_distance(0.7, 0.6).unwrap();
+        assert!((d - (0.3f32).hypot(0.4)).abs() < 1e-6);
+        // Red and green are both another category than neutral, neutral is not.
+        let mixed = FloorMap::parse(&["RG", ".."]).unwrap();
+        assert!((mixed.boundary_distance(0.5, 0.9).unwrap() - 0.1).abs() < 1e-6);
+        assert!((mixed.boundary_distance(0.9, 0.5).unwrap() - 0.1).abs() < 1e-6);
+        assert_eq!(
+            FloorMap::parse(&["..", ".."])
+                .unwrap()
+                .boundary_distance(1.0, 1.0),
+            None
+        );
     }
 
     #[test]
