@@ -1954,6 +1954,49 @@ mod tests {
     }
 
     #[test]
+    fn a_tile_world_report_splits_every_posterior_hit_by_view_age_and_edge_distance() {
+        let mut inputs = lake_4x4(false);
+        inputs.env = EnvConfig {
+            kind: EnvKind::TileWorld,
+            ..EnvConfig::default()
+        };
+        inputs.train.volatility_every = 10;
+        inputs.train.eval.episodes = 4;
+        let dev = Device::flex();
+        let dims = pepper_shared::model::input_dims(&inputs.env, &inputs.model).unwrap();
+        let model = Rssm::new(&inputs.model, dims, &dev).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let r = report(&model, &inputs, &dir.path().join("tw"), &dev).unwrap();
+        for q in [&r.static_map, &r.volatile] {
+            let n: usize = q.posterior_hits.iter().map(Vec::len).sum();
+            let bound = q.memory_bound_posterior.unwrap();
+            for bins in [
+                (q.posterior_reward_acc_by_view_age.as_ref().unwrap().iter())
+                    .map(|b| (b.observations, b.posterior_reward_acc))
+                    .collect::<Vec<_>>(),
+                (q.posterior_reward_acc_by_boundary_distance
+                    .as_ref()
+                    .unwrap()
+                    .iter())
+                .map(|b| (b.observations, b.posterior_reward_acc))
+                .collect(),
+            ] {
+                // Every observation is in one bin, and the bins average to the accuracy.
+                assert_eq!(bins.iter().map(|b| b.0).sum::<usize>(), n, "{q:?}");
+                let mean = bins.iter().map(|&(o, a)| o as f64 * a).sum::<f64>() / n as f64;
+                assert!((mean - q.posterior_reward_acc).abs() < 1e-9, "{q:?}");
+            }
+            let noisy = q.memory_bound_posterior_pose_noise.as_ref().unwrap();
+            let sds: Vec<f64> = noisy.iter().map(|b| b.sd).collect();
+            assert_eq!(sds, POSE_NOISE_SDS.map(f64::from).to_vec());
+            assert!(
+                noisy.iter().all(|b| b.posterior <= bound + 1e-12),
+                "{noisy:?}"
+            );
+        }
+    }
+
+    #[test]
     fn the_recipe_localises_the_agent_on_a_4x4_lake_and_the_plain_elbo_does_not() {
         let dev = Device::flex();
         let quality = |recipe: bool| {
