@@ -238,7 +238,7 @@ pub struct PoseNoiseBound {
 }
 
 /// Position-error standard deviations (tiles) of [`MemoryBounds::pose_noise`].
-pub const POSE_NOISE_SDS: [f32; 4] = [0.02, 0.05, 0.1, 0.2];
+pub const POSE_NOISE_SDS: [f64; 4] = [0.02, 0.05, 0.1, 0.2];
 
 /// Position draws per observation for [`MemoryBounds::pose_noise`].
 const POSE_NOISE_DRAWS: usize = 64;
@@ -1202,6 +1202,7 @@ pub fn memory_bounds(
         let here = floor.at_point(p.x, p.z).category();
         (POSE_NOISE_SDS.iter())
             .map(|&sd| {
+                let sd = sd as f32;
                 let hits = (0..POSE_NOISE_DRAWS)
                     .filter(|_| {
                         let dx: f32 = rng.sample(StandardNormal);
@@ -1368,10 +1369,7 @@ pub fn report_with(
             q.memory_bound_open_loop = Some(b.open_loop);
             q.memory_bound_posterior_pose_noise = Some(
                 (POSE_NOISE_SDS.iter().zip(&b.pose_noise))
-                    .map(|(&sd, &posterior)| PoseNoiseBound {
-                        sd: f64::from(sd),
-                        posterior,
-                    })
+                    .map(|(&sd, &posterior)| PoseNoiseBound { sd, posterior })
                     .collect(),
             );
             q.posterior_reward_acc_by_view_age =
@@ -1988,7 +1986,7 @@ mod tests {
             }
             let noisy = q.memory_bound_posterior_pose_noise.as_ref().unwrap();
             let sds: Vec<f64> = noisy.iter().map(|b| b.sd).collect();
-            assert_eq!(sds, POSE_NOISE_SDS.map(f64::from).to_vec());
+            assert_eq!(sds, POSE_NOISE_SDS.to_vec());
             assert!(
                 noisy.iter().all(|b| b.posterior <= bound + 1e-12),
                 "{noisy:?}"
