@@ -200,6 +200,58 @@ fn three_shards_merge_to_the_bytes_of_the_unsharded_sweep_and_bad_merges_are_ref
         ],
     );
     assert!(e.starts_with("error: shards of different snapshots"), "{e}");
+    // Every shard records the kernels it planned with and the snapshot's bytes.
+    let here = RunManifest::read(&shards[0])
+        .expect("manifest")
+        .planning
+        .expect("a new shard records what it planned with");
+    assert_eq!(
+        here.kernels,
+        pepper_shared::infer::simd::instruction_set(),
+        "{here:?}"
+    );
+    assert_eq!(
+        Some(&here.snapshot_sha256),
+        RunManifest::read(&shards[0])
+            .expect("manifest")
+            .shard
+            .as_ref()
+            .map(|o| &o.snapshot_sha256)
+    );
+    // A shard planned on another instruction set is neither merged nor resumed here.
+    let elsewhere = root.join("elsewhere");
+    copy_dir(&shards[2], &elsewhere);
+    let mut m = RunManifest::read(&elsewhere).expect("manifest");
+    let other_kernels = if here.kernels == "avx512" {
+        "avx2"
+    } else {
+        "avx512"
+    };
+    if let Some(p) = m.planning.as_mut() {
+        p.kernels = other_kernels.into();
+    }
+    m.write(&elsewhere).expect("write");
+    let el = elsewhere.to_str().expect("utf-8");
+    let e = refused(root, &["merge", s[0], s[1], el, "--out", o]);
+    assert!(
+        e.starts_with("error: shards planned on different instruction sets")
+            && e.contains(other_kernels),
+        "{e}"
+    );
+    let e = refused(root, &["sweep", "--resume", el, "--quiet"]);
+    assert!(
+        e.contains("the run cannot go on here") && e.contains(other_kernels),
+        "{e}"
+    );
+    // Nor is a run whose snapshot file has changed since it started.
+    let mut m = RunManifest::read(&elsewhere).expect("manifest");
+    m.planning = Some(pepper_shared::runtime::PlanningOrigin {
+        kernels: here.kernels.clone(),
+        snapshot_sha256: "0".repeat(64),
+    });
+    m.write(&elsewhere).expect("write");
+    let e = refused(root, &["sweep", "--resume", el, "--quiet"]);
+    assert!(e.contains("the snapshot's bytes differ"), "{e}");
     let e = refused(root, &["merge", whole.to_str().expect("utf-8"), "--out", o]);
     assert!(e.contains("not a shard"), "{e}");
     assert!(!out_dir.exists(), "a refused merge writes nothing");

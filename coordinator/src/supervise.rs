@@ -961,6 +961,7 @@ mod tests {
             snapshot: PathBuf::from("model.snapshot"),
             model: ModelKind::Tabular,
             shard: None,
+            planning: None,
         };
         std::fs::write(dir.path().join("model.snapshot"), b"tabular\n").unwrap();
         let opts = SuperviseOptions {
@@ -1016,6 +1017,7 @@ mod tests {
             snapshot: PathBuf::from("model.snapshot"),
             model: ModelKind::Snapshot,
             shard: None,
+            planning: None,
         };
         let opts = SuperviseOptions {
             program: PathBuf::from("sh"),

@@ -113,6 +113,60 @@ pub struct RunManifest {
     /// model; `pepper merge` joins shards only when these agree.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<ShardOrigin>,
+    /// What the run's decisions were computed with, beyond its config: the kernels' instruction
+    /// set and the snapshot's bytes. A sweep records it when it starts; `pepper sweep --resume`
+    /// and `pepper merge` refuse to mix runs that differ in it (absent in runs made before it
+    /// was recorded, which are not checked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planning: Option<PlanningOrigin>,
+}
+
+/// What an agent's records depend on beyond (config, run seed, agent, episode): the planner's
+/// floating-point sums differ in their last bits between instruction sets (the matrix and
+/// element-wise kernels pick AVX-512 or AVX2 at run time), which can turn a near-tie between
+/// two candidates, so the same sweep gives other records on another instruction set or with
+/// another snapshot.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanningOrigin {
+    /// The instruction set of the planner's kernels: `"avx512"`, `"avx2"` or `"scalar"`
+    /// ([`crate::infer::simd::instruction_set`]).
+    pub kernels: String,
+    /// SHA-256 (hex) of the snapshot file's bytes (the marker file for a tabular model).
+    pub snapshot_sha256: String,
+}
+
+impl PlanningOrigin {
+    /// This machine's kernels with the snapshot whose SHA-256 is `snapshot_sha256`.
+    pub fn here(snapshot_sha256: String) -> Self {
+        Self {
+            kernels: crate::infer::simd::instruction_set().to_string(),
+            snapshot_sha256,
+        }
+    }
+
+    /// Why a run started with `self` must not go on (or be merged) with `other`, if it must not.
+    pub fn mismatch(&self, other: &PlanningOrigin) -> Option<String> {
+        if self.snapshot_sha256 != other.snapshot_sha256 {
+            return Some(format!(
+                "the snapshot's bytes differ (SHA-256 {} against {})",
+                short_sha(&self.snapshot_sha256),
+                short_sha(&other.snapshot_sha256)
+            ));
+        }
+        if self.kernels != other.kernels {
+            return Some(format!(
+                "planned with {} kernels against {} (the planner's sums differ in their last \
+                 bits between instruction sets, so the records would be neither's)",
+                self.kernels, other.kernels
+            ));
+        }
+        None
+    }
+}
+
+fn short_sha(s: &str) -> &str {
+    s.get(..16).unwrap_or(s)
 }
 
 /// What a shard's run directory records about where it comes from.
@@ -528,6 +582,10 @@ mod tests {
                 sweep_hash: "0123abcd".into(),
                 snapshot_sha256: "ff".repeat(32),
             }),
+            planning: Some(PlanningOrigin {
+                kernels: "avx2".into(),
+                snapshot_sha256: "ff".repeat(32),
+            }),
         }
     }
 
@@ -558,6 +616,36 @@ mod tests {
             RunManifest::read(dir.path()),
             Err(RuntimeError::Manifest { .. })
         ));
+    }
+
+    #[test]
+    fn a_run_made_before_planning_was_recorded_still_reads_and_a_mismatch_says_what_differs() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            RunManifest::path(dir.path()),
+            r#"{"run_id": "old-1", "actors": 2, "snapshot": "m.snapshot", "model": "snapshot"}"#,
+        )
+        .unwrap();
+        let old = RunManifest::read(dir.path()).unwrap();
+        assert_eq!(old.planning, None);
+        let a = PlanningOrigin {
+            kernels: "avx2".into(),
+            snapshot_sha256: "ab".repeat(32),
+        };
+        assert_eq!(a.mismatch(&a.clone()), None);
+        let mut b = a.clone();
+        b.kernels = "avx512".into();
+        let why = a.mismatch(&b).unwrap();
+        assert!(why.contains("avx2 kernels against avx512"), "{why}");
+        b = a.clone();
+        b.snapshot_sha256 = "cd".repeat(32);
+        let why = a.mismatch(&b).unwrap();
+        assert!(
+            why.contains("snapshot") && why.contains("abababababababab"),
+            "{why}"
+        );
+        let here = PlanningOrigin::here("ef".repeat(32));
+        assert_eq!(here.kernels, crate::infer::simd::instruction_set());
     }
 
     #[test]

@@ -221,6 +221,7 @@ fn processes(args: &ProcessesArgs) -> anyhow::Result<()> {
         snapshot,
         model: args.model,
         shard: None,
+        planning: None,
     };
     let total = cfg.agents().len() as u64 * u64::from(cfg.agent.episodes);
     let bar = episode_bar(total, 0, args.quiet);

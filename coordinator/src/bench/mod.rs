@@ -750,6 +750,7 @@ fn run_iceoryx2(
         snapshot: snapshot.to_path_buf(),
         model: ModelKind::Snapshot,
         shard: None,
+        planning: None,
     };
     let prefix = format!("pepper_{run_id}_");
     let stop = AtomicBool::new(false);

@@ -180,6 +180,18 @@ fn check(shards: Vec<ShardDir>, partial: bool) -> anyhow::Result<(Vec<ShardDir>,
                 short(&o.snapshot_sha256)
             );
         }
+        // Shards made before the kernels were recorded are not checked.
+        if let (Some(p0), Some(p)) = (&first.manifest.planning, &s.manifest.planning)
+            && p0.kernels != p.kernels
+        {
+            bail!(
+                "shards planned on different instruction sets: {d0} with {} kernels, {d} with \
+                 {} (the planner's sums differ in their last bits between them, so the merge \
+                 would not be one sweep's records); run every shard on machines of one kind",
+                p0.kernels,
+                p.kernels
+            );
+        }
     }
     let mut by_index: BTreeMap<u32, ShardDir> = BTreeMap::new();
     for s in shards {
@@ -475,6 +487,7 @@ mod tests {
                 sweep_hash: cfg.unsharded().hash8(),
                 snapshot_sha256: snapshot_sha.into(),
             }),
+            planning: None,
         }
         .write(&dir)
         .unwrap();

@@ -132,6 +132,7 @@ pub fn run_distributed(
         snapshot: snapshot.clone(),
         model: ModelKind::Snapshot,
         shard: None,
+        planning: None,
     };
     manifest.validate().map_err(anyhow::Error::msg)?;
     manifest.write(&dir)?;

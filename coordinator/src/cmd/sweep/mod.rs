@@ -23,7 +23,7 @@ use anyhow::{Context, bail};
 use pepper_shared::config::{ExperimentConfig, Shard};
 use pepper_shared::protocol::ModelSnapshot;
 use pepper_shared::rundir::read_config;
-use pepper_shared::runtime::{ModelKind, RunManifest};
+use pepper_shared::runtime::{ModelKind, PlanningOrigin, RunManifest};
 
 use crate::run::check_actors;
 use crate::run::{
@@ -99,7 +99,8 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
     }
     if args.slurm_opts.given() {
         bail!(
-            "--shards, --partition, --time, --cpus-per-task, --throttle and --dry-run need --slurm"
+            "--shards, --partition, --time, --constraint, --cpus-per-task, --throttle and \
+             --dry-run need --slurm"
         );
     }
     let (cfg, dir, manifest, resumed) = match (&args.resume, args.shard) {
@@ -216,13 +217,16 @@ pub(crate) fn new_sweep_manifest(
             PathBuf::from(TABULAR_SNAPSHOT)
         }
     };
-    let manifest = RunManifest {
+    let mut manifest = RunManifest {
         run_id,
         actors,
         snapshot,
         model: args.model,
         shard: None,
+        planning: None,
     };
+    let sha = crate::cmd::sweep::shard::file_sha256(&manifest.snapshot_path(dir))?;
+    manifest.planning = Some(PlanningOrigin::here(sha));
     manifest.validate().map_err(anyhow::Error::msg)?;
     Ok(manifest)
 }
@@ -261,6 +265,16 @@ pub fn prepare_resume(
             dir.display(),
             snapshot.display()
         );
+    }
+    if let Some(started) = &manifest.planning {
+        let now = PlanningOrigin::here(crate::cmd::sweep::shard::file_sha256(&snapshot)?);
+        if let Some(why) = started.mismatch(&now) {
+            bail!(
+                "--resume {}: the run cannot go on here: {why}; resume it where it \
+                 started (or with the snapshot it started with), or start it again",
+                dir.display()
+            );
+        }
     }
     if manifest.model == ModelKind::Snapshot {
         let bytes = read_snapshot(&snapshot)?;

@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! pepper sweep <config> --slurm [--shards N] [--throttle K] [--partition P] [--time T]
-//!              [--cpus-per-task C] [--actors A] [--model M] [--dry-run]
+//!              [--constraint F] [--cpus-per-task C] [--actors A] [--model M] [--dry-run]
 //!   runs/<run-id>/config.toml             the resolved sweep (every --set and --seeds applied)
 //!   runs/<run-id>/slurm/prepare.sbatch    trains the world model once (or checks the config)
 //!   runs/<run-id>/slurm/shards.sbatch     job array 0..N-1 %K, --requeue, --signal=B:USR1@60:
@@ -51,6 +51,11 @@ pub struct SlurmOptions {
     /// Time limit of each job, in Slurm's format (`30`, `1:30:00`, `2-00:00:00`).
     #[arg(long, value_name = "T")]
     pub time: Option<String>,
+    /// Node features every job needs (Slurm's `--constraint`, e.g. `avx512`): the planner's
+    /// records depend on the kernels' instruction set, and `pepper merge` refuses shards planned
+    /// on different ones, so a cluster with nodes of both kinds needs one kind picked.
+    #[arg(long, value_name = "FEATURES")]
+    pub constraint: Option<String>,
     /// CPUs of each job (default 1); a shard runs this many actor processes unless `--actors`.
     #[arg(long, value_name = "C")]
     pub cpus_per_task: Option<u32>,
@@ -112,6 +117,8 @@ pub struct Plan {
     pub partition: Option<String>,
     /// Time limit.
     pub time: Option<String>,
+    /// Node features (`--constraint`).
+    pub constraint: Option<String>,
     /// Planning model.
     pub model: ModelKind,
     /// The model job's command (after `pepper`).
@@ -151,6 +158,24 @@ pub fn check_time(t: &str) -> Result<(), String> {
     if ok && nonzero { Ok(()) } else { Err(bad()) }
 }
 
+/// Checks a node-feature expression for `--constraint`: feature names (letters, digits, `_ - .
+/// :`) joined by `&`, `|` or `,`, optionally with Slurm's `[...]`, `(...)` and `*N`.
+pub fn check_constraint(c: &str) -> Result<(), String> {
+    let ok = !c.is_empty()
+        && c.len() <= 256
+        && c.chars()
+            .all(|ch| ch.is_ascii_alphanumeric() || "_-.:&|,[]()*".contains(ch))
+        && c.chars().any(|ch| ch.is_ascii_alphanumeric());
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "--constraint {c:?}: allowed Slurm node features (letters, digits, _ - . :) joined \
+             by & | or , (e.g. avx512 or \"avx512&highmem\")"
+        ))
+    }
+}
+
 /// Checks a partition name (what may safely go into a script).
 pub fn check_partition_name(p: &str) -> Result<(), String> {
     if !p.is_empty()
@@ -187,6 +212,10 @@ fn header(plan: &Plan, job: &str, log: &str) -> String {
     }
     if let Some(t) = &plan.time {
         h.push_str(&format!("#SBATCH --time={t}\n"));
+    }
+    if let Some(c) = &plan.constraint {
+        // check_constraint keeps it to characters that need no quoting.
+        h.push_str(&format!("#SBATCH --constraint={c}\n"));
     }
     h
 }
@@ -383,6 +412,7 @@ pub fn run(args: &SweepArgs) -> anyhow::Result<PathBuf> {
         cpus,
         partition: opts.partition.clone(),
         time: opts.time.clone(),
+        constraint: opts.constraint.clone(),
         model: args.model,
         prepare,
     };
@@ -444,6 +474,9 @@ fn check_cluster(opts: &SlurmOptions) -> anyhow::Result<()> {
     }
     if let Some(p) = &opts.partition {
         check_partition_name(p).map_err(anyhow::Error::msg)?;
+    }
+    if let Some(c) = &opts.constraint {
+        check_constraint(c).map_err(anyhow::Error::msg)?;
     }
     if !opts.dry_run {
         for program in ["sbatch", "sinfo", "scontrol"] {
@@ -600,6 +633,7 @@ mod tests {
             cpus: 4,
             partition: Some("short".into()),
             time: Some("1:00:00".into()),
+            constraint: Some("avx512".into()),
             model: ModelKind::Tabular,
             prepare: vec!["config".into(), "/shared/work/runs/q-1/config.toml".into()],
         }
@@ -618,6 +652,7 @@ mod tests {
             assert!(script.text.contains("#SBATCH --time=1:00:00\n"));
             assert!(script.text.contains("#SBATCH --cpus-per-task=4\n"));
             assert!(script.text.contains("#SBATCH --chdir=/shared/work\n"));
+            assert!(script.text.contains("#SBATCH --constraint=avx512\n"));
         }
         assert!(
             s[0].text
@@ -643,9 +678,14 @@ mod tests {
         let mut p = plan();
         p.partition = None;
         p.time = None;
+        p.constraint = None;
         p.dir = "/shared/my runs/q-1".into();
         let s = scripts(&p);
-        assert!(!s[1].text.contains("--partition") && !s[1].text.contains("--time"));
+        assert!(
+            !s[1].text.contains("--partition")
+                && !s[1].text.contains("--time")
+                && !s[1].text.contains("--constraint")
+        );
         assert!(
             s[2].text.contains("'/shared/my runs/q-1/shards/0'"),
             "{}",
@@ -681,6 +721,17 @@ mod tests {
                 e.starts_with("--time") && e.contains("allowed"),
                 "{bad}: {e}"
             );
+        }
+    }
+
+    #[test]
+    fn constraints_that_could_break_a_script_are_refused() {
+        for good in ["avx512", "avx512&highmem", "[rack1|rack2]", "intel*2,fast"] {
+            assert!(check_constraint(good).is_ok(), "{good:?}");
+        }
+        for bad in ["", "a b", "x;rm", "$(id)", "a\nb", "'q'", "&|"] {
+            let e = check_constraint(bad).unwrap_err();
+            assert!(e.starts_with("--constraint"), "{e}");
         }
     }
 
