@@ -159,11 +159,16 @@ pub fn prepare(
     pepper_shared::rundir::write_config(&dir, &cfg)?;
     let run_id = args.run_id.clone().unwrap_or_else(|| new_run_id(&cfg));
     let mut manifest = new_sweep_manifest(args, &dir, run_id, actors, snapshot)?;
+    // The snapshot was hashed once for the manifest's planning origin.
+    let snapshot_sha256 = match &manifest.planning {
+        Some(p) => p.snapshot_sha256.clone(),
+        None => file_sha256(&manifest.snapshot_path(&dir))?,
+    };
     manifest.shard = Some(ShardOrigin {
         index: shard.index,
         count: shard.count,
         sweep_hash,
-        snapshot_sha256: file_sha256(&manifest.snapshot_path(&dir))?,
+        snapshot_sha256,
     });
     // The manifest last: a directory with run.json is a complete shard.
     manifest.write(&dir)?;
