@@ -174,6 +174,19 @@ pub fn read_config(dir: &Path) -> Result<ExperimentConfig, RunDirError> {
 /// directory, so a reader (or a run after a crash) sees the old bytes or the new ones, never
 /// half. Creates the parent folder if missing.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    write_via_sibling(path, bytes, true).map(|_| ())
+}
+
+/// Writes a file atomically as [`write_atomic`] does, but only if `path` does not exist yet:
+/// the temporary sibling is hard-linked to `path`, which fails when another process has written
+/// it meanwhile, and then nothing is replaced. Returns whether the file was written.
+pub fn write_new_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<bool> {
+    write_via_sibling(path, bytes, false)
+}
+
+/// The temporary sibling, fsync, then `rename` (`replace`) or `hard_link` (fails on an existing
+/// file: `Ok(false)`), and a best-effort fsync of the directory.
+fn write_via_sibling(path: &Path, bytes: &[u8], replace: bool) -> std::io::Result<bool> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
@@ -189,14 +202,24 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         f.write_all(bytes)?;
         f.sync_all()?;
         drop(f);
-        fs::rename(&tmp, path)?;
-        // Make the rename durable; not every platform can open a directory, so best effort.
+        let written = if replace {
+            fs::rename(&tmp, path)?;
+            true
+        } else {
+            match fs::hard_link(&tmp, path) {
+                Ok(()) => true,
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => false,
+                Err(e) => return Err(e),
+            }
+        };
+        // Make the new name durable; not every platform can open a directory, so best effort.
         if let Ok(d) = fs::File::open(&dir) {
             let _ = d.sync_all();
         }
-        Ok(())
+        Ok(written)
     })();
-    if result.is_err() {
+    // After a rename there is no sibling left; after a link (or a failure) it goes now.
+    if !replace || result.is_err() {
         let _ = fs::remove_file(&tmp);
     }
     result
@@ -227,6 +250,23 @@ mod tests {
             .filter(|n| n.starts_with('.'))
             .collect();
         assert!(names.is_empty(), "{names:?}");
+    }
+
+    #[test]
+    fn a_new_file_write_never_replaces_a_file_written_meanwhile() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("q.json");
+        assert!(write_new_atomic(&path, b"first").unwrap());
+        assert!(!write_new_atomic(&path, b"second").unwrap());
+        assert_eq!(fs::read(&path).unwrap(), b"first");
+        write_atomic(&path, b"third").unwrap();
+        assert_eq!(fs::read(&path).unwrap(), b"third");
+        let left: Vec<String> = fs::read_dir(tmp.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
     }
 
     #[test]

@@ -29,7 +29,7 @@ use pepper_shared::config::ExperimentConfig;
 use pepper_shared::env::EnvKind;
 use pepper_shared::model::Snapshot;
 use pepper_shared::protocol::ModelSnapshot;
-use pepper_shared::rundir::write_atomic;
+use pepper_shared::rundir::{write_atomic, write_new_atomic};
 use pepper_shared::runtime::ModelKind;
 use serde::{Deserialize, Serialize};
 
@@ -499,8 +499,6 @@ fn show_progress(bar: &ProgressBar, p: &Progress) {
     bar.set_message(msg);
 }
 
-/// Reuses the snapshot at `snap_path`: checks that it loads for this config and writes its
-/// quality report if there is none yet.
 /// `pepper train --report`: rewrites the quality report of the config's existing snapshot
 /// with the current evaluation (`train.eval`), keeping the training summary of the report it
 /// replaces; the snapshot is not touched. Returns the report's path.
@@ -553,6 +551,8 @@ fn write_report(
     write_quality(&quality_path, inputs, snap_path, training, report)
 }
 
+/// Reuses the snapshot at `snap_path`: checks that it loads for this config and writes its
+/// quality report if there is none yet.
 fn reuse(
     inputs: &TrainInputs,
     prefix: &Path,
@@ -564,8 +564,18 @@ fn reuse(
         "reusing world model {} (same config; --force retrains)",
         snap_path.display()
     );
-    if !quality::with_suffix(prefix, ".quality.json").exists() {
-        write_report(&model, inputs, prefix, snap_path, device, None)?;
+    let quality_path = quality::with_suffix(prefix, ".quality.json");
+    if !quality_path.exists() {
+        // A snapshot without a report: scored here. The `pepper train` that wrote the snapshot
+        // may still be scoring it; its report (with the training summary) wins either way.
+        let report = quality::report(&model, inputs, prefix, device)?;
+        print_report(&report);
+        if !write_quality_if_absent(&quality_path, inputs, snap_path, None, report)? {
+            println!(
+                "kept the quality report written meanwhile at {}",
+                quality_path.display()
+            );
+        }
     }
     Ok(())
 }
@@ -803,7 +813,7 @@ fn print_report(r: &QualityReport) {
     println!("targets met: {}", r.targets.all);
 }
 
-/// Writes the quality file of `inputs` (atomically) to `path`.
+/// Writes the quality file of `inputs` (atomically) to `path`, replacing any there.
 pub(crate) fn write_quality(
     path: &Path,
     inputs: &TrainInputs,
@@ -811,6 +821,31 @@ pub(crate) fn write_quality(
     training: Option<TrainingSummary>,
     quality: QualityReport,
 ) -> anyhow::Result<()> {
+    let text = quality_text(inputs, snapshot, training, quality)?;
+    write_atomic(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes the quality file of `inputs` (atomically) to `path` only if there is none: a
+/// report written meanwhile (by the `pepper train` that made the snapshot and is still scoring
+/// it, with its training summary) is kept. Returns whether this one was written.
+pub(crate) fn write_quality_if_absent(
+    path: &Path,
+    inputs: &TrainInputs,
+    snapshot: &Path,
+    training: Option<TrainingSummary>,
+    quality: QualityReport,
+) -> anyhow::Result<bool> {
+    let text = quality_text(inputs, snapshot, training, quality)?;
+    write_new_atomic(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The JSON text of a [`QualityFile`].
+fn quality_text(
+    inputs: &TrainInputs,
+    snapshot: &Path,
+    training: Option<TrainingSummary>,
+    quality: QualityReport,
+) -> anyhow::Result<String> {
     let file = QualityFile {
         name: inputs.name.clone(),
         hash8: inputs.hash8(),
@@ -819,8 +854,7 @@ pub(crate) fn write_quality(
         quality,
         inputs: inputs.clone(),
     };
-    let text = serde_json::to_string_pretty(&file).context("encoding the quality report")?;
-    write_atomic(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+    serde_json::to_string_pretty(&file).context("encoding the quality report")
 }
 
 /// The snapshot a run uses: `runtime.snapshot` if set, else the one `pepper train` makes for this
@@ -1221,21 +1255,21 @@ mod tests {
             rollouts: 4,
             ..SettingQuality::default()
         };
+        let every = |all: bool| Targets {
+            posterior_reward: all,
+            prior_1step_reward: all,
+            position: all,
+            volatile_prior_1step_reward: all,
+            volatile_posterior: all,
+            open_loop: all,
+            all,
+        };
         let write = |inputs: &TrainInputs, all: bool, position: Option<f64>| {
-            let targets = Targets {
-                posterior_reward: all,
-                prior_1step_reward: all,
-                position: all,
-                volatile_prior_1step_reward: all,
-                volatile_posterior: all,
-                open_loop: all,
-                all,
-            };
             let report = QualityReport {
                 prior_copy_mean: None,
                 static_map: setting(position),
                 volatile: setting(position),
-                targets,
+                targets: every(all),
                 figures: vec![],
             };
             crate::training::write_quality(&quality_path, inputs, &snap, None, report).unwrap();
@@ -1297,6 +1331,30 @@ mod tests {
         assert!(w.contains("imagined roll-outs"), "{w}");
         write(&inputs, true, Some(0.99));
         assert_eq!(quality_warning(&snap), None);
+        // A reusing run's report never replaces one written meanwhile (by the training).
+        let missed = QualityReport {
+            prior_copy_mean: None,
+            static_map: setting(Some(0.004)),
+            volatile: setting(Some(0.004)),
+            targets: every(false),
+            figures: vec![],
+        };
+        let written = crate::training::write_quality_if_absent(
+            &quality_path,
+            &inputs,
+            &snap,
+            None,
+            missed.clone(),
+        )
+        .unwrap();
+        assert!(!written);
+        assert_eq!(quality_warning(&snap), None, "the first report is kept");
+        std::fs::remove_file(&quality_path).unwrap();
+        let written =
+            crate::training::write_quality_if_absent(&quality_path, &inputs, &snap, None, missed)
+                .unwrap();
+        assert!(written);
+        assert!(quality_warning(&snap).is_some());
         std::fs::write(&quality_path, "{ not json").unwrap();
         assert_eq!(
             quality_warning(&snap),
