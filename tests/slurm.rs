@@ -279,10 +279,13 @@ fn a_shard_killed_mid_run_and_requeued_still_merges_to_the_same_bytes() {
         let o = sh("squeue", &["-h", "-o", "%T", "-j", &task]);
         String::from_utf8_lossy(&o.stdout).trim() == "PENDING"
     });
-    // Slurm delays a requeued job by about two minutes; start it now.
+    // Slurm delays a requeued job by about two minutes; start it in a few seconds instead. Not
+    // at once: the kill revoked the task's job credential, and slurmd refuses ("Job credential
+    // revoked", the task then ends as failed without running) a relaunch whose new credential
+    // was made in the same second as the revocation (credential times are whole seconds).
     let o = sh(
         "scontrol",
-        &["update", &format!("jobid={task}"), "StartTime=now"],
+        &["update", &format!("jobid={task}"), "StartTime=now+3"],
     );
     assert!(
         o.status.success(),
