@@ -38,7 +38,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use crate::bench::planner::{W1Config, bench_w1, w1_model};
+use crate::bench::planner::{W1Config, bench_w1, bench_w1_beside, w1_model};
 use anyhow::Context;
 use burn::tensor::Device;
 use indicatif::ProgressBar;
@@ -274,32 +274,25 @@ pub(crate) fn w1(ctx: &Ctx<'_>, r: &mut Rep<'_>) -> anyhow::Result<()> {
     };
     let report = bench_w1(&cfg)?;
     w1_split_and_peer(ctx, r, &cfg, &report, &threads)?;
-    // The shipped 16x16 model's sizes (or `--w1-model`'s), right after the paper's: its
-    // decision time over the paper dims' (target <= 1/4).
-    let chosen = bench_w1(&W1Config {
-        model: ctx.chosen.clone(),
-        burn_decisions: 0,
-        split: Vec::new(),
-        ..cfg.clone()
-    })?;
-    for t in chosen.timings.iter().filter(|t| t.model == "fast") {
-        let obj = t.objective.name();
+    // The shipped 16x16 model's sizes (or `--w1-model`'s) beside the paper's, their decisions
+    // alternating (target <= 1/4 of the paper dims' decision time).
+    for b in bench_w1_beside(&cfg, ctx.chosen)? {
+        let obj = b.objective.name();
         r.push(
             format!("{obj}: fast ms/decision at the chosen dims"),
             "ms",
-            t.ms_per_decision,
+            b.chosen_ms,
         );
-        if let Some(p) = report
-            .timings
-            .iter()
-            .find(|p| p.model == "fast" && p.objective == t.objective)
-        {
-            r.push(
-                format!("{obj}: chosen dims / paper dims decision time"),
-                "%",
-                100.0 * t.ms_per_decision / p.ms_per_decision,
-            );
-        }
+        r.push(
+            format!("{obj}: fast ms/decision at the paper dims, alternating with the chosen"),
+            "ms",
+            b.paper_ms,
+        );
+        r.push(
+            format!("{obj}: chosen dims / paper dims decision time"),
+            "%",
+            b.ratio_pct,
+        );
     }
     let sgemm = report
         .sgemm
@@ -1128,6 +1121,13 @@ pub fn targets(summaries: &[Summary]) -> Vec<TargetCheck> {
             &format!("{obj}: fast matmul rate / sgemm at its shapes"),
             ">=",
             50.0,
+        );
+        check(
+            &format!("W1 {obj}: chosen dims' decision time vs the paper dims'"),
+            Workload::W1,
+            &format!("{obj}: chosen dims / paper dims decision time"),
+            "<=",
+            25.0,
         );
     }
     for obj in ["efe", "reward", "state"] {

@@ -582,6 +582,91 @@ pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
     })
 }
 
+/// One objective's decision time at a second model's sizes beside the paper dims
+/// ([`bench_w1_beside`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct W1Beside {
+    /// The objective.
+    pub objective: Objective,
+    /// Timed rounds (one decision of each model per round).
+    pub rounds: usize,
+    /// Mean wall time of a decision at the paper dims, milliseconds.
+    pub paper_ms: f64,
+    /// Mean wall time of a decision at the chosen dims, milliseconds.
+    pub chosen_ms: f64,
+    /// `100 * chosen_ms / paper_ms` (the ratio of the summed times).
+    pub ratio_pct: f64,
+    /// Smallest per-round ratio, percent.
+    pub round_ratio_min_pct: f64,
+    /// Largest per-round ratio, percent.
+    pub round_ratio_max_pct: f64,
+}
+
+/// Times the fast planner at `cfg.model`'s sizes (the paper's by default) and at `chosen`'s in
+/// alternating rounds: one decision of each per round, the order swapped every round, after
+/// one warm-up decision of each. A change of machine speed between the two (other work, a
+/// slower spell of a shared host) then moves both sides of the ratio alike, which two
+/// separate blocks of decisions do not. One thread; `cfg.decisions` rounds per objective.
+pub fn bench_w1_beside(cfg: &W1Config, chosen: &ModelConfig) -> Result<Vec<W1Beside>, BenchError> {
+    let build = |m: &ModelConfig| -> Result<_, BenchError> {
+        let (rssm, mcfg, _) = w1_model_of(m)?;
+        let dims = Dims::of(&rssm.shape());
+        let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?.with_threads(Threads::One);
+        let (belief, reward, state) = setup(&fast);
+        Ok((fast, belief, reward, state))
+    };
+    let sides = [build(&cfg.model)?, build(chosen)?];
+    let pcfg = PlannerConfig {
+        candidates: cfg.candidates,
+        horizon: cfg.horizon,
+        ..PlannerConfig::default()
+    };
+    let mut out = Vec::new();
+    for &objective in &cfg.objectives {
+        let planner = Planner::new(&pcfg, objective)?;
+        let prefs = |side: &(FastModel, Belief, PrefSample, PrefSample)| match objective {
+            Objective::Efe => PrefSample::None,
+            Objective::Reward => side.2.clone(),
+            Objective::State => side.3.clone(),
+        };
+        let prefs = [prefs(&sides[0]), prefs(&sides[1])];
+        let mut rngs = [
+            stream(1, 0, 0, Purpose::Planner),
+            stream(1, 0, 0, Purpose::Planner),
+        ];
+        let mut time = |i: usize| {
+            let (model, belief, ..) = &sides[i];
+            time_decision(&planner, model, belief, &prefs[i], &mut rngs[i])
+        };
+        time(0)?;
+        time(1)?;
+        let rounds = cfg.decisions.max(1);
+        let (mut sum, mut lo, mut hi) = ([0.0f64; 2], f64::INFINITY, 0.0f64);
+        for round in 0..rounds {
+            let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+            let mut s = [0.0; 2];
+            for i in order {
+                s[i] = time(i)?;
+                sum[i] += s[i];
+            }
+            let r = 100.0 * s[1] / s[0].max(1e-12);
+            lo = lo.min(r);
+            hi = hi.max(r);
+        }
+        let per = |x: f64| x * 1e3 / rounds as f64;
+        out.push(W1Beside {
+            objective,
+            rounds,
+            paper_ms: per(sum[0]),
+            chosen_ms: per(sum[1]),
+            ratio_pct: 100.0 * sum[1] / sum[0].max(1e-12),
+            round_ratio_min_pct: lo,
+            round_ratio_max_pct: hi,
+        });
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -682,5 +767,27 @@ mod tests {
         .unwrap();
         assert_eq!(chosen.sgemm[0].shapes.len(), 11 + 4 + 2 * 5);
         assert!(chosen.step_flops < r.step_flops);
+    }
+
+    #[test]
+    fn w1_beside_times_both_models_per_objective() {
+        let cfg = W1Config {
+            candidates: 8,
+            horizon: 3,
+            decisions: 2,
+            objectives: vec![Objective::Efe, Objective::State],
+            ..W1Config::default()
+        };
+        let rows = bench_w1_beside(&cfg, &chosen_frozen_lake_model()).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0].objective, Objective::Efe);
+        assert_eq!(rows[1].objective, Objective::State);
+        for r in &rows {
+            assert_eq!(r.rounds, 2);
+            assert!(r.paper_ms > 0.0 && r.chosen_ms > 0.0);
+            let ratio = 100.0 * r.chosen_ms / r.paper_ms;
+            assert!((r.ratio_pct - ratio).abs() < 1e-9 * ratio.max(1.0));
+            assert!(r.round_ratio_min_pct <= r.round_ratio_max_pct);
+        }
     }
 }
