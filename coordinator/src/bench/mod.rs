@@ -1368,6 +1368,25 @@ mod tests {
     }
 
     #[test]
+    fn the_w1_dims_ratio_is_checked_against_a_quarter() {
+        let w1 = |metric: &str, value: f64| Sample {
+            workload: Workload::W1,
+            metric: metric.into(),
+            unit: "%".into(),
+            rep: 0,
+            value,
+        };
+        let s = vec![
+            w1("efe: chosen dims / paper dims decision time", 44.0),
+            w1("state: chosen dims / paper dims decision time", 20.0),
+        ];
+        let t = targets(&summarise(&s));
+        assert_eq!(t.len(), 2);
+        assert!(t[0].name.contains("efe") && !t[0].met && t[0].op == "<=" && t[0].bound == 25.0);
+        assert!(t[1].name.contains("state") && t[1].met);
+    }
+
+    #[test]
     fn targets_read_medians_and_bounds() {
         let s = vec![
             sample("iceoryx2: preferences p99", 0, 80.0),
