@@ -7,6 +7,8 @@
 //! matrix shapes of one imagined step, so the planner's matrix work can be put against it.
 //!
 //! [`bench_w1`] is a plain function (the `pepper bench` command calls it; `coordinator/benches/planner.rs` times the same decision under criterion);
+//! [`bench_w1_beside`] times a second model's sizes (the shipped 16x16 model's, or
+//! `--w1-model`'s) beside the paper's in alternating rounds, for the chosen-dims ratio;
 //! timings are wall-clock, so they belong in reports, never in test assertions.
 
 use std::time::Instant;
