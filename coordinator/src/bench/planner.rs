@@ -534,25 +534,41 @@ fn sgemm_reports(
     sgemm
 }
 
-/// Runs W1 and returns the report (takes tens of seconds at the default settings).
-pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
-    let (rssm, mcfg, _) = w1_model_of(&cfg.model)?;
+/// The seeded model of `m`'s sizes (FrozenLake 16x16 inputs) and its fast inference.
+fn fast_w1_model(m: &ModelConfig) -> Result<(Rssm, FastModel), BenchError> {
+    let (rssm, mcfg, _) = w1_model_of(m)?;
     let dims = Dims::of(&rssm.shape());
     let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?;
+    Ok((rssm, fast))
+}
+
+/// The planner of W1: `cfg`'s candidates and horizon, the rest default.
+fn planner_config(cfg: &W1Config) -> PlannerConfig {
+    PlannerConfig {
+        candidates: cfg.candidates,
+        horizon: cfg.horizon,
+        ..PlannerConfig::default()
+    }
+}
+
+/// The preference sample an `objective`'s decision plans with ([`setup`]'s samples).
+fn prefs_for(objective: Objective, reward: &PrefSample, state: &PrefSample) -> PrefSample {
+    match objective {
+        Objective::Efe => PrefSample::None,
+        Objective::Reward => reward.clone(),
+        Objective::State => state.clone(),
+    }
+}
+
+/// Runs W1 and returns the report (takes tens of seconds at the default settings).
+pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
+    let (rssm, fast) = fast_w1_model(&cfg.model)?;
+    let dims = fast.dims();
     let shapes = fast.step_matmul_shapes(cfg.candidates, Needs::default());
     let step_flops = flops_of(&shapes);
     let burn = BurnModel::new(rssm, Device::flex());
     let (belief, reward_prefs, state_prefs) = setup(&fast);
-    let prefs_for = |o: Objective| match o {
-        Objective::Efe => PrefSample::None,
-        Objective::Reward => reward_prefs.clone(),
-        Objective::State => state_prefs.clone(),
-    };
-    let pcfg = PlannerConfig {
-        candidates: cfg.candidates,
-        horizon: cfg.horizon,
-        ..PlannerConfig::default()
-    };
+    let pcfg = planner_config(cfg);
     let mut bench = W1Bench {
         cfg,
         fast: &fast,
@@ -565,7 +581,7 @@ pub fn bench_w1(cfg: &W1Config) -> Result<W1Report, BenchError> {
     for &objective in &cfg.objectives {
         let planner = Planner::new(&pcfg, objective)?;
         let obj_flops = flops_of(&fast.step_matmul_shapes(cfg.candidates, planner.needs()));
-        let prefs = prefs_for(objective);
+        let prefs = prefs_for(objective, &reward_prefs, &state_prefs);
         for (ti, &t) in cfg.threads.iter().enumerate() {
             let with_burn = ti == 0 && cfg.burn_decisions > 0;
             timings.extend(bench.time_threads(&planner, &prefs, obj_flops, t, with_burn)?);
@@ -611,27 +627,18 @@ pub struct W1Beside {
 /// separate blocks of decisions do not. One thread; `cfg.decisions` rounds per objective.
 pub fn bench_w1_beside(cfg: &W1Config, chosen: &ModelConfig) -> Result<Vec<W1Beside>, BenchError> {
     let build = |m: &ModelConfig| -> Result<_, BenchError> {
-        let (rssm, mcfg, _) = w1_model_of(m)?;
-        let dims = Dims::of(&rssm.shape());
-        let fast = FastModel::from_rssm(&rssm, &mcfg, dims)?.with_threads(Threads::One);
+        let fast = fast_w1_model(m)?.1.with_threads(Threads::One);
         let (belief, reward, state) = setup(&fast);
         Ok((fast, belief, reward, state))
     };
     let sides = [build(&cfg.model)?, build(chosen)?];
-    let pcfg = PlannerConfig {
-        candidates: cfg.candidates,
-        horizon: cfg.horizon,
-        ..PlannerConfig::default()
-    };
+    let pcfg = planner_config(cfg);
     let mut out = Vec::new();
     for &objective in &cfg.objectives {
         let planner = Planner::new(&pcfg, objective)?;
-        let prefs = |side: &(FastModel, Belief, PrefSample, PrefSample)| match objective {
-            Objective::Efe => PrefSample::None,
-            Objective::Reward => side.2.clone(),
-            Objective::State => side.3.clone(),
-        };
-        let prefs = [prefs(&sides[0]), prefs(&sides[1])];
+        let prefs = sides
+            .each_ref()
+            .map(|(_, _, reward, state)| prefs_for(objective, reward, state));
         let mut rngs = [
             stream(1, 0, 0, Purpose::Planner),
             stream(1, 0, 0, Purpose::Planner),
